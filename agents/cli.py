@@ -1,0 +1,211 @@
+"""`lmid`, the one command line: every subcommand, its arguments, and how errors reach the user.
+
+A user's mistake (a missing file, a bad plant, a bad number) is one line on stderr and exit
+code 2, never a traceback. Output for machines is `--json`; output for people is tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+import warnings
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any, NoReturn
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
+from rich.table import Table
+
+from agents.offline import identify_report, load_pi_tilde, solve_report
+from estimator.stopping import StoppingConfig
+from protocol.errors import LmidError
+from protocol.plant_io import load_plant, shipped_plants
+
+EXIT_USAGE = 2
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> NoReturn:
+        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {value}")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="lmid", description="On-line identification of language-measure "
+                     "parameters and optimal discrete-event supervision.")
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    plant_help = f"a plant file, or a shipped model's name ({', '.join(shipped_plants())})"
+
+    solve = sub.add_parser("solve", help="μ, the optimal policy and the supervised μ of a plant",
+                           description="Print the open-loop language measure, the Fu–Ray–Lagoa "
+                           "optimal policy and the measure under it.")
+    solve.add_argument("plant", help=plant_help)
+    solve.add_argument("--pi-tilde", type=Path, metavar="FILE",
+                       help="π̃ to use instead of the plant's nominal one: a JSON/YAML n×m matrix, "
+                       "or the output of `lmid identify --json`")
+    solve.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    solve.set_defaults(handler=_solve)
+
+    identify = sub.add_parser("identify", help="simulate a plant and identify its π̃ online",
+                              description="Simulate N events from the plant's nominal π̃, run the "
+                              "recursive estimator and both stopping rules.")
+    identify.add_argument("plant", help=plant_help)
+    identify.add_argument("--events", type=_positive_int, required=True, metavar="N")
+    identify.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    identify.add_argument("--epsilon", type=_fraction, default=0.05, help="rule 1 error bound ε")
+    identify.add_argument("--lambda", dest="lam", type=_fraction, default=0.05,
+                          help="rule 1 risk λ: P{|error| ≥ ε} ≤ λ")
+    identify.add_argument("--eta", type=_fraction, default=0.01, help="rule 2 tolerance η")
+    identify.add_argument("--json", action="store_true", help="print JSON instead of tables")
+    identify.set_defaults(handler=_identify)
+
+    plants = sub.add_parser("plants", help="list the shipped plant models")
+    plants.set_defaults(handler=_plants)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    handler: Callable[[argparse.Namespace], int] = args.handler
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore" if getattr(args, "json", False) else "default")
+            warnings.showwarning = _show_warning
+            return handler(args)
+    except LmidError as exc:
+        print(f"lmid: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("lmid: interrupted", file=sys.stderr)
+        return 130
+
+
+def _show_warning(message: Warning | str, category: type[Warning], *_: Any, **__: Any) -> None:
+    print(f"lmid: warning: {message}", file=sys.stderr)
+
+
+def _solve(args: argparse.Namespace) -> int:
+    plant = load_plant(args.plant)
+    pi = load_pi_tilde(args.pi_tilde, plant) if args.pi_tilde else plant.nominal_pi_tilde()
+    report = solve_report(plant, pi)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    table = Table(title=f"{plant.name}: language measure")
+    for column in ("state", "χ", "μ open loop", "μ supervised", "disabled here"):
+        table.add_column(column, justify="right" if column.startswith(("χ", "μ")) else "left")
+    disabled: dict[str, list[str]] = {}
+    for state, event in report["policy"]["disabled"]:
+        disabled.setdefault(state, []).append(event)
+    for i, state in enumerate(plant.states):
+        table.add_row(state.name, f"{state.chi:g}", f"{report['mu'][i]:.6f}",
+                      f"{report['mu_supervised'][i]:.6f}", " ".join(disabled.get(state.name, [])))
+    console = Console()
+    console.print(table)
+    count = len(report["policy"]["disabled"])
+    console.print(f"optimal policy: {count or 'no'} controllable event(s) disabled, "
+                  f"{report['iterations']} iteration(s)")
+    return 0
+
+
+def _identify(args: argparse.Namespace) -> int:
+    plant = load_plant(args.plant)
+    config = StoppingConfig(epsilon=args.epsilon, lam=args.lam, eta=args.eta)
+    with _LazyProgress(args.events, "identifying") as progress:
+        report = identify_report(plant, args.events, args.seed, config, progress.update)
+    if args.json:
+        print(json.dumps(report))
+        return 0
+    _print_identify(report)
+    return 0
+
+
+def _print_identify(report: dict[str, Any]) -> None:
+    console = Console()
+    table = Table(title=f"{report['plant']}: π̃ identified from {report['n_events']} events")
+    for column in ("from", "event", "count", "π̃ true", "π̃ estimate", "|error|"):
+        table.add_column(column, justify="left" if column in ("from", "event") else "right")
+    truth, hat, counts = report["pi_tilde_true"], report["pi_tilde_hat"], report["counts"]
+    for i, state in enumerate(report["states"]):
+        for j, event in enumerate(report["events"]):
+            if truth[i][j] > 0 or counts[i][j] > 0:
+                table.add_row(state, event, str(counts[i][j]), f"{truth[i][j]:.4f}", f"{hat[i][j]:.4f}",
+                              f"{abs(hat[i][j] - truth[i][j]):.4f}")
+    console.print(table)
+    gaussian, pf = report["stopping"]["gaussian"], report["stopping"]["perron_frobenius"]
+    rules = Table(title=f"rule 1 (ε={gaussian['epsilon']}, λ={gaussian['lambda']}): "
+                  f"{gaussian['n_required']} visits per state")
+    for column in ("state", "visits", "plug-in bound (eq. 22)", "met at event"):
+        rules.add_column(column, justify="left" if column == "state" else "right")
+    for row in gaussian["per_state"]:
+        rules.add_row(row["state"], str(row["visits"]), _or_dash(row["plugin_bound"]),
+                      _or_dash(row["met_at"], "not yet" if row["visits"] else "never visited"))
+    console.print(rules)
+    console.print(f"max |error| over visited states: {report['max_abs_error']:.4f}; never visited: "
+                  f"{', '.join(report['never_visited']) or 'none'}")
+    console.print(f"rule 1 met for every visited state at event {_or_dash(gaussian['met_at'], 'not yet')}; "
+                  f"rule 2 (η={pf['eta']}, N_stop={pf['n_stop']}) met at event "
+                  f"{_or_dash(pf['met_at'], 'not yet')}, residual {pf['residual']:.2e}")
+
+
+def _or_dash(value: Any, missing: str = "—") -> str:
+    return missing if value is None else str(value)
+
+
+class _LazyProgress:
+    """A progress bar on stderr that appears only once the work will take over a second."""
+
+    def __init__(self, total: int, label: str) -> None:
+        self.total, self.label = total, label
+        self.started = time.perf_counter()
+        self.bar: Progress | None = None
+        self.task: Any = None
+
+    def __enter__(self) -> _LazyProgress:
+        return self
+
+    def update(self, done: int) -> None:
+        elapsed = time.perf_counter() - self.started
+        if self.bar is None and done < self.total and elapsed * self.total / done > 1.0:
+            self.bar = Progress(*Progress.get_default_columns()[:1], BarColumn(), MofNCompleteColumn(),
+                                TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+            self.bar.start()
+            self.task = self.bar.add_task(self.label, total=self.total)
+        if self.bar is not None:
+            self.bar.update(self.task, completed=done)
+
+    def __exit__(self, *exc: object) -> None:
+        if self.bar is not None:
+            self.bar.stop()
+
+
+def _plants(args: argparse.Namespace) -> int:
+    for name in shipped_plants():
+        print(name)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

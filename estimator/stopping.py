@@ -1,0 +1,131 @@
+"""The seed's two stopping rules, tracked event by event.
+
+Rule 1, Gaussian (eqs. 21–23). We want P{|π̃̂_ij − π̃_ij| ≥ ε} ≤ λ. The quantile is the two-sided
+one for confidence 1 − λ, z = Φ⁻¹(1 − λ/2) (reading ξ⁻¹(λ) literally gives N ≈ 10 for ε = 0.01;
+see shared/notes/statistics.md). Per state q_i, counted in visits N_i:
+- plug-in bound (eq. 22): N_b,i = ⌈(z/ε)² max_j π̃̂_ij (1 − π̃̂_ij)⌉, from the current estimate;
+- conservative bound (eq. 23): N_b = ⌈z² / (4ε²)⌉, since π̃(1 − π̃) ≤ 1/4. This is the one with a
+  guarantee whatever π̃ is, so a state "meets" rule 1 at the event that brings it N_b visits.
+A state never visited has no estimate: it is reported as such, never as met.
+
+Rule 2, Perron–Frobenius (eqs. 24–26). With p_i(k) = N_i/Σ_j N_j and P(k) the empirical
+stochastic matrix, the residual is r(k) = ‖p(k)(I − P(k))‖₁. The threshold is η/n, and since
+r(k) ≤ 1/k is expected, N_stop = Integer(n/η) events is the rule's lower bound. We report the
+first event k ≥ N_stop at which r(k) ≤ η/n. Note that p(k)P(k) counts arrivals where p(k) counts
+departures, so along one uninterrupted path r(k) is exactly 0 (back at the start state) or 2/k:
+the rule is then met by k = 2n/η at the latest. It is cheap and says little; rule 1 is the one
+that bounds the error.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.special import ndtri
+
+from protocol.errors import InputError
+from protocol.plant import Plant
+
+
+@dataclass(frozen=True)
+class StoppingConfig:
+    """ε and λ of rule 1, η of rule 2."""
+
+    epsilon: float = 0.05
+    lam: float = 0.05
+    eta: float = 0.01
+
+    def __post_init__(self) -> None:
+        for name in ("epsilon", "lam", "eta"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and 0.0 < value < 1.0):
+                raise InputError(f"{name} must lie in (0, 1), got {value!r}")
+
+    @property
+    def z(self) -> float:
+        """Φ⁻¹(1 − λ/2), the two-sided Gaussian quantile for confidence 1 − λ."""
+        return float(ndtri(1.0 - self.lam / 2.0))
+
+
+def conservative_bound(config: StoppingConfig) -> int:
+    """Eq. 23: visits per state that suffice for every π̃ (N_b = ⌈z²/(4ε²)⌉)."""
+    return math.ceil(config.z**2 / (4.0 * config.epsilon**2) - 1e-9)
+
+
+def plugin_bounds(pi_tilde: np.ndarray, config: StoppingConfig) -> np.ndarray:
+    """Eq. 22 per state, with π̃ given (the estimate, or the truth): the max over its events."""
+    variance = (pi_tilde * (1.0 - pi_tilde)).max(axis=1) if pi_tilde.shape[1] else np.zeros(len(pi_tilde))
+    return np.ceil((config.z / config.epsilon) ** 2 * variance - 1e-9).astype(np.int64)
+
+
+def perron_frobenius_n_stop(n_states: int, config: StoppingConfig) -> int:
+    """Eq. 26: N_stop = Integer(n/η)."""
+    return math.ceil(n_states / config.eta - 1e-9)
+
+
+class StoppingMonitor:
+    """Follows both rules through a stream of events, giving the exact event index of each.
+
+    Event indices count from 1 over everything this monitor has seen.
+    """
+
+    def __init__(self, plant: Plant, config: StoppingConfig) -> None:
+        self.plant = plant
+        self.config = config
+        self.n_required = conservative_bound(config)
+        self.n_stop = perron_frobenius_n_stop(plant.n_states, config)
+        self.visits = np.zeros(plant.n_states, dtype=np.int64)
+        self.gaussian_met_at = np.zeros(plant.n_states, dtype=np.int64)  # 0: not yet
+        self.imbalance = np.zeros(plant.n_states, dtype=np.int64)       # departures − arrivals
+        self.n_events = 0
+        self.pf_met_at = 0
+
+    def observe(self, states: np.ndarray, events: np.ndarray) -> None:
+        """Take a batch of events (already validated by the estimator)."""
+        states = np.asarray(states, dtype=np.int64)
+        targets = self.plant.delta[states, np.asarray(events, dtype=np.int64)]
+        if len(states) == 0:
+            return
+        self._gaussian(states)
+        self._perron_frobenius(states, targets)
+        self.n_events += len(states)
+
+    def _gaussian(self, states: np.ndarray) -> None:
+        before = self.visits.copy()
+        self.visits += np.bincount(states, minlength=self.plant.n_states)
+        crossing = np.flatnonzero((before < self.n_required) & (self.visits >= self.n_required))
+        if len(crossing) == 0:
+            return
+        order = np.argsort(states, kind="stable")
+        starts = np.searchsorted(states[order], crossing)
+        nth = starts + (self.n_required - before[crossing]) - 1
+        self.gaussian_met_at[crossing] = self.n_events + order[nth] + 1
+
+    def _perron_frobenius(self, states: np.ndarray, targets: np.ndarray) -> None:
+        k = len(states)
+        touched = np.concatenate([states, targets])
+        signs = np.concatenate([np.ones(k, dtype=np.int64), -np.ones(k, dtype=np.int64)])
+        when = np.concatenate([np.arange(k), np.arange(k)])
+        order = np.lexsort((2 * when + (signs < 0), touched))  # by state, then time, departure first
+        touched, signs, when = touched[order], signs[order], when[order]
+        group_start = np.r_[True, touched[1:] != touched[:-1]]
+        running = np.cumsum(signs)
+        offset = np.maximum.accumulate(np.where(group_start, np.arange(2 * k), 0))
+        after = self.imbalance[touched] + running - running[offset] + signs[offset]
+        change = np.abs(after) - np.abs(after - signs)
+        norm = np.abs(self.imbalance).sum() + np.cumsum(np.bincount(when, weights=change, minlength=k))
+        last = np.r_[touched[1:] != touched[:-1], True]
+        self.imbalance[touched[last]] = after[last]
+        if self.pf_met_at:
+            return
+        index = self.n_events + np.arange(1, k + 1)
+        met = (index >= self.n_stop) & (norm / index <= self.config.eta / self.plant.n_states + 1e-15)
+        if met.any():
+            self.pf_met_at = int(index[np.argmax(met)])
+
+    @property
+    def pf_residual(self) -> float:
+        """r(k) = ‖p(k)(I − P(k))‖₁ after the latest event."""
+        return float(np.abs(self.imbalance).sum() / self.n_events) if self.n_events else 0.0
