@@ -53,30 +53,42 @@ def _fraction(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="lmid", description="On-line identification of language-measure "
-                     "parameters and optimal discrete-event supervision.")
+    parser = _Parser(
+        prog="lmid",
+        description="On-line identification of language-measure parameters and optimal discrete-event supervision.",
+    )
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
     plant_help = f"a plant file, or a shipped model's name ({', '.join(shipped_plants())})"
 
-    solve = sub.add_parser("solve", help="μ, the optimal policy and the supervised μ of a plant",
-                           description="Print the open-loop language measure, the Fu–Ray–Lagoa "
-                           "optimal policy and the measure under it.")
+    solve = sub.add_parser(
+        "solve",
+        help="μ, the optimal policy and the supervised μ of a plant",
+        description="Print the open-loop language measure, the Fu–Ray–Lagoa optimal policy and the measure under it.",
+    )
     solve.add_argument("plant", help=plant_help)
-    solve.add_argument("--pi-tilde", type=Path, metavar="FILE",
-                       help="π̃ to use instead of the plant's nominal one: a JSON/YAML n×m matrix, "
-                       "or the output of `lmid identify --json`")
+    solve.add_argument(
+        "--pi-tilde",
+        type=Path,
+        metavar="FILE",
+        help="π̃ to use instead of the plant's nominal one: a JSON/YAML n×m matrix, "
+        "or the output of `lmid identify --json`",
+    )
     solve.add_argument("--json", action="store_true", help="print JSON instead of tables")
     solve.set_defaults(handler=_solve)
 
-    identify = sub.add_parser("identify", help="simulate a plant and identify its π̃ online",
-                              description="Simulate N events from the plant's nominal π̃, run the "
-                              "recursive estimator and both stopping rules.")
+    identify = sub.add_parser(
+        "identify",
+        help="simulate a plant and identify its π̃ online",
+        description="Simulate N events from the plant's nominal π̃, run the "
+        "recursive estimator and both stopping rules.",
+    )
     identify.add_argument("plant", help=plant_help)
     identify.add_argument("--events", type=_positive_int, required=True, metavar="N")
     identify.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     identify.add_argument("--epsilon", type=_fraction, default=0.05, help="rule 1 error bound ε")
-    identify.add_argument("--lambda", dest="lam", type=_fraction, default=0.05,
-                          help="rule 1 risk λ: P{|error| ≥ ε} ≤ λ")
+    identify.add_argument(
+        "--lambda", dest="lam", type=_fraction, default=0.05, help="rule 1 risk λ: P{|error| ≥ ε} ≤ λ"
+    )
     identify.add_argument("--eta", type=_fraction, default=0.01, help="rule 2 tolerance η")
     identify.add_argument("--json", action="store_true", help="print JSON instead of tables")
     identify.set_defaults(handler=_identify)
@@ -120,13 +132,19 @@ def _solve(args: argparse.Namespace) -> int:
     for state, event in report["policy"]["disabled"]:
         disabled.setdefault(state, []).append(event)
     for i, state in enumerate(plant.states):
-        table.add_row(state.name, f"{state.chi:g}", f"{report['mu'][i]:.6f}",
-                      f"{report['mu_supervised'][i]:.6f}", " ".join(disabled.get(state.name, [])))
+        table.add_row(
+            state.name,
+            f"{state.chi:g}",
+            f"{report['mu'][i]:.6f}",
+            f"{report['mu_supervised'][i]:.6f}",
+            " ".join(disabled.get(state.name, [])),
+        )
     console = Console()
     console.print(table)
     count = len(report["policy"]["disabled"])
-    console.print(f"optimal policy: {count or 'no'} controllable event(s) disabled, "
-                  f"{report['iterations']} iteration(s)")
+    console.print(
+        f"optimal policy: {count or 'no'} controllable event(s) disabled, {report['iterations']} iteration(s)"
+    )
     return 0
 
 
@@ -151,23 +169,38 @@ def _print_identify(report: dict[str, Any]) -> None:
     for i, state in enumerate(report["states"]):
         for j, event in enumerate(report["events"]):
             if truth[i][j] > 0 or counts[i][j] > 0:
-                table.add_row(state, event, str(counts[i][j]), f"{truth[i][j]:.4f}", f"{hat[i][j]:.4f}",
-                              f"{abs(hat[i][j] - truth[i][j]):.4f}")
+                table.add_row(
+                    state,
+                    event,
+                    str(counts[i][j]),
+                    f"{truth[i][j]:.4f}",
+                    f"{hat[i][j]:.4f}",
+                    f"{abs(hat[i][j] - truth[i][j]):.4f}",
+                )
     console.print(table)
     gaussian, pf = report["stopping"]["gaussian"], report["stopping"]["perron_frobenius"]
-    rules = Table(title=f"rule 1 (ε={gaussian['epsilon']}, λ={gaussian['lambda']}): "
-                  f"{gaussian['n_required']} visits per state")
+    rules = Table(
+        title=f"rule 1 (ε={gaussian['epsilon']}, λ={gaussian['lambda']}): {gaussian['n_required']} visits per state"
+    )
     for column in ("state", "visits", "plug-in bound (eq. 22)", "met at event"):
         rules.add_column(column, justify="left" if column == "state" else "right")
     for row in gaussian["per_state"]:
-        rules.add_row(row["state"], str(row["visits"]), _or_dash(row["plugin_bound"]),
-                      _or_dash(row["met_at"], "not yet" if row["visits"] else "never visited"))
+        rules.add_row(
+            row["state"],
+            str(row["visits"]),
+            _or_dash(row["plugin_bound"]),
+            _or_dash(row["met_at"], "not yet" if row["visits"] else "never visited"),
+        )
     console.print(rules)
-    console.print(f"max |error| over visited states: {report['max_abs_error']:.4f}; never visited: "
-                  f"{', '.join(report['never_visited']) or 'none'}")
-    console.print(f"rule 1 met for every visited state at event {_or_dash(gaussian['met_at'], 'not yet')}; "
-                  f"rule 2 (η={pf['eta']}, N_stop={pf['n_stop']}) met at event "
-                  f"{_or_dash(pf['met_at'], 'not yet')}, residual {pf['residual']:.2e}")
+    console.print(
+        f"max |error| over visited states: {report['max_abs_error']:.4f}; never visited: "
+        f"{', '.join(report['never_visited']) or 'none'}"
+    )
+    console.print(
+        f"rule 1 met for every visited state at event {_or_dash(gaussian['met_at'], 'not yet')}; "
+        f"rule 2 (η={pf['eta']}, N_stop={pf['n_stop']}) met at event "
+        f"{_or_dash(pf['met_at'], 'not yet')}, residual {pf['residual']:.2e}"
+    )
 
 
 def _or_dash(value: Any, missing: str = "—") -> str:
@@ -189,8 +222,14 @@ class _LazyProgress:
     def update(self, done: int) -> None:
         elapsed = time.perf_counter() - self.started
         if self.bar is None and done < self.total and elapsed * self.total / done > 1.0:
-            self.bar = Progress(*Progress.get_default_columns()[:1], BarColumn(), MofNCompleteColumn(),
-                                TimeRemainingColumn(), console=Console(stderr=True), transient=True)
+            self.bar = Progress(
+                *Progress.get_default_columns()[:1],
+                BarColumn(),
+                MofNCompleteColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=True,
+            )
             self.bar.start()
             self.task = self.bar.add_task(self.label, total=self.total)
         if self.bar is not None:

@@ -68,8 +68,10 @@ def check_pi_tilde(matrix: Any, plant: Plant, source: str) -> np.ndarray:
     off = np.argwhere(~plant.defined & (pi != 0))
     if len(off):
         i, j = off[0]
-        raise InputError(f"{source}: pi_tilde[{plant.state_names[i]}][{plant.event_names[j]}] = "
-                         f"{pi[i, j]} but the plant has no such transition")
+        raise InputError(
+            f"{source}: pi_tilde[{plant.state_names[i]}][{plant.event_names[j]}] = "
+            f"{pi[i, j]} but the plant has no such transition"
+        )
     over = np.flatnonzero(pi.sum(axis=1) > 1.0 - plant.theta + ROW_SUM_TOLERANCE)
     if len(over):
         i = over[0]
@@ -77,8 +79,9 @@ def check_pi_tilde(matrix: Any, plant: Plant, source: str) -> np.ndarray:
     return pi
 
 
-def identify_report(plant: Plant, n_events: int, seed: int, config: StoppingConfig,
-                    progress: Progress | None = None) -> dict[str, Any]:
+def identify_report(
+    plant: Plant, n_events: int, seed: int, config: StoppingConfig, progress: Progress | None = None
+) -> dict[str, Any]:
     """Simulate `n_events` from the nominal π̃ and identify it; the `lmid identify --json` report."""
     if n_events < 1:
         raise InputError(f"--events must be at least 1, got {n_events}")
@@ -95,39 +98,56 @@ def identify_report(plant: Plant, n_events: int, seed: int, config: StoppingConf
         done += len(states)
         if progress is not None:
             progress(done)
-    return _identify_dict(plant, truth, estimator, monitor, config, seed,
-                          time.perf_counter() - started)
+    return _identify_dict(plant, truth, estimator, monitor, config, seed, time.perf_counter() - started)
 
 
-def _identify_dict(plant: Plant, truth: np.ndarray, estimator: FrequencyEstimator,
-                   monitor: StoppingMonitor, config: StoppingConfig, seed: int,
-                   seconds: float) -> dict[str, Any]:
+def _identify_dict(
+    plant: Plant,
+    truth: np.ndarray,
+    estimator: FrequencyEstimator,
+    monitor: StoppingMonitor,
+    config: StoppingConfig,
+    seed: int,
+    seconds: float,
+) -> dict[str, Any]:
     estimate = estimator.pi_tilde()
     visited = estimator.visited
     plugin = plugin_bounds(estimate, config)
     per_state = [
-        {"state": name, "visits": int(monitor.visits[i]),
-         "plugin_bound": int(plugin[i]) if visited[i] else None,
-         "met_at": int(monitor.gaussian_met_at[i]) or None}
+        {
+            "state": name,
+            "visits": int(monitor.visits[i]),
+            "plugin_bound": int(plugin[i]) if visited[i] else None,
+            "met_at": int(monitor.gaussian_met_at[i]) or None,
+        }
         for i, name in enumerate(plant.state_names)
     ]
     met = monitor.gaussian_met_at[visited]
     errors = np.abs(estimate - truth)[visited]
     return {
-        "plant": plant.name, "seed": seed, "n_events": estimator.n_events, "seconds": seconds,
-        "states": list(plant.state_names), "events": list(plant.event_names),
-        "pi_tilde_true": truth.tolist(), "pi_tilde_hat": estimate.tolist(),
+        "plant": plant.name,
+        "seed": seed,
+        "n_events": estimator.n_events,
+        "seconds": seconds,
+        "states": list(plant.state_names),
+        "events": list(plant.event_names),
+        "pi_tilde_true": truth.tolist(),
+        "pi_tilde_hat": estimate.tolist(),
         "counts": estimator.counts.tolist(),
         "max_abs_error": float(errors.max()) if errors.size else None,
         "never_visited": [n for n, v in zip(plant.state_names, visited, strict=True) if not v],
         "stopping": {
             "gaussian": {
-                "epsilon": config.epsilon, "lambda": config.lam, "n_required": monitor.n_required,
+                "epsilon": config.epsilon,
+                "lambda": config.lam,
+                "n_required": monitor.n_required,
                 "per_state": per_state,
                 "met_at": int(met.max()) if met.size and (met > 0).all() else None,
             },
             "perron_frobenius": {
-                "eta": config.eta, "n_stop": monitor.n_stop, "met_at": monitor.pf_met_at or None,
+                "eta": config.eta,
+                "n_stop": monitor.n_stop,
+                "met_at": monitor.pf_met_at or None,
                 "residual": monitor.pf_residual,
             },
         },

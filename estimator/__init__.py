@@ -9,5 +9,4 @@ from estimator.frequency import FrequencyEstimator
 from estimator.measure import language_measure, transition_cost_matrix
 from estimator.stopping import StoppingConfig, StoppingMonitor
 
-__all__ = ["FrequencyEstimator", "StoppingConfig", "StoppingMonitor", "language_measure",
-           "transition_cost_matrix"]
+__all__ = ["FrequencyEstimator", "StoppingConfig", "StoppingMonitor", "language_measure", "transition_cost_matrix"]

@@ -36,8 +36,10 @@ class FrequencyEstimator:
 
     def update(self, state: int, event: int) -> None:
         """Eq. 19 for one event σ_event observed at q_state."""
-        if not (0 <= state < self.plant.n_states and 0 <= event < self.plant.n_events) or \
-                self.plant.delta[state, event] < 0:
+        if (
+            not (0 <= state < self.plant.n_states and 0 <= event < self.plant.n_events)
+            or self.plant.delta[state, event] < 0
+        ):
             raise InputError(f"({state}, {event}) is not a transition of plant {self.plant.name!r}")
         self.counts[state, event] += 1
 
@@ -51,17 +53,21 @@ class FrequencyEstimator:
         in_range = (states >= 0) & (states < n) & (events >= 0) & (events < m)
         valid = in_range.all() and bool((self.plant.delta[states, events] >= 0).all())
         if not valid:
-            k = int(np.flatnonzero(~in_range)[0]) if not in_range.all() else \
-                int(np.flatnonzero(self.plant.delta[states, events] < 0)[0])
-            raise InputError(f"batch entry {k}: ({states[k]}, {events[k]}) is not a transition of "
-                             f"plant {self.plant.name!r}; nothing from this batch was counted")
+            k = (
+                int(np.flatnonzero(~in_range)[0])
+                if not in_range.all()
+                else int(np.flatnonzero(self.plant.delta[states, events] < 0)[0])
+            )
+            raise InputError(
+                f"batch entry {k}: ({states[k]}, {events[k]}) is not a transition of "
+                f"plant {self.plant.name!r}; nothing from this batch was counted"
+            )
         self.counts += np.bincount(states * m + events, minlength=n * m).reshape(n, m)
 
     def p_hat(self) -> np.ndarray:
         """p̂_ij = n_ij / N_i (eq. 18), 0 on rows never visited."""
         visits = self.visits
-        return np.divide(self.counts, visits[:, None], out=np.zeros(self.counts.shape),
-                         where=visits[:, None] > 0)
+        return np.divide(self.counts, visits[:, None], out=np.zeros(self.counts.shape), where=visits[:, None] > 0)
 
     def pi_tilde(self) -> np.ndarray:
         """π̃̂_ij = p̂_ij (1 − θ_i) (eq. 20)."""

@@ -29,17 +29,18 @@ DENSE_MAX_STATES = 600
 DEFAULT_TOL = 1e-10
 
 
-def transition_cost_matrix(plant: Plant, pi_tilde: np.ndarray,
-                           enabled: np.ndarray | None = None) -> sp.csr_matrix:
+def transition_cost_matrix(plant: Plant, pi_tilde: np.ndarray, enabled: np.ndarray | None = None) -> sp.csr_matrix:
     """Π from Π̃ by eq. 9, leaving out the (state, event) pairs that `enabled` masks off."""
     mask = plant.defined if enabled is None else plant.defined & enabled
     rows, cols = np.nonzero(mask & (pi_tilde > 0))
-    return sp.csr_matrix((pi_tilde[rows, cols], (rows, plant.delta[rows, cols])),
-                         shape=(plant.n_states, plant.n_states))
+    return sp.csr_matrix(
+        (pi_tilde[rows, cols], (rows, plant.delta[rows, cols])), shape=(plant.n_states, plant.n_states)
+    )
 
 
-def language_measure(pi: sp.csr_matrix, chi: np.ndarray, *, method: str = "auto",
-                     x0: np.ndarray | None = None, tol: float = DEFAULT_TOL) -> np.ndarray:
+def language_measure(
+    pi: sp.csr_matrix, chi: np.ndarray, *, method: str = "auto", x0: np.ndarray | None = None, tol: float = DEFAULT_TOL
+) -> np.ndarray:
     """μ with ‖μ − (I − Π)⁻¹χ‖∞ ≤ tol (up to rounding for the exact solvers)."""
     try:
         solve = _SOLVERS[method]
@@ -47,30 +48,29 @@ def language_measure(pi: sp.csr_matrix, chi: np.ndarray, *, method: str = "auto"
         raise SolverError(f"{method!r} is not a measure solver; choose one of {sorted(_SOLVERS)}") from None
     contraction = float(abs(pi).sum(axis=1).max()) if pi.nnz else 0.0
     if contraction >= 1.0:
-        raise SolverError(f"‖Π‖∞ = {contraction:.6g} ≥ 1: every row of Π must sum to less than 1 "
-                          "(θ > 0); the measure does not exist")
+        raise SolverError(
+            f"‖Π‖∞ = {contraction:.6g} ≥ 1: every row of Π must sum to less than 1 (θ > 0); the measure does not exist"
+        )
     return solve(pi, np.asarray(chi, dtype=float), x0, tol, 1.0 - contraction)
 
 
-def _dense(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float,
-           theta: float) -> np.ndarray:
+def _dense(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float, theta: float) -> np.ndarray:
     return np.linalg.solve(np.eye(pi.shape[0]) - pi.toarray(), chi)
 
 
-def _direct(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float,
-            theta: float) -> np.ndarray:
+def _direct(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float, theta: float) -> np.ndarray:
     a = (sp.identity(pi.shape[0], format="csc") - pi).tocsc()
     return np.asarray(spla.spsolve(a, chi), dtype=float)
 
 
-def _auto(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float,
-          theta: float) -> np.ndarray:
+def _auto(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float, theta: float) -> np.ndarray:
     solver = _dense if pi.shape[0] <= DENSE_MAX_STATES else _krylov
     return solver(pi, chi, x0, tol, theta)
 
 
-def _krylov(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float,
-            theta: float, max_iter: int = 500) -> np.ndarray:
+def _krylov(
+    pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: float, theta: float, max_iter: int = 500
+) -> np.ndarray:
     """BiCGSTAB on (I − Π)μ = χ, stopped when ‖r‖∞ ≤ θ·tol; Richardson if it breaks down."""
     bound = theta * tol
     x = np.zeros_like(chi) if x0 is None else np.array(x0, dtype=float)
@@ -107,8 +107,7 @@ def _krylov(pi: sp.csr_matrix, chi: np.ndarray, x0: np.ndarray | None, tol: floa
     return _richardson(pi, chi, x, bound, theta)
 
 
-def _richardson(pi: sp.csr_matrix, chi: np.ndarray, x: np.ndarray, bound: float,
-                theta: float) -> np.ndarray:
+def _richardson(pi: sp.csr_matrix, chi: np.ndarray, x: np.ndarray, bound: float, theta: float) -> np.ndarray:
     r = chi - x + pi @ x
     steps = int(np.ceil(np.log(max(bound, 1e-300) / max(_inf_norm(r), 1e-300)) / np.log1p(-theta))) + 2
     for _ in range(max(steps, 1)):

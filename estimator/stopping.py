@@ -78,7 +78,7 @@ class StoppingMonitor:
         self.n_stop = perron_frobenius_n_stop(plant.n_states, config)
         self.visits = np.zeros(plant.n_states, dtype=np.int64)
         self.gaussian_met_at = np.zeros(plant.n_states, dtype=np.int64)  # 0: not yet
-        self.imbalance = np.zeros(plant.n_states, dtype=np.int64)       # departures − arrivals
+        self.imbalance = np.zeros(plant.n_states, dtype=np.int64)  # departures − arrivals
         self.n_events = 0
         self.pf_met_at = 0
 

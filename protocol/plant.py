@@ -91,8 +91,11 @@ class Plant:
         pi = np.zeros((n, m))
         for k, (src, ev, dst, cost) in enumerate(transitions):
             where = f"transition {k} ({src} --{ev}--> {dst})"
-            for label, value, table in (("state", src, state_index), ("event", ev, event_index),
-                                        ("state", dst, state_index)):
+            for label, value, table in (
+                ("state", src, state_index),
+                ("event", ev, event_index),
+                ("state", dst, state_index),
+            ):
                 if value not in table:
                     raise PlantError(f"{where}: unknown {label} {value!r}")
             i, j = state_index[src], event_index[ev]
@@ -107,8 +110,7 @@ class Plant:
                 pi[i, j] = cost
         theta_arr = _theta_array(theta, states, state_index)
         _check_row_sums(pi, theta_arr, states)
-        plant = cls(name, tuple(states), tuple(events), state_index[initial], delta, theta_arr, pi,
-                    description)
+        plant = cls(name, tuple(states), tuple(events), state_index[initial], delta, theta_arr, pi, description)
         plant.warn_unreachable()
         return plant
 
@@ -168,8 +170,9 @@ class Plant:
     def reachable(self) -> np.ndarray:
         """Boolean mask of the states reachable from the initial state."""
         rows, cols = np.nonzero(self.defined)
-        graph = sp.csr_matrix((np.ones(len(rows)), (rows, self.delta[rows, cols])),
-                              shape=(self.n_states, self.n_states))
+        graph = sp.csr_matrix(
+            (np.ones(len(rows)), (rows, self.delta[rows, cols])), shape=(self.n_states, self.n_states)
+        )
         order = breadth_first_order(graph, self.initial, directed=True, return_predecessors=False)
         mask = np.zeros(self.n_states, dtype=bool)
         mask[order] = True
@@ -180,14 +183,17 @@ class Plant:
         if len(unreachable):
             names = ", ".join(self.states[i].name for i in unreachable[:10])
             more = f" and {len(unreachable) - 10} more" if len(unreachable) > 10 else ""
-            warnings.warn(f"plant {self.name!r}: unreachable from {self.states[self.initial].name}: "
-                          f"{names}{more}", PlantWarning, stacklevel=3)
+            warnings.warn(
+                f"plant {self.name!r}: unreachable from {self.states[self.initial].name}: {names}{more}",
+                PlantWarning,
+                stacklevel=3,
+            )
 
     def __repr__(self) -> str:
         return f"Plant({self.name!r}, {self.n_states} states, {self.n_events} events)"
 
 
-def _index(entries: Sequence[State] | Sequence[Event], kind: str) -> dict[str, int]:
+def _index(entries: Sequence[State | Event], kind: str) -> dict[str, int]:
     index: dict[str, int] = {}
     for k, entry in enumerate(entries):
         if not isinstance(entry.name, str) or not entry.name:
@@ -200,8 +206,7 @@ def _index(entries: Sequence[State] | Sequence[Event], kind: str) -> dict[str, i
     return index
 
 
-def _theta_array(theta: float | dict[str, float], states: Sequence[State],
-                 state_index: dict[str, int]) -> np.ndarray:
+def _theta_array(theta: float | dict[str, float], states: Sequence[State], state_index: dict[str, int]) -> np.ndarray:
     if isinstance(theta, dict):
         unknown = sorted(set(theta) - set(state_index))
         missing = [s.name for s in states if s.name not in theta]
@@ -221,5 +226,6 @@ def _check_row_sums(pi: np.ndarray, theta: np.ndarray, states: Sequence[State]) 
     over = np.flatnonzero(sums > 1.0 - theta + ROW_SUM_TOLERANCE)
     if len(over):
         i = over[0]
-        raise PlantError(f"state {states[i].name!r}: its pi values sum to {sums[i]:.6g}, more than "
-                         f"1 - theta = {1 - theta[i]:.6g}")
+        raise PlantError(
+            f"state {states[i].name!r}: its pi values sum to {sums[i]:.6g}, more than 1 - theta = {1 - theta[i]:.6g}"
+        )

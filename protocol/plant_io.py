@@ -47,8 +47,9 @@ def load_plant(spec: str | Path) -> Plant:
     if str(spec) in shipped_plants():
         text = (resources.files("protocol") / "plants" / f"{spec}.yaml").read_text()
         return plant_from_mapping(_parse(text, "yaml", str(spec)), source=str(spec))
-    raise PlantError(f"no plant file {str(spec)!r} and no shipped model of that name "
-                     f"(shipped: {', '.join(shipped_plants())})")
+    raise PlantError(
+        f"no plant file {str(spec)!r} and no shipped model of that name (shipped: {', '.join(shipped_plants())})"
+    )
 
 
 def read_structured_file(path: Path) -> Any:
@@ -69,8 +70,7 @@ def _parse(text: str, kind: str, source: str) -> Any:
 
 def plant_from_mapping(data: Any, source: str = "plant") -> Plant:
     """Build a validated plant from the parsed file contents."""
-    top = _mapping(data, source, _TOP_KEYS, required={"name", "theta", "initial", "states", "events",
-                                                       "transitions"})
+    top = _mapping(data, source, _TOP_KEYS, required={"name", "theta", "initial", "states", "events", "transitions"})
     states = [_state(entry, k, source) for k, entry in enumerate(_list(top, "states", source))]
     events = [_event(entry, k, source) for k, entry in enumerate(_list(top, "events", source))]
     transitions = [_transition(e, k, source) for k, e in enumerate(_list(top, "transitions", source))]
@@ -80,8 +80,15 @@ def plant_from_mapping(data: Any, source: str = "plant") -> Plant:
     else:
         theta = _number(theta, f"{source}: theta")
     try:
-        return Plant.build(str(top["name"]), states, events, str(top["initial"]), transitions, theta,
-                           description=str(top.get("description", "")))
+        return Plant.build(
+            str(top["name"]),
+            states,
+            events,
+            str(top["initial"]),
+            transitions,
+            theta,
+            description=str(top.get("description", "")),
+        )
     except PlantError as exc:
         raise PlantError(f"{source}: {exc}") from exc
 
@@ -93,16 +100,21 @@ def plant_to_mapping(plant: Plant) -> dict[str, Any]:
     return {
         "name": plant.name,
         "description": plant.description,
-        "theta": float(theta[0]) if np.all(theta == theta[0]) else dict(zip(plant.state_names,
-                                                                           theta.tolist(), strict=True)),
+        "theta": float(theta[0])
+        if np.all(theta == theta[0])
+        else dict(zip(plant.state_names, theta.tolist(), strict=True)),
         "initial": plant.state_names[plant.initial],
         "states": [{"name": s.name, "chi": s.chi, "description": s.description} for s in plant.states],
-        "events": [{"name": e.name, "controllable": e.controllable, "description": e.description}
-                   for e in plant.events],
+        "events": [
+            {"name": e.name, "controllable": e.controllable, "description": e.description} for e in plant.events
+        ],
         "transitions": [
-            {"from": plant.state_names[i], "event": plant.event_names[j],
-             "to": plant.state_names[plant.delta[i, j]],
-             **({} if np.isnan(plant.pi_nominal[i, j]) else {"pi": float(plant.pi_nominal[i, j])})}
+            {
+                "from": plant.state_names[i],
+                "event": plant.event_names[j],
+                "to": plant.state_names[plant.delta[i, j]],
+                **({} if np.isnan(plant.pi_nominal[i, j]) else {"pi": float(plant.pi_nominal[i, j])}),
+            }
             for i, j in zip(rows.tolist(), cols.tolist(), strict=True)
         ],
     }
@@ -135,8 +147,10 @@ def _number(value: Any, where: str) -> float:
 
 def _name(value: Any, where: str) -> str:
     if not isinstance(value, str) or not value:
-        raise PlantError(f"{where}: name must be a non-empty string, got {value!r} "
-                         "(quote names such as 'y' or 'on' that YAML reads as booleans)")
+        raise PlantError(
+            f"{where}: name must be a non-empty string, got {value!r} "
+            "(quote names such as 'y' or 'on' that YAML reads as booleans)"
+        )
     return value
 
 

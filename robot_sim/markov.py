@@ -54,8 +54,9 @@ class MarkovRobot:
             cum = cumulative[state]
             if not cum:
                 self.state = state
-                raise InputError(f"state {self.plant.state_names[state]!r} has no enabled event with "
-                                 "pi > 0: the robot is blocked")
+                raise InputError(
+                    f"state {self.plant.state_names[state]!r} has no enabled event with pi > 0: the robot is blocked"
+                )
             # the cumulative sum may end a hair below 1: clamp to the last event
             event = support[state][min(bisect_right(cum, u), len(cum) - 1)]
             states[k] = state

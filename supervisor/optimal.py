@@ -29,18 +29,19 @@ TIE_TOL = 1e-8
 class Policy:
     """A synthesised supervisor: its disabled (state, event) pairs and the measures around it."""
 
-    disabled: np.ndarray        # n×m bool
-    mu_open: np.ndarray         # μ with nothing disabled
-    mu: np.ndarray              # μ under this policy
-    iterations: int             # μ evaluations made
+    disabled: np.ndarray  # n×m bool
+    mu_open: np.ndarray  # μ with nothing disabled
+    mu: np.ndarray  # μ under this policy
+    iterations: int  # μ evaluations made
 
     def disabled_pairs(self, plant: Plant) -> list[tuple[str, str]]:
         rows, cols = np.nonzero(self.disabled)
         return [(plant.state_names[i], plant.event_names[j]) for i, j in zip(rows, cols, strict=True)]
 
 
-def synthesize(plant: Plant, pi_tilde: np.ndarray, *, method: str = "auto", tie_tol: float = TIE_TOL,
-               tol: float = DEFAULT_TOL) -> Policy:
+def synthesize(
+    plant: Plant, pi_tilde: np.ndarray, *, method: str = "auto", tie_tol: float = TIE_TOL, tol: float = DEFAULT_TOL
+) -> Policy:
     """The optimal state-based supervisor for π̃ (which must respect the plant's θ)."""
     candidates = plant.defined & plant.controllable[None, :]
     targets = np.where(plant.defined, plant.delta, 0)
@@ -53,7 +54,8 @@ def synthesize(plant: Plant, pi_tilde: np.ndarray, *, method: str = "auto", tie_
             break
         seen.add(proposal.tobytes())
         disabled = proposal
-        mu = language_measure(transition_cost_matrix(plant, pi_tilde, ~disabled), plant.chi,
-                              method=method, x0=mu, tol=tol)
+        mu = language_measure(
+            transition_cost_matrix(plant, pi_tilde, ~disabled), plant.chi, method=method, x0=mu, tol=tol
+        )
         iterations += 1
     return Policy(disabled=disabled, mu_open=mu_open, mu=mu, iterations=iterations)

@@ -1,0 +1,117 @@
+"""Both stopping rules: the bounds, exact event indices, and empirical coverage over many seeds."""
+
+import numpy as np
+import pytest
+
+from estimator.frequency import FrequencyEstimator
+from estimator.stopping import (
+    StoppingConfig,
+    StoppingMonitor,
+    conservative_bound,
+    perron_frobenius_n_stop,
+    plugin_bounds,
+)
+from protocol import Event, Plant, State
+from protocol.errors import InputError
+from robot_sim import MarkovRobot
+
+
+@pytest.mark.parametrize(
+    ("lam", "eps", "expected"), [(0.05, 0.05, 385), (0.05, 0.01, 9604), (0.01, 0.02, 4147), (0.1, 0.05, 271)]
+)
+def test_conservative_bound_uses_the_two_sided_quantile(lam, eps, expected):
+    assert conservative_bound(StoppingConfig(epsilon=eps, lam=lam)) == expected
+
+
+def test_plugin_bound_is_eq_22_and_below_the_conservative_one():
+    config = StoppingConfig()
+    bounds = plugin_bounds(np.array([[0.475, 0.475], [0.95, 0.0]]), config)
+    z = config.z
+    assert bounds.tolist() == [
+        int(np.ceil((z / 0.05) ** 2 * 0.475 * 0.525)),
+        int(np.ceil((z / 0.05) ** 2 * 0.95 * 0.05)),
+    ]
+    assert (bounds <= conservative_bound(config)).all()
+
+
+def test_perron_frobenius_n_stop():
+    assert perron_frobenius_n_stop(17, StoppingConfig(eta=0.01)) == 1700
+
+
+def test_config_is_validated():
+    with pytest.raises(InputError, match="epsilon must lie in"):
+        StoppingConfig(epsilon=0.0)
+
+
+def brute_force(plant, states, events, config):
+    """Both rules, one event at a time, straight from their definitions."""
+    visits = np.zeros(plant.n_states, dtype=int)
+    imbalance = np.zeros(plant.n_states, dtype=int)
+    gaussian = np.zeros(plant.n_states, dtype=int)
+    pf = 0
+    n_required, n_stop = conservative_bound(config), perron_frobenius_n_stop(plant.n_states, config)
+    for k, (s, e) in enumerate(zip(states, events, strict=True), start=1):
+        visits[s] += 1
+        if visits[s] == n_required:
+            gaussian[s] = k
+        imbalance[s] += 1
+        imbalance[plant.delta[s, e]] -= 1
+        if not pf and k >= n_stop and np.abs(imbalance).sum() / k <= config.eta / plant.n_states:
+            pf = k
+    return gaussian, pf
+
+
+def test_monitor_gives_the_exact_event_index_whatever_the_batching(pioneer, rng):
+    config = StoppingConfig(epsilon=0.1, eta=0.1)
+    states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), rng).run(30_000)
+    gaussian, pf = brute_force(pioneer, states, events, config)
+    for cuts in ([30_000], rng.integers(1, 3000, 40).cumsum()):
+        monitor = StoppingMonitor(pioneer, config)
+        for chunk in np.split(np.arange(30_000), [c for c in cuts if c < 30_000]):
+            monitor.observe(states[chunk], events[chunk])
+        np.testing.assert_array_equal(monitor.gaussian_met_at, gaussian)
+        assert monitor.pf_met_at == pf > 0
+
+
+def coverage_plant() -> Plant:
+    return Plant.build(
+        "coverage",
+        [State("a", 0.5), State("b", -0.5)],
+        [Event("x", False), Event("y", False), Event("z", False), Event("w", False)],
+        "a",
+        [("a", "x", "a", 0.475), ("a", "y", "b", 0.285), ("a", "z", "b", 0.19), ("b", "w", "a", 0.95)],
+        theta=0.05,
+    )
+
+
+def coverage(visits_at_a: int, seeds: range) -> np.ndarray:
+    """Fraction of seeds with |π̃̂ − π̃| < ε, per event of state a, after `visits_at_a` visits."""
+    plant = coverage_plant()
+    truth = plant.nominal_pi_tilde()
+    hits = np.zeros(3)
+    for seed in seeds:
+        states, events = MarkovRobot(plant, truth, np.random.default_rng(seed)).run(3 * visits_at_a)
+        end = np.flatnonzero(states == 0)[visits_at_a - 1] + 1
+        est = FrequencyEstimator(plant)
+        est.update_batch(states[:end], events[:end])
+        hits += np.abs(est.pi_tilde()[0, :3] - truth[0, :3]) < 0.05
+    return hits / len(seeds)
+
+
+SEEDS = range(600)
+MONTE_CARLO_SLACK = 3 * np.sqrt(0.05 * 0.95 / len(SEEDS))
+
+
+def test_rule_1_coverage_holds_empirically():
+    config = StoppingConfig(epsilon=0.05, lam=0.05)
+    conservative = coverage(conservative_bound(config), SEEDS)
+    plugin = coverage(int(plugin_bounds(coverage_plant().nominal_pi_tilde(), config)[0]), SEEDS)
+    assert (conservative >= 0.95 - MONTE_CARLO_SLACK).all(), conservative
+    assert (plugin >= 0.95 - MONTE_CARLO_SLACK).all(), plugin
+
+
+def test_coverage_check_can_fail_with_too_few_visits():
+    # A quarter of the plug-in bound halves the interval's reach: coverage drops well below 1 − λ.
+    config = StoppingConfig(epsilon=0.05, lam=0.05)
+    quarter = int(plugin_bounds(coverage_plant().nominal_pi_tilde(), config)[0]) // 4
+    assert coverage(quarter, SEEDS)[0] < 0.95 - MONTE_CARLO_SLACK
