@@ -50,19 +50,23 @@ class FrequencyEstimator:
         if states.shape != events.shape or states.ndim != 1:
             raise InputError("states and events must be 1-D arrays of one length")
         n, m = self.plant.n_states, self.plant.n_events
-        in_range = (states >= 0) & (states < n) & (events >= 0) & (events < m)
-        valid = in_range.all() and bool((self.plant.delta[states, events] >= 0).all())
-        if not valid:
-            k = (
-                int(np.flatnonzero(~in_range)[0])
-                if not in_range.all()
-                else int(np.flatnonzero(self.plant.delta[states, events] < 0)[0])
-            )
+        if len(states) == 0:
+            return
+        in_range = min(states.min(), events.min()) >= 0 and states.max() < n and events.max() < m
+        flat = states * m + events if in_range else None
+        if flat is None or not self.plant.defined.ravel()[flat].all():
             raise InputError(
-                f"batch entry {k}: ({states[k]}, {events[k]}) is not a transition of "
-                f"plant {self.plant.name!r}; nothing from this batch was counted"
+                f"batch entry {self._first_invalid(states, events)}: not a transition of plant "
+                f"{self.plant.name!r}; nothing from this batch was counted"
             )
-        self.counts += np.bincount(states * m + events, minlength=n * m).reshape(n, m)
+        self.counts += np.bincount(flat, minlength=n * m).reshape(n, m)
+
+    def _first_invalid(self, states: np.ndarray, events: np.ndarray) -> str:
+        n, m = self.plant.n_states, self.plant.n_events
+        ok = (states >= 0) & (states < n) & (events >= 0) & (events < m)
+        ok[ok] = self.plant.defined[states[ok], events[ok]]
+        k = int(np.argmin(ok))
+        return f"{k} ({states[k]}, {events[k]})"
 
     def p_hat(self) -> np.ndarray:
         """p̂_ij = n_ij / N_i (eq. 18), 0 on rows never visited."""

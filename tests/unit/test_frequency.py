@@ -33,7 +33,7 @@ def test_batch_equals_one_at_a_time(pioneer, rng):
 def test_an_invalid_batch_is_rejected_whole(pioneer):
     est = FrequencyEstimator(pioneer)
     q0, s, x = pioneer.state_index["q0"], pioneer.event_index["s"], pioneer.event_index["X"]
-    with pytest.raises(InputError, match=r"batch entry 1: .* nothing from this batch was counted"):
+    with pytest.raises(InputError, match=r"batch entry 1 .* nothing from this batch was counted"):
         est.update_batch(np.array([q0, q0]), np.array([s, x]))
     with pytest.raises(InputError, match="batch entry 0"):
         est.update_batch(np.array([99]), np.array([0]))

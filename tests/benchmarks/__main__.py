@@ -1,0 +1,35 @@
+"""Run the benchmarks: `python -m tests.benchmarks [--only SECTION ...]`."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+from rich.console import Console
+
+from tests.benchmarks import numerics
+from tests.benchmarks.harness import Row, print_table
+
+SECTIONS: dict[str, Callable[[], list[Row]]] = {
+    "solve": numerics.solve_rows,
+    "synthesis": numerics.synthesis_rows,
+    "identification": numerics.identification_rows,
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tests.benchmarks", description=__doc__)
+    parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="run only these sections")
+    args = parser.parse_args(argv)
+    console = Console(width=160) if not sys.stdout.isatty() else Console()
+    rows: list[Row] = []
+    for name in args.only or SECTIONS:
+        with console.status(f"benchmark: {name}"):
+            rows += SECTIONS[name]()
+    print_table(rows, console)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,90 @@
+"""The benchmark table: each figure beside a baseline measured in the same run, and their ratio.
+
+A row's `ratio` says how many times better lmid is than its baseline (a speed-up for times, a
+quotient for rates); a baseline that cannot finish is run under a time limit in a spawned child
+and reported as such, never guessed.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import statistics
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+
+@dataclass(frozen=True)
+class Measured:
+    """One figure: a value in `unit`, or why there is none."""
+
+    value: float | None
+    unit: str
+    note: str = ""
+
+    def text(self) -> str:
+        if self.value is None:
+            return self.note
+        return f"{_si(self.value)}{self.unit}" + (f" ({self.note})" if self.note else "")
+
+
+@dataclass(frozen=True)
+class Row:
+    figure: str
+    lmid: Measured
+    baseline_name: str
+    baseline: Measured
+    target: str = ""
+    met: bool | None = None
+    higher_is_better: bool = False
+
+    @property
+    def ratio(self) -> str:
+        if self.lmid.value is None or self.baseline.value is None or not self.lmid.value:
+            return "—"
+        r = self.lmid.value / self.baseline.value if self.higher_is_better else self.baseline.value / self.lmid.value
+        return f"{r:.3g}×"
+
+
+def time_median(fn: Callable[[], Any], repeat: int = 5) -> float:
+    """Median wall time of `fn` in seconds, after one warm-up call."""
+    fn()
+    samples = []
+    for _ in range(repeat):
+        started = time.perf_counter()
+        fn()
+        samples.append(time.perf_counter() - started)
+    return statistics.median(samples)
+
+
+def time_with_limit(target: Callable[..., float], args: tuple[Any, ...], limit_s: float) -> Measured:
+    """Run `target(*args) -> seconds` in a spawned child; stop it after `limit_s`."""
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(1) as pool:
+        pending = pool.apply_async(target, args)
+        try:
+            return Measured(pending.get(timeout=limit_s), "s")
+        except multiprocessing.TimeoutError:
+            pool.terminate()
+            return Measured(None, "s", f"stopped after {limit_s:g} s")
+
+
+def print_table(rows: list[Row], console: Console) -> None:
+    table = Table(title="lmid benchmarks (each baseline measured in this run)")
+    for column in ("figure", "lmid", "baseline", "baseline value", "ratio", "target", "met"):
+        table.add_column(column, justify="right" if column in ("lmid", "baseline value", "ratio") else "left")
+    for row in rows:
+        met = "—" if row.met is None else ("yes" if row.met else "NO")
+        table.add_row(row.figure, row.lmid.text(), row.baseline_name, row.baseline.text(), row.ratio, row.target, met)
+    console.print(table)
+
+
+def _si(value: float) -> str:
+    for scale, prefix in ((1e9, " G"), (1e6, " M"), (1e3, " k"), (1.0, " "), (1e-3, " m"), (1e-6, " µ")):
+        if abs(value) >= scale:
+            return f"{value / scale:.3g}{prefix}"
+    return f"{value:.3g} "
