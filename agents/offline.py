@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from estimator.frequency import FrequencyEstimator
-from estimator.stopping import StoppingConfig, StoppingMonitor, plugin_bounds
+from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
 from protocol.errors import InputError
 from protocol.plant import ROW_SUM_TOLERANCE, Plant
 from protocol.plant_io import read_structured_file
@@ -98,57 +98,20 @@ def identify_report(
         done += len(states)
         if progress is not None:
             progress(done)
-    return _identify_dict(plant, truth, estimator, monitor, config, seed, time.perf_counter() - started)
+    return _identify_dict(plant, truth, estimator, monitor, seed, time.perf_counter() - started)
 
 
-def _identify_dict(
-    plant: Plant,
-    truth: np.ndarray,
-    estimator: FrequencyEstimator,
-    monitor: StoppingMonitor,
-    config: StoppingConfig,
-    seed: int,
-    seconds: float,
-) -> dict[str, Any]:
+def _identify_dict(plant: Plant, truth: np.ndarray, estimator: FrequencyEstimator,
+                   monitor: StoppingMonitor, seed: int, seconds: float) -> dict[str, Any]:
     estimate = estimator.pi_tilde()
-    visited = estimator.visited
-    plugin = plugin_bounds(estimate, config)
-    per_state = [
-        {
-            "state": name,
-            "visits": int(monitor.visits[i]),
-            "plugin_bound": int(plugin[i]) if visited[i] else None,
-            "met_at": int(monitor.gaussian_met_at[i]) or None,
-        }
-        for i, name in enumerate(plant.state_names)
-    ]
-    met = monitor.gaussian_met_at[visited]
-    errors = np.abs(estimate - truth)[visited]
+    errors = np.abs(estimate - truth)[estimator.visited]
+    stopping = stopping_report(monitor, estimate)
     return {
-        "plant": plant.name,
-        "seed": seed,
-        "n_events": estimator.n_events,
-        "seconds": seconds,
-        "states": list(plant.state_names),
-        "events": list(plant.event_names),
-        "pi_tilde_true": truth.tolist(),
-        "pi_tilde_hat": estimate.tolist(),
+        "plant": plant.name, "seed": seed, "n_events": estimator.n_events, "seconds": seconds,
+        "states": list(plant.state_names), "events": list(plant.event_names),
+        "pi_tilde_true": truth.tolist(), "pi_tilde_hat": estimate.tolist(),
         "counts": estimator.counts.tolist(),
         "max_abs_error": float(errors.max()) if errors.size else None,
-        "never_visited": [n for n, v in zip(plant.state_names, visited, strict=True) if not v],
-        "stopping": {
-            "gaussian": {
-                "epsilon": config.epsilon,
-                "lambda": config.lam,
-                "n_required": monitor.n_required,
-                "per_state": per_state,
-                "met_at": int(met.max()) if met.size and (met > 0).all() else None,
-            },
-            "perron_frobenius": {
-                "eta": config.eta,
-                "n_stop": monitor.n_stop,
-                "met_at": monitor.pf_met_at or None,
-                "residual": monitor.pf_residual,
-            },
-        },
+        "never_visited": stopping["gaussian"]["never_visited"],
+        "stopping": stopping,
     }

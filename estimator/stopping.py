@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.special import ndtri
@@ -129,3 +130,43 @@ class StoppingMonitor:
     def pf_residual(self) -> float:
         """r(k) = ‖p(k)(I − P(k))‖₁ after the latest event."""
         return float(np.abs(self.imbalance).sum() / self.n_events) if self.n_events else 0.0
+
+    def state(self) -> dict[str, Any]:
+        """What a checkpoint needs to restore this monitor exactly."""
+        return {"visits": self.visits.tolist(), "gaussian_met_at": self.gaussian_met_at.tolist(),
+                "imbalance": self.imbalance.tolist(), "n_events": self.n_events, "pf_met_at": self.pf_met_at}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        for name in ("visits", "gaussian_met_at", "imbalance"):
+            value = np.array(state[name], dtype=np.int64)
+            if value.shape != (self.plant.n_states,):
+                raise InputError(f"checkpoint: {name} has shape {value.shape}, plant needs ({self.plant.n_states},)")
+            setattr(self, name, value)
+        self.n_events = int(state["n_events"])
+        self.pf_met_at = int(state["pf_met_at"])
+
+
+def stopping_report(monitor: StoppingMonitor, pi_tilde_hat: np.ndarray) -> dict[str, Any]:
+    """Both rules, per state and overall, as `lmid identify --json` and the status key publish them."""
+    plant, config = monitor.plant, monitor.config
+    visited = monitor.visits > 0
+    plugin = plugin_bounds(pi_tilde_hat, config)
+    per_state = [
+        {"state": name, "visits": int(monitor.visits[i]),
+         "plugin_bound": int(plugin[i]) if visited[i] else None,
+         "met_at": int(monitor.gaussian_met_at[i]) or None}
+        for i, name in enumerate(plant.state_names)
+    ]
+    met = monitor.gaussian_met_at[visited]
+    return {
+        "gaussian": {
+            "epsilon": config.epsilon, "lambda": config.lam, "n_required": monitor.n_required,
+            "per_state": per_state,
+            "met_at": int(met.max()) if met.size and (met > 0).all() else None,
+            "never_visited": [n for n, v in zip(plant.state_names, visited, strict=True) if not v],
+        },
+        "perron_frobenius": {
+            "eta": config.eta, "n_stop": monitor.n_stop, "met_at": monitor.pf_met_at or None,
+            "residual": monitor.pf_residual,
+        },
+    }

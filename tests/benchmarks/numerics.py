@@ -7,8 +7,6 @@ one batch of events touching 10 states would.
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 
 from estimator.frequency import FrequencyEstimator
@@ -26,20 +24,20 @@ def _plant(n: int):
     return load_plant("pioneer-2at") if n == 17 else random_plant(n, np.random.default_rng(n))
 
 
+def _repeats(n: int) -> int:
+    return 5 if n <= 1_000 else 1
+
+
 def solve_once(n: int, method: str) -> float:
-    """Seconds for one cold μ solve (module-level so a spawned child can run it)."""
+    """Median seconds of a cold μ solve (module-level so a spawned child can run it)."""
     plant = _plant(n)
     pi = transition_cost_matrix(plant, plant.nominal_pi_tilde())
-    started = time.perf_counter()
-    language_measure(pi, plant.chi, method=method)
-    return time.perf_counter() - started
+    return time_median(lambda: language_measure(pi, plant.chi, method=method), repeat=_repeats(n))
 
 
 def synthesize_once(n: int, method: str) -> float:
     plant = _plant(n)
-    started = time.perf_counter()
-    synthesize(plant, plant.nominal_pi_tilde(), method=method)
-    return time.perf_counter() - started
+    return time_median(lambda: synthesize(plant, plant.nominal_pi_tilde(), method=method), repeat=_repeats(n))
 
 
 def _baseline(fn, n: int, method: str, infeasible: str | None) -> Measured:

@@ -1,0 +1,123 @@
+"""Versioned msgpack messages: one schema per kind, checked on every decode.
+
+Every payload is a msgpack map carrying "v", the schema version. `decode` rejects, with a
+`DecodeError` whose `reason` is a short stable word for counting on diagnostics:
+- "oversized": more than `MAX_PAYLOAD_BYTES`;
+- "not_msgpack": not decodable;
+- "not_a_map", "version": wrong shape or schema version;
+- "missing_field", "bad_field": a field absent or of the wrong type;
+- "nan": a NaN or infinity anywhere in a number field.
+Meaning (an unknown state, a seq that goes back) is checked by the cores that own it.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import msgpack
+
+from protocol.errors import LmidError
+
+SCHEMA_VERSION = 1
+MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
+MAX_EVENTS_PER_MESSAGE = 100_000
+
+_NUM = (int, float)
+_LIST = (list,)
+_MAP = (dict,)
+
+SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
+    "event": {"robot": (str,), "seq": (int,), "t": _NUM, "state": (str,), "event": (str,), "next": (str,),
+              "policy": (int,)},
+    "raw": {"robot": (str,), "t": _NUM, "state": (str,), "event": (str,), "next": (str,), "policy": (int,)},
+    "head": {"robot": (str,), "seq": (int,), "t": _NUM},
+    "pi_tilde": {"robot": (str,), "seq": (int,), "t": _NUM, "theta": _LIST, "states": _LIST, "events": _LIST,
+                 "pi_tilde": _LIST, "counts": _LIST, "n_events": (int,)},
+    "mu": {"robot": (str,), "seq": (int,), "t": _NUM, "states": _LIST, "mu": _LIST, "mu_supervised": _LIST,
+           "policy": (int,), "n_events": (int,)},
+    "status": {"robot": (str,), "seq": (int,), "t": _NUM, "n_events": (int,), "gaussian": _MAP,
+               "perron_frobenius": _MAP},
+    "policy": {"robot": (str,), "version": (int,), "t": _NUM, "disabled": _LIST, "based_on": (int,)},
+    "policy_active": {"robot": (str,), "version": (int,), "t": _NUM},
+    "diagnostics": {"robot": (str,), "agent": (str,), "t": _NUM, "counts": _MAP, "reason": (str,),
+                    "detail": (str,)},
+    "plant": {"robot": (str,), "plant": _MAP},
+}
+
+
+class DecodeError(LmidError):
+    """A payload that is not a valid message; `reason` is a stable word for counting."""
+
+    def __init__(self, reason: str, detail: str) -> None:
+        super().__init__(f"{reason}: {detail}")
+        self.reason = reason
+        self.detail = detail
+
+
+def encode(kind: str, fields: dict[str, Any]) -> bytes:
+    """A message of `kind` as msgpack, with "v" set; the fields are checked as on decode."""
+    message = {"v": SCHEMA_VERSION, **fields}
+    check(kind, message)
+    return msgpack.packb(message, use_bin_type=True)
+
+
+def encode_events(events: list[dict[str, Any]]) -> bytes:
+    """One event as a map, several as an array of maps."""
+    messages = [{"v": SCHEMA_VERSION, **e} for e in events]
+    for m in messages:
+        check("event", m)
+    return msgpack.packb(messages[0] if len(messages) == 1 else messages, use_bin_type=True)
+
+
+def decode(kind: str, payload: bytes) -> dict[str, Any]:
+    message = _unpack(payload)
+    check(kind, message)
+    return message
+
+
+def decode_events(payload: bytes) -> list[dict[str, Any]]:
+    """An events payload: a map or an array of maps; the whole payload is rejected on any error."""
+    data = _unpack(payload)
+    messages = data if isinstance(data, list) else [data]
+    if len(messages) > MAX_EVENTS_PER_MESSAGE:
+        raise DecodeError("oversized", f"{len(messages)} events in one message")
+    for m in messages:
+        check("event", m)
+    return messages
+
+
+def check(kind: str, message: Any) -> None:
+    schema = SCHEMAS[kind]
+    if not isinstance(message, dict):
+        raise DecodeError("not_a_map", f"a {kind} message must be a map, got {type(message).__name__}")
+    if message.get("v") != SCHEMA_VERSION:
+        raise DecodeError("version", f"{kind} schema version {message.get('v')!r}, expected {SCHEMA_VERSION}")
+    for name, types in schema.items():
+        if name not in message:
+            raise DecodeError("missing_field", f"{kind} message lacks {name!r}")
+        value = message[name]
+        if isinstance(value, bool) or not isinstance(value, types):
+            raise DecodeError("bad_field", f"{kind}.{name} must be {'/'.join(t.__name__ for t in types)}, "
+                              f"got {type(value).__name__}")
+        if not _finite(value):
+            raise DecodeError("nan", f"{kind}.{name} holds NaN or infinity")
+
+
+def _unpack(payload: bytes) -> Any:
+    if len(payload) > MAX_PAYLOAD_BYTES:
+        raise DecodeError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+    try:
+        return msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except (msgpack.UnpackException, ValueError, TypeError) as exc:
+        raise DecodeError("not_msgpack", str(exc) or type(exc).__name__) from exc
+
+
+def _finite(value: Any) -> bool:
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, list):
+        return all(_finite(v) for v in value)
+    if isinstance(value, dict):
+        return all(_finite(v) for v in value.values())
+    return True
