@@ -7,29 +7,35 @@ code 2, never a traceback. Output for machines is `--json`; output for people is
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any, NoReturn
+from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 from rich.table import Table
 
 from agents.offline import identify_report, load_pi_tilde, solve_report
+from agents.parsing import EXIT_USAGE, Parser
 from estimator.stopping import StoppingConfig
 from protocol.errors import LmidError
 from protocol.plant_io import load_plant, shipped_plants
 
-EXIT_USAGE = 2
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> NoReturn:
-        self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+AGENTS = {
+    "up": ("agents.up", "the main job: an embedded router and every agent for N robots"),
+    "router": ("agents.router", "a zenoh router (router-mode session)"),
+    "robot": ("agents.robot", "simulated robot(s) that enforce the current policy"),
+    "eventgen": ("agents.eventgen", "the continuous-to-discrete event generator and durable event log"),
+    "estimator": ("agents.estimator", "identify Π̃ and μ per robot and publish the estimates"),
+    "supervisor": ("agents.supervisor", "synthesise and publish the optimal policy per robot"),
+    "watch": ("agents.watch", "live terminal view of estimates and policies"),
+}
+EXIT_FAILURE = 1
 
 
 def _positive_int(text: str) -> int:
@@ -53,11 +59,11 @@ def _fraction(text: str) -> float:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(
+    parser = Parser(
         prog="lmid",
         description="On-line identification of language-measure parameters and optimal discrete-event supervision.",
     )
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     plant_help = f"a plant file, or a shipped model's name ({', '.join(shipped_plants())})"
 
     solve = sub.add_parser(
@@ -93,12 +99,17 @@ def build_parser() -> argparse.ArgumentParser:
     identify.add_argument("--json", action="store_true", help="print JSON instead of tables")
     identify.set_defaults(handler=_identify)
 
+    for name, (_, summary) in AGENTS.items():
+        sub.add_parser(name, help=summary, add_help=False)  # parsed by the agent's own parser
     plants = sub.add_parser("plants", help="list the shipped plant models")
     plants.set_defaults(handler=_plants)
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in AGENTS:
+        return _run_agent(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
     handler: Callable[[argparse.Namespace], int] = args.handler
     try:
@@ -111,6 +122,22 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_USAGE
     except KeyboardInterrupt:
         print("lmid: interrupted", file=sys.stderr)
+        return 130
+
+
+def _run_agent(name: str, argv: list[str]) -> int:
+    """Agents import zenoh, so they load only when asked for; their errors read like ours."""
+    module = importlib.import_module(AGENTS[name][0])
+    zenoh = importlib.import_module("zenoh")
+    try:
+        return int(module.main(argv))
+    except LmidError as exc:
+        print(f"lmid {name}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except zenoh.ZError as exc:
+        print(f"lmid {name}: zenoh error: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+    except KeyboardInterrupt:
         return 130
 
 

@@ -101,15 +101,21 @@ def identify_report(
     return _identify_dict(plant, truth, estimator, monitor, seed, time.perf_counter() - started)
 
 
-def _identify_dict(plant: Plant, truth: np.ndarray, estimator: FrequencyEstimator,
-                   monitor: StoppingMonitor, seed: int, seconds: float) -> dict[str, Any]:
+def _identify_dict(
+    plant: Plant, truth: np.ndarray, estimator: FrequencyEstimator, monitor: StoppingMonitor, seed: int, seconds: float
+) -> dict[str, Any]:
     estimate = estimator.pi_tilde()
     errors = np.abs(estimate - truth)[estimator.visited]
     stopping = stopping_report(monitor, estimate)
     return {
-        "plant": plant.name, "seed": seed, "n_events": estimator.n_events, "seconds": seconds,
-        "states": list(plant.state_names), "events": list(plant.event_names),
-        "pi_tilde_true": truth.tolist(), "pi_tilde_hat": estimate.tolist(),
+        "plant": plant.name,
+        "seed": seed,
+        "n_events": estimator.n_events,
+        "seconds": seconds,
+        "states": list(plant.state_names),
+        "events": list(plant.event_names),
+        "pi_tilde_true": truth.tolist(),
+        "pi_tilde_hat": estimate.tolist(),
         "counts": estimator.counts.tolist(),
         "max_abs_error": float(errors.max()) if errors.size else None,
         "never_visited": stopping["gaussian"]["never_visited"],

@@ -133,8 +133,13 @@ class StoppingMonitor:
 
     def state(self) -> dict[str, Any]:
         """What a checkpoint needs to restore this monitor exactly."""
-        return {"visits": self.visits.tolist(), "gaussian_met_at": self.gaussian_met_at.tolist(),
-                "imbalance": self.imbalance.tolist(), "n_events": self.n_events, "pf_met_at": self.pf_met_at}
+        return {
+            "visits": self.visits.tolist(),
+            "gaussian_met_at": self.gaussian_met_at.tolist(),
+            "imbalance": self.imbalance.tolist(),
+            "n_events": self.n_events,
+            "pf_met_at": self.pf_met_at,
+        }
 
     def restore(self, state: dict[str, Any]) -> None:
         for name in ("visits", "gaussian_met_at", "imbalance"):
@@ -152,21 +157,28 @@ def stopping_report(monitor: StoppingMonitor, pi_tilde_hat: np.ndarray) -> dict[
     visited = monitor.visits > 0
     plugin = plugin_bounds(pi_tilde_hat, config)
     per_state = [
-        {"state": name, "visits": int(monitor.visits[i]),
-         "plugin_bound": int(plugin[i]) if visited[i] else None,
-         "met_at": int(monitor.gaussian_met_at[i]) or None}
+        {
+            "state": name,
+            "visits": int(monitor.visits[i]),
+            "plugin_bound": int(plugin[i]) if visited[i] else None,
+            "met_at": int(monitor.gaussian_met_at[i]) or None,
+        }
         for i, name in enumerate(plant.state_names)
     ]
     met = monitor.gaussian_met_at[visited]
     return {
         "gaussian": {
-            "epsilon": config.epsilon, "lambda": config.lam, "n_required": monitor.n_required,
+            "epsilon": config.epsilon,
+            "lambda": config.lam,
+            "n_required": monitor.n_required,
             "per_state": per_state,
             "met_at": int(met.max()) if met.size and (met > 0).all() else None,
             "never_visited": [n for n, v in zip(plant.state_names, visited, strict=True) if not v],
         },
         "perron_frobenius": {
-            "eta": config.eta, "n_stop": monitor.n_stop, "met_at": monitor.pf_met_at or None,
+            "eta": config.eta,
+            "n_stop": monitor.n_stop,
+            "met_at": monitor.pf_met_at or None,
             "residual": monitor.pf_residual,
         },
     }

@@ -28,20 +28,49 @@ _LIST = (list,)
 _MAP = (dict,)
 
 SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
-    "event": {"robot": (str,), "seq": (int,), "t": _NUM, "state": (str,), "event": (str,), "next": (str,),
-              "policy": (int,)},
+    "event": {
+        "robot": (str,),
+        "seq": (int,),
+        "t": _NUM,
+        "state": (str,),
+        "event": (str,),
+        "next": (str,),
+        "policy": (int,),
+    },
     "raw": {"robot": (str,), "t": _NUM, "state": (str,), "event": (str,), "next": (str,), "policy": (int,)},
     "head": {"robot": (str,), "seq": (int,), "t": _NUM},
-    "pi_tilde": {"robot": (str,), "seq": (int,), "t": _NUM, "theta": _LIST, "states": _LIST, "events": _LIST,
-                 "pi_tilde": _LIST, "counts": _LIST, "n_events": (int,)},
-    "mu": {"robot": (str,), "seq": (int,), "t": _NUM, "states": _LIST, "mu": _LIST, "mu_supervised": _LIST,
-           "policy": (int,), "n_events": (int,)},
-    "status": {"robot": (str,), "seq": (int,), "t": _NUM, "n_events": (int,), "gaussian": _MAP,
-               "perron_frobenius": _MAP},
+    "pi_tilde": {
+        "robot": (str,),
+        "seq": (int,),
+        "t": _NUM,
+        "theta": _LIST,
+        "states": _LIST,
+        "events": _LIST,
+        "pi_tilde": _LIST,
+        "counts": _LIST,
+        "n_events": (int,),
+    },
+    "mu": {
+        "robot": (str,),
+        "seq": (int,),
+        "t": _NUM,
+        "states": _LIST,
+        "mu": _LIST,
+        "mu_supervised": _LIST,
+        "policy": (int,),
+        "n_events": (int,),
+    },
+    "status": {
+        "robot": (str,),
+        "seq": (int,),
+        "t": _NUM,
+        "n_events": (int,),
+        "gaussian": _MAP,
+        "perron_frobenius": _MAP,
+    },
     "policy": {"robot": (str,), "version": (int,), "t": _NUM, "disabled": _LIST, "based_on": (int,)},
     "policy_active": {"robot": (str,), "version": (int,), "t": _NUM},
-    "diagnostics": {"robot": (str,), "agent": (str,), "t": _NUM, "counts": _MAP, "reason": (str,),
-                    "detail": (str,)},
+    "diagnostics": {"robot": (str,), "agent": (str,), "t": _NUM, "counts": _MAP, "reason": (str,), "detail": (str,)},
     "plant": {"robot": (str,), "plant": _MAP},
 }
 
@@ -62,11 +91,11 @@ def encode(kind: str, fields: dict[str, Any]) -> bytes:
     return msgpack.packb(message, use_bin_type=True)
 
 
-def encode_events(events: list[dict[str, Any]]) -> bytes:
-    """One event as a map, several as an array of maps."""
-    messages = [{"v": SCHEMA_VERSION, **e} for e in events]
+def encode_many(kind: str, items: list[dict[str, Any]]) -> bytes:
+    """One message as a map, several as an array of maps (events and raw events travel so)."""
+    messages = [{"v": SCHEMA_VERSION, **e} for e in items]
     for m in messages:
-        check("event", m)
+        check(kind, m)
     return msgpack.packb(messages[0] if len(messages) == 1 else messages, use_bin_type=True)
 
 
@@ -76,14 +105,14 @@ def decode(kind: str, payload: bytes) -> dict[str, Any]:
     return message
 
 
-def decode_events(payload: bytes) -> list[dict[str, Any]]:
-    """An events payload: a map or an array of maps; the whole payload is rejected on any error."""
+def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
+    """A map or an array of maps; the whole payload is rejected on any error."""
     data = _unpack(payload)
     messages = data if isinstance(data, list) else [data]
     if len(messages) > MAX_EVENTS_PER_MESSAGE:
-        raise DecodeError("oversized", f"{len(messages)} events in one message")
+        raise DecodeError("oversized", f"{len(messages)} messages in one payload")
     for m in messages:
-        check("event", m)
+        check(kind, m)
     return messages
 
 
@@ -98,8 +127,9 @@ def check(kind: str, message: Any) -> None:
             raise DecodeError("missing_field", f"{kind} message lacks {name!r}")
         value = message[name]
         if isinstance(value, bool) or not isinstance(value, types):
-            raise DecodeError("bad_field", f"{kind}.{name} must be {'/'.join(t.__name__ for t in types)}, "
-                              f"got {type(value).__name__}")
+            raise DecodeError(
+                "bad_field", f"{kind}.{name} must be {'/'.join(t.__name__ for t in types)}, got {type(value).__name__}"
+            )
         if not _finite(value):
             raise DecodeError("nan", f"{kind}.{name} holds NaN or infinity")
 

@@ -16,6 +16,7 @@ or the name of a model shipped in `protocol/plants/`.
 
 from __future__ import annotations
 
+import hashlib
 import json
 from importlib import resources
 from pathlib import Path
@@ -176,3 +177,15 @@ def _transition(entry: Any, k: int, source: str) -> tuple[str, str, str, float |
     names = [_name(d[key], f"{where}: {key}") for key in ("from", "event", "to")]
     pi = None if d.get("pi") is None else _number(d["pi"], f"{where}: pi")
     return names[0], names[1], names[2], pi
+
+
+def plant_fingerprint(plant: Plant) -> str:
+    """A hash of the DFSA structure, χ and θ (not the nominal π̃): equal iff two plants are one model."""
+    data = plant_to_mapping(plant)
+    for transition in data["transitions"]:
+        transition.pop("pi", None)
+    data.pop("description")
+    for entry in data["states"] + data["events"]:
+        entry.pop("description")
+    canonical = json.dumps(data, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canonical.encode()).hexdigest()[:16]

@@ -68,9 +68,16 @@ class EventGenerator:
 
     def emit(self, state: int, event: int, policy: int, now: float) -> dict[str, Any]:
         nxt = int(self.plant.delta[state, event])
-        record = {"v": 1, "robot": self.robot, "seq": self.seq + 1, "t": now,
-                  "state": self.plant.state_names[state], "event": self.plant.event_names[event],
-                  "next": self.plant.state_names[nxt], "policy": policy}
+        record = {
+            "v": 1,
+            "robot": self.robot,
+            "seq": self.seq + 1,
+            "t": now,
+            "state": self.plant.state_names[state],
+            "event": self.plant.event_names[event],
+            "next": self.plant.state_names[nxt],
+            "policy": policy,
+        }
         self.log.append([record])
         self.state = nxt
         self.stats.emitted += 1

@@ -50,9 +50,10 @@ class Row:
         return f"{r:.3g}×"
 
 
-def time_median(fn: Callable[[], Any], repeat: int = 5) -> float:
-    """Median wall time of `fn` in seconds, after one warm-up call."""
-    fn()
+def time_median(fn: Callable[[], Any], repeat: int = 5, warmup: bool = True) -> float:
+    """Median wall time of `fn` in seconds, after one warm-up call unless `warmup` is false."""
+    if warmup:
+        fn()
     samples = []
     for _ in range(repeat):
         started = time.perf_counter()

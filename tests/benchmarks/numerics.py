@@ -32,12 +32,14 @@ def solve_once(n: int, method: str) -> float:
     """Median seconds of a cold μ solve (module-level so a spawned child can run it)."""
     plant = _plant(n)
     pi = transition_cost_matrix(plant, plant.nominal_pi_tilde())
-    return time_median(lambda: language_measure(pi, plant.chi, method=method), repeat=_repeats(n))
+    return time_median(lambda: language_measure(pi, plant.chi, method=method), repeat=_repeats(n), warmup=n <= 1_000)
 
 
 def synthesize_once(n: int, method: str) -> float:
     plant = _plant(n)
-    return time_median(lambda: synthesize(plant, plant.nominal_pi_tilde(), method=method), repeat=_repeats(n))
+    return time_median(
+        lambda: synthesize(plant, plant.nominal_pi_tilde(), method=method), repeat=_repeats(n), warmup=n <= 1_000
+    )
 
 
 def _baseline(fn, n: int, method: str, infeasible: str | None) -> Measured:

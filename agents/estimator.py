@@ -1,0 +1,218 @@
+"""`lmid estimator`: identifies Π̃ and μ for many robots and publishes the estimates.
+
+It subscribes to the events of `--robots` (a list, or '*' for every robot), counts each event
+exactly once (`estimator.service`), and publishes, at most every `--publish-interval-s` per robot,
+`lmid/<robot>/estimate/{pi_tilde,mu,status}`, plus the pooled `lmid/fleet/estimate/<plant>/...`.
+
+Nothing is lost or counted twice:
+- a checkpoint (`--state-dir`) is written atomically every `--checkpoint-interval-s` and on exit;
+  after a kill -9 the estimator restores it and asks each robot's log for what came after;
+- a gap in seq, or an `events/head` ahead of what was counted (after a router restart, or on a
+  late start), makes it fetch the missing events from the log; duplicates are refused by seq.
+Before counting a robot's first event it gets `lmid/<robot>/plant`; a robot with another plant
+model is reported on diagnostics and nothing of it is counted.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from agents.bus import Bus, Sample
+from agents.parsing import Parser
+from agents.runtime import Diagnostics, StopFlag, add_zenoh_flags, open_bus, run_loop, zenoh_settings
+from estimator import checkpoint
+from estimator.service import EstimatorCore
+from estimator.stopping import StoppingConfig
+from protocol import keys, messages
+from protocol.errors import InputError, PlantError
+from protocol.plant import Plant
+from protocol.plant_io import load_plant, plant_fingerprint, plant_from_mapping
+
+REPLAY_LIMIT = 100_000
+REPLAY_RETRY_S = 0.5
+FLEET_INTERVAL_S = 0.2
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    robots: tuple[str, ...] | None  # None: every robot
+    state_dir: Path
+    plant: str = "pioneer-2at"
+    publish_interval_s: float = 0.005
+    checkpoint_interval_s: float = 1.0
+    stopping: StoppingConfig = field(default_factory=StoppingConfig)
+    duration_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for robot in self.robots or ():
+            keys.check_id(robot)
+        if self.publish_interval_s < 0 or self.checkpoint_interval_s <= 0:
+            raise InputError("intervals must be positive")
+
+
+class EstimatorAgent:
+    def __init__(self, config: EstimatorConfig, bus: Bus, plant: Plant) -> None:
+        self.config = config
+        self.bus = bus
+        self.plant = plant
+        self.fingerprint = plant_fingerprint(plant)
+        self.core = EstimatorCore(plant, config.stopping)
+        self.diagnostics = Diagnostics(bus, "estimator")
+        self.checkpoint_path = config.state_dir / f"estimator-{plant.name}.ckpt"
+        saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
+        if saved:
+            self.core.restore(saved)
+        self.verified: set[str] = set(self.core.robots)
+        self.wanted: dict[str, int] = {r: t.last_seq for r, t in self.core.robots.items()}
+        self.replay_at: dict[str, float] = {}
+        self.published_at: dict[str, float] = {}
+        self.publish_seq: dict[str, int] = {}
+        self.next_checkpoint = 0.0
+        self.next_fleet = 0.0
+        self.fleet_changed = False
+        robots = list(config.robots) if config.robots else None
+        for what in ("events", "events/head", "policy"):
+            for key in keys.robot_pattern(robots, *what.split("/")):
+                bus.subscribe(key, history=what != "events")
+        for robot in robots or ():
+            bus.token(keys.alive(robot, "estimator"))
+
+    # -- input ---------------------------------------------------------------------------------
+    def handle(self, sample: Sample, now: float) -> None:
+        robot = keys.robot_of(sample.key)
+        kind = sample.key.split("/", 2)[2]
+        try:
+            if kind == "events":
+                self._events(robot, messages.decode_many("event", sample.payload), now, replayed=False)
+            elif kind == "events/head":
+                head = messages.decode("head", sample.payload)
+                missing_after = self.core.note_head(head["robot"], head["seq"])
+                if missing_after is not None:
+                    self.wanted[head["robot"]] = missing_after
+            elif kind == "policy":
+                policy = messages.decode("policy", sample.payload)
+                self.core.note_policy(policy["robot"], policy["version"], policy["disabled"])
+        except messages.DecodeError as exc:
+            self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+        except ValueError as exc:
+            reason, _, detail = str(exc).partition(": ")
+            self.diagnostics.reject(robot, reason, detail, now)
+
+    def _events(self, robot: str, events: list[dict], now: float, replayed: bool) -> None:
+        for name in {e["robot"] for e in events} - self.verified:
+            self._verify(name, now)
+        result = self.core.ingest(events)
+        for name, reason, detail in result.rejected:
+            if not (replayed and reason == "seq_not_increasing"):  # replays overlap by design
+                self.diagnostics.reject(name, reason, detail, now)
+        self.wanted.update(result.gaps)
+        if result.accepted:
+            self.fleet_changed = True
+
+    def _verify(self, robot: str, now: float) -> None:
+        """Compare the robot's plant with ours; a mismatch stops all counting for that robot."""
+        self.verified.add(robot)
+        try:
+            keys.check_id(robot)
+        except keys.KeyExprError:
+            return
+        for sample in self.bus.get(keys.plant(robot), timeout_s=1.0):
+            try:
+                theirs = plant_from_mapping(messages.decode("plant", sample.payload)["plant"], source=robot)
+            except (messages.DecodeError, PlantError) as exc:
+                self.diagnostics.reject(robot, "bad_plant", str(exc), now)
+                continue
+            if plant_fingerprint(theirs) != self.fingerprint:
+                detail = f"robot runs plant {theirs.name!r}, this estimator {self.plant.name!r}; counting nothing"
+                self.core.track(robot).mismatch = detail
+                self.diagnostics.reject(robot, "plant_mismatch", detail, now)
+
+    def _replay(self, now: float) -> None:
+        """Fetch what each robot's log has after the last counted seq; retry at most every 0.5 s."""
+        for robot, after in list(self.wanted.items()):
+            if now < self.replay_at.get(robot, 0.0):
+                continue
+            del self.wanted[robot]
+            self.replay_at[robot] = now + REPLAY_RETRY_S
+            selector = f"{keys.event_log(robot)}?after={after};limit={REPLAY_LIMIT}"
+            for sample in self.bus.get(selector, timeout_s=2.0):
+                try:
+                    self._events(robot, messages.decode_many("event", sample.payload), now, replayed=True)
+                except messages.DecodeError as exc:
+                    self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+
+    # -- output --------------------------------------------------------------------------------
+    def tick(self, now: float) -> float:
+        if self.wanted:
+            self._replay(now)
+        wait = 0.1
+        for robot, track in self.core.robots.items():
+            if not track.changed or track.mismatch:
+                continue
+            due = self.published_at.get(robot, 0.0) + self.config.publish_interval_s
+            if now >= due:
+                self._publish(robot, keys.estimate, now)
+                track.changed = False
+                self.published_at[robot] = now
+            else:
+                wait = min(wait, due - now)
+        if self.fleet_changed and now >= self.next_fleet and self.core.robots:
+            self._publish(self.plant.name, keys.fleet_estimate, now)
+            self.fleet_changed = False
+            self.next_fleet = now + FLEET_INTERVAL_S
+        if now >= self.next_checkpoint:
+            self._checkpoint()
+            self.next_checkpoint = now + self.config.checkpoint_interval_s
+        return wait
+
+    def _publish(self, name: str, key_of, now: float) -> None:
+        seq = self.publish_seq.get(name, 0) + 1
+        self.publish_seq[name] = seq
+        for kind, fields in self.core.messages(name, seq, now).items():
+            self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
+
+    def _checkpoint(self) -> None:
+        checkpoint.save(self.checkpoint_path, self.fingerprint, self.core.state())
+
+    def close(self, now: float) -> None:
+        self._checkpoint()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid estimator", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--robots", default="*", help="robot ids separated by commas, or '*' for all (default)")
+    parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
+    parser.add_argument("--state-dir", type=Path, default=Path("lmid-state"), help="checkpoint folder")
+    parser.add_argument("--publish-interval-s", type=float, default=0.005, help="min time between estimates")
+    parser.add_argument("--checkpoint-interval-s", type=float, default=1.0)
+    parser.add_argument("--epsilon", type=float, default=0.05, help="stopping rule 1 error bound")
+    parser.add_argument("--lambda", dest="lam", type=float, default=0.05, help="stopping rule 1 risk")
+    parser.add_argument("--eta", type=float, default=0.01, help="stopping rule 2 tolerance")
+    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    add_zenoh_flags(parser)
+    return parser
+
+
+def config_from(args: argparse.Namespace) -> EstimatorConfig:
+    robots = None if args.robots.strip() == "*" else tuple(r for r in args.robots.split(",") if r)
+    return EstimatorConfig(
+        robots,
+        args.state_dir,
+        args.plant,
+        args.publish_interval_s,
+        args.checkpoint_interval_s,
+        StoppingConfig(args.epsilon, args.lam, args.eta),
+        args.duration_s,
+    )
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    config = config_from(args)
+    plant = load_plant(config.plant)
+    stop = StopFlag().install()
+    with open_bus(zenoh_settings(args)) as bus:
+        run_loop(bus, EstimatorAgent(config, bus, plant), stop, config.duration_s)
+    return 0

@@ -1,0 +1,125 @@
+"""`lmid eventgen`: the continuous-to-discrete event generator, one process for one or more robots.
+
+For each robot it turns what the robot executed (`lmid/<robot>/raw`) into events of the plant's
+DFSA: it is the single authority that assigns seq numbers and tracks the DFSA state. Every event
+is written to the robot's durable log (`--log-dir`) and committed before it is published on
+`lmid/<robot>/events`; the log answers replays on `lmid/<robot>/events/log?after=SEQ;limit=N`, and
+`events/head` announces the latest seq twice a second, so an estimator notices what it missed even
+when no new event comes.
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+from agents.bus import Bus, Sample
+from agents.parsing import Parser
+from agents.runtime import Diagnostics, StopFlag, add_zenoh_flags, open_bus, run_loop, zenoh_settings
+from protocol import keys, messages
+from protocol.errors import InputError
+from protocol.plant import Plant
+from protocol.plant_io import load_plant
+from robot_sim.eventgen import EventGenerator, Rejected
+from robot_sim.eventlog import EventLog
+
+HEAD_INTERVAL_S = 0.5
+REPLAY_CHUNK = 2000
+REPLAY_MAX = 100_000
+
+
+@dataclass(frozen=True)
+class EventGenConfig:
+    robots: tuple[str, ...]
+    log_dir: Path
+    plant: str = "pioneer-2at"
+    duration_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for robot in self.robots:
+            keys.check_id(robot)
+
+
+class EventGenAgent:
+    def __init__(self, config: EventGenConfig, bus: Bus, plant: Plant) -> None:
+        self.bus = bus
+        self.diagnostics = Diagnostics(bus, "eventgen")
+        self.generators = {r: EventGenerator(plant, r, EventLog(config.log_dir / f"{r}.events")) for r in config.robots}
+        self.next_head = 0.0
+        for robot in config.robots:
+            bus.subscribe(keys.raw(robot))
+            bus.serve(keys.event_log(robot), self._replay)
+            bus.token(keys.alive(robot, "eventgen"))
+
+    def handle(self, sample: Sample, now: float) -> None:
+        robot = keys.robot_of(sample.key)
+        generator = self.generators[robot]
+        try:
+            raws = messages.decode_many("raw", sample.payload)
+        except messages.DecodeError as exc:
+            self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+            return
+        events = []
+        for raw in raws:
+            try:
+                events.append(generator.feed_raw(raw, now))
+            except Rejected as exc:
+                self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+        if events:
+            generator.log.commit(now)
+            self.bus.publish(keys.events(robot), messages.encode_many("event", [_fields(e) for e in events]))
+
+    def _replay(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
+        robot = keys.robot_of(key)
+        try:
+            after = int(parameters.get("after", "0"))
+            limit = min(int(parameters.get("limit", str(REPLAY_MAX))), REPLAY_MAX)
+        except ValueError:
+            raise InputError(f"bad replay parameters {parameters}") from None
+        events = self.generators[robot].log.read_after(after, limit)
+        return [
+            (keys.event_log(robot), messages.encode_many("event", [_fields(e) for e in events[k : k + REPLAY_CHUNK]]))
+            for k in range(0, len(events), REPLAY_CHUNK)
+        ]
+
+    def tick(self, now: float) -> float:
+        if now >= self.next_head:
+            for robot, generator in self.generators.items():
+                head = messages.encode("head", {"robot": robot, "seq": generator.seq, "t": now})
+                self.bus.publish(keys.event_head(robot), head, latest=True)
+            self.next_head = now + HEAD_INTERVAL_S
+        return max(0.0, self.next_head - now)
+
+    def close(self, now: float) -> None:
+        for generator in self.generators.values():
+            generator.log.close()
+
+
+def _fields(event: dict) -> dict:
+    return {k: v for k, v in event.items() if k != "v"}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid eventgen", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--id", required=True, help="robot id, or several separated by commas")
+    parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
+    parser.add_argument(
+        "--log-dir",
+        type=Path,
+        default=Path("lmid-state/events"),
+        help="folder of the durable event logs (default lmid-state/events)",
+    )
+    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    add_zenoh_flags(parser)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    config = EventGenConfig(tuple(r for r in args.id.split(",") if r), args.log_dir, args.plant, args.duration_s)
+    plant = load_plant(config.plant)
+    stop = StopFlag().install()
+    with open_bus(zenoh_settings(args)) as bus:
+        run_loop(bus, EventGenAgent(config, bus, plant), stop, config.duration_s)
+    return 0

@@ -1,0 +1,37 @@
+"""`lmid router`: a zenoh router, i.e. a zenoh session in router mode. lmid needs no other broker.
+
+Every agent connects to it as a client. It listens on `--listen` (default tcp/127.0.0.1:7447);
+`--config` takes a zenoh JSON5 file for TLS, credentials and access control.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import zenoh
+
+from agents.parsing import Parser
+from agents.runtime import DEFAULT_ENDPOINT, StopFlag, router_config
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid router", description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument("--config", type=Path, metavar="FILE", help="a zenoh JSON5 config file")
+    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    stop = StopFlag().install()
+    with zenoh.open(router_config(args.listen or [DEFAULT_ENDPOINT], args.config)):
+        print(f"lmid router: listening on {', '.join(args.listen or [DEFAULT_ENDPOINT])}", flush=True)
+        stop.wait(args.duration_s)
+    return 0

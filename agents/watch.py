@@ -1,0 +1,137 @@
+"""`lmid watch`: a live terminal view of what a user subscribes to.
+
+Per robot: events counted, the states that met stopping rule 1, μ at the initial state, and the
+active policy; with `--robot R`, also that robot's Π̃ rows and μ per state. It subscribes with
+history, so it shows the latest estimates at once. `--once` prints one snapshot as soon as an
+estimate is in (or after `--timeout-s`) and exits: handy in scripts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from rich.console import Console, Group
+from rich.live import Live
+from rich.table import Table
+
+from agents.bus import Bus, Sample
+from agents.parsing import Parser
+from agents.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
+from protocol import keys, messages
+
+KINDS = {
+    "estimate/pi_tilde": "pi_tilde",
+    "estimate/mu": "mu",
+    "estimate/status": "status",
+    "policy": "policy",
+    "policy/active": "policy_active",
+    "diagnostics": "diagnostics",
+}
+
+
+@dataclass
+class WatchModel:
+    """The latest message of each kind, per robot."""
+
+    latest: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+
+    def take(self, sample: Sample) -> None:
+        parts = sample.key.split("/")
+        robot, kind = parts[1], "/".join(parts[2:])
+        if kind not in KINDS:
+            return
+        try:
+            message = messages.decode(KINDS[kind], sample.payload)
+        except messages.DecodeError:
+            return
+        self.latest.setdefault(robot, {})[kind] = message
+
+    def overview(self) -> Table:
+        table = Table(title="lmid: robots")
+        for column in ("robot", "events", "rule 1 met", "μ(initial)", "policy (active)", "disabled", "rejects"):
+            table.add_column(column)
+        for robot, latest in sorted(self.latest.items()):
+            status, mu = latest.get("estimate/status", {}), latest.get("estimate/mu", {})
+            per_state = status.get("gaussian", {}).get("per_state", [])
+            met = sum(1 for s in per_state if s.get("met_at"))
+            visited = sum(1 for s in per_state if s.get("visits"))
+            policy, active = latest.get("policy", {}), latest.get("policy/active", {})
+            diagnostics = latest.get("diagnostics", {})
+            rejects = sum(diagnostics.get("counts", {}).values())
+            last = f" (last: {diagnostics['agent']} {diagnostics['reason']})" if rejects else ""
+            table.add_row(
+                robot,
+                str(mu.get("n_events", status.get("n_events", "—"))),
+                f"{met}/{visited} visited" if per_state else "—",
+                f"{mu['mu'][0]:.4f}" if mu.get("mu") else "—",
+                f"{policy.get('version', '—')} ({active.get('version', '—')})",
+                " ".join(f"{s}:{e}" for s, e in policy.get("disabled", [])) or "—",
+                f"{rejects}{last}",
+            )
+        return table
+
+    def detail(self, robot: str) -> Table:
+        latest = self.latest.get(robot, {})
+        pi, mu = latest.get("estimate/pi_tilde"), latest.get("estimate/mu")
+        table = Table(title=f"{robot}: Π̃ rows and μ")
+        for column in ("state", "μ", "μ supervised", "Π̃ row (event: estimate, count)"):
+            table.add_column(column)
+        if not pi or not mu:
+            return table
+        for i, state in enumerate(pi["states"]):
+            row = ", ".join(
+                f"{e}: {pi['pi_tilde'][i][j]:.3f} ({pi['counts'][i][j]})"
+                for j, e in enumerate(pi["events"])
+                if pi["counts"][i][j] or pi["pi_tilde"][i][j]
+            )
+            table.add_row(state, f"{mu['mu'][i]:.4f}", f"{mu['mu_supervised'][i]:.4f}", row or "—")
+        return table
+
+    def view(self, robot: str | None) -> Group:
+        return Group(self.overview(), *([self.detail(robot)] if robot else []))
+
+
+def subscribe_all(bus: Bus, robot: str | None) -> None:
+    for kind in KINDS:
+        for key in keys.robot_pattern([robot] if robot else None, *kind.split("/")):
+            bus.subscribe(key, history=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid watch", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--robot", help="show this robot in detail (default: every robot, in one table)")
+    parser.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    parser.add_argument("--timeout-s", type=float, default=10.0, help="with --once: how long to wait for data")
+    add_zenoh_flags(parser)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    if args.robot:
+        keys.check_id(args.robot)
+    model = WatchModel()
+    stop = StopFlag().install()
+    console = Console()
+    with open_bus(zenoh_settings(args)) as bus:
+        subscribe_all(bus, args.robot)
+        if args.once:
+            deadline = time.monotonic() + args.timeout_s
+            while time.monotonic() < deadline and not any("estimate/mu" in v for v in model.latest.values()):
+                sample = bus.poll(0.1)
+                while sample is not None:
+                    model.take(sample)
+                    sample = bus.poll(0)
+            console.print(model.view(args.robot))
+            return 0 if model.latest else 1
+        with Live(model.view(args.robot), console=console, refresh_per_second=4) as live:
+            while not stop.is_set():
+                sample = bus.poll(0.25)
+                while sample is not None:
+                    model.take(sample)
+                    sample = bus.poll(0)
+                live.update(model.view(args.robot))
+    return 0

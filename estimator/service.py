@@ -1,0 +1,279 @@
+"""The estimator as a service: many robots, exactly-once counting, open-loop estimates.
+
+`EstimatorCore.ingest(events)` takes decoded event maps from any robot of one plant:
+- each event is checked against the plant (names, transition, `next`); a bad one is rejected with
+  a reason and changes nothing;
+- seq must rise by one per robot. A seq at or below the last counted one is rejected
+  ("seq_not_increasing"), which is also what makes replays safe: nothing is counted twice. A seq
+  further ahead is held back and the gap is reported, so the agent can fetch the missing events
+  from the robot's durable log; held events are counted once the gap is filled;
+- counts are kept per policy version, so the published Π̃ is the open-loop estimate
+  (`estimator.censored`), not the closed-loop frequencies;
+- a state never visited has no data: its row carries the prior, the plant's nominal π̃ (or π̃
+  spread evenly over its events), never zeros, since a zero row would tell the supervisor that
+  the state ends every string. Such rows are listed in the status as `prior_rows`.
+`state()`/`restore()` give everything a checkpoint needs; held-back events are not in it, since
+they are fetched again from the log.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from estimator.censored import open_loop_row
+from estimator.measure import language_measure, transition_cost_matrix
+from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
+from protocol.keys import KeyExprError, check_id
+from protocol.plant import Plant
+
+MAX_HELD_EVENTS = 1_000_000
+
+
+@dataclass
+class Ingested:
+    """What one `ingest` call did."""
+
+    accepted: int = 0
+    rejected: list[tuple[str, str, str]] = field(default_factory=list)  # (robot, reason, detail)
+    gaps: dict[str, int] = field(default_factory=dict)  # robot → last counted seq
+
+
+class RobotTrack:
+    """One robot's counts, seq position and stopping-rule progress."""
+
+    def __init__(self, plant: Plant, config: StoppingConfig) -> None:
+        self.plant = plant
+        self.last_seq = 0
+        self.by_version: dict[int, np.ndarray] = {}
+        self.held: dict[int, tuple[int, int, int]] = {}
+        self.monitor = StoppingMonitor(plant, config)
+        self.head_seq = 0
+        self.mismatch = ""
+        self.changed = False
+
+    @property
+    def counts(self) -> np.ndarray:
+        total = np.zeros(self.plant.delta.shape, dtype=np.int64)
+        for counts in self.by_version.values():
+            total += counts
+        return total
+
+    def count(self, states: list[int], events: list[int], versions: list[int]) -> None:
+        s, e, v = (np.array(x, dtype=np.int64) for x in (states, events, versions))
+        n, m = self.plant.n_states, self.plant.n_events
+        for version in np.unique(v):
+            pick = v == version
+            flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
+            self.by_version.setdefault(int(version), np.zeros((n, m), dtype=np.int64))
+            self.by_version[int(version)] += flat
+        self.monitor.observe(s, e)
+        self.changed = True
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "last_seq": self.last_seq,
+            "head_seq": self.head_seq,
+            "by_version": {str(k): v.ravel().tolist() for k, v in self.by_version.items()},
+            "monitor": self.monitor.state(),
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.last_seq = int(state["last_seq"])
+        self.head_seq = int(state["head_seq"])
+        shape = self.plant.delta.shape
+        self.by_version = {int(k): np.array(v, dtype=np.int64).reshape(shape) for k, v in state["by_version"].items()}
+        self.monitor.restore(state["monitor"])
+
+
+class EstimatorCore:
+    """Identification for every robot of one plant, plus the pooled fleet estimate."""
+
+    def __init__(self, plant: Plant, config: StoppingConfig | None = None) -> None:
+        self.plant = plant
+        self.config = config or StoppingConfig()
+        self.robots: dict[str, RobotTrack] = {}
+        self.policies: dict[str, dict[int, np.ndarray]] = {}
+        self.active_policy: dict[str, int] = {}
+
+    def track(self, robot: str) -> RobotTrack:
+        if robot not in self.robots:
+            self.robots[robot] = RobotTrack(self.plant, self.config)
+        return self.robots[robot]
+
+    def ingest(self, events: list[dict[str, Any]]) -> Ingested:
+        result = Ingested()
+        batches: dict[str, tuple[list[int], list[int], list[int]]] = {}
+        for event in events:
+            robot = str(event["robot"])
+            try:
+                check_id(robot)
+                state, ev = self._transition(event)
+            except (KeyExprError, ValueError) as exc:
+                reason, _, detail = str(exc).partition(": ")
+                result.rejected.append((robot, reason if detail else "bad_robot", detail or str(exc)))
+                continue
+            track = self.track(robot)
+            if track.mismatch:
+                result.rejected.append((robot, "plant_mismatch", track.mismatch))
+                continue
+            seq = int(event["seq"])
+            if seq <= track.last_seq or seq in track.held:
+                result.rejected.append((robot, "seq_not_increasing", f"seq {seq} after {track.last_seq}"))
+                continue
+            if len(track.held) >= MAX_HELD_EVENTS:
+                result.rejected.append((robot, "backlog_full", f"{len(track.held)} events wait for a gap"))
+                continue
+            track.held[seq] = (state, ev, int(event["policy"]))
+            track.head_seq = max(track.head_seq, seq)
+            batch = batches.setdefault(robot, ([], [], []))
+            while track.last_seq + 1 in track.held:
+                track.last_seq += 1
+                s, e, v = track.held.pop(track.last_seq)
+                batch[0].append(s)
+                batch[1].append(e)
+                batch[2].append(v)
+                result.accepted += 1
+        for robot, (states, evs, versions) in batches.items():
+            if states:
+                self.robots[robot].count(states, evs, versions)
+        for robot in batches:
+            if self.robots[robot].held:
+                result.gaps[robot] = self.robots[robot].last_seq
+        return result
+
+    def _transition(self, event: dict[str, Any]) -> tuple[int, int]:
+        plant = self.plant
+        if event["state"] not in plant.state_index:
+            raise ValueError(f"unknown_state: {event['state']!r}")
+        if event["event"] not in plant.event_index:
+            raise ValueError(f"unknown_event: {event['event']!r}")
+        state, ev = plant.state_index[event["state"]], plant.event_index[event["event"]]
+        target = plant.delta[state, ev]
+        if target < 0 or plant.state_names[target] != event["next"]:
+            raise ValueError(f"no_transition: {event['state']} --{event['event']}--> {event['next']}")
+        if event["seq"] < 1 or event["policy"] < 0:
+            raise ValueError(f"bad_field: seq {event['seq']} / policy {event['policy']} out of range")
+        return state, ev
+
+    def note_head(self, robot: str, seq: int) -> int | None:
+        """The generator's latest seq; returns the last counted seq if events are missing."""
+        track = self.track(robot)
+        track.head_seq = max(track.head_seq, seq)
+        return track.last_seq if not track.mismatch and track.head_seq > track.last_seq else None
+
+    def note_policy(self, robot: str, version: int, disabled: list[list[str]]) -> None:
+        """Remember which events policy `version` disables; raises ValueError on unknown pairs."""
+        mask = np.zeros(self.plant.delta.shape, dtype=bool)
+        for pair in disabled:
+            if len(pair) != 2 or pair[0] not in self.plant.state_index or pair[1] not in self.plant.event_index:
+                raise ValueError(f"unknown_pair: {pair!r} is not a (state, event) of the plant")
+            mask[self.plant.state_index[pair[0]], self.plant.event_index[pair[1]]] = True
+        self.policies.setdefault(robot, {})[version] = mask
+        self.active_policy[robot] = max(version, self.active_policy.get(robot, 0))
+        self.track(robot).changed = True
+
+    def _groups(self, robots: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
+        groups = []
+        for robot in robots:
+            known = self.policies.get(robot, {})
+            for version, counts in self.robots[robot].by_version.items():
+                mask = (
+                    known.get(version, np.zeros(self.plant.delta.shape, dtype=bool))
+                    if version == 0
+                    else known.get(version)
+                )
+                if mask is not None:
+                    groups.append((mask, counts))
+        return groups
+
+    def pi_tilde(self, robots: list[str]) -> np.ndarray:
+        """The open-loop π̃̂ from these robots' events (pooled when several)."""
+        groups = self._groups(robots)
+        plant = self.plant
+        total = sum((c for _, c in groups), np.zeros(plant.delta.shape, dtype=np.int64))
+        visits = total.sum(axis=1)
+        p = np.divide(total, visits[:, None], out=np.zeros(total.shape), where=visits[:, None] > 0)
+        censored = np.zeros(plant.n_states, dtype=bool)
+        for mask, counts in groups:
+            censored |= (mask & plant.defined).any(axis=1) & (counts.sum(axis=1) > 0)
+        for i in np.flatnonzero(censored):
+            enabled = np.array([plant.defined[i] & ~mask[i] for mask, _ in groups])
+            p[i] = open_loop_row(enabled, np.array([counts[i] for _, counts in groups]))[0]
+        pi_tilde = p * (1.0 - plant.theta)[:, None]
+        unvisited = visits == 0
+        pi_tilde[unvisited] = self.prior[unvisited]
+        return pi_tilde
+
+    @property
+    def prior(self) -> np.ndarray:
+        """π̃ for rows without data: the nominal one, or (1 − θ) spread evenly over the defined events."""
+        plant = self.plant
+        if plant.has_nominal:
+            return plant.pi_nominal
+        per_row = plant.defined.sum(axis=1, keepdims=True)
+        return np.divide(
+            plant.defined * (1.0 - plant.theta)[:, None], per_row, out=np.zeros(plant.delta.shape), where=per_row > 0
+        )
+
+    def messages(self, robot: str, seq: int, now: float) -> dict[str, dict[str, Any]]:
+        """The three estimate messages of one robot (`robot` may be a fleet name with all robots)."""
+        robots = [robot] if robot in self.robots else [r for r, t in self.robots.items() if not t.mismatch]
+        pi_tilde = self.pi_tilde(robots)
+        counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
+        n_events = int(counts.sum())
+        pi = transition_cost_matrix(self.plant, pi_tilde)
+        mu = language_measure(pi, self.plant.chi)
+        version = self.active_policy.get(robot, 0)
+        disabled = self.policies.get(robot, {}).get(version)
+        mu_supervised = (
+            mu
+            if disabled is None or not disabled.any()
+            else language_measure(transition_cost_matrix(self.plant, pi_tilde, ~disabled), self.plant.chi, x0=mu)
+        )
+        head = {"robot": robot, "seq": seq, "t": now}
+        status = stopping_report(self.robots[robot].monitor, pi_tilde) if robot in self.robots else {}
+        return {
+            "pi_tilde": {
+                **head,
+                "theta": self.plant.theta.tolist(),
+                "states": list(self.plant.state_names),
+                "events": list(self.plant.event_names),
+                "pi_tilde": pi_tilde.tolist(),
+                "counts": counts.tolist(),
+                "n_events": n_events,
+            },
+            "mu": {
+                **head,
+                "states": list(self.plant.state_names),
+                "mu": mu.tolist(),
+                "mu_supervised": mu_supervised.tolist(),
+                "policy": version,
+                "n_events": n_events,
+            },
+            "status": {
+                **head,
+                "n_events": n_events,
+                "gaussian": status.get("gaussian", {}),
+                "perron_frobenius": status.get("perron_frobenius", {}),
+            },
+        }
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "robots": {r: t.state() for r, t in self.robots.items() if not t.mismatch},
+            "policies": {r: {str(v): np.argwhere(m).tolist() for v, m in p.items()} for r, p in self.policies.items()},
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        for robot, data in state["robots"].items():
+            self.track(robot).restore(data)
+        for robot, versions in state["policies"].items():
+            for version, pairs in versions.items():
+                mask = np.zeros(self.plant.delta.shape, dtype=bool)
+                for i, j in pairs:
+                    mask[i, j] = True
+                self.policies.setdefault(robot, {})[int(version)] = mask
+                self.active_policy[robot] = max(int(version), self.active_policy.get(robot, 0))
