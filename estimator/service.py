@@ -110,10 +110,14 @@ class EstimatorCore:
             robot = str(event["robot"])
             try:
                 check_id(robot)
+            except KeyExprError as exc:
+                result.rejected.append((robot, "bad_robot", str(exc)))
+                continue
+            try:
                 state, ev = self._transition(event)
-            except (KeyExprError, ValueError) as exc:
+            except ValueError as exc:
                 reason, _, detail = str(exc).partition(": ")
-                result.rejected.append((robot, reason if detail else "bad_robot", detail or str(exc)))
+                result.rejected.append((robot, reason, detail))
                 continue
             track = self.track(robot)
             if track.mismatch:
@@ -258,6 +262,7 @@ class EstimatorCore:
                 "n_events": n_events,
                 "gaussian": status.get("gaussian", {}),
                 "perron_frobenius": status.get("perron_frobenius", {}),
+                "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
             },
         }
 

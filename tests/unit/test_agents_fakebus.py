@@ -1,0 +1,240 @@
+"""The real agents, driven through the in-memory bus with a fake clock."""
+
+import msgpack
+import numpy as np
+import pytest
+
+from agents.bus import Sample
+from agents.estimator import EstimatorAgent, EstimatorConfig
+from agents.eventgen import EventGenAgent, EventGenConfig
+from agents.robot import RobotAgent, RobotConfig
+from agents.supervisor import SupervisorAgent, SupervisorConfig
+from protocol import keys, messages, plant_from_mapping, plant_to_mapping
+from robot_sim.eventlog import EventLog
+from tests.support.fakebus import FakeNetwork
+
+
+class System:
+    """Robot, event generator, estimator and supervisor for `robots`, each on its own fake bus."""
+
+    def __init__(self, plant, tmp_path, robots=("r1",), rate_hz=200.0, min_events=None):
+        self.plant, self.tmp_path, self.robots = plant, tmp_path, robots
+        self.network = FakeNetwork()
+        self.now = 1000.0
+        self.eventgen = self._add(EventGenAgent(EventGenConfig(robots, tmp_path / "events"), self.network.bus(), plant))
+        self.robot = self._add(RobotAgent(RobotConfig(robots, rate_hz=rate_hz), self.network.bus(), plant))
+        self.estimator = self.start_estimator()
+        self.supervisor = self._add(
+            SupervisorAgent(SupervisorConfig(None, min_events=min_events), self.network.bus(), plant)
+        )
+
+    def _add(self, agent):
+        self.agents = [*getattr(self, "agents", []), agent]
+        return agent
+
+    def start_estimator(self):
+        bus = self.network.bus()
+        agent = EstimatorAgent(EstimatorConfig(None, self.tmp_path / "state", publish_interval_s=0.0), bus, self.plant)
+        return self._add(agent)
+
+    def step(self, seconds, dt=0.01):
+        for _ in range(round(seconds / dt)):
+            self.now += dt
+            for agent in list(self.agents):
+                while (sample := agent.bus.poll(0)) is not None:
+                    agent.handle(sample, self.now)
+                agent.tick(self.now)
+
+    def logged(self, robot="r1"):
+        return self.eventgen.generators[robot].seq
+
+    def latest(self, key, kind):
+        samples = [s for s in self.network.published if s.key == key]
+        return messages.decode(kind, samples[-1].payload) if samples else None
+
+
+def log_counts(plant, path):
+    log = EventLog(path)
+    counts = np.zeros(plant.delta.shape, dtype=np.int64)
+    for e in log.read_after(0, log.last_seq):
+        counts[plant.state_index[e["state"]], plant.event_index[e["event"]]] += 1
+    return counts
+
+
+def test_the_pipeline_counts_every_generated_event_once(pioneer, tmp_path):
+    system = System(pioneer, tmp_path, robots=("r1", "r2"))
+    system.step(3.0)
+    for robot in ("r1", "r2"):
+        assert system.logged(robot) > 400
+        track = system.estimator.core.robots[robot]
+        assert track.last_seq == system.logged(robot)
+        np.testing.assert_array_equal(track.counts, log_counts(pioneer, tmp_path / "events" / f"{robot}.events"))
+        mu = system.latest(keys.estimate(robot, "mu"), "mu")
+        assert mu["n_events"] == system.logged(robot) and len(mu["mu"]) == 17
+        assert system.latest(keys.policy_active(robot), "policy_active")["version"] >= 1
+    fleet = system.latest(keys.fleet_estimate("pioneer-2at", "pi_tilde"), "pi_tilde")
+    assert fleet["n_events"] <= system.logged("r1") + system.logged("r2")
+
+
+def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer, tmp_path):
+    system = System(pioneer, tmp_path, min_events=0)
+    drifted = pioneer.nominal_pi_tilde().copy()
+    q16 = pioneer.state_index["q16"]
+    drifted[q16, pioneer.event_index["X"]], drifted[q16, pioneer.event_index["s"]] = 0.70, 0.25
+    estimate = {
+        "robot": "r1",
+        "seq": 10**6,
+        "t": 0.0,
+        "theta": [0.05] * 17,
+        "states": list(pioneer.state_names),
+        "events": list(pioneer.event_names),
+        "pi_tilde": drifted.tolist(),
+        "counts": [[0] * 22] * 17,
+        "n_events": 5,
+    }
+    system.estimator.bus.subscriptions.clear()  # no live estimates: the drifted one decides
+    system.supervisor.handle(Sample("lmid/r1/estimate/pi_tilde", messages.encode("pi_tilde", estimate)), system.now)
+    system.step(3.0)
+    policy = system.latest(keys.policy("r1"), "policy")
+    assert sorted(map(tuple, policy["disabled"])) == [("q14", "i"), ("q17", "i"), ("q2", "i"), ("q3", "i")]
+    assert system.latest(keys.policy_active("r1"), "policy_active")["version"] == policy["version"]
+    log = EventLog(tmp_path / "events" / "r1.events").read_after(0, 10**6)
+    after = [e for e in log if e["policy"] == policy["version"]]
+    assert len(after) > 200
+    assert not [e for e in after if e["event"] == "i" and e["state"] in ("q2", "q3", "q14", "q17")]
+
+
+@pytest.mark.parametrize(
+    ("key", "payload", "reason"),
+    [
+        ("lmid/r1/events", b"\xc1", "not_msgpack"),
+        ("lmid/r1/events", msgpack.packb({"v": 7}), "version"),
+        ("lmid/r1/events", msgpack.packb({"v": 1, "robot": "r1"}), "missing_field"),
+        (
+            "lmid/r1/events",
+            messages.encode_many(
+                "event",
+                [{"robot": "r1", "seq": 10**9, "t": 0.0, "state": "q0", "event": "X", "next": "q2", "policy": 0}],
+            ),
+            "no_transition",
+        ),
+        (
+            "lmid/r1/events",
+            msgpack.packb(
+                {
+                    "v": 1,
+                    "robot": "r1",
+                    "seq": 1,
+                    "t": float("nan"),
+                    "state": "q0",
+                    "event": "s",
+                    "next": "q1",
+                    "policy": 0,
+                }
+            ),
+            "nan",
+        ),
+        ("lmid/r1/events", b"\x00" * (messages.MAX_PAYLOAD_BYTES + 1), "oversized"),
+        (
+            "lmid/r1/policy",
+            msgpack.packb({"v": 1, "robot": "r1", "version": 1, "t": 0.0, "disabled": [["q0", "zz"]], "based_on": 0}),
+            "unknown_pair",
+        ),
+        ("lmid/r1/events/head", b"not msgpack at all \xc1", "not_msgpack"),
+    ],
+)
+def test_malformed_input_to_the_estimator_is_counted_and_changes_nothing(pioneer, tmp_path, key, payload, reason):
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    before = system.estimator.core.robots["r1"].counts.copy()
+    system.estimator.handle(Sample(key, payload), system.now)
+    assert system.estimator.diagnostics.counts["r1"][reason] == 1
+    np.testing.assert_array_equal(system.estimator.core.robots["r1"].counts, before)
+    system.step(1.0)  # and it keeps running
+    assert system.estimator.core.robots["r1"].last_seq == system.logged()
+
+
+@pytest.mark.parametrize(
+    ("agent", "key", "reason"),
+    [
+        ("robot", "lmid/r1/policy", "not_msgpack"),
+        ("supervisor", "lmid/r1/estimate/pi_tilde", "not_msgpack"),
+        ("eventgen", "lmid/r1/raw", "not_msgpack"),
+    ],
+)
+def test_every_agent_survives_garbage(pioneer, tmp_path, agent, key, reason):
+    system = System(pioneer, tmp_path)
+    target = getattr(system, agent)
+    target.handle(Sample(key, b"\xc1garbage"), system.now)
+    assert target.diagnostics.counts["r1"][reason] == 1
+    system.step(1.0)
+    assert system.estimator.core.robots["r1"].last_seq == system.logged() > 0
+
+
+def test_a_robot_refuses_a_policy_that_disables_an_uncontrollable_event(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    bad = messages.encode("policy", {"robot": "r1", "version": 99, "t": 0.0, "disabled": [["q1", "X"]], "based_on": 0})
+    system.robot.handle(Sample("lmid/r1/policy", bad), system.now)
+    assert system.robot.diagnostics.counts["r1"]["uncontrollable"] == 1
+    assert system.robot.robots["r1"].policy == 0
+
+
+def test_estimator_restarts_from_its_checkpoint_and_replays_the_rest(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.step(1.5)
+    system.estimator.tick(system.now + 10)  # force a checkpoint
+    system.agents.remove(system.estimator)
+    system.network.buses.remove(system.estimator.bus)  # "kill -9": no close(), no final checkpoint
+    system.step(1.0)  # events go on while it is down
+    system.estimator = system.start_estimator()
+    system.step(1.0)
+    track = system.estimator.core.robots["r1"]
+    assert track.last_seq == system.logged()
+    np.testing.assert_array_equal(track.counts, log_counts(pioneer, tmp_path / "events" / "r1.events"))
+
+
+def test_an_outage_loses_nothing(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    system.estimator.bus.connected = False  # its link is down: what is published meanwhile never arrives
+    system.step(1.0)
+    system.estimator.bus.connected = True
+    system.step(1.0)
+    assert system.estimator.core.robots["r1"].last_seq == system.logged()
+    np.testing.assert_array_equal(
+        system.estimator.core.robots["r1"].counts, log_counts(pioneer, tmp_path / "events" / "r1.events")
+    )
+
+
+def test_a_late_estimator_counts_from_seq_1(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.agents.remove(system.estimator)
+    system.network.buses.remove(system.estimator.bus)
+    system.step(1.0)
+    system.estimator = system.start_estimator()
+    system.step(1.0)
+    assert system.estimator.core.robots["r1"].last_seq == system.logged() > 150
+
+
+def test_a_robot_with_another_plant_is_reported_and_not_counted(pioneer, tmp_path):
+    data = plant_to_mapping(pioneer)
+    data["states"][0]["chi"] = 0.5
+    other = plant_from_mapping(data)
+    system = System(pioneer, tmp_path)
+    system.robot.plant = other
+    system.network.buses.remove(system.robot.bus)
+    robot = RobotAgent(RobotConfig(("r1",)), system.network.bus(), other)
+    system.agents[system.agents.index(system.robot)] = robot
+    system.step(1.0)
+    assert system.estimator.core.robots["r1"].counts.sum() == 0
+    assert system.estimator.diagnostics.counts["r1"]["plant_mismatch"] >= 1
+
+
+def test_late_subscribers_get_the_latest_estimate_and_policy(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    late = system.network.bus()
+    late.subscribe("lmid/r1/estimate/mu", history=True)
+    late.subscribe("lmid/r1/policy", history=True)
+    got = {s.key for s in late.inbox}
+    assert got == {"lmid/r1/estimate/mu", "lmid/r1/policy"}
