@@ -214,5 +214,7 @@ def main(argv: list[str]) -> int:
     plant = load_plant(config.plant)
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args)) as bus:
-        run_loop(bus, EstimatorAgent(config, bus, plant), stop, config.duration_s)
+        agent = EstimatorAgent(config, bus, plant)
+        print(f"lmid estimator: ready, {len(config.robots or ()) or 'all'} robot(s)", flush=True)
+        run_loop(bus, agent, stop, config.duration_s)
     return 0

@@ -121,5 +121,7 @@ def main(argv: list[str]) -> int:
     plant = load_plant(config.plant)
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args)) as bus:
-        run_loop(bus, EventGenAgent(config, bus, plant), stop, config.duration_s)
+        agent = EventGenAgent(config, bus, plant)
+        print(f"lmid eventgen: ready for {', '.join(config.robots)}", flush=True)
+        run_loop(bus, agent, stop, config.duration_s)
     return 0

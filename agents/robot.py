@@ -150,6 +150,7 @@ class RobotAgent:
                     self.next_alive_check = max(self.next_alive_check, now + ALIVE_CHECK_S)
                     continue
                 robot.start = now
+                print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
             raws = robot.due_events(now, self.config.rate_hz)
             if raws:
                 self.bus.publish(keys.raw(robot.name), messages.encode_many("raw", raws))

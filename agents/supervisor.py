@@ -112,5 +112,7 @@ def main(argv: list[str]) -> int:
     plant = load_plant(config.plant)
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args)) as bus:
-        run_loop(bus, SupervisorAgent(config, bus, plant), stop, config.duration_s)
+        agent = SupervisorAgent(config, bus, plant)
+        print("lmid supervisor: ready", flush=True)
+        run_loop(bus, agent, stop, config.duration_s)
     return 0

@@ -1,0 +1,168 @@
+"""Real processes on loopback: nothing lost through kill -9, a late start and a router restart; clean shutdown."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agents.runtime import ZenohSettings, open_bus
+from estimator import checkpoint
+from protocol import keys, messages
+from protocol.plant_io import load_plant, plant_fingerprint
+from robot_sim.eventlog import EventLog
+from tests.integration.processes import LMID, Agents, free_endpoint, wait_until
+
+
+class Client:
+    """A test-side zenoh client that keeps the latest message of each key it subscribed to."""
+
+    def __init__(self, bus) -> None:
+        self.bus = bus
+        self.latest: dict[str, bytes] = {}
+
+    def pump(self) -> None:
+        while (sample := self.bus.poll(0)) is not None:
+            self.latest[sample.key] = sample.payload
+
+    def value(self, key: str, kind: str):
+        self.pump()
+        return messages.decode(kind, self.latest[key]) if key in self.latest else None
+
+    def head(self, robot: str) -> int:
+        replies = self.bus.get(keys.event_head(robot), timeout_s=1.0)
+        return max((messages.decode("head", s.payload)["seq"] for s in replies), default=0)
+
+
+def log_counts(path: Path) -> np.ndarray:
+    plant = load_plant("pioneer-2at")
+    log = EventLog(path)
+    counts = np.zeros(plant.delta.shape, dtype=np.int64)
+    for e in log.read_after(0, log.last_seq):
+        counts[plant.state_index[e["state"]], plant.event_index[e["event"]]] += 1
+    log.close()
+    return counts
+
+
+@pytest.fixture
+def agents(tmp_path):
+    running = Agents(tmp_path)
+    yield running
+    print(running.stop_all())
+    for log in sorted(tmp_path.glob("*.log")):  # shown by pytest when the test failed
+        print(f"--- {log.name}\n{log.read_text(errors='replace')[-3000:]}")
+
+
+def test_nothing_lost_through_kill9_late_start_and_router_restart(agents, tmp_path):
+    endpoint = free_endpoint()
+    connect = ("--connect", endpoint)
+    agents.start("router", "router", "--listen", endpoint)
+    agents.start("eventgen", "eventgen", "--id", "r1", "--log-dir", str(tmp_path / "events"), *connect)
+    agents.start("robot", "robot", "--id", "r1", "--rate-hz", "300", *connect)
+    estimator = (
+        "estimator",
+        "--robots",
+        "r1",
+        "--state-dir",
+        str(tmp_path / "state"),
+        "--checkpoint-interval-s",
+        "0.2",
+        *connect,
+    )
+    with open_bus(ZenohSettings((endpoint,))) as bus:
+        client = Client(bus)
+        mu_key = keys.estimate("r1", "mu")
+        bus.subscribe(mu_key)
+        wait_until(lambda: client.head("r1") > 300, 30, "events before the estimator starts")  # a late start
+        agents.start("estimator", *estimator)
+        wait_until(lambda: (client.value(mu_key, "mu") or {}).get("n_events", 0) > 600, 30, "first estimates")
+
+        agents.kill9("estimator")
+        at_kill = client.head("r1")
+        wait_until(lambda: client.head("r1") > at_kill + 300, 30, "events while the estimator is dead")
+        agents.start("estimator", *estimator)
+
+        agents.kill9("router")
+        agents.start("router", "router", "--listen", endpoint)
+        at_restart = wait_until(lambda: client.head("r1"), 30, "the client to reconnect through the new router")
+        wait_until(lambda: client.head("r1") > at_restart + 300, 30, "events after the router restart")
+
+        assert agents.stop("robot") == 0
+
+        def caught_up() -> bool:  # the head is re-announced every 0.5 s, so this settles
+            return (client.value(mu_key, "mu") or {}).get("n_events") == client.head("r1") > 0
+
+        wait_until(caught_up, 30, "the estimator to count every event")
+    assert agents.stop("estimator") == 0
+    assert agents.stop("eventgen") == 0
+    plant = load_plant("pioneer-2at")
+    saved = checkpoint.load(tmp_path / "state" / "estimator-pioneer-2at.ckpt", plant_fingerprint(plant))
+    track = saved["robots"]["r1"]
+    counted = sum(np.array(v, dtype=np.int64).reshape(17, 22) for v in track["by_version"].values())
+    np.testing.assert_array_equal(counted, log_counts(tmp_path / "events" / "r1.events"))
+    assert track["last_seq"] == EventLog(tmp_path / "events" / "r1.events").last_seq > 1200
+
+
+def test_up_runs_everything_and_leaves_no_process_behind(tmp_path):
+    endpoint = free_endpoint()
+    argv = (*LMID, "up", "--robots", "3", "--duration-s", "6", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
+    up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    output, _ = up.communicate(timeout=90)
+    assert up.returncode == 0, output
+    assert "events counted over 3 robot(s)" in output
+    counted = int(output.split(" events counted")[0].rsplit(" ", 1)[-1])
+    assert counted > 300
+    logs = sorted(p.name for p in (tmp_path / "s" / "logs").iterdir())
+    assert logs == ["estimator.log", "eventgen-1.log", "robot-1.log", "router.log", "supervisor.log"]
+    assert children_of(up.pid) == []  # every child of up is gone
+
+
+def children_of(up_pid: int) -> list[int]:
+    """Processes that `lmid up` with this pid started (they carry LMID_PARENT_PID) and that still run."""
+    marker = f"LMID_PARENT_PID={up_pid}".encode()
+    found = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                environ = Path(f"/proc/{entry}/environ").read_bytes()
+            except OSError:
+                continue
+            if marker in environ.split(b"\0"):
+                found.append(int(entry))
+    return found
+
+
+def test_malformed_payloads_over_zenoh_are_counted_and_the_agents_keep_running(agents, tmp_path):
+    endpoint = free_endpoint()
+    connect = ("--connect", endpoint)
+    agents.start("router", "router", "--listen", endpoint)
+    agents.start("estimator", "estimator", "--robots", "r1", "--state-dir", str(tmp_path / "state"), *connect)
+    agents.start("supervisor", "supervisor", "--robots", "r1", *connect)
+    garbage = [
+        ("lmid/r1/events", b"\xc1", "estimator", "not_msgpack"),
+        ("lmid/r1/events", b"\x81\xa1v\x07", "estimator", "version"),
+        ("lmid/r1/events", b"\x00" * (messages.MAX_PAYLOAD_BYTES + 10), "estimator", "oversized"),
+        ("lmid/r1/events/head", b"\x90", "estimator", "not_a_map"),
+        ("lmid/r1/estimate/pi_tilde", b"\xc1", "supervisor", "not_msgpack"),
+    ]
+    with open_bus(ZenohSettings((endpoint,))) as bus:
+        bus.subscribe(keys.diagnostics("r1"))
+        for agent in ("estimator", "supervisor"):  # tokens are declared after the subscriptions
+            wait_until(lambda agent=agent: bus.alive(keys.alive("r1", agent)), 30, f"the {agent} to subscribe")
+        for key, payload, _, _ in garbage:
+            bus.publish(key, payload)
+        seen: dict[tuple[str, str], int] = {}
+
+        def all_counted() -> bool:
+            while (sample := bus.poll(0)) is not None:
+                report = messages.decode("diagnostics", sample.payload)
+                for reason, count in report["counts"].items():
+                    seen[report["agent"], reason] = max(seen.get((report["agent"], reason), 0), count)
+            return all(seen.get((agent, reason), 0) >= 1 for _, _, agent, reason in garbage)
+
+        wait_until(all_counted, 30, "every malformed payload to be counted on diagnostics")
+        assert agents.processes["estimator"].poll() is None and agents.processes["supervisor"].poll() is None
+    assert agents.stop("estimator") == 0 and agents.stop("supervisor") == 0
