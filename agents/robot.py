@@ -146,8 +146,10 @@ class RobotAgent:
     def tick(self, now: float) -> float:
         for robot in self.robots.values():
             if robot.start is None:
-                if now < self.next_alive_check or not self.bus.alive(keys.alive(robot.name, "eventgen")):
-                    self.next_alive_check = max(self.next_alive_check, now + ALIVE_CHECK_S)
+                if now < self.next_alive_check:
+                    continue
+                if not self.bus.alive(keys.alive(robot.name, "eventgen")):
+                    self.next_alive_check = now + ALIVE_CHECK_S
                     continue
                 robot.start = now
                 print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)

@@ -238,3 +238,18 @@ def test_late_subscribers_get_the_latest_estimate_and_policy(pioneer, tmp_path):
     late.subscribe("lmid/r1/policy", history=True)
     got = {s.key for s in late.inbox}
     assert got == {"lmid/r1/estimate/mu", "lmid/r1/policy"}
+
+
+def test_a_robot_waits_for_its_event_generator_then_starts(pioneer, tmp_path):
+    network = FakeNetwork()
+    robot = RobotAgent(RobotConfig(("r1",), rate_hz=100.0), network.bus(), pioneer)
+    now = 0.0
+    for _ in range(50):  # a second with no generator: nothing is sent, so nothing is lost
+        now += 0.02
+        robot.tick(now)
+    assert not network.on("lmid/r1/raw")
+    EventGenAgent(EventGenConfig(("r1",), tmp_path / "events"), network.bus(), pioneer)
+    for _ in range(50):
+        now += 0.02
+        robot.tick(now)
+    assert network.on("lmid/r1/raw") and robot.robots["r1"].start is not None
