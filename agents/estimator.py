@@ -62,6 +62,8 @@ class EstimatorAgent:
         self.diagnostics = Diagnostics(bus, "estimator")
         self.checkpoint_path = config.state_dir / f"estimator-{plant.name}.ckpt"
         saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
+        self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
+        self.incoming: list[dict] = []
         if saved:
             self.core.restore(saved)
         self.verified: set[str] = set(self.core.robots)
@@ -84,8 +86,11 @@ class EstimatorAgent:
         robot = keys.robot_of(sample.key)
         kind = sample.key.split("/", 2)[2]
         try:
-            if kind == "events":
-                self._events(robot, messages.decode_many("event", sample.payload), now, replayed=False)
+            if kind == "events":  # counted in tick, in one batch with the rest of the drained inbox
+                events = messages.decode_many("event", sample.payload)
+                if any(e["robot"] != robot for e in events):
+                    raise ValueError(f"wrong_robot: events of another robot on {sample.key}")
+                self.incoming += events
             elif kind == "events/head":
                 head = messages.decode("head", sample.payload)
                 missing_after = self.core.note_head(head["robot"], head["seq"])
@@ -100,7 +105,7 @@ class EstimatorAgent:
             reason, _, detail = str(exc).partition(": ")
             self.diagnostics.reject(robot, reason, detail, now)
 
-    def _events(self, robot: str, events: list[dict], now: float, replayed: bool) -> None:
+    def _events(self, events: list[dict], now: float, replayed: bool) -> None:
         for name in {e["robot"] for e in events} - self.verified:
             self._verify(name, now)
         result = self.core.ingest(events)
@@ -139,12 +144,15 @@ class EstimatorAgent:
             selector = f"{keys.event_log(robot)}?after={after};limit={REPLAY_LIMIT}"
             for sample in self.bus.get(selector, timeout_s=2.0):
                 try:
-                    self._events(robot, messages.decode_many("event", sample.payload), now, replayed=True)
+                    self._events(messages.decode_many("event", sample.payload), now, replayed=True)
                 except messages.DecodeError as exc:
                     self.diagnostics.reject(robot, exc.reason, exc.detail, now)
 
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
+        if self.incoming:
+            events, self.incoming = self.incoming, []
+            self._events(events, now, replayed=False)
         if self.wanted:
             self._replay(now)
         wait = 0.1
@@ -174,10 +182,12 @@ class EstimatorAgent:
             self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
 
     def _checkpoint(self) -> None:
-        checkpoint.save(self.checkpoint_path, self.fingerprint, self.core.state())
+        self.writer.submit(self.core.state())
 
     def close(self, now: float) -> None:
-        self._checkpoint()
+        if self.incoming:
+            self.tick(now)
+        self.writer.close(self.core.state())
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -16,6 +16,7 @@ import math
 from typing import Any
 
 import msgpack
+import numpy as np
 
 from protocol.errors import LmidError
 
@@ -147,6 +148,11 @@ def _finite(value: Any) -> bool:
     if isinstance(value, float):
         return math.isfinite(value)
     if isinstance(value, list):
+        if value and isinstance(value[0], list | int | float) and not isinstance(value[0], bool):
+            try:  # a numeric vector or matrix: one vectorised pass
+                return bool(np.isfinite(np.asarray(value, dtype=float)).all())
+            except (ValueError, TypeError, OverflowError):
+                pass  # ragged or mixed: check item by item
         return all(_finite(v) for v in value)
     if isinstance(value, dict):
         return all(_finite(v) for v in value.values())

@@ -8,13 +8,17 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import numerics
+from tests.benchmarks import distributed, numerics
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "solve": numerics.solve_rows,
     "synthesis": numerics.synthesis_rows,
     "identification": numerics.identification_rows,
+    "ingest": distributed.ingest_rows,
+    "latency": distributed.latency_rows,
+    "policy-swap": distributed.policy_swap_rows,
+    "fleet": distributed.fleet_rows,
 }
 
 

@@ -141,6 +141,13 @@ def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer,
             "unknown_pair",
         ),
         ("lmid/r1/events/head", b"not msgpack at all \xc1", "not_msgpack"),
+        (
+            "lmid/r1/events",
+            messages.encode_many(
+                "event", [{"robot": "r2", "seq": 1, "t": 0.0, "state": "q0", "event": "s", "next": "q1", "policy": 0}]
+            ),
+            "wrong_robot",
+        ),
     ],
 )
 def test_malformed_input_to_the_estimator_is_counted_and_changes_nothing(pioneer, tmp_path, key, payload, reason):
@@ -148,6 +155,7 @@ def test_malformed_input_to_the_estimator_is_counted_and_changes_nothing(pioneer
     system.step(1.0)
     before = system.estimator.core.robots["r1"].counts.copy()
     system.estimator.handle(Sample(key, payload), system.now)
+    system.estimator.tick(system.now)
     assert system.estimator.diagnostics.counts["r1"][reason] == 1
     np.testing.assert_array_equal(system.estimator.core.robots["r1"].counts, before)
     system.step(1.0)  # and it keeps running

@@ -1,0 +1,310 @@
+"""Benchmarks of the agents over zenoh, on loopback, with real processes.
+
+- ingest: N events through a router into the estimator process, against raw zenoh-python
+  pub/sub of the same payload through the same kind of router, measured in the same run;
+- event → μ latency: events at 100/s, timed from the event's publication to the estimate that
+  counts it, as the supervisor receives it;
+- policy swap: estimates that flip the optimum, timed to the robot's acknowledgement;
+- fleet: 16 Markov robots at 200 events/s each; the backlog is head seq minus counted events.
+"""
+
+from __future__ import annotations
+
+import statistics
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from tempfile import TemporaryDirectory
+
+import numpy as np
+import zenoh
+
+from agents.bus import ZenohBus
+from agents.runtime import ZenohSettings, client_config, open_bus
+from agents.up import Children, ProcessSpec, UpConfig, plan_processes
+from protocol import keys, messages
+from protocol.plant_io import load_plant
+from robot_sim.markov import MarkovRobot
+from tests.benchmarks.harness import Measured, Row
+from tests.integration.processes import LMID, free_endpoint, wait_until
+
+INGEST_EVENTS = 20_000
+
+
+@contextmanager
+def processes(specs: list[ProcessSpec]) -> Iterator[Path]:
+    with TemporaryDirectory() as folder:
+        children = Children(Path(folder))
+        try:
+            for spec in specs:
+                children.start(spec)
+            yield Path(folder)
+        finally:
+            children.stop()
+
+
+def pioneer_events(robot: str, n: int, seed: int = 0) -> list[dict]:
+    plant = load_plant("pioneer-2at")
+    states, events = MarkovRobot(plant, plant.nominal_pi_tilde(), np.random.default_rng(seed)).run(n)
+    names, enames = plant.state_names, plant.event_names
+    return [
+        {
+            "robot": robot,
+            "seq": k + 1,
+            "t": 0.0,
+            "state": names[s],
+            "event": enames[e],
+            "next": names[plant.delta[s, e]],
+            "policy": 0,
+        }
+        for k, (s, e) in enumerate(zip(states, events, strict=True))
+    ]
+
+
+def raw_rate(endpoint: str, payloads: list[bytes]) -> float:
+    """Messages/s of plain zenoh pub/sub, publisher session → router → subscriber session."""
+    received = threading.Event()
+    count = [0]
+
+    def on_sample(_: zenoh.Sample) -> None:
+        count[0] += 1
+        if count[0] == len(payloads):
+            received.set()
+
+    settings = ZenohSettings((endpoint,))
+    with zenoh.open(client_config(settings)) as sub_session, zenoh.open(client_config(settings)) as pub_session:
+        subscriber = sub_session.declare_subscriber("bench/raw", on_sample)
+        publisher = pub_session.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: publisher.matching_status.matching, 10, "the raw subscriber")
+        started = time.perf_counter()
+        for payload in payloads:
+            publisher.put(payload)
+        received.wait(60)
+        elapsed = time.perf_counter() - started
+        subscriber.undeclare()
+        publisher.undeclare()
+    return count[0] / elapsed
+
+
+def estimator_rate(endpoint: str, robot: str, payloads: list[bytes], total: int) -> float:
+    """Events/s from the first publication until the estimator's estimate counts all `total` events."""
+    with open_bus(ZenohSettings((endpoint,))) as bus:
+        bus.subscribe(keys.estimate(robot, "mu"))
+        wait_until(lambda: bus.alive(keys.alive(robot, "estimator")), 30, "the estimator")
+        started = time.perf_counter()
+        for payload in payloads:
+            bus.publish(keys.events(robot), payload)
+        counted = 0
+        deadline = time.monotonic() + 120
+        while counted < total and time.monotonic() < deadline:
+            sample = bus.poll(0.5)
+            if sample is not None:
+                counted = max(counted, messages.decode("mu", sample.payload)["n_events"])
+        return counted / (time.perf_counter() - started)
+
+
+def ingest_rows() -> list[Row]:
+    endpoint = free_endpoint()
+    events_single = pioneer_events("b1", INGEST_EVENTS)
+    singles = [messages.encode_many("event", [e]) for e in events_single]
+    batched_events = [{**e, "robot": "b2"} for e in events_single]
+    batches = [messages.encode_many("event", batched_events[k : k + 100]) for k in range(0, INGEST_EVENTS, 100)]
+    with (
+        TemporaryDirectory() as state,
+        processes(
+            [
+                ProcessSpec("router", (*LMID, "router", "--listen", endpoint)),
+                ProcessSpec(
+                    "estimator", (*LMID, "estimator", "--robots", "b1,b2", "--state-dir", state, "--connect", endpoint)
+                ),
+            ]
+        ),
+    ):
+        raw = raw_rate(endpoint, singles)
+        single = estimator_rate(endpoint, "b1", singles, INGEST_EVENTS)
+        batched = estimator_rate(endpoint, "b2", batches, INGEST_EVENTS)
+    return [
+        Row(
+            "estimator ingest through zenoh, 1 event/message (ev/s)",
+            Measured(single, "ev/s"),
+            "raw zenoh pub/sub, same message",
+            Measured(raw, "msg/s"),
+            "≥ 0.5×",
+            single >= 0.5 * raw,
+            higher_is_better=True,
+        ),
+        Row(
+            "estimator ingest through zenoh, 100 events/message (ev/s)",
+            Measured(batched, "ev/s"),
+            "raw zenoh pub/sub, 1 event/message",
+            Measured(raw, "msg/s"),
+            "far higher",
+            batched > raw,
+            higher_is_better=True,
+        ),
+    ]
+
+
+def _percentiles(samples: list[float]) -> tuple[float, float]:
+    ordered = sorted(samples)
+    return statistics.median(ordered), ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
+
+
+def latency_rows() -> list[Row]:
+    endpoint = free_endpoint()
+    events = pioneer_events("l1", 600, seed=3)
+    with (
+        TemporaryDirectory() as state,
+        processes(
+            [
+                ProcessSpec("router", (*LMID, "router", "--listen", endpoint)),
+                ProcessSpec(
+                    "estimator", (*LMID, "estimator", "--robots", "l1", "--state-dir", state, "--connect", endpoint)
+                ),
+            ]
+        ),
+        open_bus(ZenohSettings((endpoint,))) as bus,
+    ):
+        bus.subscribe(keys.estimate("l1", "mu"))
+        wait_until(lambda: bus.alive(keys.alive("l1", "estimator")), 30, "the estimator")
+        sent: dict[int, float] = {}
+        latencies: list[float] = []
+        first = messages.encode_many("event", [events[0]])
+        bus.publish(keys.events("l1"), first)  # the estimator asks for the plant once: keep that out
+        wait_until(lambda: bus.poll(0.1), 10, "the first estimate")
+        next_at = time.perf_counter()
+        for event in events[1:]:
+            while time.perf_counter() < next_at:
+                _collect(bus, sent, latencies, 0.0005)
+            sent[event["seq"]] = time.perf_counter()
+            bus.publish(keys.events("l1"), messages.encode_many("event", [event]))
+            next_at += 0.01
+        deadline = time.perf_counter() + 2
+        while time.perf_counter() < deadline and len(latencies) < len(sent):
+            _collect(bus, sent, latencies, 0.01)
+    p50, p99 = _percentiles(latencies)
+    note = f"p50 {p50 * 1e3:.2f} ms, {len(latencies)} of {len(events) - 1} events"
+    return [
+        Row(
+            "event → μ latency at 100 ev/s, p99",
+            Measured(p99, "s", note),
+            "—",
+            Measured(None, "", "—"),
+            "p99 ≤ 5 ms",
+            p99 <= 0.005,
+        )
+    ]
+
+
+def _collect(bus: ZenohBus, sent: dict[int, float], latencies: list[float], timeout_s: float) -> None:
+    sample = bus.poll(timeout_s)
+    if sample is None:
+        return
+    counted = messages.decode("mu", sample.payload)["n_events"]
+    now = time.perf_counter()
+    for seq in [s for s in sent if s <= counted]:
+        latencies.append(now - sent.pop(seq))
+
+
+def policy_swap_rows(swaps: int = 100) -> list[Row]:
+    endpoint = free_endpoint()
+    plant = load_plant("pioneer-2at")
+    nominal = plant.nominal_pi_tilde()
+    drifted = nominal.copy()
+    q16 = plant.state_index["q16"]
+    drifted[q16, plant.event_index["X"]], drifted[q16, plant.event_index["s"]] = 0.70, 0.25
+    with (
+        processes(
+            [
+                ProcessSpec("router", (*LMID, "router", "--listen", endpoint)),
+                ProcessSpec(
+                    "supervisor", (*LMID, "supervisor", "--robots", "p1", "--min-events", "0", "--connect", endpoint)
+                ),
+                ProcessSpec("robot", (*LMID, "robot", "--id", "p1", "--rate-hz", "1", "--connect", endpoint)),
+            ]
+        ),
+        open_bus(ZenohSettings((endpoint,))) as bus,
+    ):
+        bus.subscribe(keys.policy_active("p1"))
+        for agent in ("supervisor", "robot"):
+            wait_until(lambda agent=agent: bus.alive(keys.alive("p1", agent)), 30, f"the {agent}")
+        latencies = []
+        acked = 0
+        for k in range(swaps + 1):
+            estimate = {
+                "robot": "p1",
+                "seq": k + 1,
+                "t": 0.0,
+                "theta": plant.theta.tolist(),
+                "states": list(plant.state_names),
+                "events": list(plant.event_names),
+                "pi_tilde": (drifted if k % 2 == 0 else nominal).tolist(),
+                "counts": [[0] * 22] * 17,
+                "n_events": 1,
+            }
+            started = time.perf_counter()
+            bus.publish(keys.estimate("p1", "pi_tilde"), messages.encode("pi_tilde", estimate))
+            while True:
+                sample = bus.poll(2.0)
+                if sample is None:
+                    break
+                version = messages.decode("policy_active", sample.payload)["version"]
+                if version > acked:
+                    acked = version
+                    if k > 0:  # the first one also creates the policy: not a swap
+                        latencies.append(time.perf_counter() - started)
+                    break
+    p50, p99 = _percentiles(latencies)
+    return [
+        Row(
+            "policy swap, optimum-changing estimate → robot ack, p99",
+            Measured(p99, "s", f"p50 {p50 * 1e3:.2f} ms, {len(latencies)}/{swaps} swaps"),
+            "—",
+            Measured(None, "", "—"),
+            "p99 ≤ 20 ms",
+            p99 <= 0.020 and len(latencies) == swaps,
+        )
+    ]
+
+
+def fleet_rows(robots: int = 16, rate_hz: float = 200.0, seconds: float = 20.0) -> list[Row]:
+    endpoint = free_endpoint()
+    with TemporaryDirectory() as state:
+        config = UpConfig(
+            robots=robots, rate_hz=rate_hz, listen=endpoint, state_dir=Path(state), publish_interval_s=0.05
+        )
+        (Path(state) / "logs").mkdir()
+        with processes(plan_processes(config)), open_bus(ZenohSettings((endpoint,))) as bus:
+            ids = [f"r{k}" for k in range(1, robots + 1)]
+            bus.subscribe("lmid/*/estimate/mu")
+            bus.subscribe("lmid/*/events/head")
+            counted = {r: 0 for r in ids}
+            heads = {r: 0 for r in ids}
+            worst_lag = 0
+            started = time.monotonic()
+            while time.monotonic() - started < seconds:
+                sample = bus.poll(0.1)
+                while sample is not None:
+                    robot = keys.robot_of(sample.key)
+                    if sample.key.endswith("/mu"):
+                        counted[robot] = max(counted[robot], messages.decode("mu", sample.payload)["n_events"])
+                    else:
+                        heads[robot] = max(heads[robot], messages.decode("head", sample.payload)["seq"])
+                    sample = bus.poll(0)
+                if time.monotonic() - started > 5:  # after start-up
+                    worst_lag = max([worst_lag] + [heads[r] - counted[r] for r in ids])
+            total = sum(counted.values())
+    achieved = total / seconds / robots
+    note = f"{achieved:.0f} ev/s/robot counted, {total} events"
+    return [
+        Row(
+            f"{robots} Markov robots at {rate_hz:g} ev/s: worst backlog (events)",
+            Measured(float(worst_lag), " ev", note),
+            "one second of events",
+            Measured(rate_hz, " ev"),
+            "no backlog",
+            worst_lag <= rate_hz,
+        )
+    ]
