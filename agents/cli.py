@@ -6,14 +6,6 @@ code 2, never a traceback. Output for machines is `--json`; output for people is
 
 from __future__ import annotations
 
-import os
-
-# Agents solve small systems in a latency-sensitive loop. BLAS thread pools only add contention
-# there (we measured 95 ms stalls on a 17×17 solve on 2 busy cores), so lmid uses one thread
-# unless the user says otherwise. This must run before numpy is first imported.
-for _variable in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ.setdefault(_variable, "1")
-
 import argparse
 import importlib
 import json

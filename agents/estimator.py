@@ -32,6 +32,7 @@ from protocol.plant_io import load_plant, plant_fingerprint, plant_from_mapping
 
 REPLAY_LIMIT = 100_000
 REPLAY_RETRY_S = 0.5
+STATUS_INTERVAL_S = 0.1
 FLEET_INTERVAL_S = 0.2
 
 
@@ -71,6 +72,8 @@ class EstimatorAgent:
         self.replay_at: dict[str, float] = {}
         self.published_at: dict[str, float] = {}
         self.publish_seq: dict[str, int] = {}
+        self.status_at: dict[str, float] = {}
+        self.status_stale: set[str] = set()
         self.next_checkpoint = 0.0
         self.next_fleet = 0.0
         self.fleet_changed = False
@@ -157,15 +160,21 @@ class EstimatorAgent:
             self._replay(now)
         wait = 0.1
         for robot, track in self.core.robots.items():
-            if not track.changed or track.mismatch:
+            if track.mismatch or not (track.changed or robot in self.status_stale):
                 continue
             due = self.published_at.get(robot, 0.0) + self.config.publish_interval_s
-            if now >= due:
-                self._publish(robot, keys.estimate, now)
+            status_due = self.status_at.get(robot, 0.0) + STATUS_INTERVAL_S
+            if (track.changed and now >= due) or (robot in self.status_stale and now >= status_due):
+                with_status = now >= status_due
+                self._publish(robot, keys.estimate, now, with_status)
                 track.changed = False
                 self.published_at[robot] = now
-            else:
-                wait = min(wait, due - now)
+                if with_status:
+                    self.status_at[robot] = now
+                    self.status_stale.discard(robot)
+                else:
+                    self.status_stale.add(robot)
+            wait = min(wait, max(0.0, (due if track.changed else status_due) - now))
         if self.fleet_changed and now >= self.next_fleet and self.core.robots:
             self._publish(self.plant.name, keys.fleet_estimate, now)
             self.fleet_changed = False
@@ -175,10 +184,10 @@ class EstimatorAgent:
             self.next_checkpoint = now + self.config.checkpoint_interval_s
         return wait
 
-    def _publish(self, name: str, key_of, now: float) -> None:
+    def _publish(self, name: str, key_of, now: float, status: bool = True) -> None:
         seq = self.publish_seq.get(name, 0) + 1
         self.publish_seq[name] = seq
-        for kind, fields in self.core.messages(name, seq, now).items():
+        for kind, fields in self.core.messages(name, seq, now, status).items():
             self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
 
     def _checkpoint(self) -> None:

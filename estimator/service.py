@@ -222,8 +222,9 @@ class EstimatorCore:
             plant.defined * (1.0 - plant.theta)[:, None], per_row, out=np.zeros(plant.delta.shape), where=per_row > 0
         )
 
-    def messages(self, robot: str, seq: int, now: float) -> dict[str, dict[str, Any]]:
-        """The three estimate messages of one robot (`robot` may be a fleet name with all robots)."""
+    def messages(self, robot: str, seq: int, now: float, status: bool = True) -> dict[str, dict[str, Any]]:
+        """The estimate messages of one robot (`robot` may be a fleet name with all robots): μ first,
+        since the supervisor waits on it, then Π̃, then (if `status`) the stopping rules."""
         robots = [robot] if robot in self.robots else [r for r, t in self.robots.items() if not t.mismatch]
         pi_tilde = self.pi_tilde(robots)
         counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
@@ -238,8 +239,15 @@ class EstimatorCore:
             else language_measure(transition_cost_matrix(self.plant, pi_tilde, ~disabled), self.plant.chi, x0=mu)
         )
         head = {"robot": robot, "seq": seq, "t": now}
-        status = stopping_report(self.robots[robot].monitor, pi_tilde) if robot in self.robots else {}
-        return {
+        built: dict[str, dict[str, Any]] = {
+            "mu": {
+                **head,
+                "states": list(self.plant.state_names),
+                "mu": mu.tolist(),
+                "mu_supervised": mu_supervised.tolist(),
+                "policy": version,
+                "n_events": n_events,
+            },
             "pi_tilde": {
                 **head,
                 "theta": self.plant.theta.tolist(),
@@ -249,22 +257,17 @@ class EstimatorCore:
                 "counts": counts.tolist(),
                 "n_events": n_events,
             },
-            "mu": {
-                **head,
-                "states": list(self.plant.state_names),
-                "mu": mu.tolist(),
-                "mu_supervised": mu_supervised.tolist(),
-                "policy": version,
-                "n_events": n_events,
-            },
-            "status": {
-                **head,
-                "n_events": n_events,
-                "gaussian": status.get("gaussian", {}),
-                "perron_frobenius": status.get("perron_frobenius", {}),
-                "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
-            },
         }
+        if status:
+            report = stopping_report(self.robots[robot].monitor, pi_tilde) if robot in self.robots else {}
+            built["status"] = {
+                **head,
+                "n_events": n_events,
+                "gaussian": report.get("gaussian", {}),
+                "perron_frobenius": report.get("perron_frobenius", {}),
+                "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
+            }
+        return built
 
     def state(self) -> dict[str, Any]:
         return {

@@ -10,7 +10,9 @@
 
 from __future__ import annotations
 
+import queue
 import statistics
+import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -196,6 +198,33 @@ def latency_rows() -> list[Row]:
             p99 <= 0.005,
         )
     ]
+
+
+def echo_round_trip(endpoint: str, n: int = 600, interval_s: float = 0.01) -> tuple[float, float]:
+    """p50 and p99 of a raw zenoh round trip (client → router → echo process → router → client) at 100/s."""
+    with processes([ProcessSpec("echo", (sys.executable, "-m", "tests.benchmarks.echo", endpoint))]):
+        with zenoh.open(client_config(ZenohSettings((endpoint,)))) as session:
+            replies: queue.Queue[float] = queue.Queue()
+            subscriber = session.declare_subscriber("bench/echo/out", lambda _: replies.put(time.perf_counter()))
+            publisher = session.declare_publisher("bench/echo/in")
+            wait_until(
+                lambda: any(r.ok for r in session.liveliness().get("bench/echo/alive", timeout=1.0)),
+                30,
+                "the echo process",
+            )
+            latencies = []
+            for _ in range(n):
+                sent = time.perf_counter()
+                publisher.put(b"x" * 200)
+                try:
+                    latencies.append(replies.get(timeout=1.0) - sent)
+                except queue.Empty:
+                    latencies.append(1.0)
+                time.sleep(max(0.0, interval_s - (time.perf_counter() - sent)))
+            publisher.put(b"stop")
+            subscriber.undeclare()
+            publisher.undeclare()
+    return _percentiles(latencies)
 
 
 def _collect(bus: ZenohBus, sent: dict[int, float], latencies: list[float], timeout_s: float) -> None:
