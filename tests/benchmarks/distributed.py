@@ -186,14 +186,15 @@ def latency_rows() -> list[Row]:
         deadline = time.perf_counter() + 2
         while time.perf_counter() < deadline and len(latencies) < len(sent):
             _collect(bus, sent, latencies, 0.01)
+        echo_p50, echo_p99 = echo_round_trip(endpoint)
     p50, p99 = _percentiles(latencies)
     note = f"p50 {p50 * 1e3:.2f} ms, {len(latencies)} of {len(events) - 1} events"
     return [
         Row(
             "event → μ latency at 100 ev/s, p99",
             Measured(p99, "s", note),
-            "—",
-            Measured(None, "", "—"),
+            "raw zenoh round trip, p99",
+            Measured(echo_p99, "s", f"p50 {echo_p50 * 1e3:.2f} ms"),
             "p99 ≤ 5 ms",
             p99 <= 0.005,
         )
@@ -202,28 +203,28 @@ def latency_rows() -> list[Row]:
 
 def echo_round_trip(endpoint: str, n: int = 600, interval_s: float = 0.01) -> tuple[float, float]:
     """p50 and p99 of a raw zenoh round trip (client → router → echo process → router → client) at 100/s."""
-    with processes([ProcessSpec("echo", (sys.executable, "-m", "tests.benchmarks.echo", endpoint))]):
-        with zenoh.open(client_config(ZenohSettings((endpoint,)))) as session:
-            replies: queue.Queue[float] = queue.Queue()
-            subscriber = session.declare_subscriber("bench/echo/out", lambda _: replies.put(time.perf_counter()))
-            publisher = session.declare_publisher("bench/echo/in")
-            wait_until(
-                lambda: any(r.ok for r in session.liveliness().get("bench/echo/alive", timeout=1.0)),
-                30,
-                "the echo process",
-            )
-            latencies = []
-            for _ in range(n):
-                sent = time.perf_counter()
-                publisher.put(b"x" * 200)
-                try:
-                    latencies.append(replies.get(timeout=1.0) - sent)
-                except queue.Empty:
-                    latencies.append(1.0)
-                time.sleep(max(0.0, interval_s - (time.perf_counter() - sent)))
-            publisher.put(b"stop")
-            subscriber.undeclare()
-            publisher.undeclare()
+    echo = ProcessSpec("echo", (sys.executable, "-m", "tests.benchmarks.echo", endpoint))
+    with processes([echo]), zenoh.open(client_config(ZenohSettings((endpoint,)))) as session:
+        replies: queue.Queue[float] = queue.Queue()
+        subscriber = session.declare_subscriber("bench/echo/out", lambda _: replies.put(time.perf_counter()))
+        publisher = session.declare_publisher("bench/echo/in")
+        wait_until(
+            lambda: any(r.ok for r in session.liveliness().get("bench/echo/alive", timeout=1.0)),
+            30,
+            "the echo process",
+        )
+        latencies = []
+        for _ in range(n):
+            sent = time.perf_counter()
+            publisher.put(b"x" * 200)
+            try:
+                latencies.append(replies.get(timeout=1.0) - sent)
+            except queue.Empty:
+                latencies.append(1.0)
+            time.sleep(max(0.0, interval_s - (time.perf_counter() - sent)))
+        publisher.put(b"stop")
+        subscriber.undeclare()
+        publisher.undeclare()
     return _percentiles(latencies)
 
 
@@ -285,13 +286,14 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
                     if k > 0:  # the first one also creates the policy: not a swap
                         latencies.append(time.perf_counter() - started)
                     break
+        echo_p50, echo_p99 = echo_round_trip(endpoint)
     p50, p99 = _percentiles(latencies)
     return [
         Row(
             "policy swap, optimum-changing estimate → robot ack, p99",
             Measured(p99, "s", f"p50 {p50 * 1e3:.2f} ms, {len(latencies)}/{swaps} swaps"),
-            "—",
-            Measured(None, "", "—"),
+            "raw zenoh round trip, p99",
+            Measured(echo_p99, "s", f"p50 {echo_p50 * 1e3:.2f} ms"),
             "p99 ≤ 20 ms",
             p99 <= 0.020 and len(latencies) == swaps,
         )

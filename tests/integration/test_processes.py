@@ -166,3 +166,17 @@ def test_malformed_payloads_over_zenoh_are_counted_and_the_agents_keep_running(a
         wait_until(all_counted, 30, "every malformed payload to be counted on diagnostics")
         assert agents.processes["estimator"].poll() is None and agents.processes["supervisor"].poll() is None
     assert agents.stop("estimator") == 0 and agents.stop("supervisor") == 0
+
+
+def test_up_stops_cleanly_on_sigterm(tmp_path):
+    endpoint = free_endpoint()
+    argv = (*LMID, "up", "--robots", "2", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
+    up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    with open_bus(ZenohSettings((endpoint,))) as bus:
+        bus.subscribe("lmid/*/estimate/mu")
+        wait_until(lambda: bus.poll(0.1), 60, "the first estimate")
+    up.terminate()
+    output, _ = up.communicate(timeout=60)
+    assert up.returncode == 0, output
+    assert "stopped after" in output and "problem" not in output
+    assert children_of(up.pid) == []
