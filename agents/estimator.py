@@ -44,6 +44,8 @@ class EstimatorConfig:
     publish_interval_s: float = 0.005
     checkpoint_interval_s: float = 1.0
     stopping: StoppingConfig = field(default_factory=StoppingConfig)
+    mode: str = "cumulative"
+    forgetting_rate: float = 0.99
     duration_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -59,7 +61,7 @@ class EstimatorAgent:
         self.bus = bus
         self.plant = plant
         self.fingerprint = plant_fingerprint(plant)
-        self.core = EstimatorCore(plant, config.stopping)
+        self.core = EstimatorCore(plant, config.stopping, config.mode, config.forgetting_rate)
         self.diagnostics = Diagnostics(bus, "estimator")
         self.checkpoint_path = config.state_dir / f"estimator-{plant.name}.ckpt"
         saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
@@ -103,10 +105,10 @@ class EstimatorAgent:
                 policy = messages.decode("policy", sample.payload)
                 self.core.note_policy(policy["robot"], policy["version"], policy["disabled"])
         except messages.DecodeError as exc:
-            self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+            self.diagnostics.report(robot, exc.reason, exc.detail, now)
         except ValueError as exc:
             reason, _, detail = str(exc).partition(": ")
-            self.diagnostics.reject(robot, reason, detail, now)
+            self.diagnostics.report(robot, reason, detail, now)
 
     def _events(self, events: list[dict], now: float, replayed: bool) -> None:
         for name in {e["robot"] for e in events} - self.verified:
@@ -114,8 +116,14 @@ class EstimatorAgent:
         result = self.core.ingest(events)
         for name, reason, detail in result.rejected:
             if not (replayed and reason == "seq_not_increasing"):  # replays overlap by design
-                self.diagnostics.reject(name, reason, detail, now)
+                self.diagnostics.report(name, reason, detail, now)
         self.wanted.update(result.gaps)
+        for name, alarm in result.alarms:
+            detail = (
+                f"state {self.plant.state_names[alarm.state]}: G = {alarm.statistic:.1f} > {alarm.threshold:.1f} "
+                f"over its last visits, at event {alarm.event_index}"
+            )
+            self.diagnostics.report(name, "drift", detail, now)
         if result.accepted:
             self.fleet_changed = True
 
@@ -130,12 +138,12 @@ class EstimatorAgent:
             try:
                 theirs = plant_from_mapping(messages.decode("plant", sample.payload)["plant"], source=robot)
             except (messages.DecodeError, PlantError) as exc:
-                self.diagnostics.reject(robot, "bad_plant", str(exc), now)
+                self.diagnostics.report(robot, "bad_plant", str(exc), now)
                 continue
             if plant_fingerprint(theirs) != self.fingerprint:
                 detail = f"robot runs plant {theirs.name!r}, this estimator {self.plant.name!r}; counting nothing"
                 self.core.track(robot).mismatch = detail
-                self.diagnostics.reject(robot, "plant_mismatch", detail, now)
+                self.diagnostics.report(robot, "plant_mismatch", detail, now)
 
     def _replay(self, now: float) -> None:
         """Fetch what each robot's log has after the last counted seq; retry at most every 0.5 s."""
@@ -149,7 +157,7 @@ class EstimatorAgent:
                 try:
                     self._events(messages.decode_many("event", sample.payload), now, replayed=True)
                 except messages.DecodeError as exc:
-                    self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+                    self.diagnostics.report(robot, exc.reason, exc.detail, now)
 
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
@@ -206,6 +214,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--state-dir", type=Path, default=Path("lmid-state"), help="checkpoint folder")
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="min time between estimates")
     parser.add_argument("--checkpoint-interval-s", type=float, default=1.0)
+    parser.add_argument(
+        "--mode",
+        default="cumulative",
+        help="estimator mode: cumulative (the paper's, default), forgetting, or pf (particle-filter smoothing)",
+    )
+    parser.add_argument("--forgetting-rate", type=float, default=0.99, help="λ of the forgetting mode")
     parser.add_argument("--epsilon", type=float, default=0.05, help="stopping rule 1 error bound")
     parser.add_argument("--lambda", dest="lam", type=float, default=0.05, help="stopping rule 1 risk")
     parser.add_argument("--eta", type=float, default=0.01, help="stopping rule 2 tolerance")
@@ -217,13 +231,15 @@ def build_parser() -> argparse.ArgumentParser:
 def config_from(args: argparse.Namespace) -> EstimatorConfig:
     robots = None if args.robots.strip() == "*" else tuple(r for r in args.robots.split(",") if r)
     return EstimatorConfig(
-        robots,
-        args.state_dir,
-        args.plant,
-        args.publish_interval_s,
-        args.checkpoint_interval_s,
-        StoppingConfig(args.epsilon, args.lam, args.eta),
-        args.duration_s,
+        robots=robots,
+        state_dir=args.state_dir,
+        plant=args.plant,
+        publish_interval_s=args.publish_interval_s,
+        checkpoint_interval_s=args.checkpoint_interval_s,
+        stopping=StoppingConfig(args.epsilon, args.lam, args.eta),
+        mode=args.mode,
+        forgetting_rate=args.forgetting_rate,
+        duration_s=args.duration_s,
     )
 
 

@@ -58,14 +58,14 @@ class EventGenAgent:
         try:
             raws = messages.decode_many("raw", sample.payload)
         except messages.DecodeError as exc:
-            self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+            self.diagnostics.report(robot, exc.reason, exc.detail, now)
             return
         events = []
         for raw in raws:
             try:
                 events.append(generator.feed_raw(raw, now))
             except Rejected as exc:
-                self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+                self.diagnostics.report(robot, exc.reason, exc.detail, now)
         if events:
             generator.log.commit(now)
             self.bus.publish(keys.events(robot), messages.encode_many("event", [_fields(e) for e in events]))

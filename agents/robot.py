@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
-import msgpack
 import numpy as np
 
 from agents.bus import Bus, Sample
@@ -27,10 +27,12 @@ from protocol.errors import InputError
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_to_mapping
 from robot_sim.markov import MarkovRobot
+from robot_sim.scenario import Scenario
 
 SIMS = ("markov",)
 MAX_EVENTS_PER_TICK = 10_000
 ALIVE_CHECK_S = 0.2
+SCENARIO_STEP = 50
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,7 @@ class RobotConfig:
     rate_hz: float = 100.0
     seed: int = 0
     duration_s: float | None = None
+    scenario: Path | None = None
 
     def __post_init__(self) -> None:
         for robot in self.robots:
@@ -54,14 +57,14 @@ class RobotConfig:
 class SimulatedRobot:
     """One robot: its simulator, its policy version, its event clock."""
 
-    def __init__(self, name: str, plant: Plant, rng: np.random.Generator) -> None:
+    def __init__(self, name: str, plant: Plant, rng: np.random.Generator, scenario: Scenario | None = None) -> None:
         self.name = name
         self.plant = plant
-        self.sim = MarkovRobot(plant, plant.nominal_pi_tilde(), rng)
+        self.scenario = scenario
+        self.sim = MarkovRobot(plant, plant.nominal_pi_tilde(), rng, restart_when_blocked=True)
         self.policy = 0
         self.emitted = 0
         self.start: float | None = None
-        self.restarts = 0
 
     def apply(self, policy: dict[str, Any]) -> None:
         enabled = np.ones(self.plant.delta.shape, dtype=bool)
@@ -82,12 +85,14 @@ class SimulatedRobot:
         due = min(int((now - (self.start or now)) * rate_hz) - self.emitted, MAX_EVENTS_PER_TICK)
         if due <= 0:
             return []
-        try:
+        if self.scenario is None:
             states, events = self.sim.run(due)
-        except InputError:
-            self.sim.state = self.plant.initial  # blocked by the policy: abort, start a new mission
-            self.restarts += 1
-            return []
+        else:  # a drifting plant: π̃ follows the scenario, re-read every SCENARIO_STEP events
+            parts = []
+            for start in range(0, due, SCENARIO_STEP):
+                self.sim.set_pi_tilde(self.scenario.pi_tilde(self.emitted + start))
+                parts.append(self.sim.run(min(SCENARIO_STEP, due - start)))
+            states, events = np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
         self.emitted += due
         names, evnames, delta = self.plant.state_names, self.plant.event_names, self.plant.delta
         return [
@@ -111,20 +116,21 @@ class RobotAgent:
         self.diagnostics = Diagnostics(bus, "robot")
         self.next_alive_check = 0.0
         seeds = np.random.SeedSequence(config.seed).spawn(len(config.robots))
+        scenario = Scenario.load(plant, config.scenario) if config.scenario else None
         self.robots = {
-            name: SimulatedRobot(name, plant, np.random.default_rng(s))
+            name: SimulatedRobot(name, plant, np.random.default_rng(s), scenario)
             for name, s in zip(config.robots, seeds, strict=True)
         }
-        plant_payload = msgpack.packb(plant_to_mapping(plant), use_bin_type=True)
+        mapping = plant_to_mapping(plant)
+        self.plant_answers = {n: messages.encode("plant", {"robot": n, "plant": mapping}) for n in config.robots}
         for name in config.robots:
-            bus.serve(
-                keys.plant(name),
-                lambda key, params, n=name: [
-                    (keys.plant(n), messages.encode("plant", {"robot": n, "plant": msgpack.unpackb(plant_payload)}))
-                ],
-            )
+            bus.serve(keys.plant(name), self._answer_plant)
             bus.subscribe(keys.policy(name), history=True)
             bus.token(keys.alive(name, "robot"))
+
+    def _answer_plant(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
+        robot = keys.robot_of(key)
+        return [(keys.plant(robot), self.plant_answers[robot])] if robot in self.plant_answers else []
 
     def handle(self, sample: Sample, now: float) -> None:
         robot = keys.robot_of(sample.key)
@@ -138,7 +144,7 @@ class RobotAgent:
             target.apply(policy)
         except (messages.DecodeError, InputError) as exc:
             reason = exc.reason if isinstance(exc, messages.DecodeError) else str(exc).partition(":")[0]
-            self.diagnostics.reject(robot, reason, str(exc), now)
+            self.diagnostics.report(robot, reason, str(exc), now)
             return
         ack = messages.encode("policy_active", {"robot": robot, "version": target.policy, "t": now})
         self.bus.publish(keys.policy_active(robot), ack, latest=True)
@@ -169,15 +175,15 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
     parser.add_argument("--rate-hz", "--rate", type=float, default=100.0, help="events per second per robot")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi (robot_sim.scenario)")
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 
 
 def config_from(args: argparse.Namespace) -> RobotConfig:
-    return RobotConfig(
-        tuple(r for r in args.id.split(",") if r), args.plant, args.sim, args.rate_hz, args.seed, args.duration_s
-    )
+    ids = tuple(r for r in args.id.split(",") if r)
+    return RobotConfig(ids, args.plant, args.sim, args.rate_hz, args.seed, args.duration_s, args.scenario)
 
 
 def main(argv: list[str]) -> int:

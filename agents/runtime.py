@@ -141,13 +141,13 @@ def run_loop(
 
 @dataclass
 class Diagnostics:
-    """Rejected inputs per robot, counted by reason, and published on `lmid/<robot>/diagnostics`."""
+    """Rejected inputs and alarms per robot, counted by reason, published on `lmid/<robot>/diagnostics`."""
 
     bus: Bus
     agent: str
     counts: dict[str, dict[str, int]] = field(default_factory=dict)
 
-    def reject(self, robot: str, reason: str, detail: str, now: float) -> None:
+    def report(self, robot: str, reason: str, detail: str, now: float) -> None:
         robot = robot if _valid(robot) else "unknown"
         per_robot = self.counts.setdefault(robot, {})
         per_robot[reason] = per_robot.get(reason, 0) + 1

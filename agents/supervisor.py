@@ -26,6 +26,7 @@ class SupervisorConfig:
     robots: tuple[str, ...] | None
     plant: str = "pioneer-2at"
     min_events: int | None = None
+    confidence: float = 0.95
     duration_s: float | None = None
 
     def __post_init__(self) -> None:
@@ -36,7 +37,7 @@ class SupervisorConfig:
 class SupervisorAgent:
     def __init__(self, config: SupervisorConfig, bus: Bus, plant: Plant) -> None:
         self.bus = bus
-        self.core = SupervisorCore(plant, config.min_events)
+        self.core = SupervisorCore(plant, config.min_events, config.confidence)
         self.diagnostics = Diagnostics(bus, "supervisor")
         self.latest_seen: dict[str, int] = {}
         self.pending: dict[str, dict] = {}
@@ -67,13 +68,13 @@ class SupervisorAgent:
             self.latest_seen[robot] = estimate["seq"]
             self.pending[robot] = estimate  # a burst of estimates is synthesised once, at tick
         except messages.DecodeError as exc:
-            self.diagnostics.reject(robot, exc.reason, exc.detail, now)
+            self.diagnostics.report(robot, exc.reason, exc.detail, now)
         except InputError as exc:
             self._reject(robot, exc, now)
 
     def _reject(self, robot: str, exc: Exception, now: float) -> None:
         reason, _, detail = str(exc).partition(": ")
-        self.diagnostics.reject(robot, reason, detail, now)
+        self.diagnostics.report(robot, reason, detail, now)
 
     def tick(self, now: float) -> float:
         for robot, estimate in self.pending.items():
@@ -100,6 +101,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         help="supervise only estimates resting on this many events (default: stopping rule 2's N_stop = n/η, η = 0.01)",
     )
+    parser.add_argument(
+        "--confidence",
+        type=float,
+        default=0.95,
+        help="change a decision only when the posterior is this sure of it (0: act on the point estimate)",
+    )
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
@@ -108,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     robots = None if args.robots.strip() == "*" else tuple(r for r in args.robots.split(",") if r)
-    config = SupervisorConfig(robots, args.plant, args.min_events, args.duration_s)
+    config = SupervisorConfig(robots, args.plant, args.min_events, args.confidence, args.duration_s)
     plant = load_plant(config.plant)
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args)) as bus:

@@ -37,7 +37,7 @@ def open_loop_row(enabled: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, 
     seen_enabled = enabled.any(axis=0)
     wins = counts.sum(axis=0)
     if len(counts) == 1 or (enabled == enabled[0]).all():
-        return wins / wins.sum(), ~seen_enabled
+        return wins / wins.sum(), np.logical_not(seen_enabled)
     p = np.where(seen_enabled, (wins + 1.0) / (wins + 1.0).sum(), 0.0)
     for _ in range(MAX_ITERATIONS):
         mass = (enabled * p).sum(axis=1)
@@ -48,4 +48,4 @@ def open_loop_row(enabled: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, 
             p = new
             break
         p = new
-    return p, ~seen_enabled
+    return p, np.logical_not(seen_enabled)

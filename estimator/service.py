@@ -14,6 +14,13 @@
   the state ends every string. Such rows are listed in the status as `prior_rows`.
 `state()`/`restore()` give everything a checkpoint needs; held-back events are not in it, since
 they are fetched again from the log.
+
+Modes (`estimator.modes`): "cumulative" (default) publishes the exact censored MLE above; "forgetting"
+and "pf" track drifting plants, fed every counted event in seq order with the enabled events of its
+policy. Counts, and so exactly-once, are the same in every mode; a restarted forgetting/pf estimator
+re-learns its drift state from the prior. Every robot also has a drift detector (`estimator.drift`);
+its alarms come back in `Ingested.alarms`. The status carries 90 % intervals on Π̃ and μ, and the
+Π̃ message the per-row posterior concentration, from which the supervisor draws posterior samples.
 """
 
 from __future__ import annotations
@@ -24,12 +31,17 @@ from typing import Any
 import numpy as np
 
 from estimator.censored import open_loop_row
+from estimator.drift import Alarm, DriftDetector
 from estimator.measure import language_measure, transition_cost_matrix
+from estimator.modes import PRIOR, Mode, make_mode
 from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
+from estimator.uncertainty import dirichlet_draws, mu_intervals, pi_tilde_intervals
 from protocol.keys import KeyExprError, check_id
 from protocol.plant import Plant
 
 MAX_HELD_EVENTS = 1_000_000
+INTERVAL_LEVEL = 0.9
+INTERVAL_DRAWS = 64
 
 
 @dataclass
@@ -39,13 +51,16 @@ class Ingested:
     accepted: int = 0
     rejected: list[tuple[str, str, str]] = field(default_factory=list)  # (robot, reason, detail)
     gaps: dict[str, int] = field(default_factory=dict)  # robot → last counted seq
+    alarms: list[tuple[str, Alarm]] = field(default_factory=list)  # (robot, drift alarm)
 
 
 class RobotTrack:
     """One robot's counts, seq position and stopping-rule progress."""
 
-    def __init__(self, plant: Plant, config: StoppingConfig) -> None:
+    def __init__(self, plant: Plant, config: StoppingConfig, mode: Mode | None) -> None:
         self.plant = plant
+        self.mode = mode
+        self.drift = DriftDetector(plant)
         self.last_seq = 0
         self.by_version: dict[int, np.ndarray] = {}
         self.held: dict[int, tuple[int, int, int]] = {}
@@ -91,16 +106,30 @@ class RobotTrack:
 class EstimatorCore:
     """Identification for every robot of one plant, plus the pooled fleet estimate."""
 
-    def __init__(self, plant: Plant, config: StoppingConfig | None = None) -> None:
+    def __init__(
+        self,
+        plant: Plant,
+        config: StoppingConfig | None = None,
+        mode: str = "cumulative",
+        forgetting_rate: float = 0.99,
+        seed: int = 0,
+    ) -> None:
         self.plant = plant
         self.config = config or StoppingConfig()
+        self.mode = mode
+        self.forgetting_rate = forgetting_rate
+        self.rng = np.random.default_rng(seed)
+        make_mode(mode, plant, self.rng, forgetting_rate)  # an unknown mode fails here, listing the known ones
         self.robots: dict[str, RobotTrack] = {}
         self.policies: dict[str, dict[int, np.ndarray]] = {}
         self.active_policy: dict[str, int] = {}
 
     def track(self, robot: str) -> RobotTrack:
         if robot not in self.robots:
-            self.robots[robot] = RobotTrack(self.plant, self.config)
+            mode = (
+                None if self.mode == "cumulative" else make_mode(self.mode, self.plant, self.rng, self.forgetting_rate)
+            )
+            self.robots[robot] = RobotTrack(self.plant, self.config, mode)
         return self.robots[robot]
 
     def ingest(self, events: list[dict[str, Any]]) -> Ingested:
@@ -143,10 +172,23 @@ class EstimatorCore:
         for robot, (states, evs, versions) in batches.items():
             if states:
                 self.robots[robot].count(states, evs, versions)
+                self._follow(robot, states, evs, versions, result)
         for robot in batches:
             if self.robots[robot].held:
                 result.gaps[robot] = self.robots[robot].last_seq
         return result
+
+    def _follow(self, robot: str, states: list[int], events: list[int], versions: list[int], result: Ingested) -> None:
+        """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
+        track = self.robots[robot]
+        known = self.policies.get(robot, {})
+        for s, e, v in zip(states, events, versions, strict=True):
+            alarm = track.drift.observe(s, e)
+            if alarm is not None:
+                result.alarms.append((robot, alarm))
+            if track.mode is not None:
+                mask = known.get(v)
+                track.mode.observe(s, e, None if mask is None else ~mask[s])
 
     def _transition(self, event: dict[str, Any]) -> tuple[int, int]:
         plant = self.plant
@@ -194,7 +236,14 @@ class EstimatorCore:
         return groups
 
     def pi_tilde(self, robots: list[str]) -> np.ndarray:
-        """The open-loop π̃̂ from these robots' events (pooled when several)."""
+        """The open-loop π̃̂ from these robots' events (pooled, and cumulative, when several)."""
+        mode = self.robots[robots[0]].mode if len(robots) == 1 else None
+        if mode is not None:
+            track = self.robots[robots[0]]
+            pi_tilde = mode.pi_tilde()
+            unvisited = track.counts.sum(axis=1) == 0
+            pi_tilde[unvisited] = self.prior[unvisited]
+            return pi_tilde
         groups = self._groups(robots)
         plant = self.plant
         total = sum((c for _, c in groups), np.zeros(plant.delta.shape, dtype=np.int64))
@@ -210,6 +259,13 @@ class EstimatorCore:
         unvisited = visits == 0
         pi_tilde[unvisited] = self.prior[unvisited]
         return pi_tilde
+
+    def concentration(self, robots: list[str], counts: np.ndarray) -> np.ndarray:
+        """Per row, the Σα of the posterior summary (see `estimator.uncertainty`)."""
+        mode = self.robots[robots[0]].mode if len(robots) == 1 else None
+        if mode is not None:
+            return mode.concentration()
+        return counts.sum(axis=1) + PRIOR * self.plant.defined.sum(axis=1)
 
     @property
     def prior(self) -> np.ndarray:
@@ -239,6 +295,7 @@ class EstimatorCore:
             else language_measure(transition_cost_matrix(self.plant, pi_tilde, ~disabled), self.plant.chi, x0=mu)
         )
         head = {"robot": robot, "seq": seq, "t": now}
+        concentration = self.concentration(robots, counts)
         built: dict[str, dict[str, Any]] = {
             "mu": {
                 **head,
@@ -256,6 +313,8 @@ class EstimatorCore:
                 "pi_tilde": pi_tilde.tolist(),
                 "counts": counts.tolist(),
                 "n_events": n_events,
+                "concentration": concentration.tolist(),
+                "mode": self.mode if robot in self.robots else "cumulative",
             },
         }
         if status:
@@ -266,8 +325,21 @@ class EstimatorCore:
                 "gaussian": report.get("gaussian", {}),
                 "perron_frobenius": report.get("perron_frobenius", {}),
                 "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
+                "intervals": self._intervals(pi_tilde, concentration, None if disabled is None else ~disabled),
             }
         return built
+
+    def _intervals(self, pi_tilde: np.ndarray, concentration: np.ndarray, enabled: np.ndarray | None) -> dict[str, Any]:
+        lo, hi = pi_tilde_intervals(self.plant, pi_tilde, concentration, INTERVAL_LEVEL)
+        draws = dirichlet_draws(self.plant, pi_tilde, concentration, self.rng, INTERVAL_DRAWS)
+        mu_lo, mu_hi = mu_intervals(self.plant, draws, INTERVAL_LEVEL, enabled)
+        return {
+            "level": INTERVAL_LEVEL,
+            "pi_tilde_lo": lo.tolist(),
+            "pi_tilde_hi": hi.tolist(),
+            "mu_lo": mu_lo.tolist(),
+            "mu_hi": mu_hi.tolist(),
+        }
 
     def state(self) -> dict[str, Any]:
         return {

@@ -7,6 +7,11 @@ Identify first, then supervise: until an estimate rests on `min_events` events (
 paper's N_stop = Integer(n/η) of stopping rule 2), the policy disables nothing. Acting on a handful
 of events is worse than it looks: an event disabled on noise is never observed again at that
 state, so the estimate that disabled it can never correct itself.
+
+It does not flap: with `confidence` c > 0 and an estimate that carries its posterior concentration,
+a decision changes only when the posterior is sure of it (`supervisor.confident`): P(μ_j < 0) ≥ c
+to disable an event into q_j, P(μ_j ≥ 0) ≥ c to enable it again. `confidence=0` is the plain
+Fu–Ray–Lagoa optimum of the point estimate.
 A restarted supervisor continues from the latest version it is told of (`resume`).
 """
 
@@ -18,9 +23,13 @@ from typing import Any
 import numpy as np
 
 from estimator.stopping import StoppingConfig, perron_frobenius_n_stop
+from estimator.uncertainty import dirichlet_draws
 from protocol.errors import InputError
 from protocol.plant import Plant
+from supervisor.confident import confident_policy
 from supervisor.optimal import synthesize
+
+POSTERIOR_DRAWS = 64
 
 
 @dataclass
@@ -32,8 +41,12 @@ class RobotPolicy:
 class SupervisorCore:
     """Optimal policies for the robots of one plant."""
 
-    def __init__(self, plant: Plant, min_events: int | None = None) -> None:
+    def __init__(self, plant: Plant, min_events: int | None = None, confidence: float = 0.95, seed: int = 0) -> None:
+        if not 0.0 <= confidence < 1.0:
+            raise InputError(f"confidence must lie in [0, 1), got {confidence}")
         self.plant = plant
+        self.confidence = confidence
+        self.rng = np.random.default_rng(seed)
         self.min_events = (
             perron_frobenius_n_stop(plant.n_states, StoppingConfig()) if min_events is None else min_events
         )
@@ -51,7 +64,7 @@ class SupervisorCore:
         if estimate["n_events"] < self.min_events:
             disabled: frozenset[tuple[str, str]] = frozenset()
         else:
-            disabled = frozenset(synthesize(self.plant, pi_tilde).disabled_pairs(self.plant))
+            disabled = self._decide(estimate, pi_tilde, self.robots.get(estimate["robot"], RobotPolicy()).disabled)
             self.syntheses += 1
         robot = estimate["robot"]
         current = self.robots.setdefault(robot, RobotPolicy())
@@ -65,6 +78,22 @@ class SupervisorCore:
             "disabled": [list(pair) for pair in sorted(disabled)],
             "based_on": int(estimate["n_events"]),
         }
+
+    def _decide(
+        self, estimate: dict[str, Any], pi_tilde: np.ndarray, current: frozenset[tuple[str, str]]
+    ) -> frozenset[tuple[str, str]]:
+        concentration = estimate.get("concentration")
+        if not self.confidence or not isinstance(concentration, list) or len(concentration) != self.plant.n_states:
+            return frozenset(synthesize(self.plant, pi_tilde).disabled_pairs(self.plant))
+        previous = np.zeros(self.plant.delta.shape, dtype=bool)
+        for state, event in current:
+            previous[self.plant.state_index[state], self.plant.event_index[event]] = True
+        draws = dirichlet_draws(self.plant, pi_tilde, np.array(concentration, dtype=float), self.rng, POSTERIOR_DRAWS)
+        disabled, _ = confident_policy(self.plant, pi_tilde, draws, previous, self.confidence)
+        rows, cols = np.nonzero(disabled)
+        return frozenset(
+            (self.plant.state_names[i], self.plant.event_names[j]) for i, j in zip(rows, cols, strict=True)
+        )
 
     def _pi_tilde(self, estimate: dict[str, Any]) -> np.ndarray:
         plant = self.plant

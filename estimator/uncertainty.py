@@ -1,0 +1,52 @@
+"""Uncertainty on Π̃ and μ from a posterior summarised per row as a Dirichlet (mean p̂_i, total Σα_i).
+
+Every estimator mode reduces to that summary: the cumulative one exactly (Σα = N_i + α₀·m_i), the
+forgetting and particle modes by matching the variance (`Mode.concentration`). From it:
+- per-element intervals on π̃, from the Beta marginals;
+- intervals on μ, from μ of `draws` Dirichlet draws of Π̃ (seeded);
+- the draws themselves, which the confidence-aware supervisor uses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.stats import beta
+
+from estimator.measure import language_measure, transition_cost_matrix
+from protocol.plant import Plant
+
+
+def dirichlet_draws(
+    plant: Plant, mean_pi_tilde: np.ndarray, concentration: np.ndarray, rng: np.random.Generator, draws: int
+) -> np.ndarray:
+    """draws×n×m samples of π̃: per row a Dirichlet with the estimate as mean and Σα = concentration."""
+    scale = (1.0 - plant.theta)[:, None]
+    p = mean_pi_tilde / scale
+    out = np.zeros((draws, *plant.delta.shape))
+    for i in range(plant.n_states):
+        support = np.flatnonzero(plant.defined[i] & (p[i] > 0))
+        if len(support) == 0:
+            continue
+        alpha = np.maximum(p[i, support] * max(float(concentration[i]), 1e-3), 1e-6)
+        gammas = rng.gamma(alpha, size=(draws, len(support)))
+        out[:, i, support] = gammas / np.maximum(gammas.sum(axis=1, keepdims=True), 1e-300)
+    return out * scale[None]
+
+
+def pi_tilde_intervals(
+    plant: Plant, mean_pi_tilde: np.ndarray, concentration: np.ndarray, level: float
+) -> tuple[np.ndarray, np.ndarray]:
+    scale = (1.0 - plant.theta)[:, None]
+    p = np.clip(mean_pi_tilde / scale, 0.0, 1.0)
+    c = np.maximum(concentration, 1e-3)[:, None]
+    a, b = np.maximum(p * c, 1e-9), np.maximum((1 - p) * c, 1e-9)
+    lo = np.where(plant.defined, beta.ppf((1 - level) / 2, a, b), 0.0)
+    hi = np.where(plant.defined, beta.ppf((1 + level) / 2, a, b), 0.0)
+    return lo * scale, hi * scale
+
+
+def mu_intervals(
+    plant: Plant, draws: np.ndarray, level: float, enabled: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    mus = np.array([language_measure(transition_cost_matrix(plant, d, enabled), plant.chi) for d in draws])
+    return np.quantile(mus, (1 - level) / 2, axis=0), np.quantile(mus, (1 + level) / 2, axis=0)
