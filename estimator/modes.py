@@ -107,9 +107,9 @@ class Mode(ABC):
         mean, var = self._moments()
         ratio = np.where(var > 0, mean * (1 - mean) / np.maximum(var, 1e-300) - 1.0, np.nan)
         ratio = np.where(self.plant.defined & (mean > 0), ratio, np.nan)
-        with np.errstate(all="ignore"):
-            per_row = np.nanmedian(ratio, axis=1) if ratio.size else np.zeros(self.plant.n_states)
-        return np.nan_to_num(per_row, nan=float(PRIOR))
+        empty = np.isnan(ratio).all(axis=1)  # rows without data: the prior's own concentration
+        ratio[empty, 0] = PRIOR * np.maximum(self.plant.defined[empty].sum(axis=1), 1)
+        return np.nanmedian(ratio, axis=1)
 
     def sample_pi_tilde(self, rng: np.random.Generator, draws: int) -> np.ndarray:
         """draws×n×m samples of π̃ from the posterior (for intervals on μ)."""
@@ -171,10 +171,7 @@ class Forgetting(Mode):
         return self.alpha[state] / self.alpha[state].sum()
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
-        row = self.alpha[state]
-        row *= self.rate
-        row += (1.0 - self.rate) * self.prior[state]
-        _add_observation(row, event, self.plant.defined[state], enabled)
+        forget_and_add(self.alpha[state], event, self.rate, self.prior[state], self.plant.defined[state], enabled)
 
     def p_hat(self) -> np.ndarray:
         return self.alpha / np.maximum(self.alpha.sum(axis=1, keepdims=True), 1e-300)
@@ -217,9 +214,8 @@ class ParticleSmoother(Mode):
             )
             w = np.full(self.k, 1.0 / self.k)
         rate = 1.0 - np.exp(self.log_leak[:, state])
-        a = a * rate[:, None] + (1.0 - rate)[:, None] * self.prior[state]
-        for particle in a:
-            _add_observation(particle, event, self.plant.defined[state], enabled)
+        for particle, r in zip(a, rate, strict=True):
+            forget_and_add(particle, event, float(r), self.prior[state], self.plant.defined[state], enabled)
         self.alpha[:, state] = a
         self.weights[:, state] = w
 
@@ -231,14 +227,25 @@ class ParticleSmoother(Mode):
         return [(self.weights, self.alpha)]
 
 
-def _add_observation(alpha: np.ndarray, event: int, defined: np.ndarray, enabled: np.ndarray | None) -> None:
-    """α_event += 1; under a policy, rescale the enabled block so its share of the row is unchanged."""
+def forget_and_add(
+    alpha: np.ndarray, event: int, rate: float, prior: np.ndarray, defined: np.ndarray, enabled: np.ndarray | None
+) -> None:
+    """One visit, in place: stabilised forgetting α ← λα + (1 − λ)α₀, then α_event += 1.
+
+    Under a policy (some defined events disabled) the visit says nothing about how the mass splits
+    between enabled and disabled events, so both steps keep that split as it was.
+    """
     censored = enabled is not None and bool((defined & ~enabled).any())
-    allowed = defined & enabled if censored and enabled is not None else defined
-    before = alpha[allowed].sum()
+    if censored and enabled is not None:
+        allowed, blocked = defined & enabled, defined & ~enabled
+        share = alpha[allowed].sum() / max(alpha[defined].sum(), 1e-300)
+    alpha *= rate
+    alpha += (1.0 - rate) * prior
     alpha[event] += 1.0
     if censored:
-        alpha[allowed] *= before / alpha[allowed].sum()
+        total = alpha[defined].sum()
+        alpha[allowed] *= share * total / max(alpha[allowed].sum(), 1e-300)
+        alpha[blocked] *= (1.0 - share) * total / max(alpha[blocked].sum(), 1e-300)
 
 
 def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -261,3 +261,38 @@ def test_a_robot_waits_for_its_event_generator_then_starts(pioneer, tmp_path):
         now += 0.02
         robot.tick(now)
     assert network.on("lmid/r1/raw") and robot.robots["r1"].start is not None
+
+
+def test_a_drifting_robot_raises_a_drift_alarm_and_estimates_carry_intervals(pioneer, tmp_path):
+    scenario = tmp_path / "step.yaml"
+    scenario.write_text("changes:\n  - {from: q1, event: X, kind: step, start: 1500, to: 0.15, compensate: o}\n")
+    network = FakeNetwork()
+    agents = [
+        EventGenAgent(EventGenConfig(("r1",), tmp_path / "events"), network.bus(), pioneer),
+        RobotAgent(RobotConfig(("r1",), rate_hz=500.0, scenario=scenario), network.bus(), pioneer),
+        EstimatorAgent(
+            EstimatorConfig(("r1",), tmp_path / "state", publish_interval_s=0.0, mode="forgetting"),
+            network.bus(),
+            pioneer,
+        ),
+    ]
+    now = 0.0
+    for _ in range(1000):  # 10 s at 500 events/s
+        now += 0.01
+        for agent in agents:
+            while (sample := agent.bus.poll(0)) is not None:
+                agent.handle(sample, now)
+            agent.tick(now)
+    estimator = agents[2]
+    assert estimator.diagnostics.counts["r1"].get("drift", 0) >= 1
+    reports = [messages.decode("diagnostics", s.payload) for s in network.on("lmid/r1/diagnostics")]
+    assert any(r["reason"] == "drift" and "q1" in r["detail"] for r in reports)
+    estimate = [s for s in network.published if s.key == "lmid/r1/estimate/pi_tilde"][-1]
+    pi = messages.decode("pi_tilde", estimate.payload)
+    q1, x = pioneer.state_index["q1"], pioneer.event_index["X"]
+    assert pi["mode"] == "forgetting" and pi["pi_tilde"][q1][x] == pytest.approx(0.15, abs=0.06)
+    assert len(pi["concentration"]) == 17
+    status = messages.decode("status", [s for s in network.published if s.key == "lmid/r1/estimate/status"][-1].payload)
+    intervals = status["intervals"]
+    assert intervals["pi_tilde_lo"][q1][x] <= pi["pi_tilde"][q1][x] <= intervals["pi_tilde_hi"][q1][x]
+    assert all(lo <= hi for lo, hi in zip(intervals["mu_lo"], intervals["mu_hi"], strict=True))

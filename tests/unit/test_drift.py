@@ -1,0 +1,191 @@
+"""Slowly varying plants: estimator modes, resampling, intervals, drift alarms, scenarios, no-flap supervision."""
+
+import numpy as np
+import pytest
+
+from estimator.drift import DriftDetector
+from estimator.modes import MODES, Forgetting, make_mode, systematic_resample
+from estimator.uncertainty import dirichlet_draws, pi_tilde_intervals
+from protocol.errors import InputError
+from robot_sim import MarkovRobot
+from robot_sim.scenario import Scenario
+from supervisor.confident import confident_policy
+from tests.support.closed_loop import run_q16_drift
+
+
+def events(plant, n, seed, pi=None):
+    robot = MarkovRobot(plant, plant.nominal_pi_tilde() if pi is None else pi, np.random.default_rng(seed))
+    return robot.run(n)
+
+
+def test_unknown_mode_lists_the_modes(pioneer, rng):
+    with pytest.raises(InputError, match=r"'kalman' is not an estimator mode; choose one of \('cumulative'"):
+        make_mode("kalman", pioneer, rng)
+    assert MODES == ("cumulative", "forgetting", "pf")
+
+
+@pytest.mark.parametrize("name", MODES)
+def test_every_mode_converges_on_a_stationary_plant(pioneer, name):
+    states, evs = events(pioneer, 30_000, seed=4)
+    mode = make_mode(name, pioneer, np.random.default_rng(4))
+    mode.update(states, evs)
+    q1 = pioneer.state_index["q1"]
+    truth = pioneer.nominal_pi_tilde()[q1] / 0.95
+    assert np.abs(mode.p_hat()[q1] - truth).sum() / 2 < (0.03 if name == "cumulative" else 0.08)
+    assert np.allclose(mode.p_hat()[pioneer.defined.any(axis=1)].sum(axis=1), 1.0)
+
+
+def test_cumulative_is_exactly_the_papers_frequency(pioneer):
+    states, evs = events(pioneer, 5000, seed=5)
+    mode = make_mode("cumulative", pioneer, np.random.default_rng(0))
+    mode.update(states, evs)
+    counts = np.zeros(pioneer.delta.shape)
+    np.add.at(counts, (states, evs), 1)
+    visited = counts.sum(axis=1) > 0
+    np.testing.assert_allclose(mode.p_hat()[visited], (counts / counts.sum(axis=1, keepdims=True).clip(1))[visited])
+
+
+def test_pf_is_reproducible_with_its_seed(pioneer):
+    states, evs = events(pioneer, 3000, seed=6)
+    runs = []
+    for _ in range(2):
+        mode = make_mode("pf", pioneer, np.random.default_rng(9))
+        mode.update(states, evs)
+        runs.append(mode.p_hat())
+    np.testing.assert_array_equal(runs[0], runs[1])
+
+
+def test_forgetting_follows_a_step_and_cumulative_does_not(pioneer):
+    q9 = pioneer.state_index["q9"]
+    a, o = pioneer.event_index["A"], pioneer.event_index["o"]
+    forgetting, cumulative = Forgetting(pioneer, 0.98), make_mode("cumulative", pioneer, np.random.default_rng(0))
+    rng = np.random.default_rng(7)
+    for p_a in (0.5,) * 2000 + (0.9,) * 600:
+        e = a if rng.random() < p_a else o
+        forgetting.observe(q9, e)
+        cumulative.observe(q9, e)
+    assert forgetting.p_hat()[q9, a] == pytest.approx(0.9, abs=0.06)
+    assert cumulative.p_hat()[q9, a] < 0.65
+
+
+def test_censored_observations_keep_the_open_loop_proportions(pioneer):
+    q2, a, i = pioneer.state_index["q2"], pioneer.event_index["a"], pioneer.event_index["i"]
+    mode = Forgetting(pioneer, 0.995)
+    rng = np.random.default_rng(8)
+    enabled = np.ones(pioneer.n_events, dtype=bool)
+    for _ in range(2000):
+        mode.observe(q2, a if rng.random() < 0.4396 / 0.95 else i)
+    before = mode.p_hat()[q2, i]
+    enabled[i] = False
+    for _ in range(3000):  # i disabled: only a can be seen, which says nothing about the a/i split
+        mode.observe(q2, a, enabled)
+    assert mode.p_hat()[q2, i] == pytest.approx(before, abs=0.02)
+
+
+def test_systematic_resampling_is_proportional_and_stays_in_range():
+    rng = np.random.default_rng(0)
+    weights = np.array([0.5, 0.25, 0.125, 0.125 - 1e-12])  # sums a hair below 1
+    picks = np.concatenate([systematic_resample(weights, rng) for _ in range(2000)])
+    assert picks.max() < 4 and picks.min() >= 0
+    np.testing.assert_allclose(np.bincount(picks, minlength=4) / len(picks), weights, atol=0.01)
+
+
+def test_intervals_cover_the_truth_at_about_their_level(pioneer):
+    truth = pioneer.nominal_pi_tilde()
+    hits = total = 0
+    for seed in range(40):
+        states, evs = events(pioneer, 2000, seed=100 + seed)
+        mode = make_mode("cumulative", pioneer, np.random.default_rng(seed))
+        mode.update(states, evs)
+        visits = mode.counts.sum(axis=1)
+        lo, hi = pi_tilde_intervals(pioneer, mode.pi_tilde(), visits + 0.5 * pioneer.defined.sum(axis=1), 0.9)
+        rows = (visits >= 30)[:, None] & pioneer.defined & (truth > 0)
+        hits += ((lo <= truth) & (truth <= hi))[rows].sum()
+        total += rows.sum()
+    assert 0.86 <= hits / total <= 0.97
+
+
+def test_drift_alarm_on_a_step_and_silence_when_stationary(pioneer):
+    detector = DriftDetector(pioneer)
+    states, evs = events(pioneer, 40_000, seed=11)
+    alarms = [a for s, e in zip(states.tolist(), evs.tolist(), strict=True) if (a := detector.observe(s, e))]
+    assert len(alarms) <= 1
+    scenario = Scenario.from_mapping(
+        pioneer, {"changes": [{"from": "q1", "event": "X", "kind": "step", "start": 0, "to": 0.15, "compensate": "o"}]}
+    )
+    changed_states, changed_events = events(pioneer, 8000, seed=12, pi=scenario.pi_tilde(1))
+    alarms = [
+        a
+        for s, e in zip(changed_states.tolist(), changed_events.tolist(), strict=True)
+        if (a := detector.observe(s, e))
+    ]
+    assert [pioneer.state_names[a.state] for a in alarms][:1] == ["q1"]
+    assert alarms[0].event_index - 40_000 < 2000
+
+
+def test_scenarios_move_pi_and_keep_rows(pioneer):
+    base = pioneer.nominal_pi_tilde()
+    q16, x, s = pioneer.state_index["q16"], pioneer.event_index["X"], pioneer.event_index["s"]
+    ramp = Scenario.from_mapping(
+        pioneer,
+        {
+            "changes": [
+                {"from": "q16", "event": "X", "kind": "ramp", "start": 100, "end": 200, "to": 0.70, "compensate": "s"}
+            ]
+        },
+    )
+    assert ramp.pi_tilde(0)[q16, x] == pytest.approx(base[q16, x])
+    assert ramp.pi_tilde(150)[q16, x] == pytest.approx((base[q16, x] + 0.70) / 2)
+    assert ramp.pi_tilde(10_000)[q16, x] == pytest.approx(0.70)
+    np.testing.assert_allclose(ramp.pi_tilde(150).sum(axis=1), base.sum(axis=1))
+    wave = Scenario.from_mapping(
+        pioneer,
+        {
+            "changes": [
+                {"from": "q16", "event": "X", "kind": "sinusoid", "amplitude": 0.1, "period": 400, "compensate": "s"}
+            ]
+        },
+    )
+    assert wave.pi_tilde(100)[q16, s] == pytest.approx(base[q16, s] - 0.1)
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"from": "q99", "event": "X", "kind": "step", "to": 0.1, "compensate": "s"}, "unknown or missing"),
+        ({"from": "q16", "event": "X", "kind": "spiral", "to": 0.1, "compensate": "s"}, "kind must be one of"),
+        ({"from": "q16", "event": "X", "kind": "step", "to": 0.99, "compensate": "s"}, "goes negative"),
+        ({"from": "q16", "event": "X", "kind": "step", "to": 0.5, "compensate": "X"}, "two transitions"),
+    ],
+)
+def test_bad_scenarios_are_refused(pioneer, change, message):
+    with pytest.raises(InputError, match=message):
+        Scenario.from_mapping(pioneer, {"changes": [change]})
+
+
+def drifted(pioneer, self_loop):
+    pi = pioneer.nominal_pi_tilde().copy()
+    q16 = pioneer.state_index["q16"]
+    pi[q16, pioneer.event_index["X"]], pi[q16, pioneer.event_index["s"]] = self_loop, 0.95 - self_loop
+    return pi
+
+
+def test_the_confident_rule_waits_near_the_boundary_and_acts_when_sure(pioneer):
+    rng = np.random.default_rng(3)
+    none = np.zeros(pioneer.delta.shape, dtype=bool)
+    near = drifted(pioneer, 0.635)  # the point estimate says swap, barely
+    few = np.full(pioneer.n_states, 200.0)
+    unsure, _ = confident_policy(pioneer, near, dirichlet_draws(pioneer, near, few, rng, 64), none)
+    assert not unsure.any()
+    far = drifted(pioneer, 0.70)
+    many = np.full(pioneer.n_states, 5000.0)
+    sure, p_negative = confident_policy(pioneer, far, dirichlet_draws(pioneer, far, many, rng, 64), none)
+    assert sure.sum() == 4 and p_negative[pioneer.state_index["q16"]] > 0.95
+
+
+@pytest.mark.parametrize("seed", [2, 3])
+def test_the_q16_drift_swaps_before_the_ramp_ends_without_flapping(seed):
+    result = run_q16_drift("pf", seed)
+    assert result.true_change is not None and result.swap is not None
+    assert result.true_change <= result.swap <= 24_000  # the ramp ends at event 24 000
+    assert result.policy_changes <= 2
