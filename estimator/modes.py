@@ -16,7 +16,9 @@ of the next event (for log scores and particle weights), and credible intervals.
   lost during a calm spell can win again when the plant starts to move), and when the effective
   sample size falls below K/2 the particles are resampled systematically from a seeded generator
   and their log(1 − λ) jittered, so the set keeps exploring rates. The estimate is the weighted
-  mixture. Nothing needs tuning per plant.
+  mixture. A change detector watches every row (`estimator.drift`); on its alarm the row's memory
+  is shrunk: every particle restarts from the prior plus the counts of the alarm's window, as the
+  statistics notes advise. Nothing needs tuning per plant.
 
 `update` takes events in order; intervals come from the Beta marginals of the (mixture of) Dirichlet.
 
@@ -33,6 +35,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 from scipy.stats import beta
 
+from estimator.drift import DriftDetector
 from protocol.errors import InputError
 from protocol.plant import Plant
 
@@ -195,6 +198,8 @@ class ParticleSmoother(Mode):
         self.log_leak = np.tile(grid[:, None], (1, n))
         self.alpha = np.tile(self.prior[None], (particles, 1, 1))
         self.weights = np.full((particles, n), 1.0 / particles)
+        self.detector = DriftDetector(plant)
+        self.restarts = 0
 
     def predictive(self, state: int) -> np.ndarray:
         a = self.alpha[:, state]
@@ -218,6 +223,10 @@ class ParticleSmoother(Mode):
             forget_and_add(particle, event, float(r), self.prior[state], self.plant.defined[state], enabled)
         self.alpha[:, state] = a
         self.weights[:, state] = w
+        if enabled is None and self.detector.observe(state, event) is not None:
+            self.alpha[:, state] = self.prior[state] + self.detector.window_counts[state]
+            self.weights[:, state] = 1.0 / self.k
+            self.restarts += 1
 
     def p_hat(self) -> np.ndarray:
         means = self.alpha / self.alpha.sum(axis=2, keepdims=True).clip(1e-300)

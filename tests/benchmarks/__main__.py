@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import distributed, numerics
+from tests.benchmarks import distributed, numerics, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -19,6 +19,8 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "latency": distributed.latency_rows,
     "policy-swap": distributed.policy_swap_rows,
     "fleet": distributed.fleet_rows,
+    "tracking": tracking.tracking_rows,
+    "swap-events": tracking.swap_rows,
 }
 
 
