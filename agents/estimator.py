@@ -32,6 +32,7 @@ from protocol.plant_io import load_plant, plant_fingerprint, plant_from_mapping
 
 REPLAY_LIMIT = 100_000
 REPLAY_RETRY_S = 0.5
+HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
 STATUS_INTERVAL_S = 0.1
 FLEET_INTERVAL_S = 0.2
 
@@ -72,6 +73,7 @@ class EstimatorAgent:
         self.verified: set[str] = set(self.core.robots)
         self.wanted: dict[str, int] = {r: t.last_seq for r, t in self.core.robots.items()}
         self.replay_at: dict[str, float] = {}
+        self.head_seen: dict[str, tuple[int, float]] = {}
         self.published_at: dict[str, float] = {}
         self.publish_seq: dict[str, int] = {}
         self.status_at: dict[str, float] = {}
@@ -98,9 +100,8 @@ class EstimatorAgent:
                 self.incoming += events
             elif kind == "events/head":
                 head = messages.decode("head", sample.payload)
-                missing_after = self.core.note_head(head["robot"], head["seq"])
-                if missing_after is not None:
-                    self.wanted[head["robot"]] = missing_after
+                if self.core.note_head(head["robot"], head["seq"]) is not None:
+                    self.head_seen.setdefault(head["robot"], (head["seq"], now))
             elif kind == "policy":
                 policy = messages.decode("policy", sample.payload)
                 self.core.note_policy(policy["robot"], policy["version"], policy["disabled"])
@@ -164,9 +165,16 @@ class EstimatorAgent:
         if self.incoming:
             events, self.incoming = self.incoming, []
             self._events(events, now, replayed=False)
+        wait = 0.1
+        for robot, (seq, seen_at) in list(self.head_seen.items()):
+            if now - seen_at >= HEAD_GRACE_S:
+                del self.head_seen[robot]
+                if self.core.robots[robot].last_seq < seq:
+                    self.wanted[robot] = self.core.robots[robot].last_seq
+            else:
+                wait = min(wait, HEAD_GRACE_S)
         if self.wanted:
             self._replay(now)
-        wait = 0.1
         for robot, track in self.core.robots.items():
             if track.mismatch or not (track.changed or robot in self.status_stale):
                 continue

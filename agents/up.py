@@ -45,6 +45,8 @@ class UpConfig:
     seed: int = 0
     fresh: bool = False
     publish_interval_s: float = 0.005
+    mode: str = "cumulative"
+    scenario: Path | None = None
 
     def __post_init__(self) -> None:
         if not 1 <= self.robots <= 1000:
@@ -96,6 +98,7 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
                     str(config.rate_hz),
                     "--seed",
                     str(config.seed + k),
+                    *(("--scenario", str(config.scenario)) if config.scenario else ()),
                     *connect,
                 ),
             )
@@ -113,6 +116,8 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
                 str(config.state_dir),
                 "--publish-interval-s",
                 str(config.publish_interval_s),
+                "--mode",
+                config.mode,
                 *connect,
             ),
         )
@@ -164,6 +169,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--sim", default="markov", help="robot simulation backend (default markov)")
     parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
     parser.add_argument("--rate-hz", type=float, default=100.0, help="events per second per robot")
+    parser.add_argument("--mode", default="cumulative", help="estimator mode: cumulative, forgetting or pf")
+    parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi for every robot")
     parser.add_argument("--duration-s", "--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     parser.add_argument(
@@ -193,6 +200,8 @@ def main(argv: list[str]) -> int:
         args.seed,
         args.fresh,
         args.publish_interval_s,
+        args.mode,
+        args.scenario,
     )
     if config.fresh and config.state_dir.exists():
         shutil.rmtree(config.state_dir)

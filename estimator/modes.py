@@ -235,6 +235,10 @@ class ParticleSmoother(Mode):
     def alphas(self) -> list[tuple[np.ndarray, np.ndarray]]:
         return [(self.weights, self.alpha)]
 
+    def concentration(self) -> np.ndarray:
+        """The particles' Σα, weighted: moment-matching the whole mixture would inflate its tails."""
+        return np.einsum("kn,kn->n", self.weights, self.alpha.sum(axis=2))
+
 
 def forget_and_add(
     alpha: np.ndarray, event: int, rate: float, prior: np.ndarray, defined: np.ndarray, enabled: np.ndarray | None
