@@ -51,7 +51,7 @@ class WatchModel:
 
     def overview(self) -> Table:
         table = Table(title="lmid: robots")
-        for column in ("robot", "events", "rule 1 met", "μ(initial)", "policy (active)", "disabled", "rejects"):
+        for column in ("robot", "events", "rule 1 met", "μ(initial)", "policy (active)", "disabled", "diagnostics"):
             table.add_column(column)
         for robot, latest in sorted(self.latest.items()):
             status, mu = latest.get("estimate/status", {}), latest.get("estimate/mu", {})

@@ -183,12 +183,14 @@ class EstimatorCore:
         track = self.robots[robot]
         known = self.policies.get(robot, {})
         for s, e, v in zip(states, events, versions, strict=True):
-            alarm = track.drift.observe(s, e)
-            if alarm is not None:
-                result.alarms.append((robot, alarm))
+            mask = known.get(v)
+            censored = mask is not None and bool(mask[s].any())
+            if not censored:  # under a policy that disables events here, a changed mix is no drift
+                alarm = track.drift.observe(s, e)
+                if alarm is not None:
+                    result.alarms.append((robot, alarm))
             if track.mode is not None:
-                mask = known.get(v)
-                track.mode.observe(s, e, None if mask is None else ~mask[s])
+                track.mode.observe(s, e, ~mask[s] if censored and mask is not None else None)
 
     def _transition(self, event: dict[str, Any]) -> tuple[int, int]:
         plant = self.plant

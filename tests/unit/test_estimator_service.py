@@ -134,3 +134,18 @@ def test_fleet_estimate_pools_counts_exactly(pioneer, rng):
     fleet = core.messages("pioneer-2at", 1, 0.0)["pi_tilde"]
     assert fleet["n_events"] == 1200
     np.testing.assert_array_equal(np.array(fleet["counts"]), core.robots["r1"].counts + core.robots["r2"].counts)
+
+
+def test_a_policy_change_is_not_mistaken_for_drift(pioneer):
+    enabled = np.ones(pioneer.delta.shape, dtype=bool)
+    censored = ("q2", "q14", "q17")
+    for state in censored:
+        enabled[pioneer.state_index[state], pioneer.event_index["i"]] = False
+    rng = np.random.default_rng(12)
+    before = events_from(pioneer, "r1", rng, 20_000)
+    last = pioneer.state_index[before[-1]["next"]]
+    after = events_from(pioneer, "r1", rng, 30_000, enabled=enabled, policy=1, start_seq=20_001, start_state=last)
+    core = EstimatorCore(pioneer, mode="pf")
+    core.note_policy("r1", 1, [[s, "i"] for s in censored])
+    alarms = core.ingest(before + after).alarms
+    assert not [a for _, a in alarms if pioneer.state_names[a.state] in censored]
