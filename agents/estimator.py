@@ -21,7 +21,7 @@ from pathlib import Path
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
-from agents.runtime import Diagnostics, StopFlag, add_zenoh_flags, open_bus, run_loop, zenoh_settings
+from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import checkpoint
 from estimator.service import EstimatorCore
 from estimator.stopping import StoppingConfig
@@ -237,9 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from(args: argparse.Namespace) -> EstimatorConfig:
-    robots = None if args.robots.strip() == "*" else tuple(r for r in args.robots.split(",") if r)
     return EstimatorConfig(
-        robots=robots,
+        robots=parse_selection(args.robots),
         state_dir=args.state_dir,
         plant=args.plant,
         publish_interval_s=args.publish_interval_s,
@@ -255,9 +254,5 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     config = config_from(args)
     plant = load_plant(config.plant)
-    stop = StopFlag().install()
-    with open_bus(zenoh_settings(args)) as bus:
-        agent = EstimatorAgent(config, bus, plant)
-        print(f"lmid estimator: ready, {len(config.robots or ()) or 'all'} robot(s)", flush=True)
-        run_loop(bus, agent, stop, config.duration_s)
-    return 0
+    ready = f"lmid estimator: ready, {len(config.robots or ()) or 'all'} robot(s), mode {config.mode}"
+    return run_agent(args, config.duration_s, lambda bus: EstimatorAgent(config, bus, plant), ready)

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
-from agents.runtime import Diagnostics, StopFlag, add_zenoh_flags, open_bus, run_loop, zenoh_settings
+from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
 from protocol import keys, messages
 from protocol.errors import InputError
 from protocol.plant import Plant
@@ -117,11 +117,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    config = EventGenConfig(tuple(r for r in args.id.split(",") if r), args.log_dir, args.plant, args.duration_s)
+    config = EventGenConfig(parse_ids(args.id), args.log_dir, args.plant, args.duration_s)
     plant = load_plant(config.plant)
-    stop = StopFlag().install()
-    with open_bus(zenoh_settings(args)) as bus:
-        agent = EventGenAgent(config, bus, plant)
-        print(f"lmid eventgen: ready for {', '.join(config.robots)}", flush=True)
-        run_loop(bus, agent, stop, config.duration_s)
-    return 0
+    ready = f"lmid eventgen: ready for {', '.join(config.robots)}"
+    return run_agent(args, config.duration_s, lambda bus: EventGenAgent(config, bus, plant), ready)

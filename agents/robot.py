@@ -21,7 +21,7 @@ import numpy as np
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
-from agents.runtime import Diagnostics, StopFlag, add_zenoh_flags, open_bus, run_loop, zenoh_settings
+from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
 from protocol import keys, messages
 from protocol.errors import InputError
 from protocol.plant import Plant
@@ -182,15 +182,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def config_from(args: argparse.Namespace) -> RobotConfig:
-    ids = tuple(r for r in args.id.split(",") if r)
-    return RobotConfig(ids, args.plant, args.sim, args.rate_hz, args.seed, args.duration_s, args.scenario)
+    return RobotConfig(
+        parse_ids(args.id), args.plant, args.sim, args.rate_hz, args.seed, args.duration_s, args.scenario
+    )
 
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     config = config_from(args)
     plant = load_plant(config.plant)
-    stop = StopFlag().install()
-    with open_bus(zenoh_settings(args)) as bus:
-        run_loop(bus, RobotAgent(config, bus, plant), stop, config.duration_s)
-    return 0
+    ready = f"lmid robot: {', '.join(config.robots)} waiting for their event generators"
+    return run_agent(args, config.duration_s, lambda bus: RobotAgent(config, bus, plant), ready)

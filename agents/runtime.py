@@ -53,6 +53,26 @@ def zenoh_settings(args: argparse.Namespace) -> ZenohSettings:
     return ZenohSettings(tuple(args.connect or (DEFAULT_ENDPOINT,)), args.config)
 
 
+def parse_ids(text: str) -> tuple[str, ...]:
+    """`r1,r2` as robot ids (each checked when its config is built)."""
+    return tuple(r for r in text.split(",") if r)
+
+
+def parse_selection(text: str) -> tuple[str, ...] | None:
+    """`r1,r2`, or `*` for every robot (None)."""
+    return None if text.strip() == "*" else parse_ids(text)
+
+
+def run_agent(args: argparse.Namespace, duration_s: float | None, make: Callable[[Bus], Agent], ready: str) -> int:
+    """The body of every agent's `main`: open the bus, build the agent on it, run it until stopped."""
+    stop = StopFlag().install()
+    with open_bus(zenoh_settings(args)) as bus:
+        agent = make(bus)
+        print(ready, flush=True)
+        run_loop(bus, agent, stop, duration_s)
+    return 0
+
+
 def _base_config(config_file: Path | None) -> zenoh.Config:
     config = zenoh.Config.from_file(str(config_file)) if config_file else zenoh.Config()
     config.insert_json5("scouting/multicast/enabled", "false")

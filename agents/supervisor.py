@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
-from agents.runtime import Diagnostics, StopFlag, add_zenoh_flags, open_bus, run_loop, zenoh_settings
+from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from protocol import keys, messages
 from protocol.errors import InputError
 from protocol.plant import Plant
@@ -114,12 +114,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    robots = None if args.robots.strip() == "*" else tuple(r for r in args.robots.split(",") if r)
-    config = SupervisorConfig(robots, args.plant, args.min_events, args.confidence, args.duration_s)
+    config = SupervisorConfig(
+        parse_selection(args.robots), args.plant, args.min_events, args.confidence, args.duration_s
+    )
     plant = load_plant(config.plant)
-    stop = StopFlag().install()
-    with open_bus(zenoh_settings(args)) as bus:
-        agent = SupervisorAgent(config, bus, plant)
-        print("lmid supervisor: ready", flush=True)
-        run_loop(bus, agent, stop, config.duration_s)
-    return 0
+    return run_agent(args, config.duration_s, lambda bus: SupervisorAgent(config, bus, plant), "lmid supervisor: ready")

@@ -34,11 +34,14 @@ class DriftDetector:
         self.window_counts = np.zeros((n, m))
         self.reference = np.zeros((n, m))
         self.quiet_until = np.zeros(n, dtype=np.int64)
+        self.visits = np.zeros(n, dtype=np.int64)
+        self.thresholds = chi2.ppf(1 - alpha, np.maximum(plant.defined.sum(axis=1) - 1, 1))  # computed once
         self.seen = 0
 
     def observe(self, state: int, event: int) -> Alarm | None:
         """Take one event; return an alarm if this state's recent behaviour left its reference."""
         self.seen += 1
+        self.visits[state] += 1
         recent = self.recent[state]
         recent.append(event)
         self.window_counts[state, event] += 1
@@ -46,26 +49,20 @@ class DriftDetector:
             old = recent.popleft()
             self.window_counts[state, old] -= 1
             self.reference[state, old] += 1
-        if (
-            len(recent) < self.window
-            or self.reference[state].sum() < self.window
-            or self.seen < self.quiet_until[state]
-            or len(recent) % self.check_every
-        ):
+        due = self.visits[state] % self.check_every == 0 and len(recent) == self.window
+        if not due or self.seen < self.quiet_until[state] or self.reference[state].sum() < self.window:
             return None
-        statistic, dof = self._g(state)
-        threshold = float(chi2.ppf(1 - self.alpha, max(dof, 1)))
+        statistic, threshold = self._g(state), float(self.thresholds[state])
         if statistic <= threshold:
             return None
         self.quiet_until[state] = self.seen + self.window * 4
         self.reference[state] = self.window_counts[state]  # the new behaviour becomes the reference
         return Alarm(state, self.seen, statistic, threshold)
 
-    def _g(self, state: int) -> tuple[float, int]:
+    def _g(self, state: int) -> float:
         observed = self.window_counts[state]
         support = self.plant.defined[state]
         reference = self.reference[state] + 0.5 * support
         expected = reference / reference.sum() * observed.sum()
         keep = support & (observed > 0)
-        statistic = 2.0 * float((observed[keep] * np.log(observed[keep] / expected[keep])).sum())
-        return statistic, int(support.sum()) - 1
+        return 2.0 * float((observed[keep] * np.log(observed[keep] / expected[keep])).sum())

@@ -42,6 +42,7 @@ from protocol.plant import Plant
 MAX_HELD_EVENTS = 1_000_000
 INTERVAL_LEVEL = 0.9
 INTERVAL_DRAWS = 64
+INTERVAL_REFRESH_S = 1.0  # μ intervals take 64 solves: refresh them at most this often per robot
 
 
 @dataclass
@@ -123,6 +124,7 @@ class EstimatorCore:
         self.robots: dict[str, RobotTrack] = {}
         self.policies: dict[str, dict[int, np.ndarray]] = {}
         self.active_policy: dict[str, int] = {}
+        self.interval_cache: dict[str, tuple[float, dict[str, Any]]] = {}
 
     def track(self, robot: str) -> RobotTrack:
         if robot not in self.robots:
@@ -327,7 +329,265 @@ class EstimatorCore:
                 "gaussian": report.get("gaussian", {}),
                 "perron_frobenius": report.get("perron_frobenius", {}),
                 "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
-                "intervals": self._intervals(pi_tilde, concentration, None if disabled is None else ~disabled),
+                "intervals": self._intervals(robot, now, pi_tilde, concentration, disabled),
+            }
+        return built
+
+    def _intervals(
+        self, name: str, now: float, pi_tilde: np.ndarray, concentration: np.ndarray, disabled: np.ndarray | None
+    ) -> dict[str, Any]:
+        """Intervals on π̃ (cheap, always fresh) and on μ (64 solves, refreshed every INTERVAL_REFRESH_S)."""
+        lo, hi = pi_tilde_intervals(self.plant, pi_tilde, concentration, INTERVAL_LEVEL)
+        cached = self.interval_cache.get(name)
+        if cached is None or now - cached[0] >= INTERVAL_REFRESH_S:
+            draws = dirichlet_draws(self.plant, pi_tilde, concentration, self.rng, INTERVAL_DRAWS)
+            mu_lo, mu_hi = mu_intervals(self.plant, draws, INTERVAL_LEVEL, None if disabled is None else ~disabled)
+            cached = (now, {"mu_lo": mu_lo.tolist(), "mu_hi": mu_hi.tolist(), "mu_at": now})
+            self.interval_cache[name] = cached
+        return {"level": INTERVAL_LEVEL, "pi_tilde_lo": lo.tolist(), "pi_tilde_hi": hi.tolist(), **cached[1]}
+
+    def state(self) -> dict[str, Any]:
+        return {
+            "last_seq": self.last_seq,
+            "head_seq": self.head_seq,
+            "by_version": {str(k): v.ravel().tolist() for k, v in self.by_version.items()},
+            "monitor": self.monitor.state(),
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        self.last_seq = int(state["last_seq"])
+        self.head_seq = int(state["head_seq"])
+        shape = self.plant.delta.shape
+        self.by_version = {int(k): np.array(v, dtype=np.int64).reshape(shape) for k, v in state["by_version"].items()}
+        self.monitor.restore(state["monitor"])
+
+
+class EstimatorCore:
+    """Identification for every robot of one plant, plus the pooled fleet estimate."""
+
+    def __init__(
+        self,
+        plant: Plant,
+        config: StoppingConfig | None = None,
+        mode: str = "cumulative",
+        forgetting_rate: float = 0.99,
+        seed: int = 0,
+    ) -> None:
+        self.plant = plant
+        self.config = config or StoppingConfig()
+        self.mode = mode
+        self.forgetting_rate = forgetting_rate
+        self.rng = np.random.default_rng(seed)
+        make_mode(mode, plant, self.rng, forgetting_rate)  # an unknown mode fails here, listing the known ones
+        self.robots: dict[str, RobotTrack] = {}
+        self.policies: dict[str, dict[int, np.ndarray]] = {}
+        self.active_policy: dict[str, int] = {}
+        self.interval_cache: dict[str, tuple[float, dict[str, Any]]] = {}
+
+    def track(self, robot: str) -> RobotTrack:
+        if robot not in self.robots:
+            mode = (
+                None if self.mode == "cumulative" else make_mode(self.mode, self.plant, self.rng, self.forgetting_rate)
+            )
+            self.robots[robot] = RobotTrack(self.plant, self.config, mode)
+        return self.robots[robot]
+
+    def ingest(self, events: list[dict[str, Any]]) -> Ingested:
+        result = Ingested()
+        batches: dict[str, tuple[list[int], list[int], list[int]]] = {}
+        for event in events:
+            robot = str(event["robot"])
+            try:
+                check_id(robot)
+            except KeyExprError as exc:
+                result.rejected.append((robot, "bad_robot", str(exc)))
+                continue
+            try:
+                state, ev = self._transition(event)
+            except ValueError as exc:
+                reason, _, detail = str(exc).partition(": ")
+                result.rejected.append((robot, reason, detail))
+                continue
+            track = self.track(robot)
+            if track.mismatch:
+                result.rejected.append((robot, "plant_mismatch", track.mismatch))
+                continue
+            seq = int(event["seq"])
+            if seq <= track.last_seq or seq in track.held:
+                result.rejected.append((robot, "seq_not_increasing", f"seq {seq} after {track.last_seq}"))
+                continue
+            if len(track.held) >= MAX_HELD_EVENTS:
+                result.rejected.append((robot, "backlog_full", f"{len(track.held)} events wait for a gap"))
+                continue
+            track.held[seq] = (state, ev, int(event["policy"]))
+            track.head_seq = max(track.head_seq, seq)
+            batch = batches.setdefault(robot, ([], [], []))
+            while track.last_seq + 1 in track.held:
+                track.last_seq += 1
+                s, e, v = track.held.pop(track.last_seq)
+                batch[0].append(s)
+                batch[1].append(e)
+                batch[2].append(v)
+                result.accepted += 1
+        for robot, (states, evs, versions) in batches.items():
+            if states:
+                self.robots[robot].count(states, evs, versions)
+                self._follow(robot, states, evs, versions, result)
+        for robot in batches:
+            if self.robots[robot].held:
+                result.gaps[robot] = self.robots[robot].last_seq
+        return result
+
+    def _follow(self, robot: str, states: list[int], events: list[int], versions: list[int], result: Ingested) -> None:
+        """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
+        track = self.robots[robot]
+        known = self.policies.get(robot, {})
+        for s, e, v in zip(states, events, versions, strict=True):
+            mask = known.get(v)
+            censored = mask is not None and bool(mask[s].any())
+            if not censored:  # under a policy that disables events here, a changed mix is no drift
+                alarm = track.drift.observe(s, e)
+                if alarm is not None:
+                    result.alarms.append((robot, alarm))
+            if track.mode is not None:
+                track.mode.observe(s, e, ~mask[s] if censored and mask is not None else None)
+
+    def _transition(self, event: dict[str, Any]) -> tuple[int, int]:
+        plant = self.plant
+        if event["state"] not in plant.state_index:
+            raise ValueError(f"unknown_state: {event['state']!r}")
+        if event["event"] not in plant.event_index:
+            raise ValueError(f"unknown_event: {event['event']!r}")
+        state, ev = plant.state_index[event["state"]], plant.event_index[event["event"]]
+        target = plant.delta[state, ev]
+        if target < 0 or plant.state_names[target] != event["next"]:
+            raise ValueError(f"no_transition: {event['state']} --{event['event']}--> {event['next']}")
+        if event["seq"] < 1 or event["policy"] < 0:
+            raise ValueError(f"bad_field: seq {event['seq']} / policy {event['policy']} out of range")
+        return state, ev
+
+    def note_head(self, robot: str, seq: int) -> int | None:
+        """The generator's latest seq; returns the last counted seq if events are missing."""
+        track = self.track(robot)
+        track.head_seq = max(track.head_seq, seq)
+        return track.last_seq if not track.mismatch and track.head_seq > track.last_seq else None
+
+    def note_policy(self, robot: str, version: int, disabled: list[list[str]]) -> None:
+        """Remember which events policy `version` disables; raises ValueError on unknown pairs."""
+        mask = np.zeros(self.plant.delta.shape, dtype=bool)
+        for pair in disabled:
+            if len(pair) != 2 or pair[0] not in self.plant.state_index or pair[1] not in self.plant.event_index:
+                raise ValueError(f"unknown_pair: {pair!r} is not a (state, event) of the plant")
+            mask[self.plant.state_index[pair[0]], self.plant.event_index[pair[1]]] = True
+        self.policies.setdefault(robot, {})[version] = mask
+        self.active_policy[robot] = max(version, self.active_policy.get(robot, 0))
+        self.track(robot).changed = True
+
+    def _groups(self, robots: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
+        groups = []
+        for robot in robots:
+            known = self.policies.get(robot, {})
+            for version, counts in self.robots[robot].by_version.items():
+                mask = (
+                    known.get(version, np.zeros(self.plant.delta.shape, dtype=bool))
+                    if version == 0
+                    else known.get(version)
+                )
+                if mask is not None:
+                    groups.append((mask, counts))
+        return groups
+
+    def pi_tilde(self, robots: list[str]) -> np.ndarray:
+        """The open-loop π̃̂ from these robots' events (pooled, and cumulative, when several)."""
+        mode = self.robots[robots[0]].mode if len(robots) == 1 else None
+        if mode is not None:
+            track = self.robots[robots[0]]
+            pi_tilde = mode.pi_tilde()
+            unvisited = track.counts.sum(axis=1) == 0
+            pi_tilde[unvisited] = self.prior[unvisited]
+            return pi_tilde
+        groups = self._groups(robots)
+        plant = self.plant
+        total = sum((c for _, c in groups), np.zeros(plant.delta.shape, dtype=np.int64))
+        visits = total.sum(axis=1)
+        p = np.divide(total, visits[:, None], out=np.zeros(total.shape), where=visits[:, None] > 0)
+        censored = np.zeros(plant.n_states, dtype=bool)
+        for mask, counts in groups:
+            censored |= (mask & plant.defined).any(axis=1) & (counts.sum(axis=1) > 0)
+        for i in np.flatnonzero(censored):
+            enabled = np.array([plant.defined[i] & ~mask[i] for mask, _ in groups])
+            p[i] = open_loop_row(enabled, np.array([counts[i] for _, counts in groups]))[0]
+        pi_tilde = p * (1.0 - plant.theta)[:, None]
+        unvisited = visits == 0
+        pi_tilde[unvisited] = self.prior[unvisited]
+        return pi_tilde
+
+    def concentration(self, robots: list[str], counts: np.ndarray) -> np.ndarray:
+        """Per row, the Σα of the posterior summary (see `estimator.uncertainty`)."""
+        mode = self.robots[robots[0]].mode if len(robots) == 1 else None
+        if mode is not None:
+            return mode.concentration()
+        return counts.sum(axis=1) + PRIOR * self.plant.defined.sum(axis=1)
+
+    @property
+    def prior(self) -> np.ndarray:
+        """π̃ for rows without data: the nominal one, or (1 − θ) spread evenly over the defined events."""
+        plant = self.plant
+        if plant.has_nominal:
+            return plant.pi_nominal
+        per_row = plant.defined.sum(axis=1, keepdims=True)
+        return np.divide(
+            plant.defined * (1.0 - plant.theta)[:, None], per_row, out=np.zeros(plant.delta.shape), where=per_row > 0
+        )
+
+    def messages(self, robot: str, seq: int, now: float, status: bool = True) -> dict[str, dict[str, Any]]:
+        """The estimate messages of one robot (`robot` may be a fleet name with all robots): μ first,
+        since the supervisor waits on it, then Π̃, then (if `status`) the stopping rules."""
+        robots = [robot] if robot in self.robots else [r for r, t in self.robots.items() if not t.mismatch]
+        pi_tilde = self.pi_tilde(robots)
+        counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
+        n_events = int(counts.sum())
+        pi = transition_cost_matrix(self.plant, pi_tilde)
+        mu = language_measure(pi, self.plant.chi)
+        version = self.active_policy.get(robot, 0)
+        disabled = self.policies.get(robot, {}).get(version)
+        mu_supervised = (
+            mu
+            if disabled is None or not disabled.any()
+            else language_measure(transition_cost_matrix(self.plant, pi_tilde, ~disabled), self.plant.chi, x0=mu)
+        )
+        head = {"robot": robot, "seq": seq, "t": now}
+        concentration = self.concentration(robots, counts)
+        built: dict[str, dict[str, Any]] = {
+            "mu": {
+                **head,
+                "states": list(self.plant.state_names),
+                "mu": mu.tolist(),
+                "mu_supervised": mu_supervised.tolist(),
+                "policy": version,
+                "n_events": n_events,
+            },
+            "pi_tilde": {
+                **head,
+                "theta": self.plant.theta.tolist(),
+                "states": list(self.plant.state_names),
+                "events": list(self.plant.event_names),
+                "pi_tilde": pi_tilde.tolist(),
+                "counts": counts.tolist(),
+                "n_events": n_events,
+                "concentration": concentration.tolist(),
+                "mode": self.mode if robot in self.robots else "cumulative",
+            },
+        }
+        if status:
+            report = stopping_report(self.robots[robot].monitor, pi_tilde) if robot in self.robots else {}
+            built["status"] = {
+                **head,
+                "n_events": n_events,
+                "gaussian": report.get("gaussian", {}),
+                "perron_frobenius": report.get("perron_frobenius", {}),
+                "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
+                "intervals": self._intervals(robot, now, pi_tilde, concentration, disabled),
             }
         return built
 
