@@ -296,3 +296,24 @@ def test_a_drifting_robot_raises_a_drift_alarm_and_estimates_carry_intervals(pio
     intervals = status["intervals"]
     assert intervals["pi_tilde_lo"][q1][x] <= pi["pi_tilde"][q1][x] <= intervals["pi_tilde_hi"][q1][x]
     assert all(lo <= hi for lo, hi in zip(intervals["mu_lo"], intervals["mu_hi"], strict=True))
+
+
+def test_watch_shows_what_a_user_subscribes_to(pioneer, tmp_path):
+    from rich.console import Console
+
+    from agents.watch import WatchModel
+
+    system = System(pioneer, tmp_path)
+    system.step(2.0)
+    model = WatchModel()
+    for sample in system.network.published:
+        model.take(sample)
+    model.take(Sample("lmid/r1/estimate/mu", b"\xc1"))  # garbage is ignored, not fatal
+    console = Console(record=True, width=200)
+    console.print(model.view("r1"))
+    text = console.export_text()
+    events = system.latest(keys.estimate("r1", "mu"), "mu")["n_events"]
+    row = next(line for line in text.splitlines() if line.startswith("│ r1 "))
+    cells = [c.strip() for c in row.strip("│").split("│")]
+    assert cells[0] == "r1" and cells[1] == str(events) and cells[4] == "1 (1)"  # events; policy 1, acked
+    assert "q16" in text and "X: " in text  # the detail view lists Π̃ rows

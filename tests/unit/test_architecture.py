@@ -8,11 +8,30 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
+CORES = (
+    "protocol",
+    "protocol.keys",
+    "protocol.messages",
+    "protocol.random_plant",
+    "estimator",
+    "estimator.service",
+    "estimator.modes",
+    "estimator.drift",
+    "estimator.uncertainty",
+    "estimator.checkpoint",
+    "supervisor",
+    "supervisor.service",
+    "supervisor.confident",
+    "robot_sim",
+    "robot_sim.eventgen",
+    "robot_sim.eventlog",
+    "robot_sim.scenario",
+    "agents.offline",
+)
+
+
 def test_cores_never_import_zenoh():
-    code = (
-        "import sys, protocol, protocol.random_plant, estimator, supervisor, robot_sim, agents.offline; "
-        "print('zenoh' in sys.modules)"
-    )
+    code = f"import sys, {', '.join(CORES)}; print('zenoh' in sys.modules)"
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
     assert result.stdout.strip() == "False"
 
