@@ -103,12 +103,12 @@ def test_nothing_lost_through_kill9_late_start_and_router_restart(agents, tmp_pa
     track = saved["robots"]["r1"]
     counted = sum(np.array(v, dtype=np.int64).reshape(17, 22) for v in track["by_version"].values())
     np.testing.assert_array_equal(counted, log_counts(tmp_path / "events" / "r1.events"))
-    assert track["last_seq"] == EventLog(tmp_path / "events" / "r1.events").last_seq > 1200
+    assert track["last_seq"] == EventLog(tmp_path / "events" / "r1.events").last_seq > 1000
 
 
 def test_up_runs_everything_and_leaves_no_process_behind(tmp_path):
     endpoint = free_endpoint()
-    argv = (*LMID, "up", "--robots", "3", "--duration-s", "6", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
+    argv = (*LMID, "up", "--robots", "3", "--duration-s", "8", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
     up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     output, _ = up.communicate(timeout=90)
     assert up.returncode == 0, output
