@@ -34,7 +34,7 @@ REPLAY_LIMIT = 100_000
 REPLAY_RETRY_S = 0.5
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
 STATUS_INTERVAL_S = 0.1
-FLEET_INTERVAL_S = 0.2
+FLEET_INTERVAL_S = 1.0  # the pooled estimate is a summary: once a second keeps it off the hot path
 
 
 @dataclass(frozen=True)
