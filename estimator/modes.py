@@ -20,7 +20,8 @@ of the next event (for log scores and particle weights), and credible intervals.
   is shrunk: every particle restarts from the prior plus the counts of the alarm's window, as the
   statistics notes advise. Nothing needs tuning per plant.
 
-`update` takes events in order; intervals come from the Beta marginals of the (mixture of) Dirichlet.
+`update` takes events in order. `concentration` summarises each row's posterior as one Dirichlet,
+from which `estimator.uncertainty` derives intervals.
 
 Under supervision an observation only says which enabled event happened. `observe(..., enabled=row)`
 then updates the enabled events' proportions and leaves the split between enabled and disabled
@@ -33,7 +34,6 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 
 import numpy as np
-from scipy.stats import beta
 
 from estimator.drift import DriftDetector
 from protocol.errors import InputError
@@ -68,37 +68,18 @@ class Mode(ABC):
         """The n×m point estimate of p (rows sum to 1 over defined events)."""
 
     @abstractmethod
-    def alphas(self) -> list[tuple[np.ndarray, np.ndarray]]:
+    def alphas(self) -> tuple[np.ndarray, np.ndarray]:
         """The posterior as (weights k×n, α k×n×m), a mixture of Dirichlets per row."""
 
     def update(self, states: np.ndarray, events: np.ndarray) -> None:
         for s, e in zip(np.asarray(states).tolist(), np.asarray(events).tolist(), strict=True):
             self.observe(s, e)
 
-    def log_score(self, states: np.ndarray, events: np.ndarray) -> float:
-        """Σ log P(event | state) of a sequence, each predicted before it is observed (and then observed)."""
-        total = 0.0
-        for s, e in zip(np.asarray(states).tolist(), np.asarray(events).tolist(), strict=True):
-            total += float(np.log(self.predictive(s)[e]))
-            self.observe(s, e)
-        return total
-
     def pi_tilde(self) -> np.ndarray:
         return self.p_hat() * (1.0 - self.plant.theta)[:, None]
 
-    def intervals(self, level: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
-        """Per-element credible intervals on π̃ (moment-matched Beta of the mixture)."""
-        mean, var = self._moments()
-        scale = (1.0 - self.plant.theta)[:, None]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            common = np.maximum(mean * (1 - mean) / np.maximum(var, 1e-300) - 1.0, 1e-9)
-            lo = beta.ppf((1 - level) / 2, mean * common, (1 - mean) * common)
-            hi = beta.ppf((1 + level) / 2, mean * common, (1 - mean) * common)
-        defined = self.plant.defined
-        return np.where(defined, np.nan_to_num(lo), 0.0) * scale, np.where(defined, np.nan_to_num(hi), 0.0) * scale
-
     def _moments(self) -> tuple[np.ndarray, np.ndarray]:
-        weights, alpha = self.alphas()[0]
+        weights, alpha = self.alphas()
         totals = alpha.sum(axis=2, keepdims=True)
         means = alpha / np.maximum(totals, 1e-300)
         second = alpha * (alpha + 1) / np.maximum(totals * (totals + 1), 1e-300)
@@ -116,7 +97,7 @@ class Mode(ABC):
 
     def sample_pi_tilde(self, rng: np.random.Generator, draws: int) -> np.ndarray:
         """draws×n×m samples of π̃ from the posterior (for intervals on μ)."""
-        weights, alpha = self.alphas()[0]
+        weights, alpha = self.alphas()
         n, m = self.plant.delta.shape
         out = np.zeros((draws, n, m))
         for i in range(n):
@@ -156,8 +137,8 @@ class Cumulative(Mode):
         prior = self.prior / np.maximum(self.prior.sum(axis=1, keepdims=True), 1e-300)
         return np.where(visits > 0, self.counts / np.maximum(visits, 1), prior)
 
-    def alphas(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        return [(np.ones((1, self.plant.n_states)), (self.counts + self.prior)[None])]
+    def alphas(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.ones((1, self.plant.n_states)), (self.counts + self.prior)[None]
 
 
 class Forgetting(Mode):
@@ -179,8 +160,8 @@ class Forgetting(Mode):
     def p_hat(self) -> np.ndarray:
         return self.alpha / np.maximum(self.alpha.sum(axis=1, keepdims=True), 1e-300)
 
-    def alphas(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        return [(np.ones((1, self.plant.n_states)), self.alpha[None])]
+    def alphas(self) -> tuple[np.ndarray, np.ndarray]:
+        return np.ones((1, self.plant.n_states)), self.alpha[None]
 
 
 class ParticleSmoother(Mode):
@@ -232,8 +213,8 @@ class ParticleSmoother(Mode):
         means = self.alpha / self.alpha.sum(axis=2, keepdims=True).clip(1e-300)
         return np.einsum("kn,knm->nm", self.weights, means)
 
-    def alphas(self) -> list[tuple[np.ndarray, np.ndarray]]:
-        return [(self.weights, self.alpha)]
+    def alphas(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.weights, self.alpha
 
     def concentration(self) -> np.ndarray:
         """The particles' Σα, weighted: moment-matching the whole mixture would inflate its tails."""

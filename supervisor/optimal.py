@@ -46,25 +46,18 @@ def synthesize(
     method: str = "auto",
     tie_tol: float = TIE_TOL,
     tol: float = DEFAULT_TOL,
-    previous: np.ndarray | None = None,
-    band: float = 0.0,
 ) -> Policy:
     """The optimal state-based supervisor for π̃ (which must respect the plant's θ).
 
-    With `previous` (the disabled mask in force) and `band` h > 0, decisions have hysteresis: an
-    enabled event is disabled only when its target's μ falls below −h, and a disabled one is
-    re-enabled only when its target's μ rises above +h. So a μ wandering near 0 by estimation noise
-    cannot make the policy flap; the price is a policy within h of optimal at the boundary.
+    For decisions that must not flap under estimation noise, see `supervisor.confident`.
     """
     candidates = plant.defined & plant.controllable[None, :]
     targets = np.where(plant.defined, plant.delta, 0)
     disabled = np.zeros_like(candidates)
     mu = language_measure(transition_cost_matrix(plant, pi_tilde), plant.chi, method=method, tol=tol)
     mu_open, iterations, seen = mu, 1, {disabled.tobytes()}
-    held = np.zeros_like(candidates) if previous is None else candidates & previous
     while True:
-        target_mu = mu[targets]
-        proposal = candidates & ((target_mu < -max(tie_tol, band)) | (held & (target_mu < max(tie_tol, band))))
+        proposal = candidates & (mu[targets] < -tie_tol)
         if np.array_equal(proposal, disabled) or proposal.tobytes() in seen:
             break
         seen.add(proposal.tobytes())

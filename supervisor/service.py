@@ -51,7 +51,6 @@ class SupervisorCore:
             perron_frobenius_n_stop(plant.n_states, StoppingConfig()) if min_events is None else min_events
         )
         self.robots: dict[str, RobotPolicy] = {}
-        self.syntheses = 0
 
     def resume(self, robot: str, version: int, disabled: list[list[str]]) -> None:
         current = self.robots.setdefault(robot, RobotPolicy())
@@ -65,7 +64,6 @@ class SupervisorCore:
             disabled: frozenset[tuple[str, str]] = frozenset()
         else:
             disabled = self._decide(estimate, pi_tilde, self.robots.get(estimate["robot"], RobotPolicy()).disabled)
-            self.syntheses += 1
         robot = estimate["robot"]
         current = self.robots.setdefault(robot, RobotPolicy())
         if disabled == current.disabled and current.version > 0:
