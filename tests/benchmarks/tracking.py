@@ -58,7 +58,8 @@ def simulate(plant, scenario: Scenario, events: int, seed: int) -> tuple[np.ndar
 
 
 def track(mode: Mode, states: np.ndarray, events: np.ndarray, truth: np.ndarray, drifting: set[int]) -> np.ndarray:
-    """[TV error on drifting rows, TV error on all rows, log score, seconds] per event of one sequence."""
+    """[TV error on drifting rows, on all rows, log score, seconds, then the drifting-row error in each quarter of
+    the run] per event of one sequence."""
     errors = np.zeros(len(states))
     score = 0.0
     started = time.perf_counter()
@@ -68,7 +69,8 @@ def track(mode: Mode, states: np.ndarray, events: np.ndarray, truth: np.ndarray,
         errors[k] = 0.5 * float(np.abs(mode.row(s) - truth[k]).sum())
     elapsed = time.perf_counter() - started
     on_drifting = np.isin(states, sorted(drifting)) if drifting else np.ones(len(states), dtype=bool)
-    return np.array([errors[on_drifting].mean(), errors.mean(), score / len(states), elapsed / len(states)])
+    quarters = [errors[q][on_drifting[q]].mean() for q in np.array_split(np.arange(len(states)), 4)]
+    return np.array([errors[on_drifting].mean(), errors.mean(), score / len(states), elapsed / len(states), *quarters])
 
 
 def evaluate(events: int = EVENTS, seeds: tuple[int, ...] = SEEDS) -> dict[str, dict[str, np.ndarray]]:
@@ -78,7 +80,7 @@ def evaluate(events: int = EVENTS, seeds: tuple[int, ...] = SEEDS) -> dict[str, 
     results: dict[str, dict[str, np.ndarray]] = {}
     for name, scenario in drift_scenarios(plant, events).items():
         drifting = {c.state for c in scenario.changes}
-        sums = {label: np.zeros(4) for label in labels}
+        sums = {label: np.zeros(8) for label in labels}
         for seed in seeds:
             states, evs, truth = simulate(plant, scenario, events, seed)
             for label in labels:
@@ -97,7 +99,7 @@ def tracking_rows() -> list[Row]:
         best_label = min(rates, key=lambda label: by_mode[label][0])
         pf, best, cum = by_mode["pf"], by_mode[best_label], by_mode["cumulative"]
         which = "rows that drift" if name != "stationary" else "all rows"
-        note = f"all rows {pf[1]:.4f}, log score {pf[2]:.4f}"
+        note = f"all rows {pf[1]:.4f}, log score {pf[2]:.4f}, by quarter {np.round(pf[4:], 4).tolist()}"
         rows.append(
             Row(
                 f"{name}: pf tracking error (TV, {which})",
@@ -114,7 +116,7 @@ def tracking_rows() -> list[Row]:
                 f"{name}: pf tracking error (TV, {which})",
                 Measured(pf[0], ""),
                 "cumulative (the paper's)",
-                Measured(cum[0], "", f"all rows {cum[1]:.4f}, log score {cum[2]:.4f}"),
+                Measured(cum[0], "", f"all rows {cum[1]:.4f}, by quarter {np.round(cum[4:], 4).tolist()}"),
                 "≥ 3× lower" if drifting else "≤ 1.5×",
                 pf[0] * 3 <= cum[0] if drifting else pf[0] <= 1.5 * cum[0],
             )
