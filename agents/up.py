@@ -235,6 +235,7 @@ def main(argv: list[str]) -> int:
 
 
 def _summary(console: Console, model: WatchModel, elapsed: float, problems: list[str], config: UpConfig) -> None:
+    console.line()
     total = sum(int(v.get("estimate/mu", {}).get("n_events", 0)) for v in model.latest.values())
     console.print(
         f"lmid up: stopped after {elapsed:.1f} s; {total} events counted over "
