@@ -23,6 +23,7 @@ from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import checkpoint
+from estimator.modes import MODES
 from estimator.service import EstimatorCore
 from estimator.stopping import StoppingConfig
 from protocol import keys, messages
@@ -54,6 +55,10 @@ class EstimatorConfig:
             keys.check_id(robot)
         if self.publish_interval_s < 0 or self.checkpoint_interval_s <= 0:
             raise InputError("intervals must be positive")
+        if self.mode not in MODES:
+            raise InputError(f"{self.mode!r} is not an estimator mode; choose one of {MODES}")
+        if not 0.0 < self.forgetting_rate <= 1.0:
+            raise InputError(f"--forgetting-rate must lie in (0, 1], got {self.forgetting_rate}")
 
 
 class EstimatorAgent:

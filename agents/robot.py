@@ -109,14 +109,13 @@ class SimulatedRobot:
 
 
 class RobotAgent:
-    def __init__(self, config: RobotConfig, bus: Bus, plant: Plant) -> None:
+    def __init__(self, config: RobotConfig, bus: Bus, plant: Plant, scenario: Scenario | None = None) -> None:
         self.config = config
         self.bus = bus
         self.plant = plant
         self.diagnostics = Diagnostics(bus, "robot")
         self.next_alive_check = 0.0
         seeds = np.random.SeedSequence(config.seed).spawn(len(config.robots))
-        scenario = Scenario.load(plant, config.scenario) if config.scenario else None
         self.robots = {
             name: SimulatedRobot(name, plant, np.random.default_rng(s), scenario)
             for name, s in zip(config.robots, seeds, strict=True)
@@ -191,5 +190,6 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     config = config_from(args)
     plant = load_plant(config.plant)
+    scenario = Scenario.load(plant, config.scenario) if config.scenario else None  # errors before any session
     ready = f"lmid robot: {', '.join(config.robots)} waiting for their event generators"
-    return run_agent(args, config.duration_s, lambda bus: RobotAgent(config, bus, plant), ready)
+    return run_agent(args, config.duration_s, lambda bus: RobotAgent(config, bus, plant, scenario), ready)

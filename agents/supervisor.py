@@ -32,6 +32,10 @@ class SupervisorConfig:
     def __post_init__(self) -> None:
         for robot in self.robots or ():
             keys.check_id(robot)
+        if not 0.0 <= self.confidence < 1.0:
+            raise InputError(f"--confidence must lie in [0, 1), got {self.confidence}")
+        if self.min_events is not None and self.min_events < 0:
+            raise InputError(f"--min-events must be >= 0, got {self.min_events}")
 
 
 class SupervisorAgent:

@@ -11,6 +11,7 @@ from agents.robot import RobotAgent, RobotConfig
 from agents.supervisor import SupervisorAgent, SupervisorConfig
 from protocol import keys, messages, plant_from_mapping, plant_to_mapping
 from robot_sim.eventlog import EventLog
+from robot_sim.scenario import Scenario
 from tests.support.fakebus import FakeNetwork
 
 
@@ -269,7 +270,7 @@ def test_a_drifting_robot_raises_a_drift_alarm_and_estimates_carry_intervals(pio
     network = FakeNetwork()
     agents = [
         EventGenAgent(EventGenConfig(("r1",), tmp_path / "events"), network.bus(), pioneer),
-        RobotAgent(RobotConfig(("r1",), rate_hz=500.0, scenario=scenario), network.bus(), pioneer),
+        RobotAgent(RobotConfig(("r1",), rate_hz=500.0), network.bus(), pioneer, Scenario.load(pioneer, scenario)),
         EstimatorAgent(
             EstimatorConfig(("r1",), tmp_path / "state", publish_interval_s=0.0, mode="forgetting"),
             network.bus(),

@@ -89,6 +89,12 @@ def test_tables_for_people(capsys):
         (["identify", "pioneer-2at", "--events", "ten"], "expected a whole number"),
         (["identify", "pioneer-2at", "--events", "9", "--epsilon", "2"], r"in \(0, 1\)"),
         (["solve", "pioneer-2at", "--pi-tilde", "/nonexistent.json"], "cannot read"),
+        # agents refuse bad options before they open a session (which would wait for a router)
+        (["estimator", "--mode", "kalman"], "'kalman' is not an estimator mode"),
+        (["supervisor", "--confidence", "1.5"], r"--confidence must lie in \[0, 1\)"),
+        (["robot", "--id", "r1", "--scenario", "/nonexistent.yaml"], "cannot read"),
+        (["robot", "--id", "bad/id"], "invalid robot id"),
+        (["robot", "--id", "r1", "--sim", "physics"], "'physics' is not a robot simulation"),
     ],
 )
 def test_user_mistakes_are_one_line_and_exit_2(capsys, argv, message):
@@ -108,7 +114,22 @@ def test_bad_pi_tilde_matrix(capsys, tmp_path):
     assert code == 2 and "has no such transition" in err
 
 
-@pytest.mark.parametrize("command", [[], ["solve"], ["identify"], ["plants"]])
+@pytest.mark.parametrize(
+    "command",
+    [
+        [],
+        ["solve"],
+        ["identify"],
+        ["plants"],
+        ["up"],
+        ["router"],
+        ["robot"],
+        ["eventgen"],
+        ["estimator"],
+        ["supervisor"],
+        ["watch"],
+    ],
+)
 def test_every_command_has_help(command):
     result = subprocess.run(
         [sys.executable, "-m", "agents.cli", *command, "--help"],
