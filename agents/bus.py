@@ -58,7 +58,7 @@ class ZenohBus:
 
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
-        self._inbox: queue.SimpleQueue[Any] = queue.SimpleQueue()  # C-implemented: cheap per sample
+        self._inbox: queue.Queue[Any] = queue.Queue()  # not SimpleQueue: its timed get can miss SIGTERM (seen here)
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._latest: dict[str, bytes] = {}
         self._handlers: list[tuple[str, Handler]] = []

@@ -12,6 +12,7 @@ An agent is an object with `handle(sample, now)`, `tick(now) -> seconds until ne
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import json
 import os
 import signal
@@ -64,7 +65,11 @@ def parse_selection(text: str) -> tuple[str, ...] | None:
 
 
 def run_agent(args: argparse.Namespace, duration_s: float | None, make: Callable[[Bus], Agent], ready: str) -> int:
-    """The body of every agent's `main`: open the bus, build the agent on it, run it until stopped."""
+    """The body of every agent's `main`: open the bus, build the agent on it, run it until stopped.
+
+    `kill -USR1 <pid>` prints every thread's stack to the agent's stderr, to see where one is stuck.
+    """
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args)) as bus:
         agent = make(bus)

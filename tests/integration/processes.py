@@ -59,6 +59,8 @@ class Agents:
         try:
             return process.wait(timeout_s)
         except subprocess.TimeoutExpired:
+            os.kill(process.pid, signal.SIGUSR1)  # agents dump every thread's stack into their log
+            time.sleep(1.0)  # not a synchronisation: only gives the dump time to be written before the kill
             process.kill()
             process.wait()
             return -1
