@@ -10,7 +10,6 @@ the plant. Sensor-driven generators (the physics robot) feed the same `emit`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from typing import Any
 
 from protocol.errors import LmidError
@@ -27,13 +26,6 @@ class Rejected(LmidError):
         self.detail = detail
 
 
-@dataclass
-class GeneratorStats:
-    emitted: int = 0
-    rejected: int = 0
-    resyncs: int = 0
-
-
 class EventGenerator:
     """Seq authority and DFSA tracker for one robot."""
 
@@ -41,7 +33,7 @@ class EventGenerator:
         self.plant = plant
         self.robot = robot
         self.log = log
-        self.stats = GeneratorStats()
+        self.resyncs = 0  # times the robot's reported state differed from the tracked one
         last = log.last_event
         self.state = plant.state_index[last["next"]] if last else plant.initial
 
@@ -57,13 +49,11 @@ class EventGenerator:
             state = self.plant.state_index[raw["state"]]
             event = self.plant.event_index[raw["event"]]
         except KeyError as exc:
-            self.stats.rejected += 1
             raise Rejected("unknown_name", f"unknown state or event {exc}") from None
         if self.plant.delta[state, event] < 0 or self.plant.state_names[self.plant.delta[state, event]] != raw["next"]:
-            self.stats.rejected += 1
             raise Rejected("no_transition", f"{raw['state']} --{raw['event']}--> {raw['next']} is not in the plant")
         if state != self.state:
-            self.stats.resyncs += 1
+            self.resyncs += 1
         return self.emit(state, event, raw["policy"], now)
 
     def emit(self, state: int, event: int, policy: int, now: float) -> dict[str, Any]:
@@ -80,5 +70,4 @@ class EventGenerator:
         }
         self.log.append([record])
         self.state = nxt
-        self.stats.emitted += 1
         return record

@@ -49,11 +49,6 @@ class MarkovRobot:
             self._events.append(support.tolist())
             self._cumulative.append((np.cumsum(weights[i, support]) / totals[i]).tolist() if len(support) else [])
 
-    def step(self) -> tuple[int, int, int]:
-        """One event: (state, event, next state)."""
-        states, events = self.run(1)
-        return int(states[0]), int(events[0]), self.state
-
     def run(self, n: int) -> tuple[np.ndarray, np.ndarray]:
         """The next n events as arrays of state and event indices."""
         states = np.empty(n, dtype=np.int64)

@@ -47,6 +47,12 @@ def processes(specs: list[ProcessSpec]) -> Iterator[Path]:
             children.stop()
 
 
+def router_and_estimator(endpoint: str, robots: str, state_dir: str) -> list[ProcessSpec]:
+    """A router and an estimator for `robots`: what the ingest and latency rows measure against."""
+    estimator = (*LMID, "estimator", "--robots", robots, "--state-dir", state_dir, "--connect", endpoint)
+    return [ProcessSpec("router", (*LMID, "router", "--listen", endpoint)), ProcessSpec("estimator", estimator)]
+
+
 def pioneer_events(robot: str, n: int, seed: int = 0) -> list[dict]:
     plant = load_plant("pioneer-2at")
     states, events = MarkovRobot(plant, plant.nominal_pi_tilde(), np.random.default_rng(seed)).run(n)
@@ -115,14 +121,7 @@ def ingest_rows() -> list[Row]:
     batches = [messages.encode_many("event", batched_events[k : k + 100]) for k in range(0, INGEST_EVENTS, 100)]
     with (
         TemporaryDirectory() as state,
-        processes(
-            [
-                ProcessSpec("router", (*LMID, "router", "--listen", endpoint)),
-                ProcessSpec(
-                    "estimator", (*LMID, "estimator", "--robots", "b1,b2", "--state-dir", state, "--connect", endpoint)
-                ),
-            ]
-        ),
+        processes(router_and_estimator(endpoint, "b1,b2", state)),
     ):
         raw = raw_rate(endpoint, singles)
         single = estimator_rate(endpoint, "b1", singles, INGEST_EVENTS)
@@ -159,14 +158,7 @@ def latency_rows() -> list[Row]:
     events = pioneer_events("l1", 600, seed=3)
     with (
         TemporaryDirectory() as state,
-        processes(
-            [
-                ProcessSpec("router", (*LMID, "router", "--listen", endpoint)),
-                ProcessSpec(
-                    "estimator", (*LMID, "estimator", "--robots", "l1", "--state-dir", state, "--connect", endpoint)
-                ),
-            ]
-        ),
+        processes(router_and_estimator(endpoint, "l1", state)),
         open_bus(ZenohSettings((endpoint,))) as bus,
     ):
         bus.subscribe(keys.estimate("l1", "mu"))

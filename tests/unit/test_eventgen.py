@@ -40,7 +40,7 @@ def test_invalid_transitions_are_refused(pioneer, tmp_path, bad, reason):
 def test_a_robot_that_jumped_is_followed_and_counted_as_resync(pioneer, tmp_path):
     gen = EventGenerator(pioneer, "r1", EventLog(tmp_path / "r1.events"))
     gen.feed_raw(raw("q9", "A", "q1"), 0.0)
-    assert gen.stats.resyncs == 1 and gen.state == pioneer.state_index["q1"]
+    assert gen.resyncs == 1 and gen.state == pioneer.state_index["q1"]
 
 
 def test_log_replays_and_cuts_a_torn_record(pioneer, tmp_path):
