@@ -1,7 +1,11 @@
 """`lmid eventgen`: the continuous-to-discrete event generator, one process for one or more robots.
 
 For each robot it turns what the robot executed (`lmid/<robot>/raw`) into events of the plant's
-DFSA: it is the single authority that assigns seq numbers and tracks the DFSA state. Every event
+DFSA: it is the single authority that assigns seq numbers and tracks the DFSA state. With
+`--sim physics` it also reads the robot's sensors (`lmid/<robot>/sensors/*`) and runs the C/D
+generator of robot_sim.cd on them (particle-filter tracking, hysteresis); the robot's commands on
+`raw` must then have been decided in the state the generator is in, or they are refused as stale.
+Events carry the policy version the robot last acknowledged on `policy/active`. Every event
 is written to the robot's durable log (`--log-dir`) and committed before it is published on
 `lmid/<robot>/events`; the log answers replays on `lmid/<robot>/events/log?after=SEQ;limit=N`, and
 `events/head` announces the latest seq twice a second, so an estimator notices what it missed even
@@ -14,6 +18,8 @@ import argparse
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
@@ -21,10 +27,12 @@ from protocol import keys, messages
 from protocol.errors import InputError
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
+from robot_sim.cd.generator import CDConfig, CDGenerator, check_plant
 from robot_sim.eventgen import EventGenerator, Rejected
 from robot_sim.eventlog import EventLog
 
 HEAD_INTERVAL_S = 0.5
+SIMS = ("markov", "physics")
 REPLAY_CHUNK = 2000
 REPLAY_MAX = 100_000
 
@@ -35,10 +43,14 @@ class EventGenConfig:
     log_dir: Path
     plant: str = "pioneer-2at"
     duration_s: float | None = None
+    sim: str = "markov"
+    seed: int = 0
 
     def __post_init__(self) -> None:
         for robot in self.robots:
             keys.check_id(robot)
+        if self.sim not in SIMS:
+            raise InputError(f"{self.sim!r} is not a robot simulation; choose one of {SIMS}")
 
 
 class EventGenAgent:
@@ -47,6 +59,15 @@ class EventGenAgent:
         self.diagnostics = Diagnostics(bus, "eventgen")
         self.generators = {r: EventGenerator(plant, r, EventLog(config.log_dir / f"{r}.events")) for r in config.robots}
         self.next_head = 0.0
+        self.cd: dict[str, CDGenerator] = {}
+        self.policy = dict.fromkeys(config.robots, 0)
+        if config.sim == "physics":
+            seeds = np.random.SeedSequence(config.seed).spawn(len(config.robots))
+            for robot, seed in zip(config.robots, seeds, strict=True):
+                state = self.generators[robot].state  # where the durable log left off
+                self.cd[robot] = CDGenerator(plant, CDConfig(), np.random.default_rng(seed), state)
+                bus.subscribe(keys.sensor(robot, "*"))
+                bus.subscribe(keys.policy_active(robot), history=True)
         for robot in config.robots:
             bus.subscribe(keys.raw(robot))
             bus.serve(keys.event_log(robot), self._replay)
@@ -55,17 +76,32 @@ class EventGenAgent:
     def handle(self, sample: Sample, now: float) -> None:
         robot = keys.robot_of(sample.key)
         generator = self.generators[robot]
+        cd = self.cd.get(robot)
+        events = []
         try:
-            raws = messages.decode_many("raw", sample.payload)
+            if cd is not None and sample.key.startswith(keys.sensor(robot, "")):
+                sensor = sample.key.rsplit("/", 1)[1]
+                reading = messages.decode_sensor(sensor, sample.payload)
+                events = [generator.emit(s, e, self.policy[robot], now) for s, e in cd.feed(sensor, reading)]
+            elif sample.key == keys.policy_active(robot):
+                self.policy[robot] = max(
+                    self.policy[robot], messages.decode("policy_active", sample.payload)["version"]
+                )
+            else:
+                raws = messages.decode_many("raw", sample.payload)
         except messages.DecodeError as exc:
             self.diagnostics.report(robot, exc.reason, exc.detail, now)
             return
-        events = []
-        for raw in raws:
-            try:
-                events.append(generator.feed_raw(raw, now))
-            except Rejected as exc:
-                self.diagnostics.report(robot, exc.reason, exc.detail, now)
+        if sample.key == keys.raw(robot):
+            for raw in raws:
+                try:
+                    if cd is None:
+                        events.append(generator.feed_raw(raw, now))
+                    else:
+                        state, event = cd.command(raw["state"], raw["event"])
+                        events.append(generator.emit(state, event, raw["policy"], now))
+                except Rejected as exc:
+                    self.diagnostics.report(robot, exc.reason, exc.detail, now)
         if events:
             generator.log.commit(now)
             self.bus.publish(keys.events(robot), messages.encode_many("event", [_fields(e) for e in events]))
@@ -110,6 +146,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=Path("lmid-state/events"),
         help="folder of the durable event logs (default lmid-state/events)",
     )
+    parser.add_argument("--sim", default="markov", help=f"what the robot is ({', '.join(SIMS)})")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the particle filters (physics)")
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
@@ -117,7 +155,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    config = EventGenConfig(parse_ids(args.id), args.log_dir, args.plant, args.duration_s)
+    config = EventGenConfig(parse_ids(args.id), args.log_dir, args.plant, args.duration_s, args.sim, args.seed)
     plant = load_plant(config.plant)
+    if config.sim == "physics":
+        check_plant(plant)  # before any session: a plant the physics robot cannot produce is an input error
     ready = f"lmid eventgen: ready for {', '.join(config.robots)}"
     return run_agent(args, config.duration_s, lambda bus: EventGenAgent(config, bus, plant), ready)

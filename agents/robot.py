@@ -1,10 +1,12 @@
 """`lmid robot`: one process hosting one or more simulated robots.
 
-Each robot runs its plant at `--rate-hz` events per second, reports every executed event on
-`lmid/<robot>/raw` for its event generator, and enforces its policy: a disabled controllable event
-is never executed; if the policy leaves no enabled event at its state, the robot aborts the mission
-and restarts it at the initial state (its generator records the jump as a resync). A robot starts
-only once its event generator is alive, so its first events are not lost.
+`--sim markov` runs the plant itself at `--rate-hz` events per second and reports every executed
+event on `lmid/<robot>/raw`; if the policy leaves no enabled event at its state, the robot aborts
+the mission and restarts it at the initial state (its generator records the jump as a resync).
+`--sim physics` runs the pymunk world `--speed` times faster than real time, publishes its sensors
+on `lmid/<robot>/sensors/<name>`, sends the commands it executes on `raw`, and hears its DFSA state
+back on `lmid/<robot>/events` (agents.robot_physics). Either way a disabled controllable event is
+never executed, and a robot starts only once its event generator is alive, so nothing is lost.
 It applies each newer policy version from `lmid/<robot>/policy`, acknowledges
 it on `policy/active`, and answers gets on `lmid/<robot>/plant` with its plant model.
 A policy that names unknown or uncontrollable events is rejected on diagnostics and not applied.
@@ -21,15 +23,18 @@ import numpy as np
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
+from agents.robot_physics import PhysicsHost
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
 from protocol import keys, messages
 from protocol.errors import InputError
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_to_mapping
+from robot_sim.cd.generator import check_plant
 from robot_sim.markov import MarkovRobot
+from robot_sim.policy import disabled_pairs, enabled_matrix
 from robot_sim.scenario import Scenario
 
-SIMS = ("markov",)
+SIMS = ("markov", "physics")
 MAX_EVENTS_PER_TICK = 10_000
 ALIVE_CHECK_S = 0.2
 SCENARIO_STEP = 50
@@ -44,6 +49,7 @@ class RobotConfig:
     seed: int = 0
     duration_s: float | None = None
     scenario: Path | None = None
+    speed: float = 20.0  # the physics robot's simulated seconds per wall second
 
     def __post_init__(self) -> None:
         for robot in self.robots:
@@ -52,13 +58,20 @@ class RobotConfig:
             raise InputError(f"{self.sim!r} is not a robot simulation; choose one of {SIMS}")
         if not 0 < self.rate_hz <= 1e6:
             raise InputError(f"--rate-hz must lie in (0, 1e6], got {self.rate_hz}")
+        if not 0 < self.speed <= 10_000:
+            raise InputError(f"--speed must lie in (0, 10000], got {self.speed}")
+        if self.sim == "physics" and self.scenario is not None:
+            raise InputError("--scenario drives the Markov robot; the physics robot's plant is its world")
 
 
-class SimulatedRobot:
-    """One robot: its simulator, its policy version, its event clock."""
+class MarkovHost:
+    """One Markov robot: its simulator, its policy version, its event clock."""
 
-    def __init__(self, name: str, plant: Plant, rng: np.random.Generator, scenario: Scenario | None = None) -> None:
+    def __init__(
+        self, name: str, plant: Plant, rng: np.random.Generator, rate_hz: float, scenario: Scenario | None = None
+    ) -> None:
         self.name = name
+        self.rate_hz = rate_hz
         self.plant = plant
         self.scenario = scenario
         self.sim = MarkovRobot(plant, plant.nominal_pi_tilde(), rng, restart_when_blocked=True)
@@ -67,22 +80,22 @@ class SimulatedRobot:
         self.start: float | None = None
 
     def apply(self, policy: dict[str, Any]) -> None:
-        enabled = np.ones(self.plant.delta.shape, dtype=bool)
-        for pair in policy["disabled"]:
-            if not (isinstance(pair, list) and len(pair) == 2):
-                raise InputError(f"bad_pair: {pair!r}")
-            state, event = pair
-            if state not in self.plant.state_index or event not in self.plant.event_index:
-                raise InputError(f"unknown_pair: ({state}, {event}) is not in the plant")
-            j = self.plant.event_index[event]
-            if not self.plant.events[j].controllable:
-                raise InputError(f"uncontrollable: {event!r} cannot be disabled")
-            enabled[self.plant.state_index[state], j] = False
-        self.sim.set_enabled(enabled)
+        self.sim.set_enabled(enabled_matrix(self.plant, disabled_pairs(self.plant, policy["disabled"])))
         self.policy = policy["version"]
 
-    def due_events(self, now: float, rate_hz: float) -> list[dict[str, Any]]:
-        due = min(int((now - (self.start or now)) * rate_hz) - self.emitted, MAX_EVENTS_PER_TICK)
+    def hear(self, events: list[dict[str, Any]]) -> None:
+        pass  # the Markov robot keeps its own DFSA state
+
+    def wait_s(self) -> float:
+        return max(0.0005, 1.0 / self.rate_hz / 2)
+
+    def advance(self, now: float) -> list[tuple[str, bytes]]:
+        """The events due by `now`, as one raw message for the event generator."""
+        raws = self.due_events(now)
+        return [(keys.raw(self.name), messages.encode_many("raw", raws))] if raws else []
+
+    def due_events(self, now: float) -> list[dict[str, Any]]:
+        due = min(int((now - (self.start or now)) * self.rate_hz) - self.emitted, MAX_EVENTS_PER_TICK)
         if due <= 0:
             return []
         if self.scenario is None:
@@ -116,8 +129,10 @@ class RobotAgent:
         self.diagnostics = Diagnostics(bus, "robot")
         self.next_alive_check = 0.0
         seeds = np.random.SeedSequence(config.seed).spawn(len(config.robots))
-        self.robots = {
-            name: SimulatedRobot(name, plant, np.random.default_rng(s), scenario)
+        self.robots: dict[str, MarkovHost | PhysicsHost] = {
+            name: PhysicsHost(name, plant, s, config.speed)
+            if config.sim == "physics"
+            else MarkovHost(name, plant, np.random.default_rng(s), config.rate_hz, scenario)
             for name, s in zip(config.robots, seeds, strict=True)
         }
         mapping = plant_to_mapping(plant)
@@ -125,6 +140,8 @@ class RobotAgent:
         for name in config.robots:
             bus.serve(keys.plant(name), self._answer_plant)
             bus.subscribe(keys.policy(name), history=True)
+            if config.sim == "physics":
+                bus.subscribe(keys.events(name))  # the DFSA state, from the C/D generator
             bus.token(keys.alive(name, "robot"))
 
     def _answer_plant(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
@@ -133,6 +150,9 @@ class RobotAgent:
 
     def handle(self, sample: Sample, now: float) -> None:
         robot = keys.robot_of(sample.key)
+        if sample.key == keys.events(robot):
+            self._hear(robot, sample, now)
+            return
         try:
             policy = messages.decode("policy", sample.payload)
             target = self.robots.get(policy["robot"])
@@ -148,6 +168,15 @@ class RobotAgent:
         ack = messages.encode("policy_active", {"robot": robot, "version": target.policy, "t": now})
         self.bus.publish(keys.policy_active(robot), ack, latest=True)
 
+    def _hear(self, robot: str, sample: Sample, now: float) -> None:
+        try:
+            events = messages.decode_many("event", sample.payload)
+        except messages.DecodeError as exc:
+            self.diagnostics.report(robot, exc.reason, exc.detail, now)
+            return
+        if robot in self.robots:
+            self.robots[robot].hear(events)
+
     def tick(self, now: float) -> float:
         for robot in self.robots.values():
             if robot.start is None:
@@ -158,10 +187,9 @@ class RobotAgent:
                     continue
                 robot.start = now
                 print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
-            raws = robot.due_events(now, self.config.rate_hz)
-            if raws:
-                self.bus.publish(keys.raw(robot.name), messages.encode_many("raw", raws))
-        return max(0.0005, 1.0 / self.config.rate_hz / 2)
+            for key, payload in robot.advance(now):
+                self.bus.publish(key, payload)
+        return min(robot.wait_s() for robot in self.robots.values())
 
     def close(self, now: float) -> None:
         pass
@@ -172,7 +200,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--id", required=True, help="robot id, or several separated by commas")
     parser.add_argument("--sim", default="markov", help=f"simulation backend ({', '.join(SIMS)})")
     parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
-    parser.add_argument("--rate-hz", "--rate", type=float, default=100.0, help="events per second per robot")
+    parser.add_argument(
+        "--rate-hz", "--rate", type=float, default=100.0, help="Markov robot: events per second per robot"
+    )
+    parser.add_argument(
+        "--speed", type=float, default=20.0, help="physics robot: simulated seconds per wall second (default 20)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi (robot_sim.scenario)")
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
@@ -182,7 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from(args: argparse.Namespace) -> RobotConfig:
     return RobotConfig(
-        parse_ids(args.id), args.plant, args.sim, args.rate_hz, args.seed, args.duration_s, args.scenario
+        parse_ids(args.id), args.plant, args.sim, args.rate_hz, args.seed, args.duration_s, args.scenario, args.speed
     )
 
 
@@ -190,6 +223,8 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     config = config_from(args)
     plant = load_plant(config.plant)
+    if config.sim == "physics":
+        check_plant(plant)  # before any session
     scenario = Scenario.load(plant, config.scenario) if config.scenario else None  # errors before any session
     ready = f"lmid robot: {', '.join(config.robots)} waiting for their event generators"
     return run_agent(args, config.duration_s, lambda bus: RobotAgent(config, bus, plant, scenario), ready)

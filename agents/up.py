@@ -47,6 +47,7 @@ class UpConfig:
     publish_interval_s: float = 0.005
     mode: str = "cumulative"
     scenario: Path | None = None
+    speed: float = 20.0
 
     def __post_init__(self) -> None:
         if not 1 <= self.robots <= 1000:
@@ -80,7 +81,20 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
         specs.append(
             ProcessSpec(
                 f"eventgen-{k}",
-                (*lmid, "eventgen", "--id", robots, *plant, "--log-dir", str(config.state_dir / "events"), *connect),
+                (
+                    *lmid,
+                    "eventgen",
+                    "--id",
+                    robots,
+                    *plant,
+                    "--sim",
+                    config.sim,
+                    "--seed",
+                    str(config.seed + k),
+                    "--log-dir",
+                    str(config.state_dir / "events"),
+                    *connect,
+                ),
             )
         )
         specs.append(
@@ -96,6 +110,8 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
                     *plant,
                     "--rate-hz",
                     str(config.rate_hz),
+                    "--speed",
+                    str(config.speed),
                     "--seed",
                     str(config.seed + k),
                     *(("--scenario", str(config.scenario)) if config.scenario else ()),
@@ -166,9 +182,12 @@ class Children:
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="lmid up", description=__doc__.split("\n\n")[0])
     parser.add_argument("--robots", type=int, default=2, help="number of robots (default 2)")
-    parser.add_argument("--sim", default="markov", help="robot simulation backend (default markov)")
+    parser.add_argument("--sim", default="markov", help="robot simulation backend: markov or physics (default markov)")
     parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
-    parser.add_argument("--rate-hz", type=float, default=100.0, help="events per second per robot")
+    parser.add_argument("--rate-hz", type=float, default=100.0, help="Markov robot: events per second per robot")
+    parser.add_argument(
+        "--speed", type=float, default=20.0, help="physics robot: simulated seconds per wall second (default 20)"
+    )
     parser.add_argument("--mode", default="cumulative", help="estimator mode: cumulative, forgetting or pf")
     parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi for every robot")
     parser.add_argument("--duration-s", "--duration", type=float, help="stop after this many seconds")
@@ -202,6 +221,7 @@ def main(argv: list[str]) -> int:
         args.publish_interval_s,
         args.mode,
         args.scenario,
+        args.speed,
     )
     if config.fresh and config.state_dir.exists():
         shutil.rmtree(config.state_dir)

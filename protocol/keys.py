@@ -4,6 +4,7 @@
     lmid/<robot>/events/log              queryable: replay from the durable log (?after=SEQ&limit=N)
     lmid/<robot>/events/head             the generator's latest seq, as a heartbeat
     lmid/<robot>/raw                     what the robot executed, for its event generator
+    lmid/<robot>/sensors/<name>          the physics robot's sensors (odometry sonar laser camera gripper)
     lmid/<robot>/estimate/{pi_tilde,mu,status}
     lmid/<robot>/policy                  the supervisor's policy; policy/active, the robot's ack
     lmid/<robot>/diagnostics             rejected inputs and errors, counted, with reasons
@@ -54,6 +55,10 @@ def event_head(robot: str) -> str:
 
 def raw(robot: str) -> str:
     return robot_key(robot, "raw")
+
+
+def sensor(robot: str, name: str) -> str:
+    return robot_key(robot, "sensors", name)
 
 
 def estimate(robot: str, what: str) -> str:

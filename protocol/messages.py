@@ -73,7 +73,32 @@ SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
     "policy_active": {"robot": (str,), "version": (int,), "t": _NUM},
     "diagnostics": {"robot": (str,), "agent": (str,), "t": _NUM, "counts": _MAP, "reason": (str,), "detail": (str,)},
     "plant": {"robot": (str,), "plant": _MAP},
+    # the physics robot's sensors, on lmid/<robot>/sensors/<name>; t is simulated time in seconds
+    "odometry": {
+        "robot": (str,),
+        "t": _NUM,
+        "x_m": _NUM,
+        "y_m": _NUM,
+        "heading_rad": _NUM,
+        "v_mm_s": _NUM,
+        "omega_deg_s": _NUM,
+    },
+    "sonar": {"robot": (str,), "t": _NUM, "angles_rad": _LIST, "ranges_m": _LIST},
+    "laser": {
+        "robot": (str,),
+        "t": _NUM,
+        "angle_min_rad": _NUM,
+        "angle_max_rad": _NUM,
+        "angle_increment_rad": _NUM,
+        "range_min_m": _NUM,
+        "range_max_m": _NUM,
+        "ranges_m": _LIST,
+    },
+    "camera": {"robot": (str,), "t": _NUM, "lighting": _NUM, "detections": _LIST},
+    "gripper": {"robot": (str,), "t": _NUM, "holding": (str,), "result": (str,), "results": (int,)},
 }
+SENSORS = ("odometry", "sonar", "laser", "camera", "gripper")
+DETECTION = {"kind": (str,), "bearing_rad": _NUM, "range_m": _NUM}
 
 
 class DecodeError(LmidError):
@@ -133,6 +158,27 @@ def check(kind: str, message: Any) -> None:
             )
         if not _finite(value):
             raise DecodeError("nan", f"{kind}.{name} holds NaN or infinity")
+
+
+def decode_sensor(name: str, payload: bytes) -> dict[str, Any]:
+    """A sensor reading; numeric vectors must hold numbers, camera detections their three fields."""
+    if name not in SENSORS:
+        raise DecodeError("unknown_sensor", f"{name!r} is not one of {SENSORS}")
+    message = decode(name, payload)
+    for field in ("angles_rad", "ranges_m"):
+        values = message.get(field, [])
+        if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in values):
+            raise DecodeError("bad_field", f"{name}.{field} must hold numbers")
+    if name == "sonar" and len(message["angles_rad"]) != len(message["ranges_m"]):
+        raise DecodeError("bad_field", "sonar angles_rad and ranges_m differ in length")
+    for detection in message.get("detections", []):
+        if not isinstance(detection, dict):
+            raise DecodeError("bad_field", "camera detections must be maps")
+        for field, types in DETECTION.items():
+            value = detection.get(field)
+            if isinstance(value, bool) or not isinstance(value, types):
+                raise DecodeError("bad_field", f"camera detection {field!r} missing or not {types[0].__name__}")
+    return message
 
 
 def _unpack(payload: bytes) -> Any:

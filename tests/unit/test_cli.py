@@ -94,7 +94,9 @@ def test_tables_for_people(capsys):
         (["supervisor", "--confidence", "1.5"], r"--confidence must lie in \[0, 1\)"),
         (["robot", "--id", "r1", "--scenario", "/nonexistent.yaml"], "cannot read"),
         (["robot", "--id", "bad/id"], "invalid robot id"),
-        (["robot", "--id", "r1", "--sim", "physics"], "'physics' is not a robot simulation"),
+        (["robot", "--id", "r1", "--sim", "gazebo"], "'gazebo' is not a robot simulation"),
+        (["eventgen", "--id", "r1", "--sim", "gazebo"], "'gazebo' is not a robot simulation"),
+        (["robot", "--id", "r1", "--sim", "physics", "--speed", "0"], "--speed must lie in"),
     ],
 )
 def test_user_mistakes_are_one_line_and_exit_2(capsys, argv, message):

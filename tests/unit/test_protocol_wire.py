@@ -52,6 +52,33 @@ EXAMPLES = {
         "detail": "x",
     },
     "plant": {"robot": "r1", "plant": {"name": "p"}},
+    "odometry": {
+        "robot": "r1",
+        "t": 0.1,
+        "x_m": 1.0,
+        "y_m": 2.0,
+        "heading_rad": 0.5,
+        "v_mm_s": 250.0,
+        "omega_deg_s": 3,
+    },
+    "sonar": {"robot": "r1", "t": 0.1, "angles_rad": [0.0, 1.5], "ranges_m": [2.0, 5.0]},
+    "laser": {
+        "robot": "r1",
+        "t": 0.2,
+        "angle_min_rad": -1.57,
+        "angle_max_rad": 1.57,
+        "angle_increment_rad": 3.14,
+        "range_min_m": 0.05,
+        "range_max_m": 8.0,
+        "ranges_m": [1.0, 2.0],
+    },
+    "camera": {
+        "robot": "r1",
+        "t": 0.1,
+        "lighting": 0.8,
+        "detections": [{"kind": "goal", "bearing_rad": 0.1, "range_m": 3.0}],
+    },
+    "gripper": {"robot": "r1", "t": 0.1, "holding": "object1", "result": "grabbed", "results": 1},
 }
 
 
@@ -121,3 +148,42 @@ def test_keys_and_matching():
     assert keys.matches("lmid/**", "lmid/r1/events/log")
     assert not keys.matches("lmid/*/x", "lmid/@adv/x")
     assert keys.robot_of("lmid/r7/policy/active") == "r7"
+
+
+def test_every_reading_of_the_physics_robot_is_a_valid_sensor_message():
+    from robot_sim.physics.env import Command, PhysicsRobot
+
+    robot = PhysicsRobot()
+    seen = set()
+    observation, _ = robot.reset(seed=3)
+    for _ in range(20):
+        for name, reading in observation.items():
+            decoded = messages.decode_sensor(name, messages.encode(name, {"robot": "r1", **reading}))
+            assert decoded["t"] == reading["t"]
+            seen.add(name)
+        observation, *_ = robot.step(Command(200.0, 10.0, "grab"))
+    assert seen == set(messages.SENSORS)
+
+
+@pytest.mark.parametrize(
+    ("name", "change", "reason"),
+    [
+        ("camera", {"detections": [{"kind": "goal", "bearing_rad": 0.1}]}, "bad_field"),
+        ("camera", {"detections": ["goal"]}, "bad_field"),
+        ("camera", {"detections": [{"kind": "goal", "bearing_rad": math.nan, "range_m": 1.0}]}, "nan"),
+        ("sonar", {"ranges_m": [1.0]}, "bad_field"),
+        ("sonar", {"ranges_m": ["far", 1.0]}, "bad_field"),
+        ("laser", {"ranges_m": [1.0, math.inf]}, "nan"),
+        ("gripper", {"results": "1"}, "bad_field"),
+    ],
+)
+def test_malformed_sensor_readings_are_refused_with_a_reason(name, change, reason):
+    with pytest.raises(messages.DecodeError) as info:
+        messages.decode_sensor(name, pack({"v": 1, **EXAMPLES[name], **change}))
+    assert info.value.reason == reason
+
+
+def test_an_unknown_sensor_is_refused():
+    with pytest.raises(messages.DecodeError) as info:
+        messages.decode_sensor("radar", pack({"v": 1, **EXAMPLES["sonar"]}))
+    assert info.value.reason == "unknown_sensor"

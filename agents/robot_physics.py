@@ -1,0 +1,62 @@
+"""The physics robot inside `lmid robot --sim physics`: steps a `PhysicsPilot` and publishes what it senses.
+
+The simulated clock runs `speed` times faster than the wall clock, in the pilot's fixed steps. Each
+reading goes out on `lmid/<robot>/sensors/<name>`; each controllable event the behaviour executes
+goes to the event generator on `lmid/<robot>/raw`, tagged with the DFSA state it was decided in.
+The DFSA state comes back on `lmid/<robot>/events`, from the generator.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from protocol import keys, messages
+from protocol.plant import Plant
+from robot_sim.cd.generator import check_plant
+from robot_sim.physics.velocity_model import DT_S
+from robot_sim.pilot import MissionConfig, PhysicsPilot
+from robot_sim.policy import disabled_pairs
+
+MAX_STEPS_PER_TICK = 200
+
+
+class PhysicsHost:
+    def __init__(self, name: str, plant: Plant, seed: np.random.SeedSequence, speed: float) -> None:
+        self.name = name
+        self.plant = plant
+        self.speed = speed
+        self.pilot = PhysicsPilot(check_plant(plant), MissionConfig(), seed)
+        self.policy = 0
+        self.start: float | None = None
+        self.sensor_keys = {s: keys.sensor(name, s) for s in messages.SENSORS}
+
+    def apply(self, policy: dict[str, Any]) -> None:
+        self.pilot.disabled = disabled_pairs(self.plant, policy["disabled"])
+        self.policy = policy["version"]
+
+    def hear(self, events: list[dict[str, Any]]) -> None:
+        self.pilot.hear_state(events[-1]["next"])
+
+    def advance(self, now: float) -> list[tuple[str, bytes]]:
+        """Step the simulation up to the wall clock's `now`; what to publish, in order."""
+        out = []
+        target = (now - (self.start or now)) * self.speed
+        for _ in range(MAX_STEPS_PER_TICK):
+            if self.pilot.now + DT_S > target + 1e-9:
+                break
+            command, event = self.pilot.decide()
+            if event:
+                state = self.pilot.behaviour.state
+                nxt = self.plant.state_names[
+                    self.plant.delta[self.plant.state_index[state], self.plant.event_index[event]]
+                ]
+                raw = {"robot": self.name, "t": now, "state": state, "event": event, "next": nxt, "policy": self.policy}
+                out.append((keys.raw(self.name), messages.encode("raw", raw)))
+            for sensor, reading in self.pilot.act(command).items():
+                out.append((self.sensor_keys[sensor], messages.encode(sensor, {"robot": self.name, **reading})))
+        return out
+
+    def wait_s(self) -> float:
+        return DT_S / self.speed

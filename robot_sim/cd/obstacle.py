@@ -1,0 +1,71 @@
+"""The distance to the nearest obstacle ahead, smoothed by a Kalman filter, with hysteresis.
+
+The measurement is the smallest range within ±`front_half_deg` of the heading, from the laser scan and
+the front sonars, whichever came last. filterpy's `KalmanFilter` tracks [distance, rate] with a
+constant-rate model, so a single specular sonar miss or a noisy beam does not flip the state.
+`blocked` turns on below `enter_m` and off above `leave_m`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from filterpy.kalman import KalmanFilter
+
+from protocol.errors import InputError
+
+
+@dataclass(frozen=True)
+class ObstacleConfig:
+    enter_m: float = 0.6
+    leave_m: float = 0.9
+    front_half_deg: float = 30.0
+    measurement_noise_m: float = 0.15
+    rate_noise_m_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0 < self.enter_m < self.leave_m:
+            raise InputError(f"obstacle needs 0 < enter_m < leave_m, got {self.enter_m}, {self.leave_m}")
+        if not 0 < self.front_half_deg <= 90:
+            raise InputError(f"obstacle front_half_deg must lie in (0, 90], got {self.front_half_deg}")
+
+
+class ObstacleFilter:
+    def __init__(self, config: ObstacleConfig) -> None:
+        self.config = config
+        self.kf = KalmanFilter(dim_x=2, dim_z=1)
+        self.kf.x = np.array([[10.0], [0.0]])
+        self.kf.H = np.array([[1.0, 0.0]])
+        self.kf.P *= 10.0
+        self.kf.R *= config.measurement_noise_m**2
+        self.blocked = False
+        self.time: float | None = None
+
+    def front_range(self, angles_rad: list[float], ranges_m: list[float]) -> float:
+        half = math.radians(self.config.front_half_deg)
+        front = [r for a, r in zip(angles_rad, ranges_m, strict=True) if abs(a) <= half]
+        return min(front) if front else math.inf
+
+    def step(self, now: float, measured_m: float) -> bool:
+        """Fold in one front-range measurement taken at `now`; returns `blocked`."""
+        if self.time is not None and now > self.time:
+            dt = now - self.time
+            self.kf.F = np.array([[1.0, dt], [0.0, 1.0]])
+            q = self.config.rate_noise_m_s**2
+            self.kf.Q = q * np.array([[dt**3 / 3, dt**2 / 2], [dt**2 / 2, dt]])
+            self.kf.predict()
+        self.time = now
+        if math.isfinite(measured_m):
+            self.kf.update(np.array([[measured_m]]))
+        distance = float(self.kf.x[0, 0])
+        if distance < self.config.enter_m:
+            self.blocked = True
+        elif distance > self.config.leave_m:
+            self.blocked = False
+        return self.blocked
+
+    @property
+    def distance_m(self) -> float:
+        return float(self.kf.x[0, 0])
