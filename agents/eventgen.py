@@ -122,7 +122,8 @@ class EventGenAgent:
     def tick(self, now: float) -> float:
         if now >= self.next_head:
             for robot, generator in self.generators.items():
-                head = messages.encode("head", {"robot": robot, "seq": generator.seq, "t": now})
+                state = generator.plant.state_names[generator.state]
+                head = messages.encode("head", {"robot": robot, "seq": generator.seq, "t": now, "state": state})
                 self.bus.publish(keys.event_head(robot), head, latest=True)
             self.next_head = now + HEAD_INTERVAL_S
         return max(0.0, self.next_head - now)

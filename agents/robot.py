@@ -83,7 +83,7 @@ class MarkovHost:
         self.sim.set_enabled(enabled_matrix(self.plant, disabled_pairs(self.plant, policy["disabled"])))
         self.policy = policy["version"]
 
-    def hear(self, events: list[dict[str, Any]]) -> None:
+    def hear(self, seq: int, state: str) -> None:
         pass  # the Markov robot keeps its own DFSA state
 
     def wait_s(self) -> float:
@@ -142,6 +142,7 @@ class RobotAgent:
             bus.subscribe(keys.policy(name), history=True)
             if config.sim == "physics":
                 bus.subscribe(keys.events(name))  # the DFSA state, from the C/D generator
+                bus.subscribe(keys.event_head(name), history=True)
             bus.token(keys.alive(name, "robot"))
 
     def _answer_plant(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
@@ -150,7 +151,7 @@ class RobotAgent:
 
     def handle(self, sample: Sample, now: float) -> None:
         robot = keys.robot_of(sample.key)
-        if sample.key == keys.events(robot):
+        if sample.key in (keys.events(robot), keys.event_head(robot)):
             self._hear(robot, sample, now)
             return
         try:
@@ -170,12 +171,17 @@ class RobotAgent:
 
     def _hear(self, robot: str, sample: Sample, now: float) -> None:
         try:
-            events = messages.decode_many("event", sample.payload)
+            if sample.key == keys.event_head(robot):
+                head = messages.decode("head", sample.payload)
+                seq, state = head["seq"], head["state"]
+            else:
+                last = messages.decode_many("event", sample.payload)[-1]
+                seq, state = last["seq"], last["next"]
         except messages.DecodeError as exc:
             self.diagnostics.report(robot, exc.reason, exc.detail, now)
             return
         if robot in self.robots:
-            self.robots[robot].hear(events)
+            self.robots[robot].hear(seq, state)
 
     def tick(self, now: float) -> float:
         for robot in self.robots.values():

@@ -3,7 +3,10 @@
 The simulated clock runs `speed` times faster than the wall clock, in the pilot's fixed steps. Each
 reading goes out on `lmid/<robot>/sensors/<name>`; each controllable event the behaviour executes
 goes to the event generator on `lmid/<robot>/raw`, tagged with the DFSA state it was decided in.
-The DFSA state comes back on `lmid/<robot>/events`, from the generator.
+The DFSA state comes back on `lmid/<robot>/events` (and `events/head`), from the generator. After a
+command the simulated clock waits for the generator's answer (at most `ANSWER_TIMEOUT_S` of wall
+time, after which the behaviour may issue the command again): compressed time would otherwise turn
+a few milliseconds of round trip into simulated seconds, and the robot would act on a stale state.
 """
 
 from __future__ import annotations
@@ -20,6 +23,7 @@ from robot_sim.pilot import MissionConfig, PhysicsPilot
 from robot_sim.policy import disabled_pairs
 
 MAX_STEPS_PER_TICK = 200
+ANSWER_TIMEOUT_S = 1.0
 
 
 class PhysicsHost:
@@ -29,6 +33,9 @@ class PhysicsHost:
         self.speed = speed
         self.pilot = PhysicsPilot(check_plant(plant), MissionConfig(), seed)
         self.policy = 0
+        self.heard = -1  # seq of the latest event heard
+        self.awaiting: tuple[float, int] | None = None  # (wall time, seq heard) when a command went out
+        self.last_tick: float | None = None
         self.start: float | None = None
         self.sensor_keys = {s: keys.sensor(name, s) for s in messages.SENSORS}
 
@@ -36,12 +43,23 @@ class PhysicsHost:
         self.pilot.disabled = disabled_pairs(self.plant, policy["disabled"])
         self.policy = policy["version"]
 
-    def hear(self, events: list[dict[str, Any]]) -> None:
-        self.pilot.hear_state(events[-1]["next"])
+    def hear(self, seq: int, state: str) -> None:
+        """The DFSA state after event `seq`, from an event or the generator's heartbeat."""
+        if seq >= self.heard and state in self.plant.state_index:
+            self.heard = seq
+            self.pilot.hear_state(state)
 
     def advance(self, now: float) -> list[tuple[str, bytes]]:
         """Step the simulation up to the wall clock's `now`; what to publish, in order."""
-        out = []
+        out: list[tuple[str, bytes]] = []
+        last, self.last_tick = self.last_tick, now
+        if self.awaiting is not None:
+            sent, seq = self.awaiting
+            if self.heard == seq and now - sent < ANSWER_TIMEOUT_S:
+                if self.start is not None and last is not None:
+                    self.start += now - last  # the simulated clock stands still while it waits
+                return out
+            self.awaiting = None
         target = (now - (self.start or now)) * self.speed
         for _ in range(MAX_STEPS_PER_TICK):
             if self.pilot.now + DT_S > target + 1e-9:
@@ -56,6 +74,9 @@ class PhysicsHost:
                 out.append((keys.raw(self.name), messages.encode("raw", raw)))
             for sensor, reading in self.pilot.act(command).items():
                 out.append((self.sensor_keys[sensor], messages.encode(sensor, {"robot": self.name, **reading})))
+            if event:
+                self.awaiting = (now, self.heard)
+                break
         return out
 
     def wait_s(self) -> float:

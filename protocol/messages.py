@@ -39,7 +39,7 @@ SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
         "policy": (int,),
     },
     "raw": {"robot": (str,), "t": _NUM, "state": (str,), "event": (str,), "next": (str,), "policy": (int,)},
-    "head": {"robot": (str,), "seq": (int,), "t": _NUM},
+    "head": {"robot": (str,), "seq": (int,), "t": _NUM, "state": (str,)},  # state: the DFSA state after seq
     "pi_tilde": {
         "robot": (str,),
         "seq": (int,),

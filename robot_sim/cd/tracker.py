@@ -31,9 +31,9 @@ from protocol.errors import InputError
 class TrackerConfig:
     particles: int = 256
     r_on: float = 0.9
-    r_off: float = 0.2
+    r_off: float = 0.1
     p_birth: float = 0.02
-    p_survive_in_view: float = 0.98
+    p_survive_in_view: float = 0.995
     p_survive_out_of_view: float = 0.85
     motion_noise_m: float = 0.03
     # what the filter assumes of the camera (robot_sim.physics.camera's defaults, average lighting)

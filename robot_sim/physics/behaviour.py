@@ -5,7 +5,8 @@ It knows the DFSA state its C/D generator last reported, and acts on it:
   after h the robot first drives home;
 - q1 (searching): a random search — forward with a randomly wandering turn rate — with a reflex that
   turns away from anything close ahead;
-- q9 (avoiding an obstacle): turn towards the more open side until the generator says it is clear;
+- q9 (avoiding an obstacle): turn in place towards the more open side, the same way throughout,
+  until the generator says it is clear;
 - q2, q14, q17, q3 (found something): stop and choose among the enabled controllable events (a:
   approach, i: ignore) by the robot's own seeded preference;
 - q4 (approaching): steer to the latest camera detection of the target's kind;
@@ -77,6 +78,7 @@ class Behaviour:
         self.target_kind = ""
         self.target_bearing = 0.0
         self.blocked = False
+        self.avoid_turn = 0.0  # +1 / −1: the way the robot turns while avoiding, kept for the whole manoeuvre
 
     def observe_state(self, state: str, now: float) -> None:
         """The DFSA state reported by the C/D generator."""
@@ -84,6 +86,7 @@ class Behaviour:
             if FOUND_STATES.get(state):
                 self.target_kind = FOUND_STATES[state]
             self.state, self.entered, self.commanded, self.acted = state, now, None, False
+            self.avoid_turn = 0.0
 
     def step(self, now: float, sensed: dict[str, Any], enabled: Enabled) -> tuple[Command, str]:
         """This step's velocity command and the controllable event executed now ("" for none).
@@ -98,7 +101,9 @@ class Behaviour:
         if state == "q1":
             return self._search(now, sensed), ""
         if state == "q9":
-            return self._avoid(sensed), ""
+            if not self.avoid_turn:
+                self.avoid_turn = _open_side(sensed)
+            return Command(0.0, TURN_DEG_S * self.avoid_turn), ""
         if state in FOUND_STATES:
             weights = self._choices(state)
             return Command(), self._choose(now, weights, enabled)
@@ -171,9 +176,6 @@ class Behaviour:
         if reflex is not None:
             return reflex
         return Command(CRUISE_MM_S, self.wander_deg_s)
-
-    def _avoid(self, sensed: dict[str, Any]) -> Command:
-        return Command(0.0, TURN_DEG_S * _open_side(sensed))
 
     def _approach(self, sensed: dict[str, Any]) -> Command:
         camera = sensed.get("camera", {"detections": []})

@@ -23,6 +23,7 @@ SOLID = 0b1  # collision category of walls and obstacles
 ROBOT = 0b10
 SOLID_ONLY = pymunk.ShapeFilter(mask=SOLID)
 SPAWN_CLEARANCE_M = 0.6
+SUBSTEPS = 4  # pymunk steps per drive step: contacts resolve before the held velocity pushes on
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,7 @@ class World:
     def __post_init__(self) -> None:
         cfg = self.config
         self.space = pymunk.Space()
+        self.space.collision_slop = 0.005  # pymunk's default (0.1) is meant for pixels; we work in metres
         static = self.space.static_body
         corners = [(0, 0), (cfg.width_m, 0), (cfg.width_m, cfg.height_m), (0, cfg.height_m)]
         shapes: list[pymunk.Shape] = [pymunk.Segment(static, corners[k], corners[(k + 1) % 4], 0.02) for k in range(4)]
@@ -106,10 +108,11 @@ class World:
 
     def drive(self, v_m_s: float, omega_rad_s: float, dt_s: float) -> None:
         """Hold the body's velocity at (v, ω) for `dt_s`; walls and obstacles stop it."""
-        heading = self.body.angle
-        self.body.velocity = (v_m_s * math.cos(heading), v_m_s * math.sin(heading))
-        self.body.angular_velocity = omega_rad_s
-        self.space.step(dt_s)
+        for _ in range(SUBSTEPS):
+            heading = self.body.angle
+            self.body.velocity = (v_m_s * math.cos(heading), v_m_s * math.sin(heading))
+            self.body.angular_velocity = omega_rad_s
+            self.space.step(dt_s / SUBSTEPS)
 
     # -- geometry the sensors use -------------------------------------------------------------------
     def ray(self, x: float, y: float, angle_rad: float, max_range_m: float) -> float:

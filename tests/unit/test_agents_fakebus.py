@@ -318,3 +318,28 @@ def test_watch_shows_what_a_user_subscribes_to(pioneer, tmp_path):
     cells = [c.strip() for c in row.strip("│").split("│")]
     assert cells[0] == "r1" and cells[1] == str(events) and cells[4] == "1 (1)"  # events; policy 1, acked
     assert "q16" in text and "X: " in text  # the detail view lists Π̃ rows
+
+
+def test_the_physics_robot_and_its_cd_generator_talk_through_the_bus(pioneer, tmp_path):
+    network = FakeNetwork()
+    agents = [
+        EventGenAgent(EventGenConfig(("r1",), tmp_path / "events", sim="physics"), network.bus(), pioneer),
+        RobotAgent(RobotConfig(("r1",), sim="physics", speed=200.0), network.bus(), pioneer),
+    ]
+    now = 1000.0
+    for _ in range(3000):  # 3 s of wall clock, 600 s simulated
+        now += 0.001
+        for agent in agents:
+            while (sample := agent.bus.poll(0)) is not None:
+                agent.handle(sample, now)
+            agent.tick(now)
+    sensors = {s.key.rsplit("/", 1)[1] for s in network.on("lmid/r1/sensors/")}
+    assert sensors == set(messages.SENSORS)
+    events = [e for s in network.on("lmid/r1/events") if s.key == keys.events("r1")
+              for e in messages.decode_many("event", s.payload)]  # fmt: skip
+    assert len(events) > 30 and [e["seq"] for e in events] == list(range(1, len(events) + 1))
+    state = pioneer.state_names[pioneer.initial]
+    for e in events:  # one DFSA path from the initial state
+        assert e["state"] == state
+        state = pioneer.state_names[pioneer.delta[pioneer.state_index[e["state"]], pioneer.event_index[e["event"]]]]
+    assert {e["event"] for e in events} >= {"s", "o", "A"}

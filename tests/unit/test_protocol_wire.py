@@ -10,7 +10,7 @@ from protocol import keys, messages
 EXAMPLES = {
     "event": {"robot": "r1", "seq": 1, "t": 1.5, "state": "q0", "event": "s", "next": "q1", "policy": 0},
     "raw": {"robot": "r1", "t": 1.5, "state": "q0", "event": "s", "next": "q1", "policy": 0},
-    "head": {"robot": "r1", "seq": 9, "t": 2.0},
+    "head": {"robot": "r1", "seq": 9, "t": 2.0, "state": "q1"},
     "pi_tilde": {
         "robot": "r1",
         "seq": 1,

@@ -1,0 +1,97 @@
+"""The particle filter against thresholding, on the same frames with the same camera noise.
+
+The physics robot drives a seeded random search (the behaviour of DFSA state q1, with its obstacle
+reflex) for `duration_s`; every camera frame goes to a particle-filter tracker and to threshold
+trackers per kind, and the simulator's ground truth is recorded: is a target of the kind in view,
+unhidden, within `TRUTH_RANGE_M`? Spells of truth shorter than `MIN_SPELL_S` are dropped (no
+tracker should be asked to report a glimpse). `robot_sim.cd.scoring` then counts each tracker's
+spurious find/lost events, the spells it found, and its detection delay. Used by the test suite
+and by the benchmark.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from protocol.plant import Plant
+from robot_sim.cd.generator import TRACKED, _relative
+from robot_sim.cd.scoring import Score, score
+from robot_sim.cd.threshold import ThresholdTracker
+from robot_sim.cd.tracker import TargetTracker, TrackerConfig
+from robot_sim.physics.behaviour import Behaviour, BehaviourConfig
+from robot_sim.physics.camera import Camera
+from robot_sim.physics.env import PhysicsConfig, PhysicsRobot
+
+TRUTH_RANGE_M = 3.5
+MIN_SPELL_S = 1.0
+
+
+def tracking_trial(
+    plant: Plant, seed: int, duration_s: float, confirm_frames: tuple[int, ...] = (1,)
+) -> dict[str, dict[str, Score]]:
+    """{"particle": {kind: Score}, "threshold-k": {kind: Score} for each k} over `duration_s`."""
+    config = PhysicsConfig()
+    robot_seed, behaviour_seed, tracker_seed = np.random.SeedSequence(seed).spawn(3)
+    robot = PhysicsRobot(config)
+    sensed, _ = robot.reset(seed=int(robot_seed.generate_state(1)[0]))
+    world = robot.world
+    if world is None:
+        raise RuntimeError("reset() built no world")
+    behaviour = Behaviour(plant, BehaviourConfig(), np.random.default_rng(behaviour_seed), config.world.home)
+    behaviour.observe_state("q1", 0.0)
+    camera = Camera(config.camera)
+    trackers: dict[str, dict[str, TargetTracker | ThresholdTracker]] = {
+        "particle": {
+            k: TargetTracker(TrackerConfig(), r)
+            for k, r in zip(TRACKED, np.random.default_rng(tracker_seed).spawn(len(TRACKED)), strict=True)
+        },
+        **{f"threshold-{n}": {k: ThresholdTracker(n) for k in TRACKED} for n in confirm_frames},
+    }
+    flags: dict[str, dict[str, list[bool]]] = {m: {k: [] for k in TRACKED} for m in trackers}
+    truth: dict[str, list[bool]] = {k: [] for k in TRACKED}
+    times: list[float] = []
+    latest = dict(sensed)
+    pose = world.pose
+    for _ in range(round(duration_s / 0.1)):
+        frame = sensed.get("camera")
+        if frame is not None:
+            times.append(frame["t"])
+            seen = [(lm[0], camera.in_view(world, lm)) for lm in world.landmarks()]
+            motion = _relative(pose, world.pose)
+            pose = world.pose
+            for kind in TRACKED:
+                truth[kind].append(any(k == kind and v is not None and v[1] <= TRUTH_RANGE_M for k, v in seen))
+                detections = [(d["bearing_rad"], d["range_m"]) for d in frame["detections"] if d["kind"] == kind]
+                for method, per_kind in trackers.items():
+                    flags[method][kind].append(per_kind[kind].step(motion, detections))
+        command, _ = behaviour.step(robot.now, latest, lambda s, e: True)
+        sensed, *_ = robot.step(command)
+        latest.update(sensed)
+    t = np.array(times)
+    clean = {k: _drop_short(t, np.array(v)) for k, v in truth.items()}
+    return {m: {k: score(t, clean[k], np.array(f[k])) for k in TRACKED} for m, f in flags.items()}
+
+
+def _drop_short(times: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Truth with visible spells shorter than MIN_SPELL_S set to not visible."""
+    out = truth.copy()
+    edges = np.flatnonzero(np.diff(np.r_[False, truth, False].astype(int)))
+    for start, end in zip(edges[::2], edges[1::2], strict=True):
+        if times[end - 1] - times[start] < MIN_SPELL_S:
+            out[start:end] = False
+    return out
+
+
+def summary(scores: dict[str, dict[str, Score]]) -> dict[str, dict[str, float]]:
+    """Per method, pooled over kinds: spurious events, spells, spells found, mean detection delay (s)."""
+    out = {}
+    for method, per_kind in scores.items():
+        found = sum(s.found for s in per_kind.values())
+        delay = sum(s.mean_delay_s * s.found for s in per_kind.values() if s.found)
+        out[method] = {
+            "spurious": float(sum(s.spurious for s in per_kind.values())),
+            "spells": float(sum(s.spells for s in per_kind.values())),
+            "found": float(found),
+            "mean_delay_s": delay / found if found else float("nan"),
+        }
+    return out

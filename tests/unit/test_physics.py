@@ -1,0 +1,171 @@
+"""The physics robot: velocity model, world and sensors, behaviour, C/D generator, whole missions."""
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+
+from protocol.errors import InputError, PlantError
+from robot_sim.cd.generator import CDConfig, CDGenerator
+from robot_sim.cd.scoring import score
+from robot_sim.cd.threshold import ThresholdTracker
+from robot_sim.cd.tracker import TargetTracker, TrackerConfig
+from robot_sim.eventgen import Rejected
+from robot_sim.mission import Mission
+from robot_sim.physics import velocity_model as vm
+from robot_sim.physics.env import Command, PhysicsConfig, PhysicsRobot
+from robot_sim.physics.velocity_model import VelocityModel, VelocityModelConfig
+from robot_sim.pilot import MissionConfig
+from robot_sim.tracking_trial import summary, tracking_trial
+
+PRINTED_A = [0.8579, 0.0958, 0.3488, 0.0118, 0.0012, 0.6882, 0.1532, 0.0540,
+             0.1415, 0.3104, 0.6644, 0.5791, 0.0893, 0.2350, 0.3603, 0.6374]  # fmt: skip
+
+
+def test_the_velocity_model_has_the_papers_magnitudes_is_stable_and_tracks_its_command():
+    np.testing.assert_allclose(np.abs(vm.A).ravel(), PRINTED_A)
+    assert max(abs(np.linalg.eigvals(vm.A))) < 0.9
+    gain = vm.C @ np.linalg.solve(np.eye(4) - vm.A, vm.B)
+    np.testing.assert_allclose(gain, np.eye(2), atol=0.025)
+    model = VelocityModel(VelocityModelConfig(friction_noise=0.0), np.random.default_rng(0))
+    for _ in range(60):
+        v, omega = model.step(200.0, 30.0)
+    # the steady state is the DC gain applied to the command: within 2.5 % plus the small cross-coupling
+    assert v == pytest.approx(200.0, rel=0.03) and omega == pytest.approx(30.0, abs=2.5)
+
+
+def test_the_velocity_model_keeps_the_papers_limits():
+    model = VelocityModel(VelocityModelConfig(friction_noise=0.2), np.random.default_rng(1))
+    outputs = np.array([model.step(5000.0, -900.0) for _ in range(200)])
+    assert np.all(np.abs(outputs[:, 0]) <= 300.0) and np.all(np.abs(outputs[:, 1]) <= 80.0)
+
+
+def test_same_seed_same_run_and_every_sensor_at_its_rate():
+    def rollout(seed):
+        robot = PhysicsRobot()
+        obs, _ = robot.reset(seed=seed)
+        trace = []
+        for k in range(50):
+            obs, *_ = robot.step(Command(250.0, 20.0 * math.sin(k / 7)))
+            trace.append(obs)
+        return trace
+
+    a, b = rollout(7), rollout(7)
+    assert a == b and rollout(8) != a
+    counts = {name: sum(name in obs for obs in a) for name in ("odometry", "sonar", "laser", "camera", "gripper")}
+    assert counts == {"odometry": 50, "sonar": 50, "laser": 25, "camera": 50, "gripper": 50}
+
+
+def test_walls_stop_the_robot_and_the_sonar_sees_them():
+    robot = PhysicsRobot()
+    robot.reset(seed=0)
+    world = robot.world
+    world.place_robot(1.0, 1.0, math.pi)  # facing the left wall, 1 m away
+    for _ in range(100):
+        obs, *_ = robot.step(Command(300.0, 0.0))
+    x, _, _ = world.pose
+    assert 0.2 <= x <= 0.3  # the hull (radius 0.25 m) rests against the wall at x = 0
+    ahead = [r for a, r in zip(obs["sonar"]["angles_rad"], obs["sonar"]["ranges_m"], strict=True) if abs(a) < 0.2]
+    assert min(ahead) == pytest.approx(x, abs=0.08)  # ranges are measured from the robot's centre
+    assert obs["laser"]["ranges_m"][90] == pytest.approx(x, abs=0.05)
+
+
+def test_bad_physics_config_is_refused():
+    from robot_sim.physics.sonar import SonarConfig
+
+    with pytest.raises(InputError, match="divide"):
+        PhysicsConfig(sonar=SonarConfig(rate_hz=3.0))
+    with pytest.raises(InputError, match="unknown sensors"):
+        PhysicsConfig(sensors=("radar",))
+    with pytest.raises(InputError, match="reset"):
+        PhysicsRobot().step(Command())
+
+
+def test_the_particle_filter_confirms_a_steady_target_and_ignores_lone_false_detections():
+    rng = np.random.default_rng(3)
+    tracker = TargetTracker(TrackerConfig(), rng)
+    lone = [tracker.step((0, 0, 0), [(0.1, 2.0)] if k == 5 else []) for k in range(30)]
+    assert not any(lone)
+    steady = [
+        tracker.step((0, 0, 0), [(0.1 + rng.normal(0, 0.03), 2.0)] if rng.random() < 0.7 else []) for _ in range(30)
+    ]
+    assert steady[-1] and sum(a != b for a, b in itertools.pairwise(steady)) <= 1
+    bearing, range_m = tracker.estimate()
+    assert bearing == pytest.approx(0.1, abs=0.05) and range_m == pytest.approx(2.0, rel=0.1)
+
+
+def test_scoring_counts_flicker_and_delay():
+    times = np.arange(10) * 0.1
+    truth = np.array([0, 0, 1, 1, 1, 1, 1, 0, 0, 0], bool)
+    clean = score(times, truth, np.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0], bool))
+    assert clean.spurious == 0 and clean.found == 1 and clean.mean_delay_s == pytest.approx(0.1)
+    flicker = score(times, truth, np.array([1, 0, 1, 0, 1, 1, 1, 0, 0, 0], bool))
+    assert flicker.spurious == 4  # a find before the spell, its lost, a lost and a re-find inside it
+
+
+def test_the_particle_filter_cuts_spurious_events_fivefold_at_no_greater_delay(pioneer):
+    """The threshold baseline here waits for 2 frames in a row, so that its delay is no shorter."""
+    result = summary(tracking_trial(pioneer, seed=1, duration_s=600, confirm_frames=(1, 2)))
+    pf, matched, raw = result["particle"], result["threshold-2"], result["threshold-1"]
+    assert pf["mean_delay_s"] <= matched["mean_delay_s"]
+    assert matched["spurious"] >= 5 * pf["spurious"]
+    assert raw["spurious"] >= 10 * pf["spurious"]
+
+
+def test_commands_decided_in_a_state_the_generator_left_are_refused(pioneer):
+    cd = CDGenerator(pioneer, CDConfig(), np.random.default_rng(0))
+    assert cd.state_name == "q0"
+    with pytest.raises(Rejected) as info:
+        cd.command("q1", "s")
+    assert info.value.reason == "stale_command"
+    with pytest.raises(Rejected, match="uncontrollable"):
+        cd.command("q0", "o")
+    state, event = cd.command("q0", "s")
+    assert (pioneer.state_names[state], pioneer.event_names[event], cd.state_name) == ("q0", "s", "q1")
+
+
+def test_a_plant_without_the_missions_transitions_is_refused(pioneer):
+    from protocol.plant_io import plant_from_mapping, plant_to_mapping
+
+    mapping = plant_to_mapping(pioneer)
+    mapping["transitions"] = [t for t in mapping["transitions"] if t["event"] != "T"]
+    with pytest.raises(PlantError, match="q1 --T-->"):
+        CDGenerator(plant_from_mapping(mapping), CDConfig(), np.random.default_rng(0))
+
+
+@pytest.fixture(scope="module")
+def long_mission(pioneer):
+    mission = Mission(pioneer, MissionConfig(), seed=12)  # seed 11 delivers nothing in 30 min: see README
+    return mission.run(1800.0)
+
+
+def test_missions_complete_and_their_events_are_dfsa_paths(pioneer, long_mission):
+    record = long_mission
+    assert len(record.delivered) >= 2  # mission cycles: explore, approach, grab, find the goal, drop
+    assert record.events[0][1] == pioneer.state_names[pioneer.initial]
+    for (_, s, e, n), (_, s2, _, _) in itertools.pairwise(record.events):
+        assert pioneer.state_names[pioneer.delta[pioneer.state_index[s], pioneer.event_index[e]]] == n
+        assert s2 == n  # each event starts where the last one ended
+    assert record.rejected == 0
+
+
+def test_a_disabled_command_is_never_executed(pioneer):
+    disabled = frozenset({("q14", "i"), ("q2", "i"), ("q17", "i")})
+    record = Mission(pioneer, MissionConfig(), seed=11).run(900.0, policy_for=lambda _: disabled)
+    executed = {(s, e) for _, s, e, _ in record.events}
+    assert not executed & disabled and ("q14", "a") in executed
+
+
+def test_same_seed_same_mission(pioneer):
+    a = Mission(pioneer, MissionConfig(), seed=5).run(120.0)
+    b = Mission(pioneer, MissionConfig(), seed=5).run(120.0)
+    assert a.events == b.events and a.path == b.path
+
+
+def test_threshold_tracker_needs_its_frames_in_a_row():
+    tracker = ThresholdTracker(confirm_frames=2)
+    flags = [tracker.step((0, 0, 0), d) for d in ([(0, 1)], [], [(0, 1)], [(0, 1)], [], [(0, 1)], [], [])]
+    assert flags == [False, False, False, True, True, True, True, False]
+    with pytest.raises(InputError):
+        ThresholdTracker(0)
