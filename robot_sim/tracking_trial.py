@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from protocol.plant import Plant
-from robot_sim.cd.generator import TRACKED, _relative
+from robot_sim.cd.generator import TRACKED, relative_motion
 from robot_sim.cd.scoring import Score, score
 from robot_sim.cd.threshold import ThresholdTracker
 from robot_sim.cd.tracker import TargetTracker, TrackerConfig
@@ -57,7 +57,7 @@ def tracking_trial(
         if frame is not None:
             times.append(frame["t"])
             seen = [(lm[0], camera.in_view(world, lm)) for lm in world.landmarks()]
-            motion = _relative(pose, world.pose)
+            motion = relative_motion(pose, world.pose)
             pose = world.pose
             for kind in TRACKED:
                 truth[kind].append(any(k == kind and v is not None and v[1] <= TRUTH_RANGE_M for k, v in seen))

@@ -137,7 +137,7 @@ class CDGenerator:
     def _camera(self, detections: list[dict[str, Any]]) -> None:
         motion = (0.0, 0.0, 0.0)
         if self.pose is not None and self.frame_pose is not None:
-            motion = _relative(self.frame_pose, self.pose)
+            motion = relative_motion(self.frame_pose, self.pose)
         self.frame_pose = self.pose
         for kind, tracker in self.trackers.items():
             seen = [(d["bearing_rad"], d["range_m"]) for d in detections if d["kind"] == kind]
@@ -205,7 +205,10 @@ def _laser_angles(scan: dict[str, Any]) -> list[float]:
     return [scan["angle_min_rad"] + k * scan["angle_increment_rad"] for k in range(len(scan["ranges_m"]))]
 
 
-def _relative(before: tuple[float, float, float], after: tuple[float, float, float]) -> tuple[float, float, float]:
+Pose = tuple[float, float, float]
+
+
+def relative_motion(before: Pose, after: Pose) -> Pose:
     """The motion from pose `before` to pose `after`, in the frame of `before`: (dx, dy, dθ)."""
     x0, y0, h0 = before
     x1, y1, h1 = after
