@@ -34,6 +34,7 @@ AGENTS = {
     "estimator": ("agents.estimator", "identify Π̃ and μ per robot and publish the estimates"),
     "supervisor": ("agents.supervisor", "synthesise and publish the optimal policy per robot"),
     "watch": ("agents.watch", "live terminal view of estimates and policies"),
+    "plot": ("agents.plot", "PNG pictures: a physics run's world and path, Π̃ convergence from an event log"),
 }
 EXIT_FAILURE = 1
 
@@ -178,7 +179,7 @@ def _solve(args: argparse.Namespace) -> int:
 def _identify(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
     config = StoppingConfig(epsilon=args.epsilon, lam=args.lam, eta=args.eta)
-    with _LazyProgress(args.events, "identifying") as progress:
+    with LazyProgress(args.events, "identifying") as progress:
         report = identify_report(plant, args.events, args.seed, config, progress.update)
     if args.json:
         print(json.dumps(report))
@@ -234,7 +235,7 @@ def _or_dash(value: Any, missing: str = "—") -> str:
     return missing if value is None else str(value)
 
 
-class _LazyProgress:
+class LazyProgress:
     """A progress bar on stderr that appears only once the work will take over a second."""
 
     def __init__(self, total: int, label: str) -> None:
@@ -243,7 +244,7 @@ class _LazyProgress:
         self.bar: Progress | None = None
         self.task: Any = None
 
-    def __enter__(self) -> _LazyProgress:
+    def __enter__(self) -> LazyProgress:
         return self
 
     def update(self, done: int) -> None:

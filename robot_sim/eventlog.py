@@ -4,7 +4,8 @@ Records are msgpack event maps appended to one file. Each batch is committed (fl
 OS) before its events are published, so a killed process loses nothing it published; `fsync_interval_s`
 bounds what a power cut could lose. On open, the file is scanned: the last seq and the DFSA state
 are recovered, so a restarted generator continues the sequence, and a torn final record (a kill
-in mid-write) is cut off. `read_after(seq)` serves replays to estimators that missed events.
+in mid-write) is cut off. `read_after(seq)` serves replays to estimators that missed events;
+`scan(path)` reads a log without touching it (`lmid plot convergence` reads a live one so).
 """
 
 from __future__ import annotations
@@ -12,9 +13,25 @@ from __future__ import annotations
 import os
 from array import array
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any
 
 import msgpack
+
+
+def scan(path: Path) -> Iterator[tuple[int, int, dict[str, Any]]]:
+    """(start, end, record) of every whole record of a log, read-only; stops at a torn tail."""
+    with open(path, "rb") as f:
+        unpacker = msgpack.Unpacker(f, raw=False)
+        start = 0
+        while True:
+            try:
+                record = unpacker.unpack()
+            except (msgpack.OutOfData, msgpack.UnpackException, ValueError):
+                return
+            end = unpacker.tell()
+            yield start, end, record
+            start = end
 
 
 class EventLog:
@@ -38,18 +55,10 @@ class EventLog:
         if not self.path.exists():
             return
         good = 0
-        with open(self.path, "rb") as f:
-            unpacker = msgpack.Unpacker(f, raw=False)
-            while True:
-                try:
-                    record = unpacker.unpack()
-                except msgpack.OutOfData:
-                    break
-                except (msgpack.UnpackException, ValueError):
-                    break
-                self.offsets.append(good)
-                good = unpacker.tell()
-                self.last_event = record
+        for offset, end, record in scan(self.path):
+            self.offsets.append(offset)
+            good = end
+            self.last_event = record
         if good < self.path.stat().st_size:
             os.truncate(self.path, good)
 

@@ -36,7 +36,11 @@ class PhysicsPilot:
         self.sensed, _ = self.robot.reset(seed=int(robot_seed.generate_state(1)[0]))
         self.world: World = self.robot.world  # type: ignore[assignment]  # reset() built it
         self.behaviour = Behaviour(
-            plant, config.behaviour, np.random.default_rng(behaviour_seed), config.physics.world.home
+            plant,
+            config.behaviour,
+            np.random.default_rng(behaviour_seed),
+            config.physics.world.home,
+            config.physics.world.goal,
         )
         self.latest: dict[str, Any] = dict(self.sensed)
         self.disabled: Disabled = frozenset()

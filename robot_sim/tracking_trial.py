@@ -37,7 +37,9 @@ def tracking_trial(
     world = robot.world
     if world is None:
         raise RuntimeError("reset() built no world")
-    behaviour = Behaviour(plant, BehaviourConfig(), np.random.default_rng(behaviour_seed), config.world.home)
+    behaviour = Behaviour(
+        plant, BehaviourConfig(), np.random.default_rng(behaviour_seed), config.world.home, config.world.goal
+    )
     behaviour.observe_state("q1", 0.0)
     camera = Camera(config.camera)
     trackers: dict[str, dict[str, TargetTracker | ThresholdTracker]] = {

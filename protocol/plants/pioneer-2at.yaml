@@ -15,7 +15,8 @@
 #   - transitions the mission implies but that have pi = 0 in the print. They stay in the DFSA so that
 #     a physical robot producing them is still a valid plant: q11 --P--> q13, q12 --Q--> q13,
 #     q17 --x--> q10, q7 --h--> q0 (return home after a delivery), q9 --v--> q9 (the avoid command
-#     while avoiding) and q8 --y--> q10 (losing the grabbed object).
+#     while avoiding), q8 --y--> q10 (losing the grabbed object) and q3 --l--> q10 (a robot that may
+#     not ignore the object it found while full goes on and loses sight of it).
 # The zero-pi transitions change no measure. The open-loop mu is
 #   q0 0.323771, q1 0.340812, q2 0.410380, q3 0.044684, q4 0.651440, q5 1.014204, q6 0.653204,
 #   q7 1.123771, q8 0.723771, q9 0.308354, q10 0.123771, q11 1.067583, q12 0.687583, q13 -0.676229,
@@ -79,6 +80,7 @@ transitions:
   - {from: q2,  event: "a", to: q4,  pi: 0.4396}
   - {from: q2,  event: "i", to: q16, pi: 0.5104}
   - {from: q3,  event: "i", to: q16, pi: 0.9500}   # reconstructed row
+  - {from: q3,  event: "l", to: q10, pi: 0.0}      # reconstructed, zero pi
   - {from: q4,  event: "c", to: q5,  pi: 0.3760}
   - {from: q4,  event: "w", to: q6,  pi: 0.3760}
   - {from: q4,  event: "l", to: q10, pi: 0.1979}

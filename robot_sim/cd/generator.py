@@ -4,7 +4,9 @@ It tracks the DFSA state and emits only transitions of the plant:
 - from the trackers (found when `confirmed` turns on, lost when it turns off):
   q1 --W/X--> q14/q2 (object 1/2 found, gripper empty), q1 --T--> q17 (goal found, carrying),
   q1 --C--> q3 (object found, carrying), q4 --l--> q10 (approached target lost),
-  q17 --x--> q10 (goal lost before the robot decided), q16 --X--> q16 (a new object 2 while ignoring);
+  q17 --x--> q10 (goal lost before the robot decided), q3 --l--> q10 (the object seen while full is
+  out of sight, when the policy kept the robot from ignoring it), q16 --X--> q16 (a new object 2
+  while ignoring);
 - from the approached target's estimated range: q4 --w--> q6 (reached an object, empty),
   q4 --c--> q5 (reached the goal, carrying);
 - from the obstacle filter: q1 --o--> q9, q9 --A--> q1 when clear, q9 --o--> q9 while still blocked
@@ -12,9 +14,10 @@ It tracks the DFSA state and emits only transitions of the plant:
 - from the gripper's outcomes: q12 --q/Q--> q8/q13, q11 --p/P--> q7/q13;
 - from the robot's commands (the controllable events a d g h i s v), checked by `command`: a
   command decided in a state the generator has left is stale and refused.
-A target the robot chose to ignore is muted until its tracker loses it, so the robot does not find
-the same object again at once. The DFSA's y (losing a carried object) is never produced: the
-simulated gripper does not slip.
+A target the robot chose to ignore is remembered where it was (its estimate, placed in the world by
+odometry) for `ignore_memory_s`: a sighting of that kind within `ignore_radius_m` of the place is not
+found again, so the robot does not loop on the same object. The DFSA's y (losing a carried object)
+is never produced: the simulated gripper does not slip.
 """
 
 from __future__ import annotations
@@ -38,7 +41,7 @@ NEEDED = (  # every transition the generator emits or the behaviour commands
     ("q0", "s"), ("q2", "a"), ("q2", "i"), ("q3", "i"), ("q5", "d"), ("q6", "g"), ("q7", "s"), ("q7", "h"),
     ("q8", "s"), ("q10", "s"), ("q13", "s"), ("q14", "a"), ("q14", "i"), ("q17", "a"), ("q17", "i"), ("q16", "s"),
     ("q1", "W"), ("q1", "X"), ("q1", "T"), ("q1", "C"), ("q1", "o"), ("q9", "A"), ("q9", "o"),
-    ("q4", "l"), ("q4", "w"), ("q4", "c"), ("q17", "x"), ("q16", "X"),
+    ("q3", "l"), ("q4", "l"), ("q4", "w"), ("q4", "c"), ("q17", "x"), ("q16", "X"),
     ("q12", "q"), ("q12", "Q"), ("q11", "p"), ("q11", "P"),
 )  # fmt: skip
 
@@ -51,12 +54,21 @@ class CDConfig:
     reach_object_m: float = 0.45
     reach_goal_m: float = 0.45
     avoid_repeat_s: float = 2.0
+    ignore_memory_s: float = 60.0
+    ignore_radius_m: float = 1.0
 
     def __post_init__(self) -> None:
         if self.tracking not in TRACKING:
             raise InputError(f"{self.tracking!r} is not a tracking method; choose one of {TRACKING}")
-        if min(self.reach_object_m, self.reach_goal_m, self.avoid_repeat_s) <= 0:
-            raise InputError("reach distances and avoid_repeat_s must be positive")
+        sizes = (
+            self.reach_object_m,
+            self.reach_goal_m,
+            self.avoid_repeat_s,
+            self.ignore_memory_s,
+            self.ignore_radius_m,
+        )
+        if min(sizes) <= 0:
+            raise InputError("reach distances, avoid_repeat_s and the ignore memory must be positive")
 
 
 def check_plant(plant: Plant) -> Plant:
@@ -85,7 +97,7 @@ class CDGenerator:
         self.holding = ""
         self.results = 0
         self.approach = ""  # the kind being approached
-        self.muted: set[str] = set()
+        self.ignored: list[tuple[str, float, float, float]] = []  # (kind, x, y, until)
         self.avoid_since = 0.0
         self.now = 0.0
 
@@ -126,7 +138,8 @@ class CDGenerator:
         if plant.delta[self.state, e] < 0:
             raise Rejected("no_transition", f"{state} --{event}--> is not in the plant")
         if event == "i":
-            self.muted |= {k for k in TRACKED if self.trackers[k].confirmed}
+            until = self.now + self.config.ignore_memory_s
+            self.ignored += [(k, *self._place(k), until) for k in TRACKED if self.trackers[k].confirmed]
         if event == "a" and state == "q17":
             self.approach = "goal"
         out: list[tuple[int, int]] = []
@@ -143,8 +156,7 @@ class CDGenerator:
             seen = [(d["bearing_rad"], d["range_m"]) for d in detections if d["kind"] == kind]
             self.was_confirmed[kind] = tracker.confirmed
             tracker.step(motion, seen)
-            if not tracker.confirmed:
-                self.muted.discard(kind)
+        self.ignored = [entry for entry in self.ignored if entry[3] > self.now]
 
     def _gripper(self, result: str, out: list[tuple[int, int]]) -> None:
         outcome = {("q12", "grabbed"): "q", ("q12", "grab_failed"): "Q", ("q11", "dropped"): "p",
@@ -154,7 +166,7 @@ class CDGenerator:
 
     def _observe(self, out: list[tuple[int, int]]) -> None:
         state = self.state_name
-        live = {k for k, t in self.trackers.items() if t.confirmed and k not in self.muted}
+        live = {k for k, t in self.trackers.items() if t.confirmed and not self._is_ignored(k)}
         if state == "q1":
             if self.obstacle.blocked:
                 self.avoid_since = self.now
@@ -186,9 +198,24 @@ class CDGenerator:
                     self._fire("c" if self.approach == "goal" else "w", out)
         elif state == "q17" and not self.trackers["goal"].confirmed:
             self._fire("x", out)
+        elif state == "q3" and not live & {"object1", "object2"}:
+            self._fire("l", out)
         elif state == "q16" and "object2" in live and not self.was_confirmed["object2"]:
             self.was_confirmed["object2"] = True  # one X per new sighting
             self._fire("X", out)
+
+    def _place(self, kind: str) -> tuple[float, float]:
+        """Where the tracker of `kind` puts its target, in world coordinates."""
+        bearing, range_m = self.trackers[kind].estimate()
+        x, y, heading = self.pose or (0.0, 0.0, 0.0)
+        return x + range_m * float(np.cos(heading + bearing)), y + range_m * float(np.sin(heading + bearing))
+
+    def _is_ignored(self, kind: str) -> bool:
+        if not self.ignored:
+            return False
+        x, y = self._place(kind)
+        radius = self.config.ignore_radius_m
+        return any(k == kind and (x - ix) ** 2 + (y - iy) ** 2 <= radius**2 for k, ix, iy, _ in self.ignored)
 
     def _fire(self, event: str, out: list[tuple[int, int]]) -> None:
         e = self.plant.event_index[event]

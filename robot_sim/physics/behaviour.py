@@ -4,7 +4,8 @@ It knows the DFSA state its C/D generator last reported, and acts on it:
 - q0, q7, q8, q10, q13: decide the next command (s, or h after a delivery) and go on searching;
   after h the robot first drives home;
 - q1 (searching): a random search — forward with a randomly wandering turn rate — with a reflex that
-  turns away from anything close ahead;
+  turns away from anything close ahead; while carrying an object the search leans towards where the
+  robot knows the goal to be (it must still see the goal to find it);
 - q9 (avoiding an obstacle): turn in place towards the more open side, the same way throughout,
   until the generator says it is clear;
 - q2, q14, q17, q3 (found something): stop and choose among the enabled controllable events (a:
@@ -13,7 +14,8 @@ It knows the DFSA state its C/D generator last reported, and acts on it:
 - q6 / q5: command g / d; q12 / q11: work the gripper once and wait for its outcome;
 - q16 (ignoring): turn away for `ignore_s`, then command s.
 A controllable event the policy disables in the current state is never executed; if every
-command of a decision state is disabled the robot waits there (and says so in `blocked`).
+command of a decision state is disabled the robot goes on with its search (and says so in
+`blocked`), so that it does not stand still forever.
 A command not answered by a state change within `retry_s` is issued again (it may have been lost).
 """
 
@@ -33,6 +35,8 @@ from robot_sim.physics.env import Command
 CRUISE_MM_S = 250.0
 TURN_DEG_S = 60.0
 REFLEX_M = 0.7
+WANDER_DEG_S = 12.0  # gentle turns: long sweeps cover the arena; tight ones circle in place
+GOAL_LEAN_DEG_S = 20.0
 HOME_REACHED_M = 0.5
 FOUND_STATES = {"q2": "object2", "q14": "object1", "q17": "goal", "q3": ""}
 
@@ -62,10 +66,16 @@ Enabled = Callable[[str, str], bool]
 
 class Behaviour:
     def __init__(
-        self, plant: Plant, config: BehaviourConfig, rng: np.random.Generator, home: tuple[float, float]
+        self,
+        plant: Plant,
+        config: BehaviourConfig,
+        rng: np.random.Generator,
+        home: tuple[float, float],
+        goal: tuple[float, float],
     ) -> None:
         self.plant = plant
         self.home = home
+        self.goal = goal
         self.config = config
         self.rng = rng
         self.state = ""  # the DFSA state last reported
@@ -105,8 +115,10 @@ class Behaviour:
                 self.avoid_turn = _open_side(sensed)
             return Command(0.0, TURN_DEG_S * self.avoid_turn), ""
         if state in FOUND_STATES:
-            weights = self._choices(state)
-            return Command(), self._choose(now, weights, enabled)
+            event = self._choose(now, self._choices(state), enabled)
+            if self.blocked:  # the policy allows nothing here: go on searching (q3 then loses the object)
+                return self._search(now, sensed), ""
+            return Command(), event
         if state == "q4":
             return self._approach(sensed), ""
         if state in ("q6", "q5"):
@@ -170,12 +182,17 @@ class Behaviour:
     # -- motion --------------------------------------------------------------------------------
     def _search(self, now: float, sensed: dict[str, Any]) -> Command:
         if now >= self.next_wander:
-            self.wander_deg_s = float(self.rng.uniform(-35.0, 35.0))
+            self.wander_deg_s = float(self.rng.uniform(-WANDER_DEG_S, WANDER_DEG_S))
             self.next_wander = now + float(self.rng.exponential(self.config.wander_change_s))
         reflex = _reflex(sensed)
         if reflex is not None:
             return reflex
-        return Command(CRUISE_MM_S, self.wander_deg_s)
+        turn = self.wander_deg_s
+        if sensed.get("gripper", {}).get("holding"):  # carrying: the search leans towards where the goal is
+            turn += float(
+                np.clip(math.degrees(_bearing_to(self.goal, sensed)) * 0.5, -GOAL_LEAN_DEG_S, GOAL_LEAN_DEG_S)
+            )
+        return Command(CRUISE_MM_S, turn)
 
     def _approach(self, sensed: dict[str, Any]) -> Command:
         camera = sensed.get("camera", {"detections": []})
@@ -190,15 +207,19 @@ class Behaviour:
         return Command(speed * max(0.0, math.cos(self.target_bearing)), turn)
 
     def _home(self, sensed: dict[str, Any]) -> Command:
-        odo = sensed["odometry"]
-        home = self.home
-        bearing = math.atan2(home[1] - odo["y_m"], home[0] - odo["x_m"]) - odo["heading_rad"]
-        bearing = (bearing + math.pi) % (2 * math.pi) - math.pi
+        bearing = _bearing_to(self.home, sensed)
         reflex = _reflex(sensed)
         if reflex is not None:
             return reflex
         turn = float(np.clip(math.degrees(bearing) * 2.0, -TURN_DEG_S, TURN_DEG_S))
         return Command(CRUISE_MM_S * max(0.0, math.cos(bearing)), turn)
+
+
+def _bearing_to(point: tuple[float, float], sensed: dict[str, Any]) -> float:
+    """The bearing of a known place from the robot's odometry pose, in (−π, π]."""
+    odo = sensed["odometry"]
+    bearing = math.atan2(point[1] - odo["y_m"], point[0] - odo["x_m"]) - odo["heading_rad"]
+    return (bearing + math.pi) % (2 * math.pi) - math.pi
 
 
 def _front(sensed: dict[str, Any]) -> float:
