@@ -2,11 +2,11 @@
 
 The physics robot drives a seeded random search (the behaviour of DFSA state q1, with its obstacle
 reflex) for `duration_s`; every camera frame goes to a particle-filter tracker and to threshold
-trackers per kind, and the simulator's ground truth is recorded: is a target of the kind in view,
-unhidden, within `TRUTH_RANGE_M`? Spells of truth shorter than `MIN_SPELL_S` are dropped (no
-tracker should be asked to report a glimpse). `robot_sim.cd.scoring` then counts each tracker's
-spurious find/lost events, the spells it found, and its detection delay. Used by the test suite
-and by the benchmark.
+trackers per kind, and the simulator's ground truth is recorded: is a target of the kind in view
+(unhidden, in the camera's range), and is one near (within `TRUTH_RANGE_M`)? Spells of "near"
+shorter than `MIN_SPELL_S` are dropped (no tracker should be asked to report a glimpse).
+`robot_sim.cd.scoring` then counts each tracker's spurious find/lost events, the spells it found,
+and its detection delay. Used by the test suite and by the benchmark.
 """
 
 from __future__ import annotations
@@ -50,7 +50,8 @@ def tracking_trial(
         **{f"threshold-{n}": {k: ThresholdTracker(n) for k in TRACKED} for n in confirm_frames},
     }
     flags: dict[str, dict[str, list[bool]]] = {m: {k: [] for k in TRACKED} for m in trackers}
-    truth: dict[str, list[bool]] = {k: [] for k in TRACKED}
+    in_view: dict[str, list[bool]] = {k: [] for k in TRACKED}
+    near: dict[str, list[bool]] = {k: [] for k in TRACKED}
     times: list[float] = []
     latest = dict(sensed)
     pose = world.pose
@@ -62,7 +63,9 @@ def tracking_trial(
             motion = relative_motion(pose, world.pose)
             pose = world.pose
             for kind in TRACKED:
-                truth[kind].append(any(k == kind and v is not None and v[1] <= TRUTH_RANGE_M for k, v in seen))
+                ranges = [v[1] for k, v in seen if k == kind and v is not None]
+                in_view[kind].append(bool(ranges))
+                near[kind].append(bool(ranges) and min(ranges) <= TRUTH_RANGE_M)
                 detections = [(d["bearing_rad"], d["range_m"]) for d in frame["detections"] if d["kind"] == kind]
                 for method, per_kind in trackers.items():
                     flags[method][kind].append(per_kind[kind].step(motion, detections))
@@ -70,8 +73,10 @@ def tracking_trial(
         sensed, *_ = robot.step(command)
         latest.update(sensed)
     t = np.array(times)
-    clean = {k: _drop_short(t, np.array(v)) for k, v in truth.items()}
-    return {m: {k: score(t, clean[k], np.array(f[k])) for k in TRACKED} for m, f in flags.items()}
+    spells = {k: _drop_short(t, np.array(v)) for k, v in near.items()}
+    return {
+        m: {k: score(t, np.array(in_view[k]), spells[k], np.array(f[k])) for k in TRACKED} for m, f in flags.items()
+    }
 
 
 def _drop_short(times: np.ndarray, truth: np.ndarray) -> np.ndarray:

@@ -52,7 +52,7 @@ class CDConfig:
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     obstacle: ObstacleConfig = field(default_factory=ObstacleConfig)
     reach_object_m: float = 0.45
-    reach_goal_m: float = 0.45
+    reach_goal_m: float = 0.3
     avoid_repeat_s: float = 2.0
     ignore_memory_s: float = 60.0
     ignore_radius_m: float = 1.0

@@ -1,11 +1,14 @@
 """How clean a tracker's find/lost events are, against the simulator's ground truth.
 
-The truth for a kind is "visible": some target of the kind is in the camera's field of view, not
-hidden, and within `truth_range_m`. A find event is genuine when it is the first within a visible
-spell (or within `tolerance_s` after the spell ends), and a lost event when it follows a find
-within a spell and comes once nothing is visible; every other event is spurious — the
-flicker between "find" and "lost" that noise causes. The detection delay is the time from the
-start of a visible spell to its genuine find.
+Two truths per camera frame: `in_view` (a target of the kind is in the field of view, unhidden,
+within the camera's range) and `near` (the same within a shorter range, where every tracker should
+report it). Spells of `near` are what must be found.
+- A find is genuine when a target is in view and it is the first find of that stretch of being in
+  view; a find with nothing in view, or a re-find in the same stretch, is spurious.
+- A lost is genuine once no target is near; dropping a target that is near is spurious.
+- A spell is found when the tracker is confirmed at some frame of it; its delay is the time from the
+  spell's start to the first such frame (zero when the tracker found it earlier, farther away).
+Spurious events are the flicker between "find" and "lost" that noise causes.
 """
 
 from __future__ import annotations
@@ -19,44 +22,29 @@ import numpy as np
 class Score:
     events: int
     spurious: int
-    spells: int  # visible spells
-    found: int  # spells with a genuine find
+    spells: int  # spells of `near`
+    found: int  # spells the tracker was confirmed in
     mean_delay_s: float
 
-    @property
-    def spurious_per_spell(self) -> float:
-        return self.spurious / max(1, self.spells)
 
-
-def score(times: np.ndarray, truth: np.ndarray, confirmed: np.ndarray, tolerance_s: float = 1.0) -> Score:
-    """`truth[k]`, `confirmed[k]`: booleans at camera frame `times[k]`."""
-    truth, confirmed = np.asarray(truth, bool), np.asarray(confirmed, bool)
-    starts = np.flatnonzero(truth & ~np.r_[False, truth[:-1]])
-    ends = np.flatnonzero(~truth & np.r_[False, truth[:-1]])  # the first frame after each spell
+def score(times: np.ndarray, in_view: np.ndarray, near: np.ndarray, confirmed: np.ndarray) -> Score:
+    """All arrays are per camera frame at `times`; `near` implies `in_view`."""
+    in_view, near, confirmed = (np.asarray(a, bool) for a in (in_view, near, confirmed))
+    stretch = np.cumsum(in_view & ~np.r_[False, in_view[:-1]])  # which stretch of being in view
     changes = np.flatnonzero(confirmed != np.r_[False, confirmed[:-1]])
-    spurious, delays = 0, []
-    credited: set[int] = set()
-    last_spell: int | None = None  # the spell the latest find belongs to
+    spurious, credited = 0, set()
     for k in changes.tolist():
-        if confirmed[k]:  # a find: genuine if it is the first of its spell
-            spell = last_spell = _spell_of(starts, ends, k, times, tolerance_s)
-            if spell is not None and spell not in credited:
-                credited.add(spell)
-                delays.append(times[k] - times[starts[spell]])
-            else:
-                spurious += 1
-        elif last_spell is None or truth[k]:  # a lost is genuine once a real target is out of sight
-            spurious += 1
+        if confirmed[k]:
+            genuine = in_view[k] and stretch[k] not in credited
+            credited.add(int(stretch[k]))
+            spurious += not genuine
+        else:
+            spurious += bool(near[k])
+    edges = np.flatnonzero(np.diff(np.r_[False, near, False].astype(int)))
+    delays = []
+    for start, end in zip(edges[::2].tolist(), edges[1::2].tolist(), strict=True):
+        hits = np.flatnonzero(confirmed[start:end])
+        if hits.size:
+            delays.append(times[start + hits[0]] - times[start])
     delay = float(np.mean(delays)) if delays else float("nan")
-    return Score(len(changes), spurious, len(starts), len(credited), delay)
-
-
-def _spell_of(starts: np.ndarray, ends: np.ndarray, k: int, times: np.ndarray, tolerance_s: float) -> int | None:
-    """The visible spell frame k lies in, or that ended at most `tolerance_s` before it."""
-    i = int(np.searchsorted(starts, k, side="right")) - 1
-    if i < 0:
-        return None
-    end = ends[ends > starts[i]]
-    if end.size == 0 or k < end[0] or times[k] - times[end[0]] <= tolerance_s:
-        return i
-    return None
+    return Score(len(changes), spurious, len(edges) // 2, len(delays), delay)

@@ -5,8 +5,9 @@ particles for where it is, in the robot's frame (x ahead, y to the left, metres)
 1. predict: move the particles by the robot's motion since the last frame (odometry) plus noise;
    a target survives with probability `p_survive_in_view` inside the field of view and
    `p_survive_out_of_view` outside it (what the robot no longer sees, it soon stops claiming), and
-   one appears with probability `p_birth`, born around the previous frame's detections (born from
-   the frame it is then weighed against, a lone false detection would confirm itself);
+   one appears with probability `p_birth`, born around the detections of the last `birth_frames`
+   frames, moved along with the robot (born from the frame it is then weighed against, a lone false
+   detection would confirm itself);
 2. update with the frame's detections of this kind, by the Bernoulli filter's formulas (Ristic et
    al., 2013): detection probability p_D(x) inside the field of view, Gaussian bearing/range noise,
    uniform false detections of intensity κ;
@@ -19,6 +20,7 @@ that turns a posterior into clean "find" and "lost" events.
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -30,6 +32,7 @@ from protocol.errors import InputError
 @dataclass(frozen=True)
 class TrackerConfig:
     particles: int = 256
+    birth_frames: int = 3
     r_on: float = 0.9
     r_off: float = 0.1
     p_birth: float = 0.02
@@ -48,6 +51,8 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if not 0 < self.r_off < self.r_on < 1:
             raise InputError(f"tracker needs 0 < r_off < r_on < 1, got {self.r_off}, {self.r_on}")
+        if not 1 <= self.birth_frames <= 50:
+            raise InputError(f"tracker birth_frames must lie in [1, 50], got {self.birth_frames}")
         if not 16 <= self.particles <= 100_000:
             raise InputError(f"tracker particles must lie in [16, 100000], got {self.particles}")
         probabilities = (self.p_birth, self.p_survive_in_view, self.p_survive_out_of_view, self.p_detect)
@@ -72,7 +77,7 @@ class TargetTracker:
         self.confirmed = False
         self.xy = np.zeros((config.particles, 2))
         self.w = np.full(config.particles, 1.0 / config.particles)
-        self.previous: list[tuple[float, float]] = []  # last frame's detections, moved into this frame
+        self.recent: deque[np.ndarray] = deque(maxlen=config.birth_frames)  # earlier detections, robot frame
 
     def _polar(self) -> tuple[np.ndarray, np.ndarray]:
         return np.arctan2(self.xy[:, 1], self.xy[:, 0]), np.hypot(self.xy[:, 0], self.xy[:, 1])
@@ -82,14 +87,14 @@ class TargetTracker:
         inside = (np.abs(bearing) <= math.radians(cfg.fov_deg) / 2) & (rng_m <= cfg.max_range_m)
         return np.where(inside, cfg.p_detect / (1.0 + (rng_m / cfg.half_range_m) ** 4), 0.0)
 
-    def _born(self, detections: list[tuple[float, float]], count: int) -> np.ndarray:
+    def _born(self, count: int) -> np.ndarray:
         cfg = self.config
-        if detections:
-            pick = self.rng.integers(0, len(detections), count)
-            b = np.array([d[0] for d in detections])[pick] + self.rng.normal(
-                0, math.radians(cfg.bearing_noise_deg), count
-            )
-            r = np.array([d[1] for d in detections])[pick]
+        points = np.vstack(list(self.recent)) if self.recent else np.zeros((0, 2))
+        if len(points):
+            pick = self.rng.integers(0, len(points), count)
+            b = np.arctan2(points[pick, 1], points[pick, 0])
+            b = b + self.rng.normal(0, math.radians(cfg.bearing_noise_deg), count)
+            r = np.hypot(points[pick, 0], points[pick, 1])
             r = r * (1 + self.rng.normal(0, cfg.range_noise_fraction, count))
         else:
             half = math.radians(cfg.fov_deg) / 2
@@ -100,10 +105,8 @@ class TargetTracker:
     def predict(self, dx_m: float, dy_m: float, dtheta_rad: float) -> None:
         """Move the particles by the robot's motion (in its previous frame) and mix in births."""
         cfg = self.config
-        c, s = math.cos(dtheta_rad), math.sin(dtheta_rad)
-        shifted = self.xy - (dx_m, dy_m)
-        self.xy = np.column_stack([c * shifted[:, 0] + s * shifted[:, 1], -s * shifted[:, 0] + c * shifted[:, 1]])
-        self.xy += self.rng.normal(0.0, cfg.motion_noise_m, self.xy.shape)
+        self.xy = _moved(self.xy, dx_m, dy_m, dtheta_rad) + self.rng.normal(0.0, cfg.motion_noise_m, self.xy.shape)
+        self.recent = deque((_moved(p, dx_m, dy_m, dtheta_rad) for p in self.recent), maxlen=cfg.birth_frames)
         bearing, rng_m = self._polar()
         inside = self._p_detect(bearing, rng_m) > 0
         p_survive = float(np.sum(self.w * np.where(inside, cfg.p_survive_in_view, cfg.p_survive_out_of_view)))
@@ -113,7 +116,7 @@ class TargetTracker:
         n_born = round(cfg.particles * born / self.r)
         if n_born:
             keep = systematic_resample(self.w, self.rng)[: cfg.particles - n_born]
-            self.xy = np.vstack([self.xy[keep], self._born(self.previous, n_born)])
+            self.xy = np.vstack([self.xy[keep], self._born(n_born)])
             self.w = np.full(cfg.particles, 1.0 / cfg.particles)
 
     def update(self, detections: list[tuple[float, float]]) -> None:
@@ -146,7 +149,7 @@ class TargetTracker:
         """One camera frame: predict by `motion` (dx, dy, dθ), update; returns `confirmed`."""
         self.predict(*motion)
         self.update(detections)
-        self.previous = detections
+        self.recent.append(np.array([(r * math.cos(b), r * math.sin(b)) for b, r in detections]).reshape(-1, 2))
         return self.confirmed
 
     def estimate(self) -> tuple[float, float]:
@@ -155,3 +158,10 @@ class TargetTracker:
         order = np.argsort(rng_m)
         median = rng_m[order][np.searchsorted(np.cumsum(self.w[order]), 0.5)]
         return float(np.arctan2(np.sum(self.w * np.sin(bearing)), np.sum(self.w * np.cos(bearing)))), float(median)
+
+
+def _moved(xy: np.ndarray, dx_m: float, dy_m: float, dtheta_rad: float) -> np.ndarray:
+    """Points of the robot's previous frame, seen from its frame after it moved by (dx, dy, dθ)."""
+    c, s = math.cos(dtheta_rad), math.sin(dtheta_rad)
+    shifted = xy - (dx_m, dy_m)
+    return np.column_stack([c * shifted[:, 0] + s * shifted[:, 1], -s * shifted[:, 0] + c * shifted[:, 1]])

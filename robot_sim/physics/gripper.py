@@ -25,7 +25,7 @@ ACTIONS = ("grab", "drop")
 class GripperConfig:
     rate_hz: float = 10.0
     reach_m: float = 0.55
-    max_bearing_deg: float = 35.0
+    max_bearing_deg: float = 45.0
     goal_radius_m: float = 1.2
     p_max: float = 0.95
 

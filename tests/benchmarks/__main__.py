@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import distributed, numerics, tracking
+from tests.benchmarks import distributed, numerics, physics, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -21,6 +21,9 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "fleet": distributed.fleet_rows,
     "tracking": tracking.tracking_rows,
     "swap-events": tracking.swap_rows,
+    "physics-speed": physics.speed_rows,
+    "physics-tracking": physics.tracking_rows,
+    "physics-mission": physics.mission_rows,
 }
 
 

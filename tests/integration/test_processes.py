@@ -120,6 +120,31 @@ def test_up_runs_everything_and_leaves_no_process_behind(tmp_path):
     assert children_of(up.pid) == []  # every child of up is gone
 
 
+def test_up_runs_the_physics_robot_end_to_end(tmp_path, pioneer):
+    from robot_sim.eventlog import scan
+
+    endpoint = free_endpoint()
+    state = tmp_path / "s"
+    argv = (*LMID, "up", "--sim", "physics", "--robots", "1", "--speed", "50", "--duration-s", "10")
+    up = subprocess.Popen(
+        (*argv, "--listen", endpoint, "--state-dir", str(state)),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+    output, _ = up.communicate(timeout=90)
+    assert up.returncode == 0, output
+    counted = int(output.split(" events counted")[0].rsplit(" ", 1)[-1])
+    events = [record for _, _, record in scan(state / "events" / "r1.events")]
+    assert counted >= 20 and len(events) >= counted
+    assert [e["seq"] for e in events] == list(range(1, len(events) + 1))
+    current = pioneer.state_names[pioneer.initial]
+    for e in events:  # the C/D generator's events form one DFSA path
+        assert e["state"] == current
+        current = pioneer.state_names[pioneer.delta[pioneer.state_index[current], pioneer.event_index[e["event"]]]]
+    assert children_of(up.pid) == []
+
+
 def children_of(up_pid: int) -> list[int]:
     """Processes that `lmid up` with this pid started (they carry LMID_PARENT_PID) and that still run."""
     marker = f"LMID_PARENT_PID={up_pid}".encode()

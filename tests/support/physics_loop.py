@@ -20,6 +20,7 @@ from protocol import plant_from_mapping, plant_to_mapping
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
 from robot_sim.mission import Mission, MissionRecord
+from robot_sim.physics.env import SENSORS, PhysicsConfig
 from robot_sim.pilot import MissionConfig
 from supervisor.confident import confident_policy
 
@@ -32,6 +33,7 @@ class PhysicsResult:
     deliveries_per_min: float
     disabled: frozenset[tuple[str, str]]
     policy_changes: int
+    violations: int  # events the robot executed that the policy in force disabled
 
 
 def pioneer_with_chi_q16(chi_q16: float) -> Plant:
@@ -48,17 +50,19 @@ def run_physics(
     min_events: int = 400,
     every: int = 25,
     draws: int = 64,
+    sensors: tuple[str, ...] = SENSORS,
 ) -> PhysicsResult:
     plant = pioneer_with_chi_q16(chi_q16)
-    mission = Mission(plant, MissionConfig(), seed)
+    mission = Mission(plant, MissionConfig(physics=PhysicsConfig(sensors=sensors)), seed)
     estimator = make_mode("cumulative", plant, np.random.default_rng(seed + 1))
     posterior_rng = np.random.default_rng(seed + 2)
     disabled = np.zeros(plant.delta.shape, dtype=bool)
-    state = {"seen": 0, "changes": 0, "in_force": frozenset()}
+    state: dict = {"seen": 0, "changes": 0, "in_force": frozenset(), "violations": 0}
 
     def supervise(record: MissionRecord) -> frozenset[tuple[str, str]]:
         nonlocal disabled
         for _, s, e, _ in record.events[state["seen"] :]:
+            state["violations"] += (s, e) in state["in_force"]
             i = plant.state_index[s]
             estimator.observe(i, plant.event_index[e], ~disabled[i])
         state["seen"] = n = len(record.events)
@@ -84,4 +88,5 @@ def run_physics(
         len(record.delivered) / (record.sim_s / 60.0),
         state["in_force"],
         state["changes"],
+        state["violations"],
     )

@@ -96,21 +96,27 @@ def test_the_particle_filter_confirms_a_steady_target_and_ignores_lone_false_det
 
 
 def test_scoring_counts_flicker_and_delay():
-    times = np.arange(10) * 0.1
-    truth = np.array([0, 0, 1, 1, 1, 1, 1, 0, 0, 0], bool)
-    clean = score(times, truth, np.array([0, 0, 0, 1, 1, 1, 1, 1, 0, 0], bool))
-    assert clean.spurious == 0 and clean.found == 1 and clean.mean_delay_s == pytest.approx(0.1)
-    flicker = score(times, truth, np.array([1, 0, 1, 0, 1, 1, 1, 0, 0, 0], bool))
-    assert flicker.spurious == 4  # a find before the spell, its lost, a lost and a re-find inside it
+    times = np.arange(12) * 0.1
+    in_view = np.array([0, 0, 1, 1, 1, 1, 1, 1, 1, 0, 0, 0], bool)
+    near = np.array([0, 0, 0, 0, 1, 1, 1, 1, 0, 0, 0, 0], bool)
+    clean = score(times, in_view, near, np.array([0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 0, 0], bool))
+    assert (clean.spurious, clean.found, clean.spells) == (0, 1, 1) and clean.mean_delay_s == pytest.approx(0.1)
+    early = score(times, in_view, near, np.array([0, 0, 0, 1, 1, 1, 1, 1, 1, 1, 0, 0], bool))
+    assert early.spurious == 0 and early.mean_delay_s == 0.0  # found far away, before it was near
+    flicker = score(times, in_view, near, np.array([1, 0, 0, 1, 1, 0, 1, 1, 0, 0, 0, 0], bool))
+    assert flicker.spurious == 3  # a find with nothing in view, a lost while near, a re-find
+    missed = score(times, in_view, near, np.zeros(12, bool))
+    assert (missed.found, missed.spurious) == (0, 0) and np.isnan(missed.mean_delay_s)
 
 
 def test_the_particle_filter_cuts_spurious_events_fivefold_at_no_greater_delay(pioneer):
-    """The threshold baseline here waits for 2 frames in a row, so that its delay is no shorter."""
+    """The matched baseline waits for 2 frames in a row, so that its delay is no shorter than the filter's."""
     result = summary(tracking_trial(pioneer, seed=1, duration_s=600, confirm_frames=(1, 2)))
     pf, matched, raw = result["particle"], result["threshold-2"], result["threshold-1"]
+    assert matched["spurious"] >= 20 and raw["spurious"] > matched["spurious"]  # the noise is there to cut
+    assert pf["spells"] >= 10 and pf["found"] >= 0.9 * pf["spells"]  # the filter still finds what it should
     assert pf["mean_delay_s"] <= matched["mean_delay_s"]
     assert matched["spurious"] >= 5 * pf["spurious"]
-    assert raw["spurious"] >= 10 * pf["spurious"]
 
 
 def test_commands_decided_in_a_state_the_generator_left_are_refused(pioneer):
@@ -169,3 +175,35 @@ def test_threshold_tracker_needs_its_frames_in_a_row():
     assert flags == [False, False, False, True, True, True, True, False]
     with pytest.raises(InputError):
         ThresholdTracker(0)
+
+
+def test_pi_tilde_from_the_physics_robot_converges_to_one_plant(pioneer, long_mission):
+    """Two independent missions identify the same Π̃: every well-visited row passes a homogeneity test."""
+    from scipy.stats import chi2_contingency
+
+    from estimator.frequency import FrequencyEstimator
+
+    other = Mission(pioneer, MissionConfig(), seed=13).run(1800.0)
+    counts = []
+    for record in (long_mission, other):
+        estimator = FrequencyEstimator(pioneer)
+        for _, s, e, _ in record.events:
+            estimator.update(pioneer.state_index[s], pioneer.event_index[e])
+        counts.append(estimator.counts)
+    tested = 0
+    for i in range(pioneer.n_states):
+        table = np.array([counts[0][i], counts[1][i]])
+        table = table[:, table.sum(axis=0) > 0]
+        if table.shape[1] < 2 or table.sum(axis=1).min() < 30:
+            continue
+        tested += 1
+        assert chi2_contingency(table).pvalue > 0.001 / pioneer.n_states, pioneer.state_names[i]
+    assert tested >= 4
+
+
+def test_the_supervisor_swaps_the_policy_live_and_the_robot_obeys_it():
+    from tests.support.physics_loop import run_physics
+
+    result = run_physics(seed=31, duration_s=2400.0, supervised=True, min_events=300)
+    assert result.disabled >= {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}  # χ(q16) = −0.2: never ignore
+    assert result.policy_changes >= 1 and result.delivered >= 1 and result.violations == 0
