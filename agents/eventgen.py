@@ -75,36 +75,40 @@ class EventGenAgent:
 
     def handle(self, sample: Sample, now: float) -> None:
         robot = keys.robot_of(sample.key)
-        generator = self.generators[robot]
-        cd = self.cd.get(robot)
-        events = []
         try:
-            if cd is not None and sample.key.startswith(keys.sensor(robot, "")):
+            if sample.key == keys.raw(robot):
+                events = self._commands(robot, messages.decode_many("raw", sample.payload), now)
+            elif sample.key == keys.policy_active(robot):
+                acked = messages.decode("policy_active", sample.payload)["version"]
+                self.policy[robot] = max(self.policy[robot], acked)
+                return
+            else:  # a sensor reading (only physics robots' generators subscribe to them)
                 sensor = sample.key.rsplit("/", 1)[1]
                 reading = messages.decode_sensor(sensor, sample.payload)
-                events = [generator.emit(s, e, self.policy[robot], now) for s, e in cd.feed(sensor, reading)]
-            elif sample.key == keys.policy_active(robot):
-                self.policy[robot] = max(
-                    self.policy[robot], messages.decode("policy_active", sample.payload)["version"]
-                )
-            else:
-                raws = messages.decode_many("raw", sample.payload)
+                events = [
+                    self.generators[robot].emit(s, e, self.policy[robot], now)
+                    for s, e in self.cd[robot].feed(sensor, reading)
+                ]
         except messages.DecodeError as exc:
             self.diagnostics.report(robot, exc.reason, exc.detail, now)
             return
-        if sample.key == keys.raw(robot):
-            for raw in raws:
-                try:
-                    if cd is None:
-                        events.append(generator.feed_raw(raw, now))
-                    else:
-                        state, event = cd.command(raw["state"], raw["event"])
-                        events.append(generator.emit(state, event, raw["policy"], now))
-                except Rejected as exc:
-                    self.diagnostics.report(robot, exc.reason, exc.detail, now)
         if events:
-            generator.log.commit(now)
+            self.generators[robot].log.commit(now)
             self.bus.publish(keys.events(robot), messages.encode_many("event", [_fields(e) for e in events]))
+
+    def _commands(self, robot: str, raws: list[dict], now: float) -> list[dict]:
+        """What the robot executed: checked against the DFSA (Markov) or the C/D generator's state."""
+        generator, cd, events = self.generators[robot], self.cd.get(robot), []
+        for raw in raws:
+            try:
+                if cd is None:
+                    events.append(generator.feed_raw(raw, now))
+                else:
+                    state, event = cd.command(raw["state"], raw["event"])
+                    events.append(generator.emit(state, event, raw["policy"], now))
+            except Rejected as exc:
+                self.diagnostics.report(robot, exc.reason, exc.detail, now)
+        return events
 
     def _replay(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
         robot = keys.robot_of(key)

@@ -31,6 +31,7 @@ from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_to_mapping
 from robot_sim.cd.generator import check_plant
 from robot_sim.markov import MarkovRobot
+from robot_sim.physics.velocity_model import VelocityModelConfig
 from robot_sim.policy import disabled_pairs, enabled_matrix
 from robot_sim.scenario import Scenario
 
@@ -50,6 +51,7 @@ class RobotConfig:
     duration_s: float | None = None
     scenario: Path | None = None
     speed: float = 20.0  # the physics robot's simulated seconds per wall second
+    friction_noise: float = VelocityModelConfig.friction_noise
 
     def __post_init__(self) -> None:
         for robot in self.robots:
@@ -60,6 +62,7 @@ class RobotConfig:
             raise InputError(f"--rate-hz must lie in (0, 1e6], got {self.rate_hz}")
         if not 0 < self.speed <= 10_000:
             raise InputError(f"--speed must lie in (0, 10000], got {self.speed}")
+        VelocityModelConfig(self.friction_noise)  # validates it
         if self.sim == "physics" and self.scenario is not None:
             raise InputError("--scenario drives the Markov robot; the physics robot's plant is its world")
 
@@ -130,7 +133,7 @@ class RobotAgent:
         self.next_alive_check = 0.0
         seeds = np.random.SeedSequence(config.seed).spawn(len(config.robots))
         self.robots: dict[str, MarkovHost | PhysicsHost] = {
-            name: PhysicsHost(name, plant, s, config.speed)
+            name: PhysicsHost(name, plant, s, config.speed, config.friction_noise)
             if config.sim == "physics"
             else MarkovHost(name, plant, np.random.default_rng(s), config.rate_hz, scenario)
             for name, s in zip(config.robots, seeds, strict=True)
@@ -212,6 +215,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--speed", type=float, default=20.0, help="physics robot: simulated seconds per wall second (default 20)"
     )
+    parser.add_argument(
+        "--friction-noise",
+        type=float,
+        default=VelocityModelConfig.friction_noise,
+        help=f"physics robot: floor-friction process noise, relative (default {VelocityModelConfig.friction_noise})",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi (robot_sim.scenario)")
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
@@ -221,7 +230,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 def config_from(args: argparse.Namespace) -> RobotConfig:
     return RobotConfig(
-        parse_ids(args.id), args.plant, args.sim, args.rate_hz, args.seed, args.duration_s, args.scenario, args.speed
+        parse_ids(args.id),
+        args.plant,
+        args.sim,
+        args.rate_hz,
+        args.seed,
+        args.duration_s,
+        args.scenario,
+        args.speed,
+        args.friction_noise,
     )
 
 

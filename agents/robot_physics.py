@@ -18,7 +18,8 @@ import numpy as np
 from protocol import keys, messages
 from protocol.plant import Plant
 from robot_sim.cd.generator import check_plant
-from robot_sim.physics.velocity_model import DT_S
+from robot_sim.physics.env import PhysicsConfig
+from robot_sim.physics.velocity_model import DT_S, VelocityModelConfig
 from robot_sim.pilot import MissionConfig, PhysicsPilot
 from robot_sim.policy import disabled_pairs
 
@@ -27,11 +28,14 @@ ANSWER_TIMEOUT_S = 1.0
 
 
 class PhysicsHost:
-    def __init__(self, name: str, plant: Plant, seed: np.random.SeedSequence, speed: float) -> None:
+    def __init__(
+        self, name: str, plant: Plant, seed: np.random.SeedSequence, speed: float, friction_noise: float
+    ) -> None:
         self.name = name
         self.plant = plant
         self.speed = speed
-        self.pilot = PhysicsPilot(check_plant(plant), MissionConfig(), seed)
+        physics = PhysicsConfig(velocity=VelocityModelConfig(friction_noise))
+        self.pilot = PhysicsPilot(check_plant(plant), MissionConfig(physics=physics), seed)
         self.policy = 0
         self.heard = -1  # seq of the latest event heard
         self.awaiting: tuple[float, int] | None = None  # (wall time, seq heard) when a command went out

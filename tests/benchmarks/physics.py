@@ -6,7 +6,9 @@
   thresholding that waits for 2 frames in a row (whose detection delay is no shorter than the
   filter's), on the same frames (target ≥ 5× fewer), with each one's delay and spells found;
 - mission: deliveries per simulated hour and χ per event, with the supervisor running live and
-  without it, on the Pioneer DFSA with χ(q16) = −0.2 (so that the optimum forbids ignoring).
+  without it, on the Pioneer DFSA with χ(q16) = −0.2 (so that the optimum forbids ignoring). The
+  supervisor acts once `MIN_EVENTS` are in, its default, so about the last third of each run is
+  supervised.
 """
 
 from __future__ import annotations
@@ -15,18 +17,22 @@ import multiprocessing
 import time
 from concurrent.futures import ProcessPoolExecutor
 
+import numpy as np
+
+from estimator.frequency import FrequencyEstimator
 from protocol.plant_io import load_plant
 from robot_sim.mission import Mission
 from robot_sim.pilot import MissionConfig
 from robot_sim.tracking_trial import summary, tracking_trial
 from tests.benchmarks.harness import Measured, Row
-from tests.support.physics_loop import PhysicsResult, run_physics
+from tests.support.physics_loop import SNAPSHOTS, PhysicsResult, pioneer_with_chi_q16, run_physics
 
 SPEED_SIM_S = 600.0
 TRACKING_SEEDS = (1, 2, 3)
 TRACKING_S = 1200.0
 MISSION_SEEDS = (31, 32, 33)
-MISSION_S = 5400.0
+MISSION_S = 10_800.0
+MIN_EVENTS = 1700  # the supervisor's default: N_stop of rule 2
 
 
 def speed_rows() -> list[Row]:
@@ -99,8 +105,10 @@ def mission_rows() -> list[Row]:
         return Measured(per_hour, "/h", f"χ per event {chi:+.4f}, {sum(r.events for r in arm)} events")
 
     sup, unsup = deliveries(arms[True]), deliveries(arms[False])
+    rows = [_convergence_row(arms[False])]
     swapped = all(r.policy_changes >= 1 and r.violations == 0 for r in arms[True])
     return [
+        *rows,
         Row(
             f"deliveries per simulated hour, supervisor live ({len(MISSION_SEEDS)} × {MISSION_S / 3600:g} h)",
             sup,
@@ -109,10 +117,38 @@ def mission_rows() -> list[Row]:
             "≥ 1×",
             bool(swapped and sup.value is not None and unsup.value is not None and sup.value >= unsup.value),
             higher_is_better=True,
-        )
+        ),
     ]
+
+
+def _convergence_row(runs: list[PhysicsResult]) -> Row:
+    """Mean |π̃ − π̃(long run)| over the rows each run visits ≥ 50 times, after N events; the long run
+    pools every unsupervised run."""
+    plant = pioneer_with_chi_q16(-0.2)
+    estimator = FrequencyEstimator(plant)
+
+    def pi_tilde(counts: np.ndarray) -> np.ndarray:
+        estimator.counts = counts
+        return estimator.pi_tilde()
+
+    reference_counts = np.sum([max(r.counts_at.items())[1] for r in runs], axis=0)
+    reference = pi_tilde(reference_counts)
+    rows = reference_counts.sum(axis=1) >= 50 * len(runs)
+    defined = plant.defined & rows[:, None]
+
+    def error(n: int) -> float:
+        return float(np.mean([np.abs(pi_tilde(r.counts_at[n]) - reference)[defined].mean() for r in runs]))
+
+    at = {n: error(n) for n in SNAPSHOTS if all(n in r.counts_at for r in runs)}
+    first, last = min(at), max(at)
+    return Row(
+        f"Π̃ error to its long-run value after {last} events (mean |Δ|, {int(rows.sum())} rows)",
+        Measured(at[last], "", ", ".join(f"{n}: {e:.3f}" for n, e in at.items())),
+        f"the same after {first} events",
+        Measured(at[first], ""),
+    )
 
 
 def _mission(run: tuple[int, bool]) -> PhysicsResult:
     seed, supervised = run
-    return run_physics(seed, MISSION_S, supervised)
+    return run_physics(seed, MISSION_S, supervised, min_events=MIN_EVENTS)

@@ -24,6 +24,8 @@ from robot_sim.physics.env import SENSORS, PhysicsConfig
 from robot_sim.pilot import MissionConfig
 from supervisor.confident import confident_policy
 
+SNAPSHOTS = (250, 500, 1000, 2000)
+
 
 @dataclass(frozen=True)
 class PhysicsResult:
@@ -34,6 +36,7 @@ class PhysicsResult:
     disabled: frozenset[tuple[str, str]]
     policy_changes: int
     violations: int  # events the robot executed that the policy in force disabled
+    counts_at: dict[int, np.ndarray]  # event counts n_ij after the first N events, for N in SNAPSHOTS
 
 
 def pioneer_with_chi_q16(chi_q16: float) -> Plant:
@@ -81,6 +84,13 @@ def run_physics(
 
     record = mission.run(duration_s, policy_for=supervise if supervised else None)
     chi = np.array([plant.chi[plant.state_index[n]] for _, _, _, n in record.events])
+    counts = np.zeros(plant.delta.shape, dtype=np.int64)
+    counts_at = {}
+    for k, (_, s, e, _) in enumerate(record.events, start=1):
+        counts[plant.state_index[s], plant.event_index[e]] += 1
+        if k in SNAPSHOTS:
+            counts_at[k] = counts.copy()
+    counts_at[len(record.events)] = counts
     return PhysicsResult(
         len(record.events),
         len(record.delivered),
@@ -89,4 +99,5 @@ def run_physics(
         state["in_force"],
         state["changes"],
         state["violations"],
+        counts_at,
     )

@@ -343,3 +343,29 @@ def test_the_physics_robot_and_its_cd_generator_talk_through_the_bus(pioneer, tm
         assert e["state"] == state
         state = pioneer.state_names[pioneer.delta[pioneer.state_index[e["state"]], pioneer.event_index[e["event"]]]]
     assert {e["event"] for e in events} >= {"s", "o", "A"}
+
+
+def test_the_physics_event_generator_refuses_bad_readings_and_stale_commands(pioneer, tmp_path):
+    network = FakeNetwork()
+    eventgen = EventGenAgent(EventGenConfig(("r1",), tmp_path / "events", sim="physics"), network.bus(), pioneer)
+    sender = network.bus()
+    good = {"v": 1, "robot": "r1", "t": 0.1, "lighting": 1.0, "detections": []}
+    stale = {"robot": "r1", "t": 0.1, "state": "q2", "event": "a", "next": "q4", "policy": 0}
+    inputs = [
+        (keys.sensor("r1", "camera"), b"\xc1", "not_msgpack"),
+        (keys.sensor("r1", "camera"), msgpack.packb({**good, "detections": [{"kind": "goal"}]}), "bad_field"),
+        (keys.sensor("r1", "camera"), msgpack.packb({**good, "lighting": float("nan")}), "nan"),
+        (keys.sensor("r1", "radar"), msgpack.packb(good), "unknown_sensor"),
+        (keys.raw("r1"), messages.encode("raw", stale), "stale_command"),
+    ]
+    for key, payload, reason in inputs:
+        sender.publish(key, payload)
+        while (sample := eventgen.bus.poll(0)) is not None:
+            eventgen.handle(sample, 1.0)
+        report = messages.decode("diagnostics", network.on(keys.diagnostics("r1"))[-1].payload)
+        assert report["reason"] == reason
+    assert eventgen.generators["r1"].seq == 0  # nothing counted, and the generator is still in q0
+    sender.publish(keys.raw("r1"), messages.encode("raw", {**stale, "state": "q0", "event": "s", "next": "q1"}))
+    while (sample := eventgen.bus.poll(0)) is not None:
+        eventgen.handle(sample, 1.0)
+    assert eventgen.generators["r1"].seq == 1 and eventgen.cd["r1"].state_name == "q1"

@@ -97,6 +97,7 @@ def test_tables_for_people(capsys):
         (["robot", "--id", "r1", "--sim", "gazebo"], "'gazebo' is not a robot simulation"),
         (["eventgen", "--id", "r1", "--sim", "gazebo"], "'gazebo' is not a robot simulation"),
         (["robot", "--id", "r1", "--sim", "physics", "--speed", "0"], "--speed must lie in"),
+        (["robot", "--id", "r1", "--sim", "physics", "--friction-noise", "2"], "friction_noise must lie in"),
     ],
 )
 def test_user_mistakes_are_one_line_and_exit_2(capsys, argv, message):

@@ -142,13 +142,13 @@ def test_a_plant_without_the_missions_transitions_is_refused(pioneer):
 
 @pytest.fixture(scope="module")
 def long_mission(pioneer):
-    mission = Mission(pioneer, MissionConfig(), seed=12)  # seed 11 delivers nothing in 30 min: see README
+    mission = Mission(pioneer, MissionConfig(), seed=12)
     return mission.run(1800.0)
 
 
 def test_missions_complete_and_their_events_are_dfsa_paths(pioneer, long_mission):
     record = long_mission
-    assert len(record.delivered) >= 2  # mission cycles: explore, approach, grab, find the goal, drop
+    assert len(record.delivered) >= 5  # mission cycles: explore, approach, grab, find the goal, drop
     assert record.events[0][1] == pioneer.state_names[pioneer.initial]
     for (_, s, e, n), (_, s2, _, _) in itertools.pairwise(record.events):
         assert pioneer.state_names[pioneer.delta[pioneer.state_index[s], pioneer.event_index[e]]] == n
