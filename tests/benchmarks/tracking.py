@@ -21,7 +21,7 @@ from tests.support.closed_loop import run_q16_drift
 
 EVENTS = 40_000
 SEEDS = (1, 2, 3)
-RATES = (0.9, 0.95, 0.98, 0.99, 0.995, 0.999)
+RATES = (0.9, 0.95, 0.98, 0.99, 0.995, 0.998, 0.999)
 CHUNK = 50
 
 
