@@ -131,6 +131,9 @@ def test_bad_pi_tilde_matrix(capsys, tmp_path):
         ["estimator"],
         ["supervisor"],
         ["watch"],
+        ["plot"],
+        ["plot", "world"],
+        ["plot", "convergence"],
     ],
 )
 def test_every_command_has_help(command):
