@@ -65,7 +65,3 @@ class ObstacleFilter:
         elif distance > self.config.leave_m:
             self.blocked = False
         return self.blocked
-
-    @property
-    def distance_m(self) -> float:
-        return float(self.kf.x[0, 0])

@@ -207,3 +207,12 @@ def test_the_supervisor_swaps_the_policy_live_and_the_robot_obeys_it():
     result = run_physics(seed=31, duration_s=2400.0, supervised=True, min_events=300)
     assert result.disabled >= {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}  # χ(q16) = −0.2: never ignore
     assert result.policy_changes >= 1 and result.delivered >= 1 and result.violations == 0
+
+
+def test_the_cd_generator_runs_on_thresholding_by_name(pioneer):
+    config = MissionConfig(cd=CDConfig(tracking="threshold"))
+    record = Mission(pioneer, config, seed=3).run(300.0)
+    names = {e for _, _, e, _ in record.events}
+    assert {"s", "o", "A"} <= names and names & {"W", "X", "C", "T"}
+    with pytest.raises(InputError, match="choose one of"):
+        CDConfig(tracking="kalman")
