@@ -26,6 +26,7 @@ from protocol.errors import SolverError
 from protocol.plant import Plant
 
 DENSE_MAX_STATES = 600
+BATCH_MAX_STATES = 200  # `measures` batches draws densely up to here (64 × 200² doubles = 20 MB)
 DEFAULT_TOL = 1e-10
 
 
@@ -36,6 +37,32 @@ def transition_cost_matrix(plant: Plant, pi_tilde: np.ndarray, enabled: np.ndarr
     return sp.csr_matrix(
         (pi_tilde[rows, cols], (rows, plant.delta[rows, cols])), shape=(plant.n_states, plant.n_states)
     )
+
+
+def measures(plant: Plant, draws: np.ndarray, enabled: np.ndarray | None = None) -> np.ndarray:
+    """μ for each of `draws` (S×n×m samples of Π̃) → S×n. Small plants solve all draws in one batched
+    dense LAPACK call (64 draws of the Pioneer plant: under a millisecond, against 9 ms one by one)."""
+    n = plant.n_states
+    if n > BATCH_MAX_STATES:
+        return np.array([language_measure(transition_cost_matrix(plant, d, enabled), plant.chi) for d in draws])
+    mask = plant.defined if enabled is None else plant.defined & enabled
+    rows, events = np.nonzero(mask)
+    pi = np.zeros((len(draws), n * n))
+    np.add.at(pi, (slice(None), rows * n + plant.delta[rows, events]), draws[:, rows, events])
+    pi = pi.reshape(len(draws), n, n)
+    if len(draws) and float(pi.sum(axis=2).max()) >= 1.0:
+        raise SolverError("a draw of Π has a row summing to 1 or more (θ > 0 is needed); the measure does not exist")
+    chi = np.broadcast_to(np.asarray(plant.chi, dtype=float)[None, :, None], (len(draws), n, 1))
+    return np.linalg.solve(np.eye(n)[None] - pi, chi)[..., 0]
+
+
+def measure_of(
+    plant: Plant, pi_tilde: np.ndarray, enabled: np.ndarray | None = None, x0: np.ndarray | None = None
+) -> np.ndarray:
+    """μ of one π̃: batched dense for small plants (no sparse matrix to build), the solvers otherwise."""
+    if plant.n_states <= BATCH_MAX_STATES:
+        return measures(plant, pi_tilde[None], enabled)[0]
+    return language_measure(transition_cost_matrix(plant, pi_tilde, enabled), plant.chi, x0=x0)
 
 
 def language_measure(

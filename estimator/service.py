@@ -32,7 +32,7 @@ import numpy as np
 
 from estimator.censored import open_loop_row
 from estimator.drift import Alarm, DriftDetector
-from estimator.measure import language_measure, transition_cost_matrix
+from estimator.measure import measure_of
 from estimator.modes import PRIOR, Mode, make_mode
 from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
 from estimator.uncertainty import dirichlet_draws, mu_intervals, pi_tilde_intervals
@@ -122,6 +122,7 @@ class EstimatorCore:
         self.rng = np.random.default_rng(seed)
         make_mode(mode, plant, self.rng, forgetting_rate)  # an unknown mode fails here, listing the known ones
         self.robots: dict[str, RobotTrack] = {}
+        self.checked_ids: set[str] = set()  # robot ids that passed check_id (a regex: not per event)
         self.policies: dict[str, dict[int, np.ndarray]] = {}
         self.active_policy: dict[str, int] = {}
         self.interval_cache: dict[str, tuple[float, dict[str, Any]]] = {}
@@ -139,11 +140,13 @@ class EstimatorCore:
         batches: dict[str, tuple[list[int], list[int], list[int]]] = {}
         for event in events:
             robot = str(event["robot"])
-            try:
-                check_id(robot)
-            except KeyExprError as exc:
-                result.rejected.append((robot, "bad_robot", str(exc)))
-                continue
+            if robot not in self.checked_ids:
+                try:
+                    check_id(robot)
+                except KeyExprError as exc:
+                    result.rejected.append((robot, "bad_robot", str(exc)))
+                    continue
+                self.checked_ids.add(robot)
             try:
                 state, ev = self._transition(event)
             except ValueError as exc:
@@ -161,9 +164,16 @@ class EstimatorCore:
             if len(track.held) >= MAX_HELD_EVENTS:
                 result.rejected.append((robot, "backlog_full", f"{len(track.held)} events wait for a gap"))
                 continue
-            track.held[seq] = (state, ev, int(event["policy"]))
             track.head_seq = max(track.head_seq, seq)
             batch = batches.setdefault(robot, ([], [], []))
+            if seq == track.last_seq + 1 and not track.held:  # in order, nothing waiting: count it now
+                track.last_seq = seq
+                batch[0].append(state)
+                batch[1].append(ev)
+                batch[2].append(int(event["policy"]))
+                result.accepted += 1
+                continue
+            track.held[seq] = (state, ev, int(event["policy"]))
             while track.last_seq + 1 in track.held:
                 track.last_seq += 1
                 s, e, v = track.held.pop(track.last_seq)
@@ -289,14 +299,11 @@ class EstimatorCore:
         pi_tilde = self.pi_tilde(robots)
         counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
         n_events = int(counts.sum())
-        pi = transition_cost_matrix(self.plant, pi_tilde)
-        mu = language_measure(pi, self.plant.chi)
+        mu = measure_of(self.plant, pi_tilde)
         version = self.active_policy.get(robot, 0)
         disabled = self.policies.get(robot, {}).get(version)
         mu_supervised = (
-            mu
-            if disabled is None or not disabled.any()
-            else language_measure(transition_cost_matrix(self.plant, pi_tilde, ~disabled), self.plant.chi, x0=mu)
+            mu if disabled is None or not disabled.any() else measure_of(self.plant, pi_tilde, ~disabled, x0=mu)
         )
         head = {"robot": robot, "seq": seq, "t": now}
         concentration = self.concentration(robots, counts)

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.stats import beta
 
-from estimator.measure import language_measure, transition_cost_matrix
+from estimator.measure import measures
 from protocol.plant import Plant
 
 
@@ -48,5 +48,5 @@ def pi_tilde_intervals(
 def mu_intervals(
     plant: Plant, draws: np.ndarray, level: float, enabled: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    mus = np.array([language_measure(transition_cost_matrix(plant, d, enabled), plant.chi) for d in draws])
+    mus = measures(plant, draws, enabled)
     return np.quantile(mus, (1 - level) / 2, axis=0), np.quantile(mus, (1 + level) / 2, axis=0)

@@ -25,6 +25,7 @@ MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
 MAX_EVENTS_PER_MESSAGE = 100_000
 
 _NUM = (int, float)
+_MISSING = object()
 _LIST = (list,)
 _MAP = (dict,)
 
@@ -142,21 +143,27 @@ def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
     return messages
 
 
+# per kind: (field, accepted types, whether the value nests numbers that must be finite)
+_PLANS = {
+    kind: tuple((name, types, any(t in (list, dict) for t in types)) for name, types in schema.items())
+    for kind, schema in SCHEMAS.items()
+}
+
+
 def check(kind: str, message: Any) -> None:
-    schema = SCHEMAS[kind]
     if not isinstance(message, dict):
         raise DecodeError("not_a_map", f"a {kind} message must be a map, got {type(message).__name__}")
     if message.get("v") != SCHEMA_VERSION:
         raise DecodeError("version", f"{kind} schema version {message.get('v')!r}, expected {SCHEMA_VERSION}")
-    for name, types in schema.items():
-        if name not in message:
+    for name, types, nested in _PLANS[kind]:  # the hot path of every agent: keep it lean
+        value = message.get(name, _MISSING)
+        if value is _MISSING:
             raise DecodeError("missing_field", f"{kind} message lacks {name!r}")
-        value = message[name]
-        if isinstance(value, bool) or not isinstance(value, types):
+        if value.__class__ is bool or not isinstance(value, types):
             raise DecodeError(
                 "bad_field", f"{kind}.{name} must be {'/'.join(t.__name__ for t in types)}, got {type(value).__name__}"
             )
-        if not _finite(value):
+        if (nested and not _finite(value)) or (value.__class__ is float and not math.isfinite(value)):
             raise DecodeError("nan", f"{kind}.{name} holds NaN or infinity")
 
 

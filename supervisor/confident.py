@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from estimator.measure import language_measure, transition_cost_matrix
+from estimator.measure import measures
 from protocol.plant import Plant
 from supervisor.optimal import synthesize
 
@@ -25,9 +25,7 @@ def confident_policy(
     changed = proposal != previous
     if not changed.any():
         return previous, np.zeros(plant.n_states)
-    mus = np.array(
-        [language_measure(transition_cost_matrix(plant, draw, ~proposal), plant.chi, method="dense") for draw in draws]
-    )
+    mus = measures(plant, draws, ~proposal)
     p_negative = (mus < 0).mean(axis=0)
     targets = np.where(plant.defined, plant.delta, 0)
     disabled = previous.copy()

@@ -85,3 +85,16 @@ def test_unknown_solver_lists_the_known_ones():
 def test_a_row_sum_of_one_has_no_measure():
     with pytest.raises(SolverError, match="does not exist"):
         language_measure(sp.csr_matrix([[1.0]]), np.array([1.0]))
+
+
+@pytest.mark.parametrize("n", [17, 200, 250])  # batched dense up to 200 states, one solve per draw above
+def test_measures_of_many_draws_match_one_by_one(n, rng):
+    from estimator.measure import measures
+
+    plant = random_plant(n, rng)
+    base = plant.nominal_pi_tilde()
+    draws = base[None] * rng.uniform(0.5, 1.0, (6, *base.shape))
+    enabled = rng.random(base.shape) > 0.2
+    for mask in (None, enabled):
+        expected = [language_measure(transition_cost_matrix(plant, d, mask), plant.chi) for d in draws]
+        np.testing.assert_allclose(measures(plant, draws, mask), expected, atol=1e-9, rtol=0)
