@@ -47,8 +47,8 @@ def measures(plant: Plant, draws: np.ndarray, enabled: np.ndarray | None = None)
         return np.array([language_measure(transition_cost_matrix(plant, d, enabled), plant.chi) for d in draws])
     mask = plant.defined if enabled is None else plant.defined & enabled
     rows, events = np.nonzero(mask)
-    pi = np.zeros((len(draws), n * n))
-    np.add.at(pi, (slice(None), rows * n + plant.delta[rows, events]), draws[:, rows, events])
+    cells = (np.arange(len(draws))[:, None] * (n * n) + (rows * n + plant.delta[rows, events])[None, :]).ravel()
+    pi = np.bincount(cells, weights=draws[:, rows, events].ravel(), minlength=len(draws) * n * n)
     pi = pi.reshape(len(draws), n, n)
     if len(draws) and float(pi.sum(axis=2).max()) >= 1.0:
         raise SolverError("a draw of Π has a row summing to 1 or more (θ > 0 is needed); the measure does not exist")
