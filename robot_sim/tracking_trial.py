@@ -18,9 +18,9 @@ from robot_sim.cd.generator import TRACKED, relative_motion
 from robot_sim.cd.scoring import Score, score
 from robot_sim.cd.threshold import ThresholdTracker
 from robot_sim.cd.tracker import TargetTracker, TrackerConfig
-from robot_sim.physics.behaviour import Behaviour, BehaviourConfig
 from robot_sim.physics.camera import Camera
-from robot_sim.physics.env import PhysicsConfig, PhysicsRobot
+from robot_sim.physics.velocity_model import DT_S
+from robot_sim.pilot import MissionConfig, PhysicsPilot
 
 TRUTH_RANGE_M = 3.5
 MIN_SPELL_S = 1.0
@@ -30,18 +30,12 @@ def tracking_trial(
     plant: Plant, seed: int, duration_s: float, confirm_frames: tuple[int, ...] = (1,)
 ) -> dict[str, dict[str, Score]]:
     """{"particle": {kind: Score}, "threshold-k": {kind: Score} for each k} over `duration_s`."""
-    config = PhysicsConfig()
-    robot_seed, behaviour_seed, tracker_seed = np.random.SeedSequence(seed).spawn(3)
-    robot = PhysicsRobot(config)
-    sensed, _ = robot.reset(seed=int(robot_seed.generate_state(1)[0]))
-    world = robot.world
-    if world is None:
-        raise RuntimeError("reset() built no world")
-    behaviour = Behaviour(
-        plant, BehaviourConfig(), np.random.default_rng(behaviour_seed), config.world.home, config.world.goal
-    )
-    behaviour.observe_state("q1", 0.0)
-    camera = Camera(config.camera)
+    config = MissionConfig()
+    pilot_seed, tracker_seed = np.random.SeedSequence(seed).spawn(2)
+    pilot = PhysicsPilot(plant, config, pilot_seed)
+    pilot.hear_state("q1")  # searching, for the whole trial
+    world = pilot.world
+    camera = Camera(config.physics.camera)
     trackers: dict[str, dict[str, TargetTracker | ThresholdTracker]] = {
         "particle": {
             k: TargetTracker(TrackerConfig(), r)
@@ -53,10 +47,9 @@ def tracking_trial(
     in_view: dict[str, list[bool]] = {k: [] for k in TRACKED}
     near: dict[str, list[bool]] = {k: [] for k in TRACKED}
     times: list[float] = []
-    latest = dict(sensed)
     pose = world.pose
-    for _ in range(round(duration_s / 0.1)):
-        frame = sensed.get("camera")
+    for _ in range(round(duration_s / DT_S)):
+        frame = pilot.sensed.get("camera")
         if frame is not None:
             times.append(frame["t"])
             seen = [(lm[0], camera.in_view(world, lm)) for lm in world.landmarks()]
@@ -69,9 +62,7 @@ def tracking_trial(
                 detections = [(d["bearing_rad"], d["range_m"]) for d in frame["detections"] if d["kind"] == kind]
                 for method, per_kind in trackers.items():
                     flags[method][kind].append(per_kind[kind].step(motion, detections))
-        command, _ = behaviour.step(robot.now, latest, lambda s, e: True)
-        sensed, *_ = robot.step(command)
-        latest.update(sensed)
+        pilot.act(pilot.decide()[0])
     t = np.array(times)
     spells = {k: _drop_short(t, np.array(v)) for k, v in near.items()}
     return {

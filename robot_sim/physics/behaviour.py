@@ -31,6 +31,7 @@ import numpy as np
 from protocol.errors import InputError
 from protocol.plant import Plant
 from robot_sim.physics.env import Command
+from robot_sim.physics.world import bearing
 
 CRUISE_MM_S = 250.0
 TURN_DEG_S = 60.0
@@ -207,19 +208,18 @@ class Behaviour:
         return Command(speed * max(0.0, math.cos(self.target_bearing)), turn)
 
     def _home(self, sensed: dict[str, Any]) -> Command:
-        bearing = _bearing_to(self.home, sensed)
+        angle = _bearing_to(self.home, sensed)
         reflex = _reflex(sensed)
         if reflex is not None:
             return reflex
-        turn = float(np.clip(math.degrees(bearing) * 2.0, -TURN_DEG_S, TURN_DEG_S))
-        return Command(CRUISE_MM_S * max(0.0, math.cos(bearing)), turn)
+        turn = float(np.clip(math.degrees(angle) * 2.0, -TURN_DEG_S, TURN_DEG_S))
+        return Command(CRUISE_MM_S * max(0.0, math.cos(angle)), turn)
 
 
 def _bearing_to(point: tuple[float, float], sensed: dict[str, Any]) -> float:
     """The bearing of a known place from the robot's odometry pose, in (−π, π]."""
     odo = sensed["odometry"]
-    bearing = math.atan2(point[1] - odo["y_m"], point[0] - odo["x_m"]) - odo["heading_rad"]
-    return (bearing + math.pi) % (2 * math.pi) - math.pi
+    return bearing((odo["x_m"], odo["y_m"], odo["heading_rad"]), *point)
 
 
 def _front(sensed: dict[str, Any]) -> float:

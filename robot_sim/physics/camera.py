@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.errors import InputError
-from robot_sim.physics.world import World
+from robot_sim.physics.world import World, bearing
 
 KINDS = ("object1", "object2", "goal", "home")
 
@@ -64,13 +64,13 @@ class Camera:
 
     def in_view(self, world: World, kind_x_y: tuple[str, float, float]) -> tuple[float, float] | None:
         """(bearing, range) of a landmark the camera could see now, else None."""
-        x, y, heading = world.pose
+        x, y, _ = pose = world.pose
         _, tx, ty = kind_x_y
         r = math.hypot(tx - x, ty - y)
-        bearing = (math.atan2(ty - y, tx - x) - heading + math.pi) % (2 * math.pi) - math.pi
-        if r > self.config.max_range_m or abs(bearing) > self.config.half_fov_rad or not world.visible(x, y, tx, ty):
+        angle = bearing(pose, tx, ty)
+        if r > self.config.max_range_m or abs(angle) > self.config.half_fov_rad or not world.visible(x, y, tx, ty):
             return None
-        return bearing, r
+        return angle, r
 
     def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
         cfg = self.config

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.errors import InputError
-from robot_sim.physics.world import OBJECT_KINDS, Target, World
+from robot_sim.physics.world import OBJECT_KINDS, Target, World, bearing
 
 ACTIONS = ("grab", "drop")
 
@@ -52,8 +52,8 @@ class Gripper:
             target = None if self.holding else world.nearest_target(x, y, OBJECT_KINDS)
             p = 0.0
             if target is not None and math.dist((x, y), (target.x, target.y)) <= cfg.reach_m:
-                bearing = (math.atan2(target.y - y, target.x - x) - heading + math.pi) % (2 * math.pi) - math.pi
-                p = cfg.p_max * max(0.0, 1.0 - abs(bearing) / math.radians(cfg.max_bearing_deg))
+                off = bearing((x, y, heading), target.x, target.y)
+                p = cfg.p_max * max(0.0, 1.0 - abs(off) / math.radians(cfg.max_bearing_deg))
             ok = target is not None and rng.random() < p
             if ok and target is not None:
                 target.present = False

@@ -26,6 +26,11 @@ SPAWN_CLEARANCE_M = 0.6
 SUBSTEPS = 4  # pymunk steps per drive step: contacts resolve before the held velocity pushes on
 
 
+def bearing(pose: tuple[float, float, float], x: float, y: float) -> float:
+    """The bearing of point (x, y) seen from `pose` (x, y, heading), in [−π, π)."""
+    return (math.atan2(y - pose[1], x - pose[0]) - pose[2] + math.pi) % (2 * math.pi) - math.pi
+
+
 @dataclass(frozen=True)
 class WorldConfig:
     """The layout as data. `obstacles` are boxes (x_min, y_min, x_max, y_max); positions are (x, y)."""
