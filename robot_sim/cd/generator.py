@@ -22,6 +22,7 @@ is never produced: the simulated gripper does not slip.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -228,8 +229,14 @@ def _has(plant: Plant, state: str, event: str) -> bool:
     return s is not None and e is not None and plant.delta[s, e] >= 0
 
 
-def _laser_angles(scan: dict[str, Any]) -> list[float]:
-    return [scan["angle_min_rad"] + k * scan["angle_increment_rad"] for k in range(len(scan["ranges_m"]))]
+def _laser_angles(scan: dict[str, Any]) -> tuple[float, ...]:
+    return _beam_angles(float(scan["angle_min_rad"]), float(scan["angle_increment_rad"]), len(scan["ranges_m"]))
+
+
+@functools.lru_cache(maxsize=8)
+def _beam_angles(angle_min_rad: float, increment_rad: float, beams: int) -> tuple[float, ...]:
+    """A scanner's beam angles: the same for every scan, so computed once."""
+    return tuple(angle_min_rad + k * increment_rad for k in range(beams))
 
 
 Pose = tuple[float, float, float]

@@ -9,6 +9,7 @@ constant-rate model, so a single specular sonar miss or a noisy beam does not fl
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,7 +44,7 @@ class ObstacleFilter:
         self.blocked = False
         self.time: float | None = None
 
-    def front_range(self, angles_rad: list[float], ranges_m: list[float]) -> float:
+    def front_range(self, angles_rad: Sequence[float], ranges_m: Sequence[float]) -> float:
         half = math.radians(self.config.front_half_deg)
         front = [r for a, r in zip(angles_rad, ranges_m, strict=True) if abs(a) <= half]
         return min(front) if front else math.inf

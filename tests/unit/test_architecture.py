@@ -8,26 +8,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[2]
 
 
-CORES = (
-    "protocol",
-    "protocol.keys",
-    "protocol.messages",
-    "protocol.random_plant",
-    "estimator",
-    "estimator.service",
-    "estimator.modes",
-    "estimator.drift",
-    "estimator.uncertainty",
-    "estimator.checkpoint",
-    "supervisor",
-    "supervisor.service",
-    "supervisor.confident",
-    "robot_sim",
-    "robot_sim.eventgen",
-    "robot_sim.eventlog",
-    "robot_sim.scenario",
-    "agents.offline",
-)
+CORE_PACKAGES = ("protocol", "estimator", "supervisor", "robot_sim")
+
+
+def core_modules() -> list[str]:
+    """Every module of the core packages (found on disk, so a new one cannot be left out), and agents.offline."""
+    import pkgutil
+
+    found = list(CORE_PACKAGES)
+    for package in CORE_PACKAGES:
+        found += [m.name for m in pkgutil.walk_packages([str(ROOT / package)], prefix=f"{package}.")]
+    return [*found, "agents.offline"]
+
+
+CORES = core_modules()
 
 
 def test_cores_never_import_zenoh():
