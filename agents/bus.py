@@ -1,11 +1,19 @@
 """The transport every agent is given: publish, subscribe, serve queries, get, liveliness.
 
 Agents never touch zenoh directly; they take a `Bus`, so tests can pass the in-memory one in
-`tests/support/fakebus.py`. The zenoh implementation keeps every callback tiny: a callback only
-puts the sample (or the query) on one queue, and the agent's main loop takes it from there with
-`poll`. Queries are answered inside `poll`, on the main thread, by the handler `serve` registered.
-An exception raised in a callback is queued too, and `poll` raises it as a `BusError` in the
-main loop: nothing is printed and dropped.
+`tests/support/fakebus.py`. Everything an agent receives reaches it through `poll`, on its main
+thread, one item at a time:
+- a high-rate subscription (`stream=True`: events) is a zenoh FIFO channel (`Feed`) that the main
+  thread drains with `try_recv`. No Python runs on zenoh's threads for it, so a busy agent does not
+  fight zenoh for the GIL once per sample: this tripled the estimator's ingest rate. When every feed
+  is empty, `poll` lends each feed to its waiter thread, which blocks in `recv` and hands the next
+  sample back: the feed is then the main thread's again. One owner at a time keeps its order.
+- other subscriptions, queries and history replies arrive through callbacks that only append to
+  the inbox. Their samples come at once: lending and reclaiming a feed per sample costs thread
+  switches, which tripled the policy swap's p99 when every key was a feed. Queries are answered
+  inside `poll`, by the handler `serve` registered. An exception raised in a callback or a waiter
+  is queued too, and `poll` raises it as a `BusError` in the main loop: nothing is printed and
+  dropped.
 
 `publish(..., latest=True)` keeps the last payload of that key and answers gets on it, so a late
 subscriber that asks with `subscribe(..., history=True)` gets the latest estimate or policy at once.
@@ -13,7 +21,9 @@ subscriber that asks with `subscribe(..., history=True)` gets the latest estimat
 
 from __future__ import annotations
 
-import queue
+import threading
+import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -39,7 +49,7 @@ class BusError(LmidError):
 
 class Bus(Protocol):
     def publish(self, key: str, payload: bytes, *, latest: bool = False) -> None: ...
-    def subscribe(self, key: str, *, history: bool = False) -> None: ...
+    def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None: ...
     def serve(self, key: str, handler: Handler) -> None: ...
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]: ...
     def poll(self, timeout_s: float) -> Sample | None: ...
@@ -53,12 +63,58 @@ def parse_parameters(text: str) -> dict[str, str]:
     return dict(p.partition("=")[::2] for p in pairs)
 
 
+FEED_CAPACITY = 65_536  # samples a feed holds before zenoh waits for the agent (it blocks: no loss)
+FEED_BURST = 64  # samples a busy feed yields in a row before the next feed's turn
+
+
+class Feed:
+    """One subscription's FIFO channel, and the waiter thread that watches it while the agent idles."""
+
+    def __init__(self, subscriber: zenoh.Subscriber, deliver: Callable[[Any], None]) -> None:
+        self.subscriber = subscriber
+        self.deliver = deliver
+        self.lent = False  # the waiter owns the channel: the main thread must not take from it
+        self._armed = threading.Event()
+        threading.Thread(target=self._wait, name=f"feed {subscriber.key_expr}", daemon=True).start()
+
+    def take(self) -> zenoh.Sample | None:
+        return None if self.lent else self.subscriber.try_recv()
+
+    def lend(self) -> None:
+        """Let the waiter block on the channel until its next sample."""
+        if not self.lent:
+            self.lent = True
+            self._armed.set()
+
+    def _wait(self) -> None:
+        handler = self.subscriber.handler  # its own object: recv here, try_recv and undeclare elsewhere
+        while True:
+            self._armed.wait()
+            try:
+                sample = handler.recv()
+            except zenoh.ZError:  # the channel closed: the subscriber was undeclared
+                return
+            except Exception as exc:  # anything else reaches the agent's main loop, raised by poll
+                self.deliver(exc)
+                return
+            self._armed.clear()
+            self.deliver((self, sample))
+
+    def close(self) -> None:
+        self.subscriber.undeclare()
+        self._armed.set()  # a waiter still parked wakes, finds the channel closed, and ends
+
+
 class ZenohBus:
     """A `Bus` over an open zenoh session (which the caller opened with `with`)."""
 
     def __init__(self, session: zenoh.Session) -> None:
         self.session = session
-        self._inbox: queue.Queue[Any] = queue.Queue()  # not SimpleQueue: its timed get can miss SIGTERM (seen here)
+        self._inbox: deque[Any] = deque()  # appends are atomic: callbacks and waiters need no lock
+        self._wake = threading.Event()
+        self._feeds: list[Feed] = []
+        self._next_feed = 0  # feeds are drained in turn, so a busy one cannot starve the others
+        self._burst = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._latest: dict[str, bytes] = {}
         self._handlers: list[tuple[str, Handler]] = []
@@ -79,21 +135,31 @@ class ZenohBus:
     def _answer_latest(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
         return [(k, v) for k, v in self._latest.items() if matches(key, k) or matches(k, key)]
 
-    def subscribe(self, key: str, *, history: bool = False) -> None:
-        self._entities.append(self.session.declare_subscriber(key, self._on_sample))
+    def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None:
+        """`stream`: a high-rate key (events), read from a FIFO feed; otherwise a callback delivers
+        each sample at once, the lower latency for occasional ones (estimates, policies, heads)."""
+        if stream:
+            subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(FEED_CAPACITY))
+            self._feeds.append(Feed(subscriber, self._deliver))
+        else:
+            self._entities.append(self.session.declare_subscriber(key, self._on_sample))
         if history:
             for sample in self.get(key):
-                self._inbox.put(sample)
+                self._deliver(sample)
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self._inbox.put(Sample(str(sample.key_expr), sample.payload.to_bytes()))
-        except Exception as exc:
-            self._inbox.put(exc)
+            self._deliver(_converted(sample))
+        except Exception as exc:  # raised in the agent's main loop by poll
+            self._deliver(exc)
+
+    def _deliver(self, item: Any) -> None:
+        self._inbox.append(item)
+        self._wake.set()
 
     def serve(self, key: str, handler: Handler) -> None:
         self._handlers.append((key, handler))
-        self._entities.append(self.session.declare_queryable(key, self._inbox.put))
+        self._entities.append(self.session.declare_queryable(key, self._deliver))
 
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]:
         samples = []
@@ -104,18 +170,38 @@ class ZenohBus:
 
     def poll(self, timeout_s: float) -> Sample | None:
         """The next sample, answering any queries that come first; None after `timeout_s`."""
-        block = True
+        deadline = time.monotonic() + timeout_s
         while True:
-            try:
-                item = self._inbox.get(block, timeout_s if block else 0)
-            except queue.Empty:
+            while self._inbox:
+                item = self._inbox.popleft()
+                if isinstance(item, tuple):  # a waiter's sample: its feed is the main thread's again
+                    feed, sample = item
+                    feed.lent = False
+                    return _converted(sample)
+                if isinstance(item, Sample):
+                    return item
+                if isinstance(item, Exception):
+                    raise BusError(f"a zenoh callback failed: {item!r}") from item
+                self._answer(item)
+            count = len(self._feeds)
+            for k in range(count):
+                index = (self._next_feed + k) % count
+                sample = self._feeds[index].take()
+                if sample is not None:
+                    self._burst = self._burst + 1 if k == 0 else 1  # a busy feed keeps the turn for a burst
+                    self._next_feed = (index + 1) % count if self._burst >= FEED_BURST else index
+                    if self._burst >= FEED_BURST:
+                        self._burst = 0
+                    return _converted(sample)
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
                 return None
-            if isinstance(item, Sample):
-                return item
-            if isinstance(item, Exception):
-                raise BusError(f"a zenoh callback failed: {item!r}") from item
-            self._answer(item)
-            block = False
+            self._wake.clear()
+            if self._inbox:
+                continue
+            for feed in self._feeds:
+                feed.lend()
+            self._wake.wait(remaining)
 
     def _answer(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -136,9 +222,16 @@ class ZenohBus:
         return any(reply.ok is not None for reply in self.session.liveliness().get(key, timeout=1.0))
 
     def close(self) -> None:
+        for feed in self._feeds:
+            feed.close()
+        self._feeds.clear()
         for entity in reversed(self._entities):
             entity.undeclare()
         for publisher in self._publishers.values():
             publisher.undeclare()
         self._entities.clear()
         self._publishers.clear()
+
+
+def _converted(sample: zenoh.Sample) -> Sample:
+    return Sample(str(sample.key_expr), sample.payload.to_bytes())

@@ -89,7 +89,7 @@ class EstimatorAgent:
         robots = list(config.robots) if config.robots else None
         for what in ("events", "events/head", "policy"):
             for key in keys.robot_pattern(robots, *what.split("/")):
-                bus.subscribe(key, history=what != "events")
+                bus.subscribe(key, history=what != "events", stream=what == "events")
         for robot in robots or ():
             bus.token(keys.alive(robot, "estimator"))
 
@@ -208,7 +208,7 @@ class EstimatorAgent:
     def _publish(self, name: str, key_of, now: float, status: bool = True) -> None:
         seq = self.publish_seq.get(name, 0) + 1
         self.publish_seq[name] = seq
-        for kind, fields in self.core.messages(name, seq, now, status).items():
+        for kind, fields in self.core.message_stream(name, seq, now, status):
             self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
 
     def _checkpoint(self) -> None:

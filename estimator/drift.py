@@ -27,16 +27,24 @@ class Alarm:
 
 
 class DriftDetector:
+    """Counts are plain Python lists: `observe` runs once per event on the estimator's hot path, where
+    a numpy element update costs more than the arithmetic it does."""
+
     def __init__(self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = 25) -> None:
         self.plant, self.window, self.alpha, self.check_every = plant, window, alpha, check_every
         n, m = plant.delta.shape
         self.recent = [deque[int]() for _ in range(n)]
-        self.window_counts = np.zeros((n, m))
-        self.reference = np.zeros((n, m))
-        self.quiet_until = np.zeros(n, dtype=np.int64)
-        self.visits = np.zeros(n, dtype=np.int64)
-        self.thresholds = chi2.ppf(1 - alpha, np.maximum(plant.defined.sum(axis=1) - 1, 1))  # computed once
+        self.window_rows = [[0] * m for _ in range(n)]
+        self.reference_rows = [[0] * m for _ in range(n)]
+        self.reference_totals = [0] * n
+        self.quiet_until = [0] * n
+        self.visits = [0] * n
+        self.thresholds = chi2.ppf(1 - alpha, np.maximum(plant.defined.sum(axis=1) - 1, 1)).tolist()  # once
         self.seen = 0
+
+    def window_counts(self, state: int) -> np.ndarray:
+        """The counts of the state's last `window` visits, per event."""
+        return np.array(self.window_rows[state], dtype=float)
 
     def observe(self, state: int, event: int) -> Alarm | None:
         """Take one event; return an alarm if this state's recent behaviour left its reference."""
@@ -44,25 +52,29 @@ class DriftDetector:
         self.visits[state] += 1
         recent = self.recent[state]
         recent.append(event)
-        self.window_counts[state, event] += 1
+        window = self.window_rows[state]
+        window[event] += 1
         if len(recent) > self.window:
             old = recent.popleft()
-            self.window_counts[state, old] -= 1
-            self.reference[state, old] += 1
-        due = self.visits[state] % self.check_every == 0 and len(recent) == self.window
-        if not due or self.seen < self.quiet_until[state] or self.reference[state].sum() < self.window:
+            window[old] -= 1
+            self.reference_rows[state][old] += 1
+            self.reference_totals[state] += 1
+        if self.visits[state] % self.check_every or len(recent) != self.window:
             return None
-        statistic, threshold = self._g(state), float(self.thresholds[state])
+        if self.seen < self.quiet_until[state] or self.reference_totals[state] < self.window:
+            return None
+        statistic, threshold = self._g(state), self.thresholds[state]
         if statistic <= threshold:
             return None
         self.quiet_until[state] = self.seen + self.window * 4
-        self.reference[state] = self.window_counts[state]  # the new behaviour becomes the reference
+        self.reference_rows[state] = list(window)  # the new behaviour becomes the reference
+        self.reference_totals[state] = len(recent)
         return Alarm(state, self.seen, statistic, threshold)
 
     def _g(self, state: int) -> float:
-        observed = self.window_counts[state]
+        observed = np.array(self.window_rows[state], dtype=float)
         support = self.plant.defined[state]
-        reference = self.reference[state] + 0.5 * support
+        reference = np.array(self.reference_rows[state], dtype=float) + 0.5 * support
         expected = reference / reference.sum() * observed.sum()
         keep = support & (observed > 0)
         return 2.0 * float((observed[keep] * np.log(observed[keep] / expected[keep])).sum())

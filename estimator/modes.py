@@ -9,16 +9,23 @@ of the next event (for log scores and particle weights), and credible intervals.
 - "forgetting": exponential forgetting as a Dirichlet with stabilised forgetting (Kulhavý):
   α ← λα + (1 − λ)α₀ + e_y at each visit, so memory is about 1/(1 − λ) visits and the posterior
   never collapses below the prior. λ is fixed (`forgetting_rate`, default 0.99).
-- "pf": particle-filter smoothing, Rao-Blackwellised. Each row carries K particles; a particle is a
-  drift hypothesis (its own forgetting rate λ_k) with the exact Dirichlet statistics that
-  hypothesis implies. At each visit the particles are weighted by their predictive likelihood of the
-  event seen, the weights are mixed with a little of the uniform (fixed share, so a hypothesis that
-  lost during a calm spell can win again when the plant starts to move), and when the effective
-  sample size falls below K/2 the particles are resampled systematically from a seeded generator
-  and their log(1 − λ) jittered, so the set keeps exploring rates. The estimate is the weighted
-  mixture. A change detector watches every row (`estimator.drift`); on its alarm the row's memory
-  is shrunk: every particle restarts from the prior plus the counts of the alarm's window, as the
-  statistics notes advise. Nothing needs tuning per plant.
+- "pf": particle-filter smoothing, Rao-Blackwellised, on a fixed set of particles. A particle is a
+  drift hypothesis for one row, carrying the exact statistics that hypothesis implies:
+  - level particles, one per forgetting rate in `LEVEL_RATES` (1.0 is "no drift", the paper's
+    estimator), each a Dirichlet with stabilised forgetting as above;
+  - trend particles, one per discount rate in `TREND_RATES`: the row moves along a line, fitted
+    by discounted least squares to the row's visits and read one visit ahead. A slow ramp is what
+    a level particle can only chase: its lag costs bias, and a shorter memory costs noise.
+  At each visit every particle is weighted by its predictive likelihood of the event seen, and the
+  log weights are first discounted by `SWITCH`, the chance that the plant switches hypothesis
+  (dynamic model averaging, Raftery et al. 2010). The estimate is the weighted mixture. A drift
+  detector watches every row (`estimator.drift`); on its alarm the row restarts: every particle
+  from the prior plus the counts of the alarm's window, as the statistics notes advise, and equal
+  weights. Nothing needs tuning per plant, and nothing is random.
+  Why a fixed set: the first design resampled 24 particles when their weights degenerated and
+  jittered their rates to keep exploring. Its weights were then noisy, and it lost 14 % to the best
+  fixed forgetting rate on a ramp. With the switching discount the weights never degenerate, so
+  there is nothing to resample, and the exact filter over the set beats a sampled one.
 
 `update` takes events in order. `concentration` summarises each row's posterior as one Dirichlet,
 from which `estimator.uncertainty` derives intervals.
@@ -40,6 +47,13 @@ from protocol.errors import InputError
 from protocol.plant import Plant
 
 PRIOR = 0.5
+# the particle smoother's particles: level hypotheses (forgetting rates, 1.0 = no drift) and trend
+# hypotheses (discount rates of a line through the row's recent visits)
+LEVEL_RATES = (1.0, 0.9995, 0.999, 0.998, 0.995, 0.99, 0.98, 0.95, 0.9)
+TREND_RATES = (0.999, 0.9995, 0.9998)
+SWITCH = 0.9995  # per visit, log weights are discounted so: the chance of a switch of hypothesis
+FLOOR = 1e-3  # every particle keeps this much of the uniform row: no event is ever impossible
+TREND_MIN_VISITS = 50  # a line needs this much discounted weight before it predicts
 
 
 class Mode(ABC):
@@ -167,58 +181,87 @@ class Forgetting(Mode):
 class ParticleSmoother(Mode):
     name = "pf"
 
-    def __init__(
-        self, plant: Plant, rng: np.random.Generator, particles: int = 24, share: float = 1e-3, jitter: float = 0.15
-    ) -> None:
+    def __init__(self, plant: Plant) -> None:
         super().__init__(plant)
-        self.rng = rng
-        self.k, self.share, self.jitter = particles, share, jitter
-        n = plant.n_states
-        # log(1 − λ) spread over memories from 5 to 20 000 visits, the same for every row at first
-        grid = np.linspace(np.log(1 / 20_000), np.log(1 / 5), particles)
-        self.log_leak = np.tile(grid[:, None], (1, n))
-        self.alpha = np.tile(self.prior[None], (particles, 1, 1))
-        self.weights = np.full((particles, n), 1.0 / particles)
+        n, m = plant.delta.shape
+        self.level_rates = np.array(LEVEL_RATES)
+        self.trend_rates = np.array(TREND_RATES)
+        self.alpha = np.tile(self.prior[None], (len(LEVEL_RATES), 1, 1))  # level particles: Dirichlet α
+        self.moments = np.zeros((len(TREND_RATES), n, 3))  # trend particles: Σw, Σw·age, Σw·age²
+        self.y0 = np.zeros((len(TREND_RATES), n, m))  # Σw·y
+        self.y1 = np.zeros((len(TREND_RATES), n, m))  # Σw·age·y
+        self.log_weights = np.zeros((len(LEVEL_RATES) + len(TREND_RATES), n))
         self.detector = DriftDetector(plant)
         self.restarts = 0
 
+    def _particle_rows(self, states: int | slice) -> np.ndarray:
+        """Each particle's predictive row for a state (k × m), or for all (k × n × m); floored over defined events."""
+        defined = self.plant.defined[states]
+        a = self.alpha[:, states]
+        level = a / np.maximum(a.sum(axis=-1, keepdims=True), 1e-300)
+        s0, s1, s2 = (self.moments[:, states, j][..., None] for j in range(3))
+        det = s0 * s2 - s1 * s1
+        fitted = (s0 >= TREND_MIN_VISITS) & (det > 1e-9 * s0 * s2)
+        det = np.where(fitted, det, 1.0)
+        now = (s2 * self.y0[:, states] - s1 * self.y1[:, states]) / det  # the line's value at age 0
+        slope = (s0 * self.y1[:, states] - s1 * self.y0[:, states]) / det  # its change per visit into the past
+        line = np.clip(now - slope, 0.0, None) * defined  # one visit ahead
+        line /= np.maximum(line.sum(axis=-1, keepdims=True), 1e-300)
+        smoothed = self.y0[:, states] + self.prior[states]  # until the line rests on enough visits
+        trend = np.where(fitted, line, smoothed / np.maximum(smoothed.sum(axis=-1, keepdims=True), 1e-300))
+        rows = np.concatenate([level, trend])
+        events = np.maximum(defined.sum(axis=-1, keepdims=True), 1)
+        return (1.0 - FLOOR) * rows + FLOOR * defined / events
+
+    def _weights(self, states: int | slice) -> np.ndarray:
+        log_w = self.log_weights[:, states]
+        w = np.exp(log_w - log_w.max(axis=0))
+        return w / w.sum(axis=0)
+
     def predictive(self, state: int) -> np.ndarray:
-        a = self.alpha[:, state]
-        return self.weights[:, state] @ (a / a.sum(axis=1, keepdims=True))
+        return self._weights(state) @ self._particle_rows(state)
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
-        a = self.alpha[:, state]
-        allowed = self.plant.defined[state] if enabled is None else self.plant.defined[state] & enabled
-        likelihood = a[:, event] / (a * allowed).sum(axis=1)
-        w = self.weights[:, state] * likelihood
-        w = (1.0 - self.share) * w / w.sum() + self.share / self.k
-        if 1.0 / float(w @ w) < self.k / 2:
-            picks = systematic_resample(w, self.rng)
-            a = a[picks]
-            self.log_leak[:, state] = np.clip(
-                self.log_leak[picks, state] + self.jitter * self.rng.standard_normal(self.k), np.log(1e-5), np.log(0.5)
-            )
-            w = np.full(self.k, 1.0 / self.k)
-        rate = 1.0 - np.exp(self.log_leak[:, state])
-        for particle, r in zip(a, rate, strict=True):
-            forget_and_add(particle, event, float(r), self.prior[state], self.plant.defined[state], enabled)
-        self.alpha[:, state] = a
-        self.weights[:, state] = w
-        if enabled is None and self.detector.observe(state, event) is not None:
-            self.alpha[:, state] = self.prior[state] + self.detector.window_counts[state]
-            self.weights[:, state] = 1.0 / self.k
+        defined = self.plant.defined[state]
+        allowed = defined if enabled is None else defined & enabled
+        censored = bool((defined & ~allowed).any())
+        rows = self._particle_rows(state)
+        likelihood = rows[:, event] / (rows * allowed).sum(axis=1)
+        log_w = SWITCH * self.log_weights[:, state] + np.log(likelihood)
+        self.log_weights[:, state] = log_w - log_w.max()
+        if censored:  # the split between enabled and disabled mass stays as it was; the lines wait
+            for particle, rate in zip(self.alpha[:, state], self.level_rates.tolist(), strict=True):
+                forget_and_add(particle, event, rate, self.prior[state], defined, allowed)
+            return
+        r = self.level_rates[:, None]
+        self.alpha[:, state] = r * self.alpha[:, state] + (1.0 - r) * self.prior[state]
+        self.alpha[:, state, event] += 1.0
+        lam = self.trend_rates
+        s0, s1, s2 = self.moments[:, state].T.copy()
+        self.moments[:, state] = np.stack([lam * s0 + 1.0, lam * (s1 + s0), lam * (s2 + 2.0 * s1 + s0)], axis=1)
+        self.y1[:, state] = lam[:, None] * (self.y1[:, state] + self.y0[:, state])
+        self.y0[:, state] *= lam[:, None]
+        self.y0[:, state, event] += 1.0
+        if self.detector.observe(state, event) is not None:
+            self.alpha[:, state] = self.prior[state] + self.detector.window_counts(state)
+            self.moments[:, state] = self.y0[:, state] = self.y1[:, state] = 0.0
+            self.log_weights[:, state] = 0.0
             self.restarts += 1
 
     def p_hat(self) -> np.ndarray:
-        means = self.alpha / self.alpha.sum(axis=2, keepdims=True).clip(1e-300)
-        return np.einsum("kn,knm->nm", self.weights, means)
+        return np.einsum("kn,knm->nm", self._weights(slice(None)), self._particle_rows(slice(None)))
 
     def alphas(self) -> tuple[np.ndarray, np.ndarray]:
-        return self.weights, self.alpha
+        """Level particles as they are; a trend particle as a Dirichlet on its line with Σα = Σw / 4 (a
+        line's end point rests on about a quarter of the data its weights span)."""
+        rows = self._particle_rows(slice(None))
+        trend_total = np.maximum(self.moments[:, :, 0] / 4.0, self.prior.sum(axis=1))[..., None]
+        return self._weights(slice(None)), np.concatenate([self.alpha, rows[len(LEVEL_RATES) :] * trend_total])
 
     def concentration(self) -> np.ndarray:
         """The particles' Σα, weighted: moment-matching the whole mixture would inflate its tails."""
-        return np.einsum("kn,kn->n", self.weights, self.alpha.sum(axis=2))
+        weights, alpha = self.alphas()
+        return np.einsum("kn,kn->n", weights, alpha.sum(axis=2))
 
 
 def forget_and_add(
@@ -242,24 +285,15 @@ def forget_and_add(
         alpha[blocked] *= (1.0 - share) * total / max(alpha[blocked].sum(), 1e-300)
 
 
-def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Systematic resampling, vectorised, from a seeded generator; safe when the cumsum ends below 1."""
-    k = len(weights)
-    positions = (rng.random() + np.arange(k)) / k
-    cumulative = np.cumsum(weights)
-    cumulative /= cumulative[-1]
-    return np.minimum(np.searchsorted(cumulative, positions, side="right"), k - 1)
-
-
 MODES = ("cumulative", "forgetting", "pf")
 
 
-def make_mode(name: str, plant: Plant, rng: np.random.Generator, forgetting_rate: float = 0.99) -> Mode:
+def make_mode(name: str, plant: Plant, forgetting_rate: float = 0.99) -> Mode:
     """The estimator mode called `name`; an unknown name lists the ones that exist."""
     if name == "cumulative":
         return Cumulative(plant)
     if name == "forgetting":
         return Forgetting(plant, forgetting_rate)
     if name == "pf":
-        return ParticleSmoother(plant, rng)
+        return ParticleSmoother(plant)
     raise InputError(f"{name!r} is not an estimator mode; choose one of {MODES}")

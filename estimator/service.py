@@ -25,6 +25,7 @@ its alarms come back in `Ingested.alarms`. The status carries 90 % intervals on 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -120,7 +121,7 @@ class EstimatorCore:
         self.mode = mode
         self.forgetting_rate = forgetting_rate
         self.rng = np.random.default_rng(seed)
-        make_mode(mode, plant, self.rng, forgetting_rate)  # an unknown mode fails here, listing the known ones
+        make_mode(mode, plant, forgetting_rate)  # an unknown mode fails here, listing the known ones
         self.robots: dict[str, RobotTrack] = {}
         self.checked_ids: set[str] = set()  # robot ids that passed check_id (a regex: not per event)
         self.policies: dict[str, dict[int, np.ndarray]] = {}
@@ -129,24 +130,65 @@ class EstimatorCore:
 
     def track(self, robot: str) -> RobotTrack:
         if robot not in self.robots:
-            mode = (
-                None if self.mode == "cumulative" else make_mode(self.mode, self.plant, self.rng, self.forgetting_rate)
-            )
+            mode = None if self.mode == "cumulative" else make_mode(self.mode, self.plant, self.forgetting_rate)
             self.robots[robot] = RobotTrack(self.plant, self.config, mode)
         return self.robots[robot]
 
     def ingest(self, events: list[dict[str, Any]]) -> Ingested:
         result = Ingested()
-        batches: dict[str, tuple[list[int], list[int], list[int]]] = {}
+        by_robot: dict[str, list[dict[str, Any]]] = {}
         for event in events:
-            robot = str(event["robot"])
-            if robot not in self.checked_ids:
-                try:
-                    check_id(robot)
-                except KeyExprError as exc:
-                    result.rejected.append((robot, "bad_robot", str(exc)))
-                    continue
-                self.checked_ids.add(robot)
+            by_robot.setdefault(str(event["robot"]), []).append(event)
+        for robot, group in by_robot.items():
+            counted = self._in_order(robot, group)
+            if counted is None:
+                counted = self._one_by_one(robot, group, result)
+            else:
+                result.accepted += len(group)
+            states, evs, versions = counted
+            if states:
+                self.robots[robot].count(states, evs, versions)
+                self._follow(robot, states, evs, versions, result)
+            if robot in self.robots and self.robots[robot].held:
+                result.gaps[robot] = self.robots[robot].last_seq
+        return result
+
+    def _in_order(self, robot: str, events: list[dict[str, Any]]) -> tuple[list[int], list[int], list[int]] | None:
+        """The common case in whole-batch operations: a known robot's next events, every one valid and
+        in seq order. None for anything else, which `_one_by_one` then sorts out and names."""
+        track = self.robots.get(robot)
+        if track is None or track.mismatch or track.held or robot not in self.checked_ids:
+            return None
+        index = self.plant.state_index
+        try:
+            states = [index[e["state"]] for e in events]
+            evs = [self.plant.event_index[e["event"]] for e in events]
+            nexts = [index[e["next"]] for e in events]
+        except KeyError:
+            return None
+        versions = [e["policy"] for e in events]
+        first = track.last_seq + 1
+        if [e["seq"] for e in events] != list(range(first, first + len(events))) or min(versions) < 0:
+            return None
+        if not np.array_equal(self.plant.delta[states, evs], nexts):
+            return None
+        track.last_seq = first + len(events) - 1
+        track.head_seq = max(track.head_seq, track.last_seq)
+        return states, evs, versions
+
+    def _one_by_one(
+        self, robot: str, events: list[dict[str, Any]], result: Ingested
+    ) -> tuple[list[int], list[int], list[int]]:
+        """Each event checked on its own: rejected with a reason, held back for a gap, or counted."""
+        batch: tuple[list[int], list[int], list[int]] = ([], [], [])
+        if robot not in self.checked_ids:
+            try:
+                check_id(robot)
+            except KeyExprError as exc:
+                result.rejected += [(robot, "bad_robot", str(exc))] * len(events)
+                return batch
+            self.checked_ids.add(robot)
+        for event in events:
             try:
                 state, ev = self._transition(event)
             except ValueError as exc:
@@ -165,14 +207,6 @@ class EstimatorCore:
                 result.rejected.append((robot, "backlog_full", f"{len(track.held)} events wait for a gap"))
                 continue
             track.head_seq = max(track.head_seq, seq)
-            batch = batches.setdefault(robot, ([], [], []))
-            if seq == track.last_seq + 1 and not track.held:  # in order, nothing waiting: count it now
-                track.last_seq = seq
-                batch[0].append(state)
-                batch[1].append(ev)
-                batch[2].append(int(event["policy"]))
-                result.accepted += 1
-                continue
             track.held[seq] = (state, ev, int(event["policy"]))
             while track.last_seq + 1 in track.held:
                 track.last_seq += 1
@@ -181,14 +215,7 @@ class EstimatorCore:
                 batch[1].append(e)
                 batch[2].append(v)
                 result.accepted += 1
-        for robot, (states, evs, versions) in batches.items():
-            if states:
-                self.robots[robot].count(states, evs, versions)
-                self._follow(robot, states, evs, versions, result)
-        for robot in batches:
-            if self.robots[robot].held:
-                result.gaps[robot] = self.robots[robot].last_seq
-        return result
+        return batch
 
     def _follow(self, robot: str, states: list[int], events: list[int], versions: list[int], result: Ingested) -> None:
         """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
@@ -293,8 +320,13 @@ class EstimatorCore:
         )
 
     def messages(self, robot: str, seq: int, now: float, status: bool = True) -> dict[str, dict[str, Any]]:
-        """The estimate messages of one robot (`robot` may be a fleet name with all robots): μ first,
-        since the supervisor waits on it, then Π̃, then (if `status`) the stopping rules."""
+        """The estimate messages of one robot (`robot` may be a fleet name with all robots), by kind."""
+        return dict(self.message_stream(robot, seq, now, status))
+
+    def message_stream(self, robot: str, seq: int, now: float, status: bool = True) -> Iterator[tuple[str, dict]]:
+        """The same, built lazily in the order to publish them: μ first, since the supervisor waits on
+        it, then Π̃, then (if `status`) the stopping rules and intervals, which cost the most. A caller
+        that publishes each as it comes puts μ on the wire before the status is computed."""
         robots = [robot] if robot in self.robots else [r for r, t in self.robots.items() if not t.mismatch]
         pi_tilde = self.pi_tilde(robots)
         counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
@@ -306,9 +338,9 @@ class EstimatorCore:
             mu if disabled is None or not disabled.any() else measure_of(self.plant, pi_tilde, ~disabled, x0=mu)
         )
         head = {"robot": robot, "seq": seq, "t": now}
-        concentration = self.concentration(robots, counts)
-        built: dict[str, dict[str, Any]] = {
-            "mu": {
+        yield (
+            "mu",
+            {
                 **head,
                 "states": list(self.plant.state_names),
                 "mu": mu.tolist(),
@@ -316,7 +348,11 @@ class EstimatorCore:
                 "policy": version,
                 "n_events": n_events,
             },
-            "pi_tilde": {
+        )
+        concentration = self.concentration(robots, counts)
+        yield (
+            "pi_tilde",
+            {
                 **head,
                 "theta": self.plant.theta.tolist(),
                 "states": list(self.plant.state_names),
@@ -327,18 +363,20 @@ class EstimatorCore:
                 "concentration": concentration.tolist(),
                 "mode": self.mode if robot in self.robots else "cumulative",
             },
-        }
+        )
         if status:
             report = stopping_report(self.robots[robot].monitor, pi_tilde) if robot in self.robots else {}
-            built["status"] = {
-                **head,
-                "n_events": n_events,
-                "gaussian": report.get("gaussian", {}),
-                "perron_frobenius": report.get("perron_frobenius", {}),
-                "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
-                "intervals": self._intervals(robot, now, pi_tilde, concentration, disabled),
-            }
-        return built
+            yield (
+                "status",
+                {
+                    **head,
+                    "n_events": n_events,
+                    "gaussian": report.get("gaussian", {}),
+                    "perron_frobenius": report.get("perron_frobenius", {}),
+                    "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
+                    "intervals": self._intervals(robot, now, pi_tilde, concentration, disabled),
+                },
+            )
 
     def _intervals(
         self, name: str, now: float, pi_tilde: np.ndarray, concentration: np.ndarray, disabled: np.ndarray | None

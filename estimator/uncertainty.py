@@ -10,7 +10,7 @@ forgetting and particle modes by matching the variance (`Mode.concentration`). F
 from __future__ import annotations
 
 import numpy as np
-from scipy.stats import beta
+from scipy.special import betaincinv  # Beta quantiles: the ufunc, without scipy.stats' overhead
 
 from estimator.measure import measures
 from protocol.plant import Plant
@@ -37,12 +37,14 @@ def pi_tilde_intervals(
     plant: Plant, mean_pi_tilde: np.ndarray, concentration: np.ndarray, level: float
 ) -> tuple[np.ndarray, np.ndarray]:
     scale = (1.0 - plant.theta)[:, None]
-    p = np.clip(mean_pi_tilde / scale, 0.0, 1.0)
-    c = np.maximum(concentration, 1e-3)[:, None]
+    rows, cols = np.nonzero(plant.defined)  # only defined elements: the inverse Beta is the costly part
+    p = np.clip(mean_pi_tilde[rows, cols] / scale[rows, 0], 0.0, 1.0)
+    c = np.maximum(concentration[rows], 1e-3)
     a, b = np.maximum(p * c, 1e-9), np.maximum((1 - p) * c, 1e-9)
-    lo = np.where(plant.defined, beta.ppf((1 - level) / 2, a, b), 0.0)
-    hi = np.where(plant.defined, beta.ppf((1 + level) / 2, a, b), 0.0)
-    return lo * scale, hi * scale
+    lo, hi = np.zeros(plant.delta.shape), np.zeros(plant.delta.shape)
+    lo[rows, cols] = betaincinv(a, b, (1 - level) / 2) * scale[rows, 0]
+    hi[rows, cols] = betaincinv(a, b, (1 + level) / 2) * scale[rows, 0]
+    return lo, hi
 
 
 def mu_intervals(

@@ -13,9 +13,11 @@ Meaning (an unknown state, a seq that goes back) is checked by the cores that ow
 from __future__ import annotations
 
 import math
-from typing import Any
+import sys
+from typing import Annotated, Any, Literal
 
 import msgpack
+import msgspec
 import numpy as np
 
 from protocol.errors import LmidError
@@ -133,7 +135,22 @@ def decode(kind: str, payload: bytes) -> dict[str, Any]:
 
 
 def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
-    """A map or an array of maps; the whole payload is rejected on any error."""
+    """A map or an array of maps; the whole payload is rejected on any error.
+
+    Events, the one high-rate kind, first try msgspec's compiled decoder, built from the same
+    schema (`_FAST`); it accepts only what `check` accepts, a tenth of the cost. Anything it refuses
+    goes the reference way below, which names the reason.
+    """
+    fast = _FAST.get(kind)
+    if fast is not None and len(payload) <= MAX_PAYLOAD_BYTES:
+        try:
+            decoded = fast.decode(payload)
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            pass
+        else:
+            many = decoded if isinstance(decoded, list) else [decoded]
+            if len(many) <= MAX_EVENTS_PER_MESSAGE:
+                return [msgspec.structs.asdict(m) for m in many]
     data = _unpack(payload)
     messages = data if isinstance(data, list) else [data]
     if len(messages) > MAX_EVENTS_PER_MESSAGE:
@@ -148,6 +165,22 @@ _PLANS = {
     kind: tuple((name, types, any(t in (list, dict) for t in types)) for name, types in schema.items())
     for kind, schema in SCHEMAS.items()
 }
+
+
+_FINITE = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]  # NaN fails both
+
+
+def _fast_decoder(kind: str) -> msgspec.msgpack.Decoder:
+    """A compiled decoder of `kind` (a map or an array of maps), from its schema: strict types, so
+    no bool passes for an int; version 1 only; numbers finite (as floats). Extra fields are dropped."""
+    fields = [("v", Literal[1])] + [
+        (name, _FINITE if float in types else types[0]) for name, types in SCHEMAS[kind].items()
+    ]
+    struct = msgspec.defstruct(f"Fast_{kind}", fields)
+    return msgspec.msgpack.Decoder(struct | list[struct])  # type: ignore[valid-type]
+
+
+_FAST = {"event": _fast_decoder("event")}
 
 
 def check(kind: str, message: Any) -> None:

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.modes import systematic_resample
 from protocol.errors import InputError
 
 
@@ -165,3 +164,12 @@ def _moved(xy: np.ndarray, dx_m: float, dy_m: float, dtheta_rad: float) -> np.nd
     c, s = math.cos(dtheta_rad), math.sin(dtheta_rad)
     shifted = xy - (dx_m, dy_m)
     return np.column_stack([c * shifted[:, 0] + s * shifted[:, 1], -s * shifted[:, 0] + c * shifted[:, 1]])
+
+
+def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Systematic resampling, vectorised, from a seeded generator; safe when the cumsum ends below 1."""
+    k = len(weights)
+    positions = (rng.random() + np.arange(k)) / k
+    cumulative = np.cumsum(weights)
+    cumulative /= cumulative[-1]
+    return np.minimum(np.searchsorted(cumulative, positions, side="right"), k - 1)

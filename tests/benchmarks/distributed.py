@@ -179,18 +179,34 @@ def latency_rows() -> list[Row]:
         while time.perf_counter() < deadline and len(latencies) < len(sent):
             _collect(bus, sent, latencies, 0.01)
         echo_p50, echo_p99 = echo_round_trip(endpoint)
+    pauses, longest = machine_pauses()
     p50, p99 = _percentiles(latencies)
     note = f"p50 {p50 * 1e3:.2f} ms, {len(latencies)} of {len(events) - 1} events"
+    machine = f"p50 {echo_p50 * 1e3:.2f} ms; a bare loop paused {pauses}× > 2 ms in 5 s, longest {longest * 1e3:.0f} ms"
     return [
         Row(
             "event → μ latency at 100 ev/s, p99",
             Measured(p99, "s", note),
             "raw zenoh round trip, p99",
-            Measured(echo_p99, "s", f"p50 {echo_p50 * 1e3:.2f} ms"),
+            Measured(echo_p99, "s", machine),
             "p99 ≤ 5 ms",
             p99 <= 0.005,
         )
     ]
+
+
+def machine_pauses(seconds: float = 5.0, threshold_s: float = 0.002) -> tuple[int, float]:
+    """How often, and how long at most, a spinning Python loop is kept from running: the VM's own
+    scheduling stalls, which bound every p99 measured on this machine."""
+    pauses, longest = 0, 0.0
+    started = last = time.perf_counter()
+    while last - started < seconds:
+        now = time.perf_counter()
+        if now - last > threshold_s:
+            pauses += 1
+            longest = max(longest, now - last)
+        last = now
+    return pauses, longest
 
 
 def echo_round_trip(endpoint: str, n: int = 600, interval_s: float = 0.01) -> tuple[float, float]:

@@ -85,7 +85,7 @@ def evaluate(events: int = EVENTS, seeds: tuple[int, ...] = SEEDS) -> dict[str, 
             states, evs, truth = simulate(plant, scenario, events, seed)
             for label in labels:
                 kind, _, rate = label.partition(" ")
-                mode = make_mode(kind, plant, np.random.default_rng(seed + 100), float(rate or 0.99))
+                mode = make_mode(kind, plant, float(rate or 0.99))
                 sums[label] += track(mode, states, evs, truth, drifting)
         results[name] = {label: v / len(seeds) for label, v in sums.items()}
     return results

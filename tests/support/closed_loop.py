@@ -41,7 +41,7 @@ def run_q16_drift(
     plant = load_plant("pioneer-2at")
     scenario = q16_ramp(plant, events // 5, 4 * events // 5)
     robot = MarkovRobot(plant, scenario.pi_tilde(0), np.random.default_rng(seed), restart_when_blocked=True)
-    estimator = make_mode(mode, plant, np.random.default_rng(seed + 1))
+    estimator = make_mode(mode, plant)
     posterior_rng = np.random.default_rng(seed + 2)
     disabled = np.zeros(plant.delta.shape, dtype=bool)
     true_change = swap = None

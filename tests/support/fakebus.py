@@ -47,7 +47,7 @@ class FakeBus:
             if bus.connected and any(matches(p, key) for p in bus.subscriptions):
                 bus.inbox.append(sample)
 
-    def subscribe(self, key: str, *, history: bool = False) -> None:
+    def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None:
         self.subscriptions.append(key)
         if history:
             self.inbox.extend(self.get(key))

@@ -57,7 +57,7 @@ def run_physics(
 ) -> PhysicsResult:
     plant = pioneer_with_chi_q16(chi_q16)
     mission = Mission(plant, MissionConfig(physics=PhysicsConfig(sensors=sensors)), seed)
-    estimator = make_mode("cumulative", plant, np.random.default_rng(seed + 1))
+    estimator = make_mode("cumulative", plant)
     posterior_rng = np.random.default_rng(seed + 2)
     disabled = np.zeros(plant.delta.shape, dtype=bool)
     state: dict = {"seen": 0, "changes": 0, "in_force": frozenset(), "violations": 0}

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from estimator.drift import DriftDetector
-from estimator.modes import MODES, Forgetting, make_mode, systematic_resample
+from estimator.modes import MODES, Forgetting, make_mode
 from estimator.uncertainty import dirichlet_draws, pi_tilde_intervals
 from protocol.errors import InputError
 from robot_sim import MarkovRobot
@@ -18,16 +18,16 @@ def events(plant, n, seed, pi=None):
     return robot.run(n)
 
 
-def test_unknown_mode_lists_the_modes(pioneer, rng):
+def test_unknown_mode_lists_the_modes(pioneer):
     with pytest.raises(InputError, match=r"'kalman' is not an estimator mode; choose one of \('cumulative'"):
-        make_mode("kalman", pioneer, rng)
+        make_mode("kalman", pioneer)
     assert MODES == ("cumulative", "forgetting", "pf")
 
 
 @pytest.mark.parametrize("name", MODES)
 def test_every_mode_converges_on_a_stationary_plant(pioneer, name):
     states, evs = events(pioneer, 30_000, seed=4)
-    mode = make_mode(name, pioneer, np.random.default_rng(4))
+    mode = make_mode(name, pioneer)
     mode.update(states, evs)
     q1 = pioneer.state_index["q1"]
     truth = pioneer.nominal_pi_tilde()[q1] / 0.95
@@ -37,7 +37,7 @@ def test_every_mode_converges_on_a_stationary_plant(pioneer, name):
 
 def test_cumulative_is_exactly_the_papers_frequency(pioneer):
     states, evs = events(pioneer, 5000, seed=5)
-    mode = make_mode("cumulative", pioneer, np.random.default_rng(0))
+    mode = make_mode("cumulative", pioneer)
     mode.update(states, evs)
     counts = np.zeros(pioneer.delta.shape)
     np.add.at(counts, (states, evs), 1)
@@ -45,20 +45,23 @@ def test_cumulative_is_exactly_the_papers_frequency(pioneer):
     np.testing.assert_allclose(mode.p_hat()[visited], (counts / counts.sum(axis=1, keepdims=True).clip(1))[visited])
 
 
-def test_pf_is_reproducible_with_its_seed(pioneer):
+def test_pf_is_deterministic_and_its_rows_are_distributions(pioneer):
     states, evs = events(pioneer, 3000, seed=6)
     runs = []
     for _ in range(2):
-        mode = make_mode("pf", pioneer, np.random.default_rng(9))
+        mode = make_mode("pf", pioneer)
         mode.update(states, evs)
         runs.append(mode.p_hat())
     np.testing.assert_array_equal(runs[0], runs[1])
+    rows = runs[0][pioneer.defined.any(axis=1)]
+    np.testing.assert_allclose(rows.sum(axis=1), 1.0)
+    assert (runs[0][~pioneer.defined] == 0).all() and (rows >= 0).all()
 
 
 def test_forgetting_follows_a_step_and_cumulative_does_not(pioneer):
     q9 = pioneer.state_index["q9"]
     a, o = pioneer.event_index["A"], pioneer.event_index["o"]
-    forgetting, cumulative = Forgetting(pioneer, 0.98), make_mode("cumulative", pioneer, np.random.default_rng(0))
+    forgetting, cumulative = Forgetting(pioneer, 0.98), make_mode("cumulative", pioneer)
     rng = np.random.default_rng(7)
     for p_a in (0.5,) * 2000 + (0.9,) * 600:
         e = a if rng.random() < p_a else o
@@ -82,20 +85,12 @@ def test_censored_observations_keep_the_open_loop_proportions(pioneer):
     assert mode.p_hat()[q2, i] == pytest.approx(before, abs=0.02)
 
 
-def test_systematic_resampling_is_proportional_and_stays_in_range():
-    rng = np.random.default_rng(0)
-    weights = np.array([0.5, 0.25, 0.125, 0.125 - 1e-12])  # sums a hair below 1
-    picks = np.concatenate([systematic_resample(weights, rng) for _ in range(2000)])
-    assert picks.max() < 4 and picks.min() >= 0
-    np.testing.assert_allclose(np.bincount(picks, minlength=4) / len(picks), weights, atol=0.01)
-
-
 def test_intervals_cover_the_truth_at_about_their_level(pioneer):
     truth = pioneer.nominal_pi_tilde()
     hits = total = 0
     for seed in range(40):
         states, evs = events(pioneer, 2000, seed=100 + seed)
-        mode = make_mode("cumulative", pioneer, np.random.default_rng(seed))
+        mode = make_mode("cumulative", pioneer)
         mode.update(states, evs)
         visits = mode.counts.sum(axis=1)
         lo, hi = pi_tilde_intervals(pioneer, mode.pi_tilde(), visits + 0.5 * pioneer.defined.sum(axis=1), 0.9)

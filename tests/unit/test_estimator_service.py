@@ -71,6 +71,30 @@ def test_bad_events_are_rejected_and_change_nothing(pioneer, change, reason):
     assert sum(t.counts.sum() for t in core.robots.values()) == 0
 
 
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({"state": "q99"}, "unknown_state"),
+        ({"event": "X"}, "no_transition"),
+        ({"robot": "bad/id"}, "bad_robot"),
+        ({"seq": 7}, "seq_not_increasing"),
+        ({"policy": -1}, "bad_field"),
+    ],
+)
+def test_one_bad_event_in_a_running_batch_is_rejected_and_the_rest_counted(pioneer, rng, change, reason):
+    events = events_from(pioneer, "r1", rng, 120)
+    core = EstimatorCore(pioneer)
+    core.ingest(events[:20])  # a known robot: its next batches take the in-order path
+    batch = events[20:120]
+    batch[50] = {**batch[50], **change}
+    result = core.ingest(batch)
+    assert [r[1] for r in result.rejected] == [reason]
+    reference = EstimatorCore(pioneer)
+    reference.ingest(events[:70] + events[71:])  # the same events, one by one, the bad one left out
+    np.testing.assert_array_equal(core.robots["r1"].counts, reference.robots["r1"].counts)
+    assert core.robots["r1"].last_seq == 70 and result.gaps == {"r1": 70}  # held after the gap the bad one left
+
+
 def test_repeated_and_backward_seqs_are_rejected(pioneer, rng):
     events = events_from(pioneer, "r1", rng, 10)
     core = EstimatorCore(pioneer)

@@ -10,7 +10,7 @@ from protocol.errors import InputError, PlantError
 from robot_sim.cd.generator import CDConfig, CDGenerator
 from robot_sim.cd.scoring import score
 from robot_sim.cd.threshold import ThresholdTracker
-from robot_sim.cd.tracker import TargetTracker, TrackerConfig
+from robot_sim.cd.tracker import TargetTracker, TrackerConfig, systematic_resample
 from robot_sim.eventgen import Rejected
 from robot_sim.mission import Mission
 from robot_sim.physics import velocity_model as vm
@@ -167,6 +167,14 @@ def test_same_seed_same_mission(pioneer):
     a = Mission(pioneer, MissionConfig(), seed=5).run(120.0)
     b = Mission(pioneer, MissionConfig(), seed=5).run(120.0)
     assert a.events == b.events and a.path == b.path
+
+
+def test_systematic_resampling_is_proportional_and_stays_in_range():
+    rng = np.random.default_rng(0)
+    weights = np.array([0.5, 0.25, 0.125, 0.125 - 1e-12])  # sums a hair below 1
+    picks = np.concatenate([systematic_resample(weights, rng) for _ in range(2000)])
+    assert picks.max() < 4 and picks.min() >= 0
+    np.testing.assert_allclose(np.bincount(picks, minlength=4) / len(picks), weights, atol=0.01)
 
 
 def test_threshold_tracker_needs_its_frames_in_a_row():

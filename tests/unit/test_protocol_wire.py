@@ -187,3 +187,46 @@ def test_an_unknown_sensor_is_refused():
     with pytest.raises(messages.DecodeError) as info:
         messages.decode_sensor("radar", pack({"v": 1, **EXAMPLES["sonar"]}))
     assert info.value.reason == "unknown_sensor"
+
+
+EVENT = {**EXAMPLES["event"], "v": 1}
+
+
+@pytest.mark.parametrize(
+    ("change", "reason"),
+    [
+        ({}, None),
+        ({"t": 3}, None),
+        ({"v": 1.0}, None),  # refused by the compiled decoder, accepted by the reference: the reference decides
+        ({"v": 2}, "version"),
+        ({"seq": True}, "bad_field"),
+        ({"seq": "1"}, "bad_field"),
+        ({"state": 3}, "bad_field"),
+        ({"policy": 1.5}, "bad_field"),
+        ({"t": math.nan}, "nan"),
+        ({"t": -math.inf}, "nan"),
+        ({"next": None}, "bad_field"),
+    ],
+)
+def test_the_fast_event_decoder_agrees_with_the_reference_check(change, reason):
+    event = {**EVENT, **change}
+    for payload in (pack(event), pack([EVENT, event])):
+        if reason is None:
+            decoded = messages.decode_many("event", payload)[-1]
+            messages.check("event", event)  # the reference accepts it too
+            assert {k: decoded[k] for k in event} == event
+        else:
+            with pytest.raises(messages.DecodeError) as info:
+                messages.decode_many("event", payload)
+            assert info.value.reason == reason
+            with pytest.raises(messages.DecodeError) as reference:
+                messages.check("event", event)
+            assert reference.value.reason == reason
+
+
+def test_the_fast_event_decoder_reports_missing_fields_and_keeps_the_schema_fields():
+    missing = {k: v for k, v in EVENT.items() if k != "seq"}
+    with pytest.raises(messages.DecodeError, match="missing_field"):
+        messages.decode_many("event", pack(missing))
+    extra = messages.decode_many("event", pack({**EVENT, "note": "x"}))[0]
+    assert set(extra) == set(EVENT)  # only the schema's fields travel on

@@ -1,0 +1,84 @@
+"""The zenoh bus on one in-process session: feeds keep order, share turns, and wake an idle poll."""
+
+import threading
+
+import pytest
+import zenoh
+
+from agents.bus import FEED_BURST, ZenohBus
+
+
+@pytest.fixture
+def bus():
+    config = zenoh.Config()
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("listen/endpoints", "[]")
+    with zenoh.open(config) as session:
+        bus = ZenohBus(session)
+        try:
+            yield bus
+        finally:
+            bus.close()
+
+
+def drain(bus, count, timeout_s=5.0):
+    got = []
+    while len(got) < count:
+        sample = bus.poll(timeout_s)
+        assert sample is not None, f"only {len(got)} of {count} samples arrived"
+        got.append(sample)
+    return got
+
+
+def test_a_busy_feed_keeps_its_order_and_cannot_starve_another(bus):
+    bus.subscribe("t/busy", stream=True)
+    bus.subscribe("t/quiet", stream=True)
+    for k in range(5 * FEED_BURST):
+        bus.publish("t/busy", str(k).encode())
+    bus.publish("t/quiet", b"q")
+    got = drain(bus, 5 * FEED_BURST + 1)
+    busy = [int(s.payload) for s in got if s.key == "t/busy"]
+    assert busy == list(range(5 * FEED_BURST))
+    quiet_at = next(k for k, s in enumerate(got) if s.key == "t/quiet")
+    assert quiet_at <= FEED_BURST + 1  # its turn came after one burst of the busy feed, not after all of it
+    assert bus.poll(0.05) is None
+
+
+def test_an_idle_poll_wakes_on_a_sample_and_order_survives_the_hand_off(bus):
+    bus.subscribe("t/a", stream=True)
+    assert bus.poll(0.05) is None  # the feed is now lent to its waiter
+    sent = threading.Event()
+
+    def publish_later():
+        sent.wait(5)
+        for k in range(200):
+            bus.publish("t/a", str(k).encode())
+
+    thread = threading.Thread(target=publish_later)
+    thread.start()
+    sent.set()
+    got = drain(bus, 200)
+    thread.join(5)
+    assert [int(s.payload) for s in got] == list(range(200))
+
+
+def test_queries_are_answered_while_a_feed_is_busy(bus):
+    bus.subscribe("t/busy", stream=True)
+    bus.serve("t/ask", lambda key, parameters: [(key, b"answer")])
+    for k in range(3 * FEED_BURST):
+        bus.publish("t/busy", str(k).encode())
+    replies = []
+    asker = threading.Thread(target=lambda: replies.extend(bus.get("t/ask", timeout_s=5.0)))
+    asker.start()
+    drain(bus, 3 * FEED_BURST)
+    while asker.is_alive():  # the reply is sent from inside poll
+        bus.poll(0.05)
+    assert [r.payload for r in replies] == [b"answer"]
+
+
+def test_a_callback_subscription_and_a_feed_both_deliver(bus):
+    bus.subscribe("t/feed", stream=True)
+    bus.subscribe("t/callback")
+    bus.publish("t/feed", b"f")
+    bus.publish("t/callback", b"c")
+    assert sorted(s.payload for s in drain(bus, 2)) == [b"c", b"f"]
