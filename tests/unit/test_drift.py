@@ -71,6 +71,32 @@ def test_forgetting_follows_a_step_and_cumulative_does_not(pioneer):
     assert cumulative.p_hat()[q9, a] < 0.65
 
 
+def test_pf_restarts_a_row_on_a_step_and_follows_it(pioneer):
+    q9 = pioneer.state_index["q9"]
+    a, o = pioneer.event_index["A"], pioneer.event_index["o"]
+    pf = make_mode("pf", pioneer)
+    rng = np.random.default_rng(7)
+    for p_a in (0.5,) * 2000 + (0.9,) * 600:
+        pf.observe(q9, a if rng.random() < p_a else o)
+    assert pf.restarts >= 1
+    assert pf.p_hat()[q9, a] == pytest.approx(0.9, abs=0.04)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_pf_keeps_up_with_the_q16_ramp(pioneer, seed):
+    q16 = pioneer.state_index["q16"]
+    x, s = pioneer.event_index["X"], pioneer.event_index["s"]
+    pf, cumulative = make_mode("pf", pioneer), make_mode("cumulative", pioneer)
+    rng = np.random.default_rng(seed)
+    for k in range(12_000):  # 3000 visits at 0.60, then a ramp to 0.70 over 8000, then 1000 at 0.70
+        p_x = (0.6 + 0.1 * min(1.0, max(0.0, (k - 3000) / 8000))) / 0.95
+        e = x if rng.random() < p_x else s
+        pf.observe(q16, e)
+        cumulative.observe(q16, e)
+    truth = 0.7 / 0.95
+    assert abs(pf.p_hat()[q16, x] - truth) * 3 < abs(cumulative.p_hat()[q16, x] - truth)
+
+
 def test_censored_observations_keep_the_open_loop_proportions(pioneer):
     q2, a, i = pioneer.state_index["q2"], pioneer.event_index["a"], pioneer.event_index["i"]
     mode = Forgetting(pioneer, 0.995)
