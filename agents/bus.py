@@ -165,7 +165,7 @@ class ZenohBus:
         samples = []
         for reply in self.session.get(selector, timeout=timeout_s):
             if reply.ok is not None:
-                samples.append(Sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+                samples.append(_converted(reply.ok))
         return samples
 
     def poll(self, timeout_s: float) -> Sample | None:
