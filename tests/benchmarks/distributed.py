@@ -176,7 +176,7 @@ def latency_rows() -> list[Row]:
             bus.publish(keys.events("l1"), messages.encode_many("event", [event]))
             next_at += 0.01
         deadline = time.perf_counter() + 2
-        while time.perf_counter() < deadline and len(latencies) < len(sent):
+        while time.perf_counter() < deadline and sent:  # the last events' estimates, still on their way
             _collect(bus, sent, latencies, 0.01)
         echo_p50, echo_p99 = echo_round_trip(endpoint)
     pauses, longest = machine_pauses()
