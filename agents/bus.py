@@ -64,7 +64,10 @@ def parse_parameters(text: str) -> dict[str, str]:
     return dict(p.partition("=")[::2] for p in pairs)
 
 
-FEED_CAPACITY = 65_536  # samples a feed holds before zenoh waits for the agent (it blocks: no loss)
+# Samples a feed holds before zenoh waits for the agent: it blocks, so nothing is lost. While zenoh's receive
+# task waits, other traffic on that link may wait too, so under that much overload a `get` can time out (the
+# estimator's replays retry).
+FEED_CAPACITY = 65_536
 FEED_BURST = 64  # samples a busy feed yields in a row before the next feed's turn
 
 
