@@ -32,7 +32,8 @@ from robot_sim.markov import MarkovRobot
 from tests.benchmarks.harness import Measured, Row
 from tests.integration.processes import LMID, free_endpoint, wait_until
 
-INGEST_EVENTS = 20_000
+INGEST_EVENTS = 100_000
+INGEST_REPEATS = 3
 
 
 @contextmanager
@@ -114,35 +115,47 @@ def estimator_rate(endpoint: str, robot: str, payloads: list[bytes], total: int)
 
 
 def ingest_rows() -> list[Row]:
+    """Each rate is the median of INGEST_REPEATS rounds, raw and lmid interleaved, each round with robots
+    of its own. A round of raw pub/sub lasts a fraction of a second, so one VM stall moves a single round a
+    lot: today's single rounds of 20 000 messages ranged from 218 to 767 k msg/s."""
     endpoint = free_endpoint()
-    events_single = pioneer_events("b1", INGEST_EVENTS)
-    singles = [messages.encode_many("event", [e]) for e in events_single]
-    batched_events = [{**e, "robot": "b2"} for e in events_single]
-    batches = [messages.encode_many("event", batched_events[k : k + 100]) for k in range(0, INGEST_EVENTS, 100)]
+    events = pioneer_events("r", INGEST_EVENTS)
+    rounds = [(f"s{k}", f"m{k}") for k in range(INGEST_REPEATS)]
+    raw, single, batched = [], [], []
     with (
         TemporaryDirectory() as state,
-        processes(router_and_estimator(endpoint, "b1,b2", state)),
+        processes(router_and_estimator(endpoint, ",".join(r for pair in rounds for r in pair), state)),
     ):
-        raw = raw_rate(endpoint, singles)
-        single = estimator_rate(endpoint, "b1", singles, INGEST_EVENTS)
-        batched = estimator_rate(endpoint, "b2", batches, INGEST_EVENTS)
+        for one, hundred in rounds:
+            singles = [messages.encode_many("event", [{**e, "robot": one}]) for e in events]
+            raw.append(raw_rate(endpoint, singles))
+            single.append(estimator_rate(endpoint, one, singles, INGEST_EVENTS))
+            many = [{**e, "robot": hundred} for e in events]
+            batches = [messages.encode_many("event", many[k : k + 100]) for k in range(0, INGEST_EVENTS, 100)]
+            batched.append(estimator_rate(endpoint, hundred, batches, INGEST_EVENTS))
+    raw_rate_ = statistics.median(raw)
+    single_rate, batched_rate = statistics.median(single), statistics.median(batched)
+
+    def spread(rates: list[float]) -> str:
+        return f"median of {len(rates)}, {min(rates) / 1e3:.0f}–{max(rates) / 1e3:.0f} k"
+
     return [
         Row(
             "estimator ingest through zenoh, 1 event/message (ev/s)",
-            Measured(single, "ev/s"),
+            Measured(single_rate, "ev/s", spread(single)),
             "raw zenoh pub/sub, same message",
-            Measured(raw, "msg/s"),
+            Measured(raw_rate_, "msg/s", spread(raw)),
             "≥ 0.5×",
-            single >= 0.5 * raw,
+            single_rate >= 0.5 * raw_rate_,
             higher_is_better=True,
         ),
         Row(
             "estimator ingest through zenoh, 100 events/message (ev/s)",
-            Measured(batched, "ev/s"),
+            Measured(batched_rate, "ev/s", spread(batched)),
             "raw zenoh pub/sub, 1 event/message",
-            Measured(raw, "msg/s"),
+            Measured(raw_rate_, "msg/s"),
             "far higher",
-            batched > raw,
+            batched_rate > raw_rate_,
             higher_is_better=True,
         ),
     ]
