@@ -6,9 +6,9 @@ thread, one item at a time:
 - a high-rate subscription (`stream=True`: events) is a zenoh FIFO channel (`Feed`) that the main
   thread drains with `try_recv`. No Python runs on zenoh's threads for it, so a busy agent does not
   fight zenoh for the GIL once per sample (with the same decoding work, 195–340 k samples/s against
-  83–86 k through a callback and a queue). When every feed is empty, `poll` lends each feed to its
-  waiter thread, which blocks in `recv` and hands the next sample back: the feed is then the main
-  thread's again. One owner at a time keeps its order.
+  83–86 k through a callback appending to a deque). When every feed is empty, `poll` lends each
+  feed to its waiter thread, which blocks in `recv` and hands the next sample back: the feed is then
+  the main thread's again. One owner at a time keeps its order.
 - other subscriptions, queries and history replies arrive through callbacks that only append to
   the inbox. Their samples come at once: lending and reclaiming a feed per sample costs thread
   switches, which raised the policy swap's p99 from 11 to 38–46 ms when every key was a feed. Queries are answered
