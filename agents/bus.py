@@ -193,9 +193,9 @@ class ZenohBus:
                 sample = self._feeds[index].take()
                 if sample is not None:
                     self._burst = self._burst + 1 if k == 0 else 1  # a busy feed keeps the turn for a burst
-                    self._next_feed = (index + 1) % count if self._burst >= FEED_BURST else index
                     if self._burst >= FEED_BURST:
-                        self._burst = 0
+                        index, self._burst = (index + 1) % count, 0
+                    self._next_feed = index
                     return _converted(sample)
             remaining = deadline - time.monotonic()
             if remaining <= 0:

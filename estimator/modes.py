@@ -193,6 +193,7 @@ class ParticleSmoother(Mode):
         self.log_weights = np.zeros((len(LEVEL_RATES) + len(TREND_RATES), n))
         self.detector = DriftDetector(plant)
         self.restarts = 0
+        self._every: tuple[np.ndarray, np.ndarray] | None = None
 
     def _particle_rows(self, states: int | slice) -> np.ndarray:
         """Each particle's predictive row for a state (k × m), or for all (k × n × m); floored over defined events."""
@@ -222,6 +223,7 @@ class ParticleSmoother(Mode):
         return self._weights(state) @ self._particle_rows(state)
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
+        self._every = None
         defined = self.plant.defined[state]
         allowed = defined if enabled is None else defined & enabled
         censored = bool((defined & ~allowed).any())
@@ -229,13 +231,10 @@ class ParticleSmoother(Mode):
         likelihood = rows[:, event] / (rows * allowed).sum(axis=1)
         log_w = SWITCH * self.log_weights[:, state] + np.log(likelihood)
         self.log_weights[:, state] = log_w - log_w.max()
-        if censored:  # the split between enabled and disabled mass stays as it was; the lines wait
-            for particle, rate in zip(self.alpha[:, state], self.level_rates.tolist(), strict=True):
-                forget_and_add(particle, event, rate, self.prior[state], defined, allowed)
+        level = self.alpha[:, state]  # a view: updated in place
+        forget_and_add(level, event, self.level_rates[:, None], self.prior[state], defined, allowed)
+        if censored:  # the lines wait for visits that say how all the mass splits
             return
-        r = self.level_rates[:, None]
-        self.alpha[:, state] = r * self.alpha[:, state] + (1.0 - r) * self.prior[state]
-        self.alpha[:, state, event] += 1.0
         lam = self.trend_rates
         s0, s1, s2 = self.moments[:, state].T.copy()
         self.moments[:, state] = np.stack([lam * s0 + 1.0, lam * (s1 + s0), lam * (s2 + 2.0 * s1 + s0)], axis=1)
@@ -248,15 +247,22 @@ class ParticleSmoother(Mode):
             self.log_weights[:, state] = 0.0
             self.restarts += 1
 
+    def _every_row(self) -> tuple[np.ndarray, np.ndarray]:
+        """Weights (k × n) and rows (k × n × m) of every state; kept until the next visit, since a
+        publication asks for them twice (the estimate, then its concentration)."""
+        if self._every is None:
+            self._every = self._weights(slice(None)), self._particle_rows(slice(None))
+        return self._every
+
     def p_hat(self) -> np.ndarray:
-        return np.einsum("kn,knm->nm", self._weights(slice(None)), self._particle_rows(slice(None)))
+        return np.einsum("kn,knm->nm", *self._every_row())
 
     def alphas(self) -> tuple[np.ndarray, np.ndarray]:
         """Level particles as they are; a trend particle as a Dirichlet on its line with Σα = Σw / 4 (a
         line's end point rests on about a quarter of the data its weights span)."""
-        rows = self._particle_rows(slice(None))
+        weights, rows = self._every_row()
         trend_total = np.maximum(self.moments[:, :, 0] / 4.0, self.prior.sum(axis=1))[..., None]
-        return self._weights(slice(None)), np.concatenate([self.alpha, rows[len(LEVEL_RATES) :] * trend_total])
+        return weights, np.concatenate([self.alpha, rows[len(LEVEL_RATES) :] * trend_total])
 
     def concentration(self) -> np.ndarray:
         """The particles' Σα, weighted: moment-matching the whole mixture would inflate its tails."""
@@ -265,24 +271,31 @@ class ParticleSmoother(Mode):
 
 
 def forget_and_add(
-    alpha: np.ndarray, event: int, rate: float, prior: np.ndarray, defined: np.ndarray, enabled: np.ndarray | None
+    alpha: np.ndarray,
+    event: int,
+    rate: float | np.ndarray,
+    prior: np.ndarray,
+    defined: np.ndarray,
+    enabled: np.ndarray | None,
 ) -> None:
     """One visit, in place: stabilised forgetting α ← λα + (1 − λ)α₀, then α_event += 1.
 
-    Under a policy (some defined events disabled) the visit says nothing about how the mass splits
-    between enabled and disabled events, so both steps keep that split as it was.
+    `alpha` is one row (m) or a stack of rows (k × m) with a rate each (k × 1). Under a policy (some
+    defined events disabled) the visit says nothing about how the mass splits between enabled and
+    disabled events, so both steps keep that split as it was.
     """
     censored = enabled is not None and bool((defined & ~enabled).any())
     if censored and enabled is not None:
         allowed, blocked = defined & enabled, defined & ~enabled
-        share = alpha[allowed].sum() / max(alpha[defined].sum(), 1e-300)
+        share = alpha[..., allowed].sum(axis=-1) / np.maximum(alpha[..., defined].sum(axis=-1), 1e-300)
     alpha *= rate
     alpha += (1.0 - rate) * prior
-    alpha[event] += 1.0
+    alpha[..., event] += 1.0
     if censored:
-        total = alpha[defined].sum()
-        alpha[allowed] *= share * total / max(alpha[allowed].sum(), 1e-300)
-        alpha[blocked] *= (1.0 - share) * total / max(alpha[blocked].sum(), 1e-300)
+        total = alpha[..., defined].sum(axis=-1)
+        for mask, part in ((allowed, share), (blocked, 1.0 - share)):
+            scale = part * total / np.maximum(alpha[..., mask].sum(axis=-1), 1e-300)
+            alpha[..., mask] *= np.asarray(scale)[..., None]
 
 
 MODES = ("cumulative", "forgetting", "pf")

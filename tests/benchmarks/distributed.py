@@ -133,7 +133,7 @@ def ingest_rows() -> list[Row]:
             many = [{**e, "robot": hundred} for e in events]
             batches = [messages.encode_many("event", many[k : k + 100]) for k in range(0, INGEST_EVENTS, 100)]
             batched.append(estimator_rate(endpoint, hundred, batches, INGEST_EVENTS))
-    raw_rate_ = statistics.median(raw)
+    raw_median = statistics.median(raw)
     single_rate, batched_rate = statistics.median(single), statistics.median(batched)
 
     def spread(rates: list[float]) -> str:
@@ -144,18 +144,18 @@ def ingest_rows() -> list[Row]:
             "estimator ingest through zenoh, 1 event/message (ev/s)",
             Measured(single_rate, "ev/s", spread(single)),
             "raw zenoh pub/sub, same message",
-            Measured(raw_rate_, "msg/s", spread(raw)),
+            Measured(raw_median, "msg/s", spread(raw)),
             "≥ 0.5×",
-            single_rate >= 0.5 * raw_rate_,
+            single_rate >= 0.5 * raw_median,
             higher_is_better=True,
         ),
         Row(
             "estimator ingest through zenoh, 100 events/message (ev/s)",
             Measured(batched_rate, "ev/s", spread(batched)),
             "raw zenoh pub/sub, 1 event/message",
-            Measured(raw_rate_, "msg/s"),
+            Measured(raw_median, "msg/s"),
             "far higher",
-            batched_rate > raw_rate_,
+            batched_rate > raw_median,
             higher_is_better=True,
         ),
     ]
