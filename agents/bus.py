@@ -1,8 +1,9 @@
 """The transport every agent is given: publish, subscribe, serve queries, get, liveliness.
 
 Agents never touch zenoh directly; they take a `Bus`, so tests can pass the in-memory one in
-`tests/support/fakebus.py`. Everything an agent receives reaches it through `poll`, on its main
-thread, one item at a time:
+`tests/support/fakebus.py`. Everything an agent receives reaches it on its main thread, through
+`poll` (wait up to a timeout for the next sample) and `drain` (up to N samples that are ready now,
+never waiting; a burst of events costs a few list appends per sample, against 1.5 µs per `poll`):
 - a high-rate subscription (`stream=True`: events) is a zenoh FIFO channel (`Feed`) that the main
   thread drains with `try_recv`. No Python runs on zenoh's threads for it, so a busy agent does not
   fight zenoh for the GIL once per sample (with the same decoding work, 195–340 k samples/s against
@@ -11,10 +12,10 @@ thread, one item at a time:
   the main thread's again. One owner at a time keeps its order.
 - other subscriptions, queries and history replies arrive through callbacks that only append to
   the inbox. Their samples come at once: lending and reclaiming a feed per sample costs thread
-  switches, which raised the policy swap's p99 from 11 to 38–46 ms when every key was a feed. Queries are answered
-  inside `poll`, by the handler `serve` registered. An exception raised in a callback or a waiter
-  is queued too, and `poll` raises it as a `BusError` in the main loop: nothing is printed and
-  dropped.
+  switches, which raised the policy swap's p99 from 11 to 38–46 ms when every key was a feed.
+  Queries are answered inside `poll`/`drain`, by the handler `serve` registered. An exception
+  raised in a callback or a waiter is queued too, and `poll`/`drain` raise it as a `BusError` in
+  the main loop: nothing is printed and dropped.
 
 `publish(..., latest=True)` keeps the last payload of that key and answers gets on it, so a late
 subscriber that asks with `subscribe(..., history=True)` gets the latest estimate or policy at once.
@@ -26,8 +27,7 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any, NamedTuple, Protocol
 
 import zenoh
 
@@ -35,8 +35,9 @@ from protocol.errors import LmidError
 from protocol.keys import matches
 
 
-@dataclass(frozen=True)
-class Sample:
+class Sample(NamedTuple):
+    """One received payload and its key (a tuple: built once per event, it must be cheap)."""
+
     key: str
     payload: bytes
 
@@ -54,6 +55,7 @@ class Bus(Protocol):
     def serve(self, key: str, handler: Handler) -> None: ...
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]: ...
     def poll(self, timeout_s: float) -> Sample | None: ...
+    def drain(self, limit: int) -> list[Sample]: ...
     def token(self, key: str) -> None: ...
     def alive(self, key: str) -> bool: ...
 
@@ -81,8 +83,18 @@ class Feed:
         self._armed = threading.Event()
         threading.Thread(target=self._wait, name=f"feed {subscriber.key_expr}", daemon=True).start()
 
-    def take(self) -> zenoh.Sample | None:
-        return None if self.lent else self.subscriber.try_recv()
+    def take(self, into: list[Sample], limit: int) -> int:
+        """Move up to `limit` waiting samples into `into` (none while lent); how many it moved."""
+        if self.lent:
+            return 0
+        receive, taken = self.subscriber.try_recv, 0
+        while taken < limit:
+            sample = receive()
+            if sample is None:
+                break
+            into.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+            taken += 1
+        return taken
 
     def lend(self) -> None:
         """Let the waiter block on the channel until its next sample."""
@@ -153,7 +165,7 @@ class ZenohBus:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self._deliver(_converted(sample))
+            self._deliver(Sample(str(sample.key_expr), sample.payload.to_bytes()))
         except Exception as exc:  # raised in the agent's main loop by poll
             self._deliver(exc)
 
@@ -169,43 +181,66 @@ class ZenohBus:
         samples = []
         for reply in self.session.get(selector, timeout=timeout_s):
             if reply.ok is not None:
-                samples.append(_converted(reply.ok))
+                samples.append(Sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
         return samples
 
     def poll(self, timeout_s: float) -> Sample | None:
         """The next sample, answering any queries that come first; None after `timeout_s`."""
-        deadline = time.monotonic() + timeout_s
+        deadline = None
         while True:
-            while self._inbox:
-                item = self._inbox.popleft()
-                if isinstance(item, tuple):  # a waiter's sample: its feed is the main thread's again
-                    feed, sample = item
-                    feed.lent = False
-                    return _converted(sample)
-                if isinstance(item, Sample):
-                    return item
-                if isinstance(item, Exception):
-                    raise BusError(f"a zenoh callback failed: {item!r}") from item
-                self._answer(item)
-            count = len(self._feeds)
-            for k in range(count):
-                index = (self._next_feed + k) % count
-                sample = self._feeds[index].take()
-                if sample is not None:
-                    self._burst = self._burst + 1 if k == 0 else 1  # a busy feed keeps the turn for a burst
-                    if self._burst >= FEED_BURST:
-                        index, self._burst = (index + 1) % count, 0
-                    self._next_feed = index
-                    return _converted(sample)
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
+            ready = self.drain(1)
+            if ready:
+                return ready[0]
+            now = time.monotonic()
+            deadline = now + timeout_s if deadline is None else deadline
+            if now >= deadline:
                 return None
             self._wake.clear()
             if self._inbox:
                 continue
             for feed in self._feeds:
                 feed.lend()
-            self._wake.wait(remaining)
+            self._wake.wait(deadline - now)
+
+    def drain(self, limit: int) -> list[Sample]:
+        """Up to `limit` samples that are ready now, answering queries on the way; it never waits.
+        An agent's loop drains a burst of events in one call: per sample this is a few list appends."""
+        ready: list[Sample] = []
+        inbox = self._inbox
+        while len(ready) < limit:
+            if not inbox:
+                if self._take_feeds(ready, limit):
+                    continue
+                break
+            item = inbox.popleft()
+            if isinstance(item, Sample):
+                ready.append(item)
+            elif isinstance(item, tuple):  # a waiter's sample: its feed is the main thread's again
+                feed, sample = item
+                feed.lent = False
+                ready.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+            elif isinstance(item, Exception):
+                raise BusError(f"a zenoh callback failed: {item!r}") from item
+            else:
+                self._answer(item)
+        return ready
+
+    def _take_feeds(self, ready: list[Sample], limit: int) -> bool:
+        """Samples of the current feed, up to FEED_BURST in a row, else of the next non-empty feed;
+        False when every feed is empty."""
+        feeds = self._feeds
+        if not feeds:
+            return False
+        if self._burst >= FEED_BURST:  # the current feed had its turn
+            self._next_feed, self._burst = (self._next_feed + 1) % len(feeds), 0
+        for k in range(len(feeds)):
+            index = (self._next_feed + k) % len(feeds)
+            burst = self._burst if k == 0 else 0
+            taken = feeds[index].take(ready, min(limit - len(ready), FEED_BURST - burst))
+            if taken:
+                self._next_feed, self._burst = index, burst + taken
+                return True
+        return False
 
     def _answer(self, query: zenoh.Query) -> None:
         key = str(query.key_expr)
@@ -235,7 +270,3 @@ class ZenohBus:
             publisher.undeclare()
         self._entities.clear()
         self._publishers.clear()
-
-
-def _converted(sample: zenoh.Sample) -> Sample:
-    return Sample(str(sample.key_expr), sample.payload.to_bytes())

@@ -35,6 +35,7 @@ REPLAY_LIMIT = 100_000
 REPLAY_RETRY_S = 0.5
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
 STATUS_INTERVAL_S = 0.1
+MAX_ROUTES = 100_000  # keys whose (robot, kind) is remembered
 FLEET_INTERVAL_S = 1.0  # the pooled estimate is a summary: once a second keeps it off the hot path
 
 
@@ -73,6 +74,7 @@ class EstimatorAgent:
         saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
         self.incoming: list[dict] = []
+        self.routes: dict[str, tuple[str, str]] = {}
         if saved:
             self.core.restore(saved)
         self.verified: set[str] = set(self.core.robots)
@@ -95,13 +97,18 @@ class EstimatorAgent:
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, sample: Sample, now: float) -> None:
-        robot = keys.robot_of(sample.key)
-        kind = sample.key.split("/", 2)[2]
+        route = self.routes.get(sample.key)
+        if route is None:  # (robot, kind) of a key, once per key: this runs once per event
+            if len(self.routes) >= MAX_ROUTES:
+                self.routes.clear()
+            route = self.routes[sample.key] = (keys.robot_of(sample.key), sample.key.split("/", 2)[2])
+        robot, kind = route
         try:
             if kind == "events":  # counted in tick, in one batch with the rest of the drained inbox
                 events = messages.decode_many("event", sample.payload)
-                if any(e["robot"] != robot for e in events):
-                    raise ValueError(f"wrong_robot: events of another robot on {sample.key}")
+                for event in events:
+                    if event["robot"] != robot:
+                        raise ValueError(f"wrong_robot: events of another robot on {sample.key}")
                 self.incoming += events
             elif kind == "events/head":
                 head = messages.decode("head", sample.payload)

@@ -152,13 +152,11 @@ def run_loop(
         wait = agent.tick(clock())
         while not stop.is_set() and (deadline is None or clock() < deadline):
             sample = bus.poll(min(wait, 0.1))
-            drained = 0
-            while sample is not None and drained < DRAIN_BEFORE_TICK:
-                agent.handle(sample, clock())
-                drained += 1
-                sample = bus.poll(0)
             if sample is not None:
-                agent.handle(sample, clock())
+                now = clock()
+                agent.handle(sample, now)
+                for sample in bus.drain(DRAIN_BEFORE_TICK):
+                    agent.handle(sample, now)
             wait = agent.tick(clock())
     finally:
         agent.close(clock())

@@ -27,7 +27,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 
@@ -79,10 +79,11 @@ class RobotTrack:
         return total
 
     def count(self, states: list[int], events: list[int], versions: list[int]) -> None:
-        s, e, v = (np.array(x, dtype=np.int64) for x in (states, events, versions))
+        s, e = np.array(states, dtype=np.int64), np.array(events, dtype=np.int64)
         n, m = self.plant.n_states, self.plant.n_events
-        for version in np.unique(v):
-            pick = v == version
+        v = np.array(versions, dtype=np.int64) if min(versions) != max(versions) else None  # mostly one
+        for version in np.unique(v) if v is not None else (versions[0],):
+            pick = slice(None) if v is None else v == version
             flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
             self.by_version.setdefault(int(version), np.zeros((n, m), dtype=np.int64))
             self.by_version[int(version)] += flat
@@ -140,6 +141,14 @@ class EstimatorCore:
         for event in events:
             by_robot.setdefault(str(event["robot"]), []).append(event)
         for robot, group in by_robot.items():
+            if robot not in self.checked_ids:
+                try:
+                    check_id(robot)
+                except KeyExprError as exc:
+                    result.rejected += [(robot, "bad_robot", str(exc))] * len(group)
+                    continue
+                self.checked_ids.add(robot)
+                self.track(robot)
             counted = self._in_order(robot, group)
             if counted is None:
                 counted = self._one_by_one(robot, group, result)
@@ -154,10 +163,10 @@ class EstimatorCore:
         return result
 
     def _in_order(self, robot: str, events: list[dict[str, Any]]) -> tuple[list[int], list[int], list[int]] | None:
-        """The common case in whole-batch operations: a known robot's next events, every one valid and
-        in seq order. None for anything else, which `_one_by_one` then sorts out and names."""
-        track = self.robots.get(robot)
-        if track is None or track.mismatch or track.held or robot not in self.checked_ids:
+        """The common case: the robot's next events, every one valid and in seq order. None for
+        anything else, which `_one_by_one` then sorts out and names."""
+        track = self.robots[robot]
+        if track.mismatch or track.held:
             return None
         index = self.plant.state_index
         try:
@@ -181,13 +190,7 @@ class EstimatorCore:
     ) -> tuple[list[int], list[int], list[int]]:
         """Each event checked on its own: rejected with a reason, held back for a gap, or counted."""
         batch: tuple[list[int], list[int], list[int]] = ([], [], [])
-        if robot not in self.checked_ids:
-            try:
-                check_id(robot)
-            except KeyExprError as exc:
-                result.rejected += [(robot, "bad_robot", str(exc))] * len(events)
-                return batch
-            self.checked_ids.add(robot)
+        track = self.robots[robot]
         for event in events:
             try:
                 state, ev = self._transition(event)
@@ -195,7 +198,6 @@ class EstimatorCore:
                 reason, _, detail = str(exc).partition(": ")
                 result.rejected.append((robot, reason, detail))
                 continue
-            track = self.track(robot)
             if track.mismatch:
                 result.rejected.append((robot, "plant_mismatch", track.mismatch))
                 continue
@@ -221,15 +223,19 @@ class EstimatorCore:
         """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
         track = self.robots[robot]
         known = self.policies.get(robot, {})
-        for s, e, v in zip(states, events, versions, strict=True):
-            mask = known.get(v)
-            censored = mask is not None and bool(mask[s].any())
-            if not censored:  # under a policy that disables events here, a changed mix is no drift
-                alarm = track.drift.observe(s, e)
-                if alarm is not None:
-                    result.alarms.append((robot, alarm))
-            if track.mode is not None:
-                track.mode.observe(s, e, ~mask[s] if censored and mask is not None else None)
+        uncensored = [False] * self.plant.n_states
+        censoring: dict[int, list[bool]] = {  # per version, per state: does the policy disable events there?
+            v: cast(list[bool], known[v].any(axis=1).tolist()) if v in known else uncensored for v in set(versions)
+        }
+        if any(any(rows) for rows in censoring.values()):  # a censored state's mix may move: that is no drift
+            free = [k for k, (s, v) in enumerate(zip(states, versions, strict=True)) if not censoring[v][s]]
+            drift_states, drift_events = [states[k] for k in free], [events[k] for k in free]
+        else:
+            drift_states, drift_events = states, events
+        result.alarms += [(robot, alarm) for alarm in track.drift.observe_many(drift_states, drift_events)]
+        if track.mode is not None:
+            for s, e, v in zip(states, events, versions, strict=True):
+                track.mode.observe(s, e, ~known[v][s] if censoring[v][s] else None)
 
     def _transition(self, event: dict[str, Any]) -> tuple[int, int]:
         plant = self.plant

@@ -105,6 +105,10 @@ class StoppingMonitor:
         self.gaussian_met_at[crossing] = self.n_events + order[nth] + 1
 
     def _perron_frobenius(self, states: np.ndarray, targets: np.ndarray) -> None:
+        n = self.plant.n_states
+        if self.pf_met_at:  # met: only the imbalance moves on, for the residual; no per-event norm needed
+            self.imbalance += np.bincount(states, minlength=n) - np.bincount(targets, minlength=n)
+            return
         k = len(states)
         touched = np.concatenate([states, targets])
         signs = np.concatenate([np.ones(k, dtype=np.int64), -np.ones(k, dtype=np.int64)])

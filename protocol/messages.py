@@ -14,11 +14,10 @@ from __future__ import annotations
 
 import math
 import sys
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypedDict
 
 import msgpack
 import msgspec
-import numpy as np
 
 from protocol.errors import LmidError
 
@@ -150,7 +149,7 @@ def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
         else:
             many = decoded if isinstance(decoded, list) else [decoded]
             if len(many) <= MAX_EVENTS_PER_MESSAGE:
-                return [msgspec.structs.asdict(m) for m in many]
+                return many
     data = _unpack(payload)
     messages = data if isinstance(data, list) else [data]
     if len(messages) > MAX_EVENTS_PER_MESSAGE:
@@ -172,12 +171,11 @@ _FINITE = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_inf
 
 def _fast_decoder(kind: str) -> msgspec.msgpack.Decoder:
     """A compiled decoder of `kind` (a map or an array of maps), from its schema: strict types, so
-    no bool passes for an int; version 1 only; numbers finite (as floats). Extra fields are dropped."""
-    fields = [("v", Literal[1])] + [
-        (name, _FINITE if float in types else types[0]) for name, types in SCHEMAS[kind].items()
-    ]
-    struct = msgspec.defstruct(f"Fast_{kind}", fields)
-    return msgspec.msgpack.Decoder(struct | list[struct])  # type: ignore[valid-type]
+    no bool passes for an int; version 1 only; numbers finite (as floats). Extra fields are dropped.
+    It decodes straight to dicts (a TypedDict): converting structs cost as much as decoding them."""
+    fields = {"v": Literal[1]} | {n: _FINITE if float in types else types[0] for n, types in SCHEMAS[kind].items()}
+    typed = TypedDict(f"Fast_{kind}", fields)  # type: ignore[misc]
+    return msgspec.msgpack.Decoder(typed | list[typed])  # type: ignore[valid-type]
 
 
 _FAST = {"event": _fast_decoder("event")}
@@ -234,11 +232,12 @@ def _finite(value: Any) -> bool:
     if isinstance(value, float):
         return math.isfinite(value)
     if isinstance(value, list):
-        if value and isinstance(value[0], list | int | float) and not isinstance(value[0], bool):
-            try:  # a numeric vector or matrix: one vectorised pass
-                return bool(np.isfinite(np.asarray(value, dtype=float)).all())
-            except (ValueError, TypeError, OverflowError):
-                pass  # ragged or mixed: check item by item
+        try:  # a finite sum has only finite terms; a NaN, an infinity or an overflow is looked at term by term
+            total = sum(map(sum, value)) if value and isinstance(value[0], list) else sum(value)
+            if math.isfinite(total):
+                return True
+        except (TypeError, OverflowError):  # not numbers, ragged, or an int too large for a float
+            pass
         return all(_finite(v) for v in value)
     if isinstance(value, dict):
         return all(_finite(v) for v in value.values())

@@ -116,11 +116,13 @@ def estimator_rate(endpoint: str, robot: str, payloads: list[bytes], total: int)
 
 def ingest_rows() -> list[Row]:
     """Each rate is the median of INGEST_REPEATS rounds, raw and lmid interleaved, each round with robots
-    of its own. A round of raw pub/sub lasts a fraction of a second, so one VM stall moves a single round a
-    lot: today's single rounds of 20 000 messages ranged from 218 to 767 k msg/s."""
+    of its own, after one warm-up round of each that is not counted: the estimator is a long-running
+    service, and its first round pays for one-time costs (the first estimates, lazy imports) that cut it
+    by a third. A round of raw pub/sub lasts a fraction of a second, so one VM stall moves a single round a
+    lot: single rounds of 20 000 messages once ranged from 218 to 767 k msg/s."""
     endpoint = free_endpoint()
     events = pioneer_events("r", INGEST_EVENTS)
-    rounds = [(f"s{k}", f"m{k}") for k in range(INGEST_REPEATS)]
+    rounds = [(f"s{k}", f"m{k}") for k in range(INGEST_REPEATS + 1)]
     raw, single, batched = [], [], []
     with (
         TemporaryDirectory() as state,
@@ -133,6 +135,7 @@ def ingest_rows() -> list[Row]:
             many = [{**e, "robot": hundred} for e in events]
             batches = [messages.encode_many("event", many[k : k + 100]) for k in range(0, INGEST_EVENTS, 100)]
             batched.append(estimator_rate(endpoint, hundred, batches, INGEST_EVENTS))
+    del raw[0], single[0], batched[0]  # the warm-up round: first connections, first estimates, lazy imports
     raw_median = statistics.median(raw)
     single_rate, batched_rate = statistics.median(single), statistics.median(batched)
 

@@ -72,6 +72,9 @@ class FakeBus:
     def poll(self, timeout_s: float) -> Sample | None:
         return self.inbox.popleft() if self.inbox else None
 
+    def drain(self, limit: int) -> list[Sample]:
+        return [self.inbox.popleft() for _ in range(min(limit, len(self.inbox)))]
+
     def token(self, key: str) -> None:
         self.tokens.append(key)
 

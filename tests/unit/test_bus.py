@@ -1,6 +1,7 @@
 """The zenoh bus on one in-process session: feeds keep order, share turns, and wake an idle poll."""
 
 import threading
+import time
 
 import pytest
 import zenoh
@@ -82,3 +83,21 @@ def test_a_callback_subscription_and_a_feed_both_deliver(bus):
     bus.publish("t/feed", b"f")
     bus.publish("t/callback", b"c")
     assert sorted(s.payload for s in drain(bus, 2)) == [b"c", b"f"]
+
+
+def test_drain_takes_what_is_ready_up_to_its_limit_in_turns_and_never_waits(bus):
+    bus.subscribe("t/busy", stream=True)
+    bus.subscribe("t/quiet", stream=True)
+    assert bus.drain(10) == []  # nothing there: it returns at once
+    for k in range(3 * FEED_BURST):
+        bus.publish("t/busy", str(k).encode())
+    bus.publish("t/quiet", b"q")
+    got = [bus.poll(5.0)]
+    deadline = time.monotonic() + 5.0
+    while len(got) < 3 * FEED_BURST + 1 and time.monotonic() < deadline:
+        batch = bus.drain(50)
+        assert len(batch) <= 50
+        got += batch
+    assert [int(s.payload) for s in got if s.key == "t/busy"] == list(range(3 * FEED_BURST))
+    assert next(k for k, s in enumerate(got) if s.key == "t/quiet") <= FEED_BURST
+    assert bus.drain(10) == []
