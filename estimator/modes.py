@@ -15,13 +15,16 @@ of the next event (for log scores and particle weights), and credible intervals.
     estimator), each a Dirichlet with stabilised forgetting as above;
   - trend particles, one per discount rate in `TREND_RATES`: the row moves along a line, fitted
     by discounted least squares to the row's visits and read one visit ahead. A slow ramp is what
-    a level particle can only chase: its lag costs bias, and a shorter memory costs noise.
+    a level particle can only chase: its lag costs bias, and a shorter memory costs noise. The
+    slope is shrunk towards none in proportion to its noise (positive-part James–Stein), so on a
+    stationary row a trend particle reads about its discounted mean, not a line through noise.
   At each visit every particle is weighted by its predictive likelihood of the event seen, and the
   log weights are first discounted by `SWITCH`, the chance that the plant switches hypothesis
   (dynamic model averaging, Raftery et al. 2010). The estimate is the weighted mixture. A drift
-  detector watches every row (`estimator.drift`); on its alarm the row restarts: every particle
-  from the prior plus the counts of the alarm's window, as the statistics notes advise, and equal
-  weights. Nothing needs tuning per plant, and nothing is random.
+  detector watches every row (`estimator.drift`); on its alarm the row's level particles restart
+  from the prior plus the counts of the alarm's window, as the statistics notes advise, and all
+  weights are made equal. The lines stay: in a ramp the detector fires too, and a restarted line
+  has lost the slope it needs. Nothing needs tuning per plant, and nothing is random.
   Why a fixed set: the first design resampled 24 particles when their weights degenerated and
   jittered their rates to keep exploring. Its weights were then noisy, and it lost 14 % to the best
   fixed forgetting rate on a ramp. With the switching discount the weights never degenerate, so
@@ -54,6 +57,7 @@ TREND_RATES = (0.999, 0.9995, 0.9998)
 SWITCH = 0.9995  # per visit, log weights are discounted so: the chance of a switch of hypothesis
 FLOOR = 1e-3  # every particle keeps this much of the uniform row: no event is ever impossible
 TREND_MIN_VISITS = 50  # a line needs this much discounted weight before it predicts
+TREND_SHRINK = 1.0  # a slope whose square is under this many times its variance is shrunk to none
 
 
 class Mode(ABC):
@@ -201,15 +205,21 @@ class ParticleSmoother(Mode):
         a = self.alpha[:, states]
         level = a / np.maximum(a.sum(axis=-1, keepdims=True), 1e-300)
         s0, s1, s2 = (self.moments[:, states, j][..., None] for j in range(3))
+        y0, y1 = self.y0[:, states], self.y1[:, states]
         det = s0 * s2 - s1 * s1
         fitted = (s0 >= TREND_MIN_VISITS) & (det > 1e-9 * s0 * s2)
         det = np.where(fitted, det, 1.0)
-        now = (s2 * self.y0[:, states] - s1 * self.y1[:, states]) / det  # the line's value at age 0
-        slope = (s0 * self.y1[:, states] - s1 * self.y0[:, states]) / det  # its change per visit into the past
+        now = (s2 * y0 - s1 * y1) / det  # the line's value at age 0
+        slope = (s0 * y1 - s1 * y0) / det  # its change per visit into the past
         line = np.clip(now - slope, 0.0, None) * defined  # one visit ahead
         line /= np.maximum(line.sum(axis=-1, keepdims=True), 1e-300)
-        smoothed = self.y0[:, states] + self.prior[states]  # until the line rests on enough visits
-        trend = np.where(fitted, line, smoothed / np.maximum(smoothed.sum(axis=-1, keepdims=True), 1e-300))
+        smoothed = y0 + self.prior[states]
+        mean = smoothed / np.maximum(smoothed.sum(axis=-1, keepdims=True), 1e-300)  # the discounted level
+        # positive-part James-Stein: keep the slope in proportion to how far it stands above its noise
+        noise = (mean * (1.0 - mean) * defined).sum(axis=-1, keepdims=True) * s0 / det  # Σ var(slope), about
+        signal = (slope * slope * defined).sum(axis=-1, keepdims=True)
+        keep = np.clip(1.0 - TREND_SHRINK * noise / np.maximum(signal, 1e-300), 0.0, 1.0)
+        trend = np.where(fitted, keep * line + (1.0 - keep) * mean, mean)  # the level until a line is fitted
         rows = np.concatenate([level, trend])
         events = np.maximum(defined.sum(axis=-1, keepdims=True), 1)
         return (1.0 - FLOOR) * rows + FLOOR * defined / events
@@ -241,9 +251,8 @@ class ParticleSmoother(Mode):
         self.y1[:, state] = lam[:, None] * (self.y1[:, state] + self.y0[:, state])
         self.y0[:, state] *= lam[:, None]
         self.y0[:, state, event] += 1.0
-        if self.detector.observe(state, event) is not None:
+        if self.detector.observe(state, event) is not None:  # levels restart; a line through a ramp stays
             self.alpha[:, state] = self.prior[state] + self.detector.window_counts(state)
-            self.moments[:, state] = self.y0[:, state] = self.y1[:, state] = 0.0
             self.log_weights[:, state] = 0.0
             self.restarts += 1
 

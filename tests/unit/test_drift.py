@@ -144,6 +144,27 @@ def test_drift_alarm_on_a_step_and_silence_when_stationary(pioneer):
     assert alarms[0].event_index - 40_000 < 2000
 
 
+def test_a_batch_raises_the_alarms_of_its_events_one_by_one_and_its_window_is_exact(pioneer):
+    scenario = Scenario.from_mapping(
+        pioneer, {"changes": [{"from": "q1", "event": "X", "kind": "step", "start": 0, "to": 0.15, "compensate": "o"}]}
+    )
+    before, after = events(pioneer, 20_000, seed=21), events(pioneer, 20_000, seed=22, pi=scenario.pi_tilde(1))
+    states, evs = (np.concatenate(pair).tolist() for pair in zip(before, after, strict=True))
+    one_by_one, batched = DriftDetector(pioneer), DriftDetector(pioneer)
+    singles = [a for s, e in zip(states, evs, strict=True) if (a := one_by_one.observe(s, e))]
+    batches = [
+        a for k in range(0, len(states), 777) for a in batched.observe_many(states[k : k + 777], evs[k : k + 777])
+    ]
+    assert singles == batches and singles  # the step raised at least one alarm, at the same events
+    q1 = pioneer.state_index["q1"]
+    visits = [e for s, e in zip(states, evs, strict=True) if s == q1]
+    tested = len(visits) - len(visits) % batched.check_every  # the window as of the row's latest test
+    expected = np.bincount(visits[tested - batched.window : tested], minlength=pioneer.n_events)
+    assert batched.window_counts(q1).tolist() == expected.tolist()
+    with pytest.raises(InputError, match="multiple of check_every"):
+        DriftDetector(pioneer, window=310, check_every=25)
+
+
 def test_scenarios_move_pi_and_keep_rows(pioneer):
     base = pioneer.nominal_pi_tilde()
     q16, x, s = pioneer.state_index["q16"], pioneer.event_index["X"], pioneer.event_index["s"]
