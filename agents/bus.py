@@ -79,6 +79,8 @@ class Feed:
     def __init__(self, subscriber: zenoh.Subscriber, deliver: Callable[[Any], None]) -> None:
         self.subscriber = subscriber
         self.deliver = deliver
+        key = str(subscriber.key_expr)
+        self.key = None if "*" in key else key  # without wildcards every sample has this key: no str() per sample
         self.lent = False  # the waiter owns the channel: the main thread must not take from it
         self._armed = threading.Event()
         threading.Thread(target=self._wait, name=f"feed {subscriber.key_expr}", daemon=True).start()
@@ -87,12 +89,12 @@ class Feed:
         """Move up to `limit` waiting samples into `into` (none while lent); how many it moved."""
         if self.lent:
             return 0
-        receive, taken = self.subscriber.try_recv, 0
+        receive, taken, key = self.subscriber.try_recv, 0, self.key
         while taken < limit:
             sample = receive()
             if sample is None:
                 break
-            into.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+            into.append(Sample(key or str(sample.key_expr), sample.payload.to_bytes()))
             taken += 1
         return taken
 

@@ -73,7 +73,7 @@ class EstimatorAgent:
         self.checkpoint_path = config.state_dir / f"estimator-{plant.name}.ckpt"
         saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
-        self.incoming: list[dict] = []
+        self.incoming: dict[str, list[dict]] = {}  # per robot, events checked against their key
         self.routes: dict[str, tuple[str, str]] = {}
         if saved:
             self.core.restore(saved)
@@ -109,7 +109,10 @@ class EstimatorAgent:
                 for event in events:
                     if event["robot"] != robot:
                         raise ValueError(f"wrong_robot: events of another robot on {sample.key}")
-                self.incoming += events
+                if robot in self.incoming:
+                    self.incoming[robot] += events
+                else:
+                    self.incoming[robot] = events
             elif kind == "events/head":
                 head = messages.decode("head", sample.payload)
                 if self.core.note_head(head["robot"], head["seq"]) is not None:
@@ -123,10 +126,11 @@ class EstimatorAgent:
             reason, _, detail = str(exc).partition(": ")
             self.diagnostics.report(robot, reason, detail, now)
 
-    def _events(self, events: list[dict], now: float, replayed: bool) -> None:
-        for name in {e["robot"] for e in events} - self.verified:
+    def _events(self, events: list[dict], now: float, replayed: bool, robot: str | None = None) -> None:
+        """Count events; `robot`: all of them are known to be this robot's."""
+        for name in ({robot} if robot is not None else {e["robot"] for e in events}) - self.verified:
             self._verify(name, now)
-        result = self.core.ingest(events)
+        result = self.core.ingest(events, robot)
         for name, reason, detail in result.rejected:
             if not (replayed and reason == "seq_not_increasing"):  # replays overlap by design
                 self.diagnostics.report(name, reason, detail, now)
@@ -175,8 +179,9 @@ class EstimatorAgent:
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
         if self.incoming:
-            events, self.incoming = self.incoming, []
-            self._events(events, now, replayed=False)
+            incoming, self.incoming = self.incoming, {}
+            for robot, events in incoming.items():
+                self._events(events, now, replayed=False, robot=robot)
         wait = 0.1
         for robot, (seq, seen_at) in list(self.head_seen.items()):
             if now - seen_at >= HEAD_GRACE_S:

@@ -135,11 +135,14 @@ class EstimatorCore:
             self.robots[robot] = RobotTrack(self.plant, self.config, mode)
         return self.robots[robot]
 
-    def ingest(self, events: list[dict[str, Any]]) -> Ingested:
+    def ingest(self, events: list[dict[str, Any]], robot: str | None = None) -> Ingested:
+        """Count `events`, in seq order per robot. `robot`: the caller has checked that every event
+        names this robot (the agent checks each against its key), so they need no sorting."""
         result = Ingested()
-        by_robot: dict[str, list[dict[str, Any]]] = {}
-        for event in events:
-            by_robot.setdefault(str(event["robot"]), []).append(event)
+        by_robot: dict[str, list[dict[str, Any]]] = {robot: events} if robot is not None else {}
+        if robot is None:
+            for event in events:
+                by_robot.setdefault(str(event["robot"]), []).append(event)
         for robot, group in by_robot.items():
             if robot not in self.checked_ids:
                 try:

@@ -157,8 +157,8 @@ def ingest_rows() -> list[Row]:
             Measured(batched_rate, "ev/s", spread(batched)),
             "raw zenoh pub/sub, 1 event/message",
             Measured(raw_median, "msg/s"),
-            "far higher",
-            batched_rate > raw_median,
+            "far higher: ≥ 2×",  # 4× the single-event target; above raw alone would not be "far"
+            batched_rate >= 2 * raw_median,
             higher_is_better=True,
         ),
     ]
