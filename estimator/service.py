@@ -169,7 +169,7 @@ class EstimatorCore:
         """The common case: the robot's next events, every one valid and in seq order. None for
         anything else, which `_one_by_one` then sorts out and names."""
         track = self.robots[robot]
-        if track.mismatch or track.held:
+        if track.mismatch or track.held or not events:
             return None
         index = self.plant.state_index
         try:

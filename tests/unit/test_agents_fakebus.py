@@ -163,6 +163,17 @@ def test_malformed_input_to_the_estimator_is_counted_and_changes_nothing(pioneer
     assert system.estimator.core.robots["r1"].last_seq == system.logged()
 
 
+def test_an_empty_array_of_events_counts_nothing_and_the_estimator_runs_on(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    before = system.estimator.core.robots["r1"].counts.copy()
+    system.estimator.handle(Sample("lmid/r1/events", msgpack.packb([])), system.now)
+    system.estimator.tick(system.now)
+    np.testing.assert_array_equal(system.estimator.core.robots["r1"].counts, before)
+    system.step(1.0)
+    assert system.estimator.core.robots["r1"].last_seq == system.logged()
+
+
 @pytest.mark.parametrize(
     ("agent", "key", "reason"),
     [
