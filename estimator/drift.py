@@ -4,7 +4,8 @@ For each state we keep the counts of its last `window` visits and the counts of 
 them. Once both are large enough, G = 2 Σ o log(o / e) compares the window with the rate the
 reference predicts; under "no drift" G is about χ² with (events seen − 1) degrees of freedom. An
 alarm fires when G exceeds the χ² quantile for false-alarm probability `alpha` per test; the
-state then re-arms after another full window, so one change gives one alarm, not a stream.
+window becomes the state's reference, and the state stays quiet for four windows' worth of events,
+so one change gives one alarm, not a stream.
 """
 
 from __future__ import annotations
