@@ -222,6 +222,9 @@ class ZenohBus:
                 feed.lent = False
                 ready.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
             elif isinstance(item, Exception):
+                if ready:  # hand these over first: the error is raised by the next call
+                    inbox.appendleft(item)
+                    break
                 raise BusError(f"a zenoh callback failed: {item!r}") from item
             else:
                 self._answer(item)

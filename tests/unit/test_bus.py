@@ -6,7 +6,8 @@ import time
 import pytest
 import zenoh
 
-from agents.bus import FEED_BURST, ZenohBus
+from agents.bus import FEED_BURST, BusError, ZenohBus
+from tests.integration.processes import wait_until
 
 
 @pytest.fixture
@@ -101,3 +102,15 @@ def test_drain_takes_what_is_ready_up_to_its_limit_in_turns_and_never_waits(bus)
     assert [int(s.payload) for s in got if s.key == "t/busy"] == list(range(3 * FEED_BURST))
     assert next(k for k, s in enumerate(got) if s.key == "t/quiet") <= FEED_BURST
     assert bus.drain(10) == []
+
+
+def test_a_callback_error_is_raised_after_the_samples_that_came_before_it(bus):
+    bus.subscribe("t/callback")
+    bus.publish("t/callback", b"first")
+    assert bus.poll(5.0).payload == b"first"
+    bus.publish("t/callback", b"second")
+    wait_until(lambda: bus._inbox, 5.0, "the second sample in the inbox")
+    bus._deliver(RuntimeError("boom"))  # what a failing callback queues, behind it
+    assert [s.payload for s in bus.drain(10)] == [b"second"]
+    with pytest.raises(BusError, match="boom"):
+        bus.drain(10)
