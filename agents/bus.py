@@ -167,7 +167,7 @@ class ZenohBus:
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
-            self._deliver(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+            self._deliver(_converted(sample))
         except Exception as exc:  # raised in the agent's main loop by poll
             self._deliver(exc)
 
@@ -183,7 +183,7 @@ class ZenohBus:
         samples = []
         for reply in self.session.get(selector, timeout=timeout_s):
             if reply.ok is not None:
-                samples.append(Sample(str(reply.ok.key_expr), reply.ok.payload.to_bytes()))
+                samples.append(_converted(reply.ok))
         return samples
 
     def poll(self, timeout_s: float) -> Sample | None:
@@ -220,7 +220,7 @@ class ZenohBus:
             elif isinstance(item, tuple):  # a waiter's sample: its feed is the main thread's again
                 feed, sample = item
                 feed.lent = False
-                ready.append(Sample(str(sample.key_expr), sample.payload.to_bytes()))
+                ready.append(_converted(sample))
             elif isinstance(item, Exception):
                 if ready:  # hand these over first: the error is raised by the next call
                     inbox.appendleft(item)
@@ -275,3 +275,7 @@ class ZenohBus:
             publisher.undeclare()
         self._entities.clear()
         self._publishers.clear()
+
+
+def _converted(sample: zenoh.Sample) -> Sample:
+    return Sample(str(sample.key_expr), sample.payload.to_bytes())

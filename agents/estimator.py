@@ -109,10 +109,7 @@ class EstimatorAgent:
                 for event in events:
                     if event["robot"] != robot:
                         raise ValueError(f"wrong_robot: events of another robot on {sample.key}")
-                if robot in self.incoming:
-                    self.incoming[robot] += events
-                else:
-                    self.incoming[robot] = events
+                self.incoming.setdefault(robot, []).extend(events)
             elif kind == "events/head":
                 head = messages.decode("head", sample.payload)
                 if self.core.note_head(head["robot"], head["seq"]) is not None:
