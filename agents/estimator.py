@@ -197,8 +197,9 @@ class EstimatorAgent:
             if (track.changed and now >= due) or (robot in self.status_stale and now >= status_due):
                 with_status = now >= status_due
                 self._publish(robot, keys.estimate, now, with_status)
+                if track.changed:  # only news is rate-limited: a status on its timer must not hold back the next μ
+                    self.published_at[robot] = now
                 track.changed = False
-                self.published_at[robot] = now
                 if with_status:
                     self.status_at[robot] = now
                     self.status_stale.discard(robot)

@@ -163,6 +163,28 @@ def test_malformed_input_to_the_estimator_is_counted_and_changes_nothing(pioneer
     assert system.estimator.core.robots["r1"].last_seq == system.logged()
 
 
+def test_a_status_on_its_timer_does_not_hold_back_the_next_events_estimate(pioneer, tmp_path):
+    network = FakeNetwork()
+    estimator = EstimatorAgent(EstimatorConfig(("r1",), tmp_path, publish_interval_s=0.005), network.bus(), pioneer)
+    sender = network.bus()
+    state = "q0"
+    for seq, now in ((1, 1000.0), (2, 1000.05), (3, 1000.101)):
+        event = pioneer.event_names[int(np.flatnonzero(pioneer.defined[pioneer.state_index[state]])[0])]
+        nxt = pioneer.state_names[pioneer.delta[pioneer.state_index[state], pioneer.event_index[event]]]
+        fields = {"robot": "r1", "seq": seq, "t": now, "state": state, "event": event, "next": nxt, "policy": 0}
+        sender.publish("lmid/r1/events", messages.encode_many("event", [fields]))
+        while (sample := estimator.bus.poll(0)) is not None:
+            estimator.handle(sample, now)
+        estimator.tick(now)
+        if seq == 2:
+            estimator.tick(1000.1)  # the status's timer: μ goes out again, with no news
+        state = nxt
+    counted = [
+        messages.decode("mu", s.payload)["n_events"] for s in network.published if s.key == "lmid/r1/estimate/mu"
+    ]
+    assert counted[-1] == 3  # published at once, 1 ms after the status, not 5 ms later
+
+
 def test_an_empty_array_of_events_counts_nothing_and_the_estimator_runs_on(pioneer, tmp_path):
     system = System(pioneer, tmp_path)
     system.step(1.0)
