@@ -19,17 +19,18 @@ from protocol.plant import Plant
 def dirichlet_draws(
     plant: Plant, mean_pi_tilde: np.ndarray, concentration: np.ndarray, rng: np.random.Generator, draws: int
 ) -> np.ndarray:
-    """draws×n×m samples of π̃: per row a Dirichlet with the estimate as mean and Σα = concentration."""
+    """draws×n×m samples of π̃: per row a Dirichlet with the estimate as mean and Σα = concentration,
+    drawn as normalised Gammas, every row in one call (row by row it cost 2–3 ms, on the hot path)."""
     scale = (1.0 - plant.theta)[:, None]
     p = mean_pi_tilde / scale
+    rows, cols = np.nonzero(plant.defined & (p > 0))
     out = np.zeros((draws, *plant.delta.shape))
-    for i in range(plant.n_states):
-        support = np.flatnonzero(plant.defined[i] & (p[i] > 0))
-        if len(support) == 0:
-            continue
-        alpha = np.maximum(p[i, support] * max(float(concentration[i]), 1e-3), 1e-6)
-        gammas = rng.gamma(alpha, size=(draws, len(support)))
-        out[:, i, support] = gammas / np.maximum(gammas.sum(axis=1, keepdims=True), 1e-300)
+    alpha = np.maximum(p[rows, cols] * np.maximum(concentration[rows], 1e-3), 1e-6)
+    gammas = rng.gamma(alpha, size=(draws, len(rows)))
+    row_of = np.zeros((len(rows), plant.n_states))
+    row_of[np.arange(len(rows)), rows] = 1.0
+    totals = gammas @ row_of  # draws × n: each row's sum
+    out[:, rows, cols] = gammas / np.maximum(totals[:, rows], 1e-300)
     return out * scale[None]
 
 

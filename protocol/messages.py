@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Iterable
 from typing import Annotated, Any, Literal, TypedDict
 
 import msgpack
@@ -228,6 +229,9 @@ def _unpack(payload: bytes) -> Any:
         raise DecodeError("not_msgpack", str(exc) or type(exc).__name__) from exc
 
 
+_PLAIN = (int, str, bool, type(None))  # nothing in them can be NaN
+
+
 def _finite(value: Any) -> bool:
     if isinstance(value, float):
         return math.isfinite(value)
@@ -238,7 +242,9 @@ def _finite(value: Any) -> bool:
                 return True
         except (TypeError, OverflowError):  # not numbers, ragged, or an int too large for a float
             pass
-        return all(_finite(v) for v in value)
-    if isinstance(value, dict):
-        return all(_finite(v) for v in value.values())
-    return True
+        items: Iterable[Any] = value
+    elif isinstance(value, dict):
+        items = value.values()
+    else:
+        return True
+    return all(v.__class__ in _PLAIN or _finite(v) for v in items)
