@@ -139,7 +139,7 @@ class EstimatorCore:
         """Count `events`, in seq order per robot. `robot`: the caller has checked that every event
         names this robot (the agent checks each against its key), so they need no sorting."""
         result = Ingested()
-        by_robot: dict[str, list[dict[str, Any]]] = {robot: events} if robot is not None else {}
+        by_robot: dict[str, list[dict[str, Any]]] = {robot: events} if robot is not None and events else {}
         if robot is None:
             for event in events:
                 by_robot.setdefault(str(event["robot"]), []).append(event)
@@ -169,7 +169,7 @@ class EstimatorCore:
         """The common case: the robot's next events, every one valid and in seq order. None for
         anything else, which `_one_by_one` then sorts out and names."""
         track = self.robots[robot]
-        if track.mismatch or track.held or not events:
+        if track.mismatch or track.held:
             return None
         index = self.plant.state_index
         try:

@@ -28,9 +28,9 @@ from agents.runtime import ZenohSettings, client_config, open_bus
 from agents.up import Children, ProcessSpec, UpConfig, plan_processes
 from protocol import keys, messages
 from protocol.plant_io import load_plant
-from robot_sim.markov import MarkovRobot
 from tests.benchmarks.harness import Measured, Row
 from tests.integration.processes import LMID, free_endpoint, wait_until
+from tests.support.events import events_from
 
 INGEST_EVENTS = 100_000
 INGEST_REPEATS = 3
@@ -55,21 +55,7 @@ def router_and_estimator(endpoint: str, robots: str, state_dir: str) -> list[Pro
 
 
 def pioneer_events(robot: str, n: int, seed: int = 0) -> list[dict]:
-    plant = load_plant("pioneer-2at")
-    states, events = MarkovRobot(plant, plant.nominal_pi_tilde(), np.random.default_rng(seed)).run(n)
-    names, enames = plant.state_names, plant.event_names
-    return [
-        {
-            "robot": robot,
-            "seq": k + 1,
-            "t": 0.0,
-            "state": names[s],
-            "event": enames[e],
-            "next": names[plant.delta[s, e]],
-            "policy": 0,
-        }
-        for k, (s, e) in enumerate(zip(states, events, strict=True))
-    ]
+    return events_from(load_plant("pioneer-2at"), robot, np.random.default_rng(seed), n)
 
 
 def raw_rate(endpoint: str, payloads: list[bytes]) -> float:

@@ -12,6 +12,7 @@ from agents.supervisor import SupervisorAgent, SupervisorConfig
 from protocol import keys, messages, plant_from_mapping, plant_to_mapping
 from robot_sim.eventlog import EventLog
 from robot_sim.scenario import Scenario
+from tests.support.events import events_from
 from tests.support.fakebus import FakeNetwork
 
 
@@ -167,18 +168,14 @@ def test_a_status_on_its_timer_does_not_hold_back_the_next_events_estimate(pione
     network = FakeNetwork()
     estimator = EstimatorAgent(EstimatorConfig(("r1",), tmp_path, publish_interval_s=0.005), network.bus(), pioneer)
     sender = network.bus()
-    state = "q0"
-    for seq, now in ((1, 1000.0), (2, 1000.05), (3, 1000.101)):
-        event = pioneer.event_names[int(np.flatnonzero(pioneer.defined[pioneer.state_index[state]])[0])]
-        nxt = pioneer.state_names[pioneer.delta[pioneer.state_index[state], pioneer.event_index[event]]]
-        fields = {"robot": "r1", "seq": seq, "t": now, "state": state, "event": event, "next": nxt, "policy": 0}
-        sender.publish("lmid/r1/events", messages.encode_many("event", [fields]))
+    events = events_from(pioneer, "r1", np.random.default_rng(0), 3)
+    for event, now in zip(events, (1000.0, 1000.05, 1000.101), strict=True):
+        sender.publish("lmid/r1/events", messages.encode_many("event", [event]))
         while (sample := estimator.bus.poll(0)) is not None:
             estimator.handle(sample, now)
         estimator.tick(now)
-        if seq == 2:
+        if event["seq"] == 2:
             estimator.tick(1000.1)  # the status's timer: μ goes out again, with no news
-        state = nxt
     counted = [
         messages.decode("mu", s.payload)["n_events"] for s in network.published if s.key == "lmid/r1/estimate/mu"
     ]

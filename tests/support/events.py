@@ -1,0 +1,26 @@
+"""Valid event messages of a plant, from the Markov robot: what tests and benchmarks feed an estimator."""
+
+from robot_sim import MarkovRobot
+
+
+def events_from(plant, robot, rng, n, enabled=None, policy=0, start_seq=1, start_state=None):
+    """`n` consecutive events of `robot` under the nominal π̃, as decoded event maps (seq from `start_seq`)."""
+    sim = MarkovRobot(plant, plant.nominal_pi_tilde(), rng)
+    if start_state is not None:
+        sim.state = start_state
+    if enabled is not None:
+        sim.set_enabled(enabled)
+    states, evs = sim.run(n)
+    names, enames = plant.state_names, plant.event_names
+    return [
+        {
+            "robot": robot,
+            "seq": start_seq + k,
+            "t": 0.0,
+            "state": names[s],
+            "event": enames[e],
+            "next": names[plant.delta[s, e]],
+            "policy": policy,
+        }
+        for k, (s, e) in enumerate(zip(states.tolist(), evs.tolist(), strict=True))
+    ]
