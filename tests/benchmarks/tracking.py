@@ -1,9 +1,15 @@
 """Tracking a drifting plant: every estimator mode on the same event sequences.
 
 Scenarios on the reference plant (`drift_scenarios`): stationary; a ramp (the q16 self-loop from
-0.60 to 0.70, the seed's fragile optimum, plus q1's X↔o); a step in three rows. Per mode we
-measure the tracking error (total variation between p̂ and the true row of the state just visited,
-averaged over events), the mean predictive log score, and the cost per event.
+0.60 to 0.70, the seed's fragile optimum, plus q1's X↔o); a step in three rows. Both drifts begin
+after a fifth or a half of the run, so that the detector has a stationary plant to start from. Per
+mode we measure the tracking error (total variation between p̂ and the true row of the state just
+visited, averaged over events), the mean predictive log score, and the cost per event.
+
+"Under drift" is the error on the rows that drift from the first change on: while the plant drifts,
+and after it has drifted. The events before the first change are a stationary plant, which the
+stationary scenario measures on its own; the whole-run error and its quarters (error against the
+number of events) are printed beside it.
 """
 
 from __future__ import annotations
@@ -57,9 +63,11 @@ def simulate(plant, scenario: Scenario, events: int, seed: int) -> tuple[np.ndar
     return np.concatenate(states), np.concatenate(evs), np.concatenate(truth)
 
 
-def track(mode: Mode, states: np.ndarray, events: np.ndarray, truth: np.ndarray, drifting: set[int]) -> np.ndarray:
-    """[TV error on drifting rows, on all rows, log score, seconds, then the drifting-row error in each quarter of
-    the run] per event of one sequence."""
+def track(
+    mode: Mode, states: np.ndarray, events: np.ndarray, truth: np.ndarray, drifting: set[int], since: int = 0
+) -> np.ndarray:
+    """[TV error on drifting rows from event `since` on, on drifting rows, on all rows, log score, seconds, then
+    the drifting-row error in each quarter of the run] per event of one sequence."""
     errors = np.zeros(len(states))
     score = 0.0
     started = time.perf_counter()
@@ -70,25 +78,34 @@ def track(mode: Mode, states: np.ndarray, events: np.ndarray, truth: np.ndarray,
     elapsed = time.perf_counter() - started
     on_drifting = np.isin(states, sorted(drifting)) if drifting else np.ones(len(states), dtype=bool)
     quarters = [errors[q][on_drifting[q]].mean() for q in np.array_split(np.arange(len(states)), 4)]
-    return np.array([errors[on_drifting].mean(), errors.mean(), score / len(states), elapsed / len(states), *quarters])
+    under_drift = errors[since:][on_drifting[since:]].mean()
+    summary = [under_drift, errors[on_drifting].mean(), errors.mean(), score / len(states), elapsed / len(states)]
+    return np.array([*summary, *quarters])
 
 
 def evaluate(events: int = EVENTS, seeds: tuple[int, ...] = SEEDS) -> dict[str, dict[str, np.ndarray]]:
-    """scenario → mode label → [error on drifting rows, error on all rows, log score, s/event], seed-averaged."""
+    """scenario → mode label → `track`'s figures, seed-averaged."""
     plant = load_plant("pioneer-2at")
     labels = ["cumulative", *(f"forgetting {r}" for r in RATES), "pf"]
     results: dict[str, dict[str, np.ndarray]] = {}
     for name, scenario in drift_scenarios(plant, events).items():
         drifting = {c.state for c in scenario.changes}
-        sums = {label: np.zeros(8) for label in labels}
+        since = min((c.start for c in scenario.changes), default=0)
+        sums = {label: np.zeros(9) for label in labels}
         for seed in seeds:
             states, evs, truth = simulate(plant, scenario, events, seed)
             for label in labels:
                 kind, _, rate = label.partition(" ")
                 mode = make_mode(kind, plant, float(rate or 0.99))
-                sums[label] += track(mode, states, evs, truth, drifting)
+                sums[label] += track(mode, states, evs, truth, drifting, since)
         results[name] = {label: v / len(seeds) for label, v in sums.items()}
     return results
+
+
+def _whole(figures: np.ndarray, drifting: bool) -> str:
+    """The whole-run figures of `track`, printed beside the one a target judges."""
+    run = f"whole run {figures[1]:.4f}, " if drifting else ""
+    return f"{run}all rows {figures[2]:.4f}, by quarter {np.round(figures[5:], 4).tolist()}"
 
 
 def tracking_rows() -> list[Row]:
@@ -98,25 +115,25 @@ def tracking_rows() -> list[Row]:
         rates = [label for label in by_mode if label.startswith("forgetting")]
         best_label = min(rates, key=lambda label: by_mode[label][0])
         pf, best, cum = by_mode["pf"], by_mode[best_label], by_mode["cumulative"]
-        which = "rows that drift" if name != "stationary" else "all rows"
-        note = f"all rows {pf[1]:.4f}, log score {pf[2]:.4f}, by quarter {np.round(pf[4:], 4).tolist()}"
+        drifting = name != "stationary"
+        which = "rows that drift, under drift" if drifting else "all rows"
+
         rows.append(
             Row(
                 f"{name}: pf tracking error (TV, {which})",
-                Measured(pf[0], "", note),
+                Measured(pf[0], "", f"{_whole(pf, drifting)}, log score {pf[3]:.4f}"),
                 f"best fixed rate ({best_label})",
-                Measured(best[0], "", f"all rows {best[1]:.4f}, log score {best[2]:.4f}"),
+                Measured(best[0], "", f"{_whole(best, drifting)}, log score {best[3]:.4f}"),
                 "≤ 1.1× best fixed",
                 pf[0] <= 1.1 * best[0],
             )
         )
-        drifting = name != "stationary"
         rows.append(
             Row(
                 f"{name}: pf tracking error (TV, {which})",
                 Measured(pf[0], ""),
                 "cumulative (the paper's)",
-                Measured(cum[0], "", f"all rows {cum[1]:.4f}, by quarter {np.round(cum[4:], 4).tolist()}"),
+                Measured(cum[0], "", _whole(cum, drifting)),
                 "≥ 3× lower" if drifting else "≤ 1.5×",
                 pf[0] * 3 <= cum[0] if drifting else pf[0] <= 1.5 * cum[0],
             )
@@ -126,9 +143,9 @@ def tracking_rows() -> list[Row]:
         rows.append(
             Row(
                 f"cost per event, {label}",
-                Measured(stationary[label][3], "s"),
+                Measured(stationary[label][4], "s"),
                 "cumulative, per event",
-                Measured(stationary["cumulative"][3], "s"),
+                Measured(stationary["cumulative"][4], "s"),
             )
         )
     return rows
