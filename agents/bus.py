@@ -89,12 +89,17 @@ class Feed:
         """Move up to `limit` waiting samples into `into` (none while lent); how many it moved."""
         if self.lent:
             return 0
-        receive, taken, key = self.subscriber.try_recv, 0, self.key
+        receive, taken, key, make = (
+            self.subscriber.try_recv,
+            0,
+            self.key,
+            Sample._make,
+        )  # _make: half of Sample()'s cost
         while taken < limit:
             sample = receive()
             if sample is None:
                 break
-            into.append(Sample(key or str(sample.key_expr), sample.payload.to_bytes()))
+            into.append(make((key or str(sample.key_expr), sample.payload.to_bytes())))
             taken += 1
         return taken
 

@@ -16,6 +16,7 @@ model is reported on diagnostics and nothing of it is counted.
 from __future__ import annotations
 
 import argparse
+import operator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -73,7 +74,7 @@ class EstimatorAgent:
         self.checkpoint_path = config.state_dir / f"estimator-{plant.name}.ckpt"
         saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
-        self.incoming: dict[str, list[dict]] = {}  # per robot, events checked against their key
+        self.incoming: dict[str, list[bytes]] = {}  # per robot, event payloads, decoded in tick
         self.routes: dict[str, tuple[str, str]] = {}
         if saved:
             self.core.restore(saved)
@@ -104,12 +105,8 @@ class EstimatorAgent:
             route = self.routes[sample.key] = (keys.robot_of(sample.key), sample.key.split("/", 2)[2])
         robot, kind = route
         try:
-            if kind == "events":  # counted in tick, in one batch with the rest of the drained inbox
-                events = messages.decode_many("event", sample.payload)
-                for event in events:
-                    if event["robot"] != robot:
-                        raise ValueError(f"wrong_robot: events of another robot on {sample.key}")
-                self.incoming.setdefault(robot, []).extend(events)
+            if kind == "events":  # decoded and counted in tick, in one batch with the rest of the drained inbox
+                self.incoming.setdefault(robot, []).append(sample.payload)
             elif kind == "events/head":
                 head = messages.decode("head", sample.payload)
                 if self.core.note_head(head["robot"], head["seq"]) is not None:
@@ -122,6 +119,25 @@ class EstimatorAgent:
         except ValueError as exc:
             reason, _, detail = str(exc).partition(": ")
             self.diagnostics.report(robot, reason, detail, now)
+
+    def _decoded(self, robot: str, payloads: list[bytes], now: float) -> list[dict]:
+        """The events of a robot's payloads, each payload refused whole if it is malformed or names
+        another robot. The common case, all valid, is one pass of the compiled decoder."""
+        events = messages.decode_all("event", payloads)
+        if events is not None and _all_of(robot, events):
+            return events
+        events = []
+        for payload in payloads:
+            try:
+                decoded = messages.decode_many("event", payload)
+            except messages.DecodeError as exc:
+                self.diagnostics.report(robot, exc.reason, exc.detail, now)
+                continue
+            if _all_of(robot, decoded):
+                events += decoded
+            else:
+                self.diagnostics.report(robot, "wrong_robot", f"events of another robot on {keys.events(robot)}", now)
+        return events
 
     def _events(self, events: list[dict], now: float, replayed: bool, robot: str | None = None) -> None:
         """Count events; `robot`: all of them are known to be this robot's."""
@@ -177,8 +193,8 @@ class EstimatorAgent:
     def tick(self, now: float) -> float:
         if self.incoming:
             incoming, self.incoming = self.incoming, {}
-            for robot, events in incoming.items():
-                self._events(events, now, replayed=False, robot=robot)
+            for robot, payloads in incoming.items():
+                self._events(self._decoded(robot, payloads, now), now, replayed=False, robot=robot)
         wait = 0.1
         for robot, (seq, seen_at) in list(self.head_seen.items()):
             if now - seen_at >= HEAD_GRACE_S:
@@ -228,6 +244,14 @@ class EstimatorAgent:
         if self.incoming:
             self.tick(now)
         self.writer.close(self.core.state())
+
+
+_ROBOT = operator.itemgetter("robot")
+
+
+def _all_of(robot: str, events: list[dict]) -> bool:
+    """Whether every event names `robot`."""
+    return set(map(_ROBOT, events)) <= {robot}
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -137,20 +137,13 @@ def decode(kind: str, payload: bytes) -> dict[str, Any]:
 def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
     """A map or an array of maps; the whole payload is rejected on any error.
 
-    Events, the one high-rate kind, first try msgspec's compiled decoder, built from the same
-    schema (`_FAST`); it accepts only what `check` accepts, a tenth of the cost. Anything it refuses
-    goes the reference way below, which names the reason.
+    Events, the one high-rate kind, first try msgspec's compiled decoder (`decode_all`); anything
+    it refuses goes the reference way below, which names the reason.
     """
-    fast = _FAST.get(kind)
-    if fast is not None and len(payload) <= MAX_PAYLOAD_BYTES:
-        try:
-            decoded = fast.decode(payload)
-        except (msgspec.DecodeError, msgspec.ValidationError):
-            pass
-        else:
-            many = decoded if isinstance(decoded, list) else [decoded]
-            if len(many) <= MAX_EVENTS_PER_MESSAGE:
-                return many
+    if kind in _FAST:
+        many = decode_all(kind, [payload])
+        if many is not None:
+            return many
     data = _unpack(payload)
     messages = data if isinstance(data, list) else [data]
     if len(messages) > MAX_EVENTS_PER_MESSAGE:
@@ -158,6 +151,31 @@ def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
     for m in messages:
         check(kind, m)
     return messages
+
+
+def decode_all(kind: str, payloads: list[bytes]) -> list[dict[str, Any]] | None:
+    """The messages of several payloads, in order, if every one is valid; None if any is not, and
+    `decode_many` of each then says which and why. A burst of events takes this one pass.
+
+    It uses msgspec's compiled decoder of `kind` (`_FAST`, events only), built from the same schema;
+    it accepts only what `check` accepts, at a tenth of the cost.
+    """
+    fast = _FAST[kind]
+    if max(map(len, payloads), default=0) > MAX_PAYLOAD_BYTES:
+        return None
+    try:
+        decoded = [fast.decode(payload) for payload in payloads]
+    except (msgspec.DecodeError, msgspec.ValidationError):
+        return None
+    many: list[dict[str, Any]] = []
+    for item in decoded:
+        if item.__class__ is dict:
+            many.append(item)
+        elif len(item) <= MAX_EVENTS_PER_MESSAGE:
+            many.extend(item)
+        else:
+            return None
+    return many
 
 
 # per kind: (field, accepted types, whether the value nests numbers that must be finite)

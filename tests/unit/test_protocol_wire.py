@@ -98,6 +98,16 @@ def test_events_travel_one_or_many():
     assert isinstance(msgpack.unpackb(one), dict) and len(messages.decode_many("event", many)) == 2
 
 
+def test_a_burst_decodes_in_one_pass_only_if_every_payload_is_valid():
+    event = EXAMPLES["event"]
+    one = messages.encode_many("event", [event])
+    two = messages.encode_many("event", [{**event, "seq": 2}, {**event, "seq": 3}])
+    assert [e["seq"] for e in messages.decode_all("event", [one, two, msgpack.packb([])])] == [1, 2, 3]
+    nan = msgpack.packb({"v": 1, **event, "t": float("nan")})
+    for bad in (b"\xc1", nan, msgpack.packb({**event, "v": 2}), b"\x00" * (messages.MAX_PAYLOAD_BYTES + 1)):
+        assert messages.decode_all("event", [one, bad, two]) is None  # decode_many of each then names the reason
+
+
 def pack(obj) -> bytes:
     return msgpack.packb(obj)
 
