@@ -105,7 +105,8 @@ def evaluate(events: int = EVENTS, seeds: tuple[int, ...] = SEEDS) -> dict[str, 
 def _whole(figures: np.ndarray, drifting: bool) -> str:
     """The whole-run figures of `track`, printed beside the one a target judges."""
     run = f"whole run {figures[1]:.4f}, " if drifting else ""
-    return f"{run}all rows {figures[2]:.4f}, by quarter {np.round(figures[5:], 4).tolist()}"
+    quarters = np.round(figures[5:], 4).tolist()
+    return f"{run}all rows {figures[2]:.4f}, by quarter {quarters}, log score {figures[3]:.4f}"
 
 
 def tracking_rows() -> list[Row]:
@@ -121,17 +122,18 @@ def tracking_rows() -> list[Row]:
         rows.append(
             Row(
                 f"{name}: pf tracking error (TV, {which})",
-                Measured(pf[0], "", f"{_whole(pf, drifting)}, log score {pf[3]:.4f}"),
+                Measured(pf[0], "", _whole(pf, drifting)),
                 f"best fixed rate ({best_label})",
-                Measured(best[0], "", f"{_whole(best, drifting)}, log score {best[3]:.4f}"),
+                Measured(best[0], "", _whole(best, drifting)),
                 "≤ 1.1× best fixed",
                 pf[0] <= 1.1 * best[0],
             )
         )
+        every = ", ".join(f"{label.replace('forgetting', 'λ')} {v[0]:.4f}/{v[3]:.3f}" for label, v in by_mode.items())
         rows.append(
             Row(
                 f"{name}: pf tracking error (TV, {which})",
-                Measured(pf[0], ""),
+                Measured(pf[0], "", f"every mode, error/log score: {every}"),
                 "cumulative (the paper's)",
                 Measured(cum[0], "", _whole(cum, drifting)),
                 "≥ 3× lower" if drifting else "≤ 1.5×",
