@@ -89,12 +89,8 @@ class Feed:
         """Move up to `limit` waiting samples into `into` (none while lent); how many it moved."""
         if self.lent:
             return 0
-        receive, taken, key, make = (
-            self.subscriber.try_recv,
-            0,
-            self.key,
-            Sample._make,
-        )  # _make: half of Sample()'s cost
+        receive, taken, key = self.subscriber.try_recv, 0, self.key
+        make = Sample._make  # three quarters of Sample()'s cost
         while taken < limit:
             sample = receive()
             if sample is None:
