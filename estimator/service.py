@@ -171,18 +171,14 @@ class EstimatorCore:
         track = self.robots[robot]
         if track.mismatch or track.held:
             return None
-        index = self.plant.state_index
-        try:
-            states = [index[e["state"]] for e in events]
-            evs = [self.plant.event_index[e["event"]] for e in events]
-            nexts = [index[e["next"]] for e in events]
+        transitions = self.plant.transitions
+        try:  # one lookup per event checks its names and its transition
+            states, evs = map(list, zip(*[transitions[e["state"], e["event"], e["next"]] for e in events], strict=True))
         except KeyError:
             return None
         versions = [e["policy"] for e in events]
         first = track.last_seq + 1
         if [e["seq"] for e in events] != list(range(first, first + len(events))) or min(versions) < 0:
-            return None
-        if not np.array_equal(self.plant.delta[states, evs], nexts):
             return None
         track.last_seq = first + len(events) - 1
         track.head_seq = max(track.head_seq, track.last_seq)

@@ -105,30 +105,29 @@ class StoppingMonitor:
         self.gaussian_met_at[crossing] = self.n_events + order[nth] + 1
 
     def _perron_frobenius(self, states: np.ndarray, targets: np.ndarray) -> None:
+        """Each event moves the imbalance of its state (+1, a departure) and of its target (−1, an
+        arrival). Until the rule is met its test needs the norm after every event: a scalar walk, which
+        costs a microsecond an event for the first few thousand events of a robot, where numpy's fixed
+        costs per batch dominated the latency of single events. Once met, only the imbalance moves on."""
         n = self.plant.n_states
-        if self.pf_met_at:  # met: only the imbalance moves on, for the residual; no per-event norm needed
+        if self.pf_met_at:
             self.imbalance += np.bincount(states, minlength=n) - np.bincount(targets, minlength=n)
             return
-        k = len(states)
-        touched = np.concatenate([states, targets])
-        signs = np.concatenate([np.ones(k, dtype=np.int64), -np.ones(k, dtype=np.int64)])
-        when = np.concatenate([np.arange(k), np.arange(k)])
-        order = np.lexsort((2 * when + (signs < 0), touched))  # by state, then time, departure first
-        touched, signs, when = touched[order], signs[order], when[order]
-        group_start = np.r_[True, touched[1:] != touched[:-1]]
-        running = np.cumsum(signs)
-        offset = np.maximum.accumulate(np.where(group_start, np.arange(2 * k), 0))
-        after = self.imbalance[touched] + running - running[offset] + signs[offset]
-        change = np.abs(after) - np.abs(after - signs)
-        norm = np.abs(self.imbalance).sum() + np.cumsum(np.bincount(when, weights=change, minlength=k))
-        last = np.r_[touched[1:] != touched[:-1], True]
-        self.imbalance[touched[last]] = after[last]
-        if self.pf_met_at:
-            return
-        index = self.n_events + np.arange(1, k + 1)
-        met = (index >= self.n_stop) & (norm / index <= self.config.eta / self.plant.n_states + 1e-15)
-        if met.any():
-            self.pf_met_at = int(index[np.argmax(met)])
+        imbalance = self.imbalance.tolist()
+        norm = sum(map(abs, imbalance))
+        threshold = self.config.eta / n + 1e-15
+        index, met_at = self.n_events, 0
+        for state, target in zip(states.tolist(), targets.tolist(), strict=True):
+            index += 1
+            if state != target:  # a self-loop departs and arrives: it changes nothing
+                norm += abs(imbalance[state] + 1) - abs(imbalance[state]) + abs(imbalance[target] - 1)
+                norm -= abs(imbalance[target])
+                imbalance[state] += 1
+                imbalance[target] -= 1
+            if not met_at and index >= self.n_stop and norm / index <= threshold:
+                met_at = index
+        self.imbalance[:] = imbalance
+        self.pf_met_at = met_at
 
     @property
     def pf_residual(self) -> float:
