@@ -120,10 +120,9 @@ class StoppingMonitor:
         for state, target in zip(states.tolist(), targets.tolist(), strict=True):
             index += 1
             if state != target:  # a self-loop departs and arrives: it changes nothing
-                norm += abs(imbalance[state] + 1) - abs(imbalance[state]) + abs(imbalance[target] - 1)
-                norm -= abs(imbalance[target])
-                imbalance[state] += 1
-                imbalance[target] -= 1
+                for j, sign in ((state, 1), (target, -1)):
+                    norm += abs(imbalance[j] + sign) - abs(imbalance[j])
+                    imbalance[j] += sign
             if not met_at and index >= self.n_stop and norm / index <= threshold:
                 met_at = index
         self.imbalance[:] = imbalance
