@@ -85,8 +85,10 @@ class RobotTrack:
         for version in np.unique(v) if v is not None else (versions[0],):
             pick = slice(None) if v is None else v == version
             flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
-            self.by_version.setdefault(int(version), np.zeros((n, m), dtype=np.int64))
-            self.by_version[int(version)] += flat
+            if int(version) in self.by_version:
+                self.by_version[int(version)] += flat
+            else:
+                self.by_version[int(version)] = flat
         self.monitor.observe(s, e)
         self.changed = True
 
