@@ -29,6 +29,7 @@ from estimator.service import EstimatorCore
 from estimator.stopping import StoppingConfig
 from protocol import keys, messages
 from protocol.errors import InputError, PlantError
+from protocol.event_columns import ColumnDecoder, EventColumns
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_fingerprint, plant_from_mapping
 
@@ -70,11 +71,12 @@ class EstimatorAgent:
         self.plant = plant
         self.fingerprint = plant_fingerprint(plant)
         self.core = EstimatorCore(plant, config.stopping, config.mode, config.forgetting_rate)
+        self.parser = ColumnDecoder(plant)
         self.diagnostics = Diagnostics(bus, "estimator")
         self.checkpoint_path = config.state_dir / f"estimator-{plant.name}.ckpt"
         saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
-        self.incoming: dict[str, list[bytes]] = {}  # per robot, event payloads, decoded in tick
+        self.incoming: dict[str, list[bytes]] = {}  # per events key, payloads waiting for tick
         self.routes: dict[str, tuple[str, str]] = {}
         if saved:
             self.core.restore(saved)
@@ -98,15 +100,19 @@ class EstimatorAgent:
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, sample: Sample, now: float) -> None:
+        waiting = self.incoming.get(sample.key)
+        if waiting is not None:  # the hot path, once per event: more events of a key already waiting
+            waiting.append(sample.payload)
+            return
         route = self.routes.get(sample.key)
-        if route is None:  # (robot, kind) of a key, once per key: this runs once per event
+        if route is None:  # (robot, kind) of a key, remembered: a key's first sample in every tick comes here
             if len(self.routes) >= MAX_ROUTES:
                 self.routes.clear()
             route = self.routes[sample.key] = (keys.robot_of(sample.key), sample.key.split("/", 2)[2])
         robot, kind = route
         try:
-            if kind == "events":  # decoded and counted in tick, in one batch with the rest of the drained inbox
-                self.incoming.setdefault(robot, []).append(sample.payload)
+            if kind == "events":  # parsed and counted in tick, in one batch with the rest of the drained inbox
+                self.incoming[sample.key] = [sample.payload]
             elif kind == "events/head":
                 head = messages.decode("head", sample.payload)
                 if self.core.note_head(head["robot"], head["seq"]) is not None:
@@ -120,30 +126,38 @@ class EstimatorAgent:
             reason, _, detail = str(exc).partition(": ")
             self.diagnostics.report(robot, reason, detail, now)
 
-    def _decoded(self, robot: str, payloads: list[bytes], now: float) -> list[dict]:
-        """The events of a robot's payloads, each payload refused whole if it is malformed or names
-        another robot. The common case, all valid, is one pass of the compiled decoder."""
-        events = messages.decode_all("event", payloads)
-        if events is not None and _all_of(robot, events):
-            return events
-        events = []
+    def _ingest(self, robot: str, payloads: list[bytes], now: float, replayed: bool) -> None:
+        """Count a robot's event payloads, in order. The common case, every payload plain and valid,
+        is one pass of the compiled parser (`protocol.event_columns`); otherwise each payload goes on
+        its own, and one the parser refuses takes the reference decoder, which names what is wrong.
+        A malformed payload, or one naming another robot, is refused whole."""
+        columns = self.parser.decode(payloads, robot)
+        if columns is not None:
+            self._events(robot, columns, now, replayed)
+            return
         for payload in payloads:
+            columns = self.parser.decode([payload], robot)
+            if columns is not None:
+                self._events(robot, columns, now, replayed)
+                continue
             try:
                 decoded = messages.decode_many("event", payload)
             except messages.DecodeError as exc:
                 self.diagnostics.report(robot, exc.reason, exc.detail, now)
                 continue
             if _all_of(robot, decoded):
-                events += decoded
+                self._events(robot, decoded, now, replayed)
             else:
                 self.diagnostics.report(robot, "wrong_robot", f"events of another robot on {keys.events(robot)}", now)
-        return events
 
-    def _events(self, events: list[dict], now: float, replayed: bool, robot: str | None = None) -> None:
-        """Count events; `robot`: all of them are known to be this robot's."""
-        for name in ({robot} if robot is not None else {e["robot"] for e in events}) - self.verified:
-            self._verify(name, now)
-        result = self.core.ingest(events, robot)
+    def _events(self, robot: str, events: EventColumns | list[dict], now: float, replayed: bool) -> None:
+        """Count events that all name `robot`: parsed columns, or maps that the core checks one by one."""
+        if robot not in self.verified:
+            self._verify(robot, now)
+        if isinstance(events, EventColumns):
+            result = self.core.ingest_columns(robot, events)
+        else:
+            result = self.core.ingest(events, robot)
         for name, reason, detail in result.rejected:
             if not (replayed and reason == "seq_not_increasing"):  # replays overlap by design
                 self.diagnostics.report(name, reason, detail, now)
@@ -184,17 +198,14 @@ class EstimatorAgent:
             self.replay_at[robot] = now + REPLAY_RETRY_S
             selector = f"{keys.event_log(robot)}?after={after};limit={REPLAY_LIMIT}"
             for sample in self.bus.get(selector, timeout_s=2.0):
-                try:
-                    self._events(messages.decode_many("event", sample.payload), now, replayed=True)
-                except messages.DecodeError as exc:
-                    self.diagnostics.report(robot, exc.reason, exc.detail, now)
+                self._ingest(robot, [sample.payload], now, replayed=True)
 
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
         if self.incoming:
             incoming, self.incoming = self.incoming, {}
-            for robot, payloads in incoming.items():
-                self._events(self._decoded(robot, payloads, now), now, replayed=False, robot=robot)
+            for key, payloads in incoming.items():
+                self._ingest(keys.robot_of(key), payloads, now, replayed=False)
         wait = 0.1
         for robot, (seq, seen_at) in list(self.head_seen.items()):
             if now - seen_at >= HEAD_GRACE_S:

@@ -10,6 +10,7 @@ so one change gives one alarm, not a stream.
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import dataclass
@@ -33,8 +34,8 @@ class DriftDetector:
     """The window moves in chunks of `check_every` visits, the spacing of the tests: a visit only
     joins its state's open chunk, and a full chunk enters the window, pushing the oldest one into
     the reference. At every test this is exactly the last `window` visits, and `observe_many`, the
-    estimator's hot path, does a list append per event (the counts are plain Python lists: a numpy
-    element update costs more than the arithmetic it does)."""
+    estimator's hot path, does Python work per state and per chunk, not per event (the counts are
+    plain Python lists: a numpy element update costs more than the arithmetic it does)."""
 
     def __init__(self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = 25) -> None:
         if window <= 0 or check_every <= 0 or window % check_every:
@@ -57,22 +58,35 @@ class DriftDetector:
 
     def observe(self, state: int, event: int) -> Alarm | None:
         """Take one event; return an alarm if this state's recent behaviour left its reference."""
-        alarms = self.observe_many([state], [event])
+        alarms = self.observe_many(np.array([state]), np.array([event]))
         return alarms[0] if alarms else None
 
-    def observe_many(self, states: list[int], events: list[int]) -> list[Alarm]:
-        """Take events in order; the alarms they raise, in order."""
+    def observe_many(self, states: np.ndarray, events: np.ndarray) -> list[Alarm]:
+        """Take events (int arrays) in order; the alarms they raise, in order.
+
+        The batch is grouped by state with one stable sort, so the Python work is per state visited
+        and per chunk closed, not per event; within a state, visits keep their order."""
+        states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+        order = np.argsort(states, kind="stable")
+        sorted_states = states[order]
+        changes = (np.flatnonzero(np.diff(sorted_states)) + 1).tolist()
+        bounds = [0, *changes, states.size] if states.size else []  # each state's run in the sorted batch
+        grouped_events, positions = events[order].tolist(), order.tolist()
         alarms = []
-        open_chunks, size = self.open_chunks, self.check_every
-        for k, (state, event) in enumerate(zip(states, events, strict=True)):
-            chunk = open_chunks[state]
-            chunk.append(event)
-            if len(chunk) == size:
-                open_chunks[state] = []
-                alarm = self._close_chunk(state, chunk, self.seen + k + 1)
+        size = self.check_every
+        for start, stop in itertools.pairwise(bounds):
+            state = int(sorted_states[start])
+            earlier = self.open_chunks[state]  # visits of the open chunk, from earlier batches
+            pending = earlier + grouped_events[start:stop]
+            full = len(pending) - len(pending) % size
+            for end in range(size, full + 1, size):  # visit `end - 1` of `pending` closes a chunk
+                position = positions[start + end - 1 - len(earlier)]
+                alarm = self._close_chunk(state, pending[end - size : end], self.seen + position + 1)
                 if alarm is not None:
                     alarms.append(alarm)
-        self.seen += len(states)
+            self.open_chunks[state] = pending[full:]
+        self.seen += states.size
+        alarms.sort(key=lambda alarm: alarm.event_index)
         return alarms
 
     def _close_chunk(self, state: int, chunk: list[int], seen: int) -> Alarm | None:

@@ -1,8 +1,10 @@
 """The estimator as a service: many robots, exactly-once counting, open-loop estimates.
 
-`EstimatorCore.ingest(events)` takes decoded event maps from any robot of one plant:
-- each event is checked against the plant (names, transition, `next`); a bad one is rejected with
-  a reason and changes nothing;
+`EstimatorCore.ingest(events)` takes decoded event maps from any robot of one plant, and
+`ingest_columns(robot, columns)` one robot's events as columns (`protocol.event_columns`, the
+agent's hot path, where every event is known to be valid). Counting is numpy on columns either way:
+- each event map is checked against the plant (names, transition, `next`); a bad one is rejected
+  with a reason and changes nothing;
 - seq must rise by one per robot. A seq at or below the last counted one is rejected
   ("seq_not_increasing"), which is also what makes replays safe: nothing is counted twice. A seq
   further ahead is held back and the gap is reported, so the agent can fetch the missing events
@@ -27,7 +29,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Any, cast
+from typing import Any
 
 import numpy as np
 
@@ -37,6 +39,7 @@ from estimator.measure import measure_of
 from estimator.modes import PRIOR, Mode, make_mode
 from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
 from estimator.uncertainty import dirichlet_draws, mu_intervals, pi_tilde_intervals
+from protocol.event_columns import EventColumns
 from protocol.keys import KeyExprError, check_id
 from protocol.plant import Plant
 
@@ -78,17 +81,18 @@ class RobotTrack:
             total += counts
         return total
 
-    def count(self, states: list[int], events: list[int], versions: list[int]) -> None:
-        s, e = np.array(states, dtype=np.int64), np.array(events, dtype=np.int64)
+    def count(self, columns: EventColumns) -> None:
+        """Add counted events to the counts of their policy versions and to the stopping rules."""
+        s, e, v = columns.state, columns.event, columns.policy
         n, m = self.plant.n_states, self.plant.n_events
-        v = np.array(versions, dtype=np.int64) if min(versions) != max(versions) else None  # mostly one
-        for version in np.unique(v) if v is not None else (versions[0],):
-            pick = slice(None) if v is None else v == version
+        versions = [int(v[0])] if (v == v[0]).all() else np.unique(v).tolist()  # mostly one
+        for version in versions:
+            pick = slice(None) if len(versions) == 1 else v == version
             flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
-            if int(version) in self.by_version:
-                self.by_version[int(version)] += flat
+            if version in self.by_version:
+                self.by_version[version] += flat
             else:
-                self.by_version[int(version)] = flat
+                self.by_version[version] = flat
         self.monitor.observe(s, e)
         self.changed = True
 
@@ -138,71 +142,77 @@ class EstimatorCore:
         return self.robots[robot]
 
     def ingest(self, events: list[dict[str, Any]], robot: str | None = None) -> Ingested:
-        """Count `events`, in seq order per robot. `robot`: the caller has checked that every event
-        names this robot (the agent checks each against its key), so they need no sorting."""
+        """Count decoded event maps, each checked against the plant. `robot`: the caller has checked
+        that every event names this robot (the agent checks each against its key)."""
         result = Ingested()
         by_robot: dict[str, list[dict[str, Any]]] = {robot: events} if robot is not None and events else {}
         if robot is None:
             for event in events:
                 by_robot.setdefault(str(event["robot"]), []).append(event)
-        for robot, group in by_robot.items():
-            if robot not in self.checked_ids:
-                try:
-                    check_id(robot)
-                except KeyExprError as exc:
-                    result.rejected += [(robot, "bad_robot", str(exc))] * len(group)
-                    continue
-                self.checked_ids.add(robot)
-                self.track(robot)
-            counted = self._in_order(robot, group)
-            if counted is None:
-                counted = self._one_by_one(robot, group, result)
-            else:
-                result.accepted += len(group)
-            states, evs, versions = counted
-            if states:
-                self.robots[robot].count(states, evs, versions)
-                self._follow(robot, states, evs, versions, result)
-            if robot in self.robots and self.robots[robot].held:
-                result.gaps[robot] = self.robots[robot].last_seq
+        for name, group in by_robot.items():
+            if self._known(name, len(group), result):
+                self._count(name, self._columns(name, group, result), result)
         return result
 
-    def _in_order(self, robot: str, events: list[dict[str, Any]]) -> tuple[list[int], list[int], list[int]] | None:
-        """The common case: the robot's next events, every one valid and in seq order. None for
-        anything else, which `_one_by_one` then sorts out and names."""
-        track = self.robots[robot]
-        if track.mismatch or track.held:
-            return None
-        transitions = self.plant.transitions
-        try:  # one lookup per event checks its names and its transition
-            states, evs = map(list, zip(*[transitions[e["state"], e["event"], e["next"]] for e in events], strict=True))
-        except KeyError:
-            return None
-        versions = [e["policy"] for e in events]
-        first = track.last_seq + 1
-        if [e["seq"] for e in events] != list(range(first, first + len(events))) or min(versions) < 0:
-            return None
-        track.last_seq = first + len(events) - 1
-        track.head_seq = max(track.head_seq, track.last_seq)
-        return states, evs, versions
+    def ingest_columns(self, robot: str, columns: EventColumns) -> Ingested:
+        """Count one robot's events, already checked against the plant (`protocol.event_columns`)."""
+        result = Ingested()
+        if columns.size and self._known(robot, columns.size, result):
+            self._count(robot, columns, result)
+        return result
 
-    def _one_by_one(
-        self, robot: str, events: list[dict[str, Any]], result: Ingested
-    ) -> tuple[list[int], list[int], list[int]]:
-        """Each event checked on its own: rejected with a reason, held back for a gap, or counted."""
-        batch: tuple[list[int], list[int], list[int]] = ([], [], [])
-        track = self.robots[robot]
+    def _known(self, robot: str, n_events: int, result: Ingested) -> bool:
+        """Whether `robot` is a valid id (checked once per robot: it is a regex); its events are refused if not."""
+        if robot not in self.checked_ids:
+            try:
+                check_id(robot)
+            except KeyExprError as exc:
+                result.rejected += [(robot, "bad_robot", str(exc))] * n_events
+                return False
+            self.checked_ids.add(robot)
+            self.track(robot)
+        return True
+
+    def _columns(self, robot: str, events: list[dict[str, Any]], result: Ingested) -> EventColumns:
+        """The events that the plant allows, as columns; each other one is rejected with its reason."""
+        rows = []
         for event in events:
             try:
-                state, ev = self._transition(event)
+                rows.append((int(event["seq"]), *self._transition(event), int(event["policy"])))
             except ValueError as exc:
                 reason, _, detail = str(exc).partition(": ")
                 result.rejected.append((robot, reason, detail))
-                continue
-            if track.mismatch:
-                result.rejected.append((robot, "plant_mismatch", track.mismatch))
-                continue
-            seq = int(event["seq"])
+        if not rows:
+            return EventColumns.empty()
+        return EventColumns(*np.array(rows, dtype=np.int64).T)
+
+    def _count(self, robot: str, columns: EventColumns, result: Ingested) -> None:
+        """Count valid events exactly once, in seq order, holding back those after a gap."""
+        track = self.robots[robot]
+        if track.mismatch:
+            result.rejected += [(robot, "plant_mismatch", track.mismatch)] * columns.size
+            return
+        seq = columns.seq
+        if not columns.size:
+            return
+        if not track.held and seq[0] == track.last_seq + 1 and (np.diff(seq) == 1).all():  # the common case
+            counted = columns
+            track.last_seq = int(seq[-1])
+            result.accepted += counted.size
+        else:
+            counted = self._one_by_one(robot, columns, result)
+        track.head_seq = max(track.head_seq, track.last_seq)
+        if counted.size:
+            track.count(counted)
+            self._follow(robot, counted, result)
+        if track.held:
+            result.gaps[robot] = track.last_seq
+
+    def _one_by_one(self, robot: str, columns: EventColumns, result: Ingested) -> EventColumns:
+        """Each event on its own: refused as a repeat, held back for a gap, or counted; what is counted, in order."""
+        counted = []
+        track = self.robots[robot]
+        for seq, state, event, policy in zip(*(c.tolist() for c in columns), strict=True):
             if seq <= track.last_seq or seq in track.held:
                 result.rejected.append((robot, "seq_not_increasing", f"seq {seq} after {track.last_seq}"))
                 continue
@@ -210,33 +220,34 @@ class EstimatorCore:
                 result.rejected.append((robot, "backlog_full", f"{len(track.held)} events wait for a gap"))
                 continue
             track.head_seq = max(track.head_seq, seq)
-            track.held[seq] = (state, ev, int(event["policy"]))
+            track.held[seq] = (state, event, policy)
             while track.last_seq + 1 in track.held:
                 track.last_seq += 1
-                s, e, v = track.held.pop(track.last_seq)
-                batch[0].append(s)
-                batch[1].append(e)
-                batch[2].append(v)
-                result.accepted += 1
-        return batch
+                counted.append((track.last_seq, *track.held.pop(track.last_seq)))
+        result.accepted += len(counted)
+        if not counted:
+            return EventColumns.empty()
+        return EventColumns(*np.array(counted, dtype=np.int64).T)
 
-    def _follow(self, robot: str, states: list[int], events: list[int], versions: list[int], result: Ingested) -> None:
+    def _follow(self, robot: str, counted: EventColumns, result: Ingested) -> None:
         """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
         track = self.robots[robot]
         known = self.policies.get(robot, {})
-        uncensored = [False] * self.plant.n_states
-        censoring: dict[int, list[bool]] = {  # per version, per state: does the policy disable events there?
-            v: cast(list[bool], known[v].any(axis=1).tolist()) if v in known else uncensored for v in set(versions)
+        states, events, versions = counted.state, counted.event, counted.policy
+        censoring: dict[int, np.ndarray] = {  # per version seen, per state: does the policy disable events there?
+            v: np.asarray(known[v].any(axis=1)) for v in np.unique(versions).tolist() if v in known and known[v].any()
         }
-        if any(any(rows) for rows in censoring.values()):  # a censored state's mix may move: that is no drift
-            free = [k for k, (s, v) in enumerate(zip(states, versions, strict=True)) if not censoring[v][s]]
-            drift_states, drift_events = [states[k] for k in free], [events[k] for k in free]
+        if censoring:  # a censored state's mix may move: that is no drift
+            censored = np.zeros(states.size, dtype=bool)
+            for v, rows in censoring.items():
+                censored |= (versions == v) & rows[states]
+            alarms = track.drift.observe_many(states[~censored], events[~censored])
         else:
-            drift_states, drift_events = states, events
-        result.alarms += [(robot, alarm) for alarm in track.drift.observe_many(drift_states, drift_events)]
+            alarms = track.drift.observe_many(states, events)
+        result.alarms += [(robot, alarm) for alarm in alarms]
         if track.mode is not None:
-            for s, e, v in zip(states, events, versions, strict=True):
-                track.mode.observe(s, e, ~known[v][s] if censoring[v][s] else None)
+            for s, e, v in zip(states.tolist(), events.tolist(), versions.tolist(), strict=True):
+                track.mode.observe(s, e, ~known[v][s] if v in censoring and censoring[v][s] else None)
 
     def _transition(self, event: dict[str, Any]) -> tuple[int, int]:
         plant = self.plant

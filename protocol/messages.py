@@ -13,12 +13,10 @@ Meaning (an unknown state, a seq that goes back) is checked by the cores that ow
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Iterable
-from typing import Annotated, Any, Literal, TypedDict
+from typing import Any
 
 import msgpack
-import msgspec
 
 from protocol.errors import LmidError
 
@@ -135,15 +133,8 @@ def decode(kind: str, payload: bytes) -> dict[str, Any]:
 
 
 def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
-    """A map or an array of maps; the whole payload is rejected on any error.
-
-    Events, the one high-rate kind, first try msgspec's compiled decoder (`decode_all`); anything
-    it refuses goes the reference way below, which names the reason.
-    """
-    if kind in _FAST:
-        many = decode_all(kind, [payload])
-        if many is not None:
-            return many
+    """A map or an array of maps; the whole payload is rejected on any error. (The estimator's hot
+    path parses events to columns in C, `protocol.event_columns`, and comes here for what it refuses.)"""
     data = _unpack(payload)
     messages = data if isinstance(data, list) else [data]
     if len(messages) > MAX_EVENTS_PER_MESSAGE:
@@ -153,51 +144,11 @@ def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
     return messages
 
 
-def decode_all(kind: str, payloads: list[bytes]) -> list[dict[str, Any]] | None:
-    """The messages of several payloads, in order, if every one is valid; None if any is not, and
-    `decode_many` of each then says which and why. A burst of events takes this one pass.
-
-    It uses msgspec's compiled decoder of `kind` (`_FAST`, events only), built from the same schema;
-    it accepts only what `check` accepts, at a tenth of the cost.
-    """
-    fast = _FAST[kind]
-    if max(map(len, payloads), default=0) > MAX_PAYLOAD_BYTES:
-        return None
-    try:
-        decoded = [fast.decode(payload) for payload in payloads]
-    except (msgspec.DecodeError, msgspec.ValidationError):
-        return None
-    many: list[dict[str, Any]] = []
-    for item in decoded:
-        if item.__class__ is dict:
-            many.append(item)
-        elif len(item) <= MAX_EVENTS_PER_MESSAGE:
-            many.extend(item)
-        else:
-            return None
-    return many
-
-
 # per kind: (field, accepted types, whether the value nests numbers that must be finite)
 _PLANS = {
     kind: tuple((name, types, any(t in (list, dict) for t in types)) for name, types in schema.items())
     for kind, schema in SCHEMAS.items()
 }
-
-
-_FINITE = Annotated[float, msgspec.Meta(ge=-sys.float_info.max, le=sys.float_info.max)]  # NaN fails both
-
-
-def _fast_decoder(kind: str) -> msgspec.msgpack.Decoder:
-    """A compiled decoder of `kind` (a map or an array of maps), from its schema: strict types, so
-    no bool passes for an int; version 1 only; numbers finite (as floats). Extra fields are dropped.
-    It decodes straight to dicts (a TypedDict): converting structs cost as much as decoding them."""
-    fields = {"v": Literal[1]} | {n: _FINITE if float in types else types[0] for n, types in SCHEMAS[kind].items()}
-    typed = TypedDict(f"Fast_{kind}", fields)  # type: ignore[misc]
-    return msgspec.msgpack.Decoder(typed | list[typed])  # type: ignore[valid-type]
-
-
-_FAST = {"event": _fast_decoder("event")}
 
 
 def check(kind: str, message: Any) -> None:

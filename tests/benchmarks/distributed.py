@@ -74,8 +74,7 @@ def raw_rate(endpoint: str, payloads: list[bytes]) -> float:
         publisher = pub_session.declare_publisher("bench/raw", congestion_control=zenoh.CongestionControl.BLOCK)
         wait_until(lambda: publisher.matching_status.matching, 10, "the raw subscriber")
         started = time.perf_counter()
-        for payload in payloads:
-            publisher.put(payload)
+        put_all(publisher, payloads)
         received.wait(60)
         elapsed = time.perf_counter() - started
         subscriber.undeclare()
@@ -83,21 +82,29 @@ def raw_rate(endpoint: str, payloads: list[bytes]) -> float:
     return count[0] / elapsed
 
 
+def put_all(publisher: zenoh.Publisher, payloads: list[bytes]) -> None:
+    """The publishing loop of both rates, so that they differ only in who receives."""
+    for payload in payloads:
+        publisher.put(payload)
+
+
 def estimator_rate(endpoint: str, robot: str, payloads: list[bytes], total: int) -> float:
     """Events/s from the first publication until the estimator's estimate counts all `total` events."""
     with open_bus(ZenohSettings((endpoint,))) as bus:
         bus.subscribe(keys.estimate(robot, "mu"))
         wait_until(lambda: bus.alive(keys.alive(robot, "estimator")), 30, "the estimator")
+        publisher = bus.session.declare_publisher(keys.events(robot), congestion_control=zenoh.CongestionControl.BLOCK)
         started = time.perf_counter()
-        for payload in payloads:
-            bus.publish(keys.events(robot), payload)
+        put_all(publisher, payloads)
         counted = 0
         deadline = time.monotonic() + 120
         while counted < total and time.monotonic() < deadline:
             sample = bus.poll(0.5)
             if sample is not None:
                 counted = max(counted, messages.decode("mu", sample.payload)["n_events"])
-        return counted / (time.perf_counter() - started)
+        elapsed = time.perf_counter() - started
+        publisher.undeclare()
+    return counted / elapsed
 
 
 def ingest_rows() -> list[Row]:

@@ -1,0 +1,8 @@
+"""Types of the compiled parser in `_event_columns.c`; `protocol.event_columns` is its interface."""
+
+from typing import Any
+
+def table(states: list[str], events: list[str], delta: bytes) -> Any: ...
+def columns(
+    table: Any, payloads: list[bytes], robot: str, max_payload_bytes: int, max_events_per_message: int
+) -> tuple[bytes, bytes, bytes, bytes] | None: ...
