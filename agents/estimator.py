@@ -135,11 +135,15 @@ class EstimatorAgent:
         if columns is not None:
             self._events(robot, columns, now, replayed)
             return
+        parsed: list[EventColumns] = []  # the valid payloads since the last refused one, counted together
         for payload in payloads:
             columns = self.parser.decode([payload], robot)
             if columns is not None:
-                self._events(robot, columns, now, replayed)
+                parsed.append(columns)
                 continue
+            if parsed:
+                self._events(robot, EventColumns.joined(parsed), now, replayed)
+                parsed = []
             try:
                 decoded = messages.decode_many("event", payload)
             except messages.DecodeError as exc:
@@ -149,6 +153,8 @@ class EstimatorAgent:
                 self._events(robot, decoded, now, replayed)
             else:
                 self.diagnostics.report(robot, "wrong_robot", f"events of another robot on {keys.events(robot)}", now)
+        if parsed:
+            self._events(robot, EventColumns.joined(parsed), now, replayed)
 
     def _events(self, robot: str, events: EventColumns | list[dict], now: float, replayed: bool) -> None:
         """Count events that all name `robot`: parsed columns, or maps that the core checks one by one."""

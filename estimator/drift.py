@@ -57,9 +57,15 @@ class DriftDetector:
         return np.array(self.window_rows[state], dtype=float)
 
     def observe(self, state: int, event: int) -> Alarm | None:
-        """Take one event; return an alarm if this state's recent behaviour left its reference."""
-        alarms = self.observe_many(np.array([state]), np.array([event]))
-        return alarms[0] if alarms else None
+        """Take one event; return an alarm if this state's recent behaviour left its reference (the
+        per-event callers' form: the pf mode's restarts; `observe_many` is the same for a batch)."""
+        chunk = self.open_chunks[state]
+        chunk.append(event)
+        self.seen += 1
+        if len(chunk) < self.check_every:
+            return None
+        self.open_chunks[state] = []
+        return self._close_chunk(state, chunk, self.seen)
 
     def observe_many(self, states: np.ndarray, events: np.ndarray) -> list[Alarm]:
         """Take events (int arrays) in order; the alarms they raise, in order.
@@ -67,9 +73,9 @@ class DriftDetector:
         The batch is grouped by state with one stable sort, so the Python work is per state visited
         and per chunk closed, not per event; within a state, visits keep their order."""
         states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
-        order = np.argsort(states, kind="stable")
+        order = states.argsort(kind="stable")
         sorted_states = states[order]
-        changes = (np.flatnonzero(np.diff(sorted_states)) + 1).tolist()
+        changes = ((sorted_states[1:] != sorted_states[:-1]).nonzero()[0] + 1).tolist()
         bounds = [0, *changes, states.size] if states.size else []  # each state's run in the sorted batch
         grouped_events, positions = events[order].tolist(), order.tolist()
         alarms = []

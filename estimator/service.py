@@ -81,11 +81,11 @@ class RobotTrack:
             total += counts
         return total
 
-    def count(self, columns: EventColumns) -> None:
-        """Add counted events to the counts of their policy versions and to the stopping rules."""
+    def count(self, columns: EventColumns, versions: list[int]) -> None:
+        """Add counted events to the counts of their policy versions (`versions`: those in `columns`)
+        and to the stopping rules."""
         s, e, v = columns.state, columns.event, columns.policy
         n, m = self.plant.n_states, self.plant.n_events
-        versions = [int(v[0])] if (v == v[0]).all() else np.unique(v).tolist()  # mostly one
         for version in versions:
             pick = slice(None) if len(versions) == 1 else v == version
             flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
@@ -195,7 +195,7 @@ class EstimatorCore:
         seq = columns.seq
         if not columns.size:
             return
-        if not track.held and seq[0] == track.last_seq + 1 and (np.diff(seq) == 1).all():  # the common case
+        if not track.held and seq[0] == track.last_seq + 1 and (seq[1:] - seq[:-1] == 1).all():  # the common case
             counted = columns
             track.last_seq = int(seq[-1])
             result.accepted += counted.size
@@ -203,8 +203,10 @@ class EstimatorCore:
             counted = self._one_by_one(robot, columns, result)
         track.head_seq = max(track.head_seq, track.last_seq)
         if counted.size:
-            track.count(counted)
-            self._follow(robot, counted, result)
+            v = counted.policy
+            versions = [int(v[0])] if (v == v[0]).all() else np.unique(v).tolist()  # mostly one
+            track.count(counted, versions)
+            self._follow(robot, counted, versions, result)
         if track.held:
             result.gaps[robot] = track.last_seq
 
@@ -229,13 +231,13 @@ class EstimatorCore:
             return EventColumns.empty()
         return EventColumns(*np.array(counted, dtype=np.int64).T)
 
-    def _follow(self, robot: str, counted: EventColumns, result: Ingested) -> None:
+    def _follow(self, robot: str, counted: EventColumns, versions_seen: list[int], result: Ingested) -> None:
         """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
         track = self.robots[robot]
         known = self.policies.get(robot, {})
         states, events, versions = counted.state, counted.event, counted.policy
         censoring: dict[int, np.ndarray] = {  # per version seen, per state: does the policy disable events there?
-            v: np.asarray(known[v].any(axis=1)) for v in np.unique(versions).tolist() if v in known and known[v].any()
+            v: np.asarray(known[v].any(axis=1)) for v in versions_seen if v in known and known[v].any()
         }
         if censoring:  # a censored state's mix may move: that is no drift
             censored = np.zeros(states.size, dtype=bool)

@@ -96,7 +96,7 @@ class StoppingMonitor:
     def _gaussian(self, states: np.ndarray) -> None:
         before = self.visits.copy()
         self.visits += np.bincount(states, minlength=self.plant.n_states)
-        crossing = np.flatnonzero((before < self.n_required) & (self.visits >= self.n_required))
+        crossing = ((before < self.n_required) & (self.visits >= self.n_required)).nonzero()[0]
         if len(crossing) == 0:
             return
         order = np.argsort(states, kind="stable")

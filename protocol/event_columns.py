@@ -36,6 +36,11 @@ class EventColumns(NamedTuple):
     def empty(cls) -> EventColumns:
         return cls(*(np.zeros(0, dtype=np.int64) for _ in range(4)))
 
+    @classmethod
+    def joined(cls, parts: list[EventColumns]) -> EventColumns:
+        """The events of `parts`, one after the other."""
+        return cls(*(np.concatenate(column) for column in zip(*parts, strict=True)))
+
     @property
     def size(self) -> int:
         """The number of events."""

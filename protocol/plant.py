@@ -139,16 +139,6 @@ class Plant:
         return {name: j for j, name in enumerate(self.event_names)}
 
     @cached_property
-    def transitions(self) -> dict[tuple[str, str, str], tuple[int, int]]:
-        """(state, event, next state) by name → (state, event) indices, for every transition δ defines:
-        one lookup checks a named event (the estimator's hot path)."""
-        names = self.state_names
-        return {
-            (names[i], self.event_names[j], names[self.delta[i, j]]): (i, j)
-            for i, j in zip(*np.nonzero(self.delta >= 0), strict=True)
-        }
-
-    @cached_property
     def chi(self) -> np.ndarray:
         return _frozen(np.array([s.chi for s in self.states], dtype=float))
 

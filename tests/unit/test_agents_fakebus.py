@@ -167,15 +167,15 @@ def test_malformed_input_to_the_estimator_is_counted_and_changes_nothing(pioneer
 def test_in_one_burst_a_bad_payload_is_refused_alone_and_the_good_ones_count(pioneer, tmp_path):
     estimator = EstimatorAgent(EstimatorConfig(("r1",), tmp_path), FakeNetwork().bus(), pioneer)
     estimator.verified.add("r1")  # no robot answers the plant query here
-    one, two, three = (
-        messages.encode_many("event", [e]) for e in events_from(pioneer, "r1", np.random.default_rng(0), 3)
-    )
+    events = events_from(pioneer, "r1", np.random.default_rng(0), 5)
+    one, two, _, four, five = (messages.encode_many("event", [e]) for e in events)
+    three = messages.encode_many("event", [{**events[2], "note": "a field the parser leaves to the reference"}])
     stranger = messages.encode_many("event", [{**events_from(pioneer, "r2", np.random.default_rng(0), 1)[0]}])
-    for payload in (one, b"\xc1 not msgpack", two, stranger, three):  # drained together, decoded in one tick
+    for payload in (one, two, b"\xc1 not msgpack", three, stranger, four, five):  # drained together: one tick
         estimator.handle(Sample("lmid/r1/events", payload), 1000.0)
     estimator.tick(1000.0)
-    assert estimator.core.robots["r1"].last_seq == 3
-    assert estimator.core.robots["r1"].counts.sum() == 3
+    assert estimator.core.robots["r1"].last_seq == 5
+    assert estimator.core.robots["r1"].counts.sum() == 5
     assert estimator.diagnostics.counts["r1"] == {"not_msgpack": 1, "wrong_robot": 1}
 
 

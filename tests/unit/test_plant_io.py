@@ -53,14 +53,6 @@ def test_pioneer_is_shipped_and_matches_the_paper(pioneer):
     assert "reconstructed" in pioneer.description.lower()
 
 
-def test_transitions_by_name_are_exactly_delta(pioneer):
-    transitions = pioneer.transitions
-    assert len(transitions) == int(pioneer.defined.sum())
-    for (state, event, target), (i, j) in transitions.items():
-        assert (pioneer.state_names[i], pioneer.event_names[j]) == (state, event)
-        assert pioneer.state_names[pioneer.delta[i, j]] == target
-
-
 def test_round_trip_through_the_file_format(pioneer, tmp_path):
     again = plant_from_mapping(plant_to_mapping(pioneer))
     assert again.state_names == pioneer.state_names and again.event_names == pioneer.event_names
