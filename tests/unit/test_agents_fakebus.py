@@ -197,6 +197,27 @@ def test_a_status_on_its_timer_does_not_hold_back_the_next_events_estimate(pione
     assert counted[-1] == 3  # published at once, 1 ms after the status, not 5 ms later
 
 
+def test_mu_goes_out_first_and_the_rest_of_its_estimate_at_the_next_tick_before_new_counts(pioneer, tmp_path):
+    network = FakeNetwork()
+    estimator = EstimatorAgent(EstimatorConfig(("r1",), tmp_path), network.bus(), pioneer)
+    estimator.verified.add("r1")
+    first, second = (
+        messages.encode_many("event", [e]) for e in events_from(pioneer, "r1", np.random.default_rng(0), 2)
+    )
+
+    def published(kind: str) -> list[int]:
+        return [messages.decode(kind, s.payload)["n_events"] for s in network.on(f"lmid/r1/estimate/{kind}")]
+
+    estimator.handle(Sample("lmid/r1/events", first), 1000.0)
+    wait = estimator.tick(1000.0)
+    assert (published("mu"), published("pi_tilde")) == ([1], []) and wait <= 0.001
+    estimator.handle(Sample("lmid/r1/events", second), 1000.01)
+    estimator.tick(1000.01)  # the rest of the first estimate, then the second event and its μ
+    assert (published("mu"), published("pi_tilde"), published("status")) == ([1, 2], [1], [1])
+    estimator.close(1000.02)  # nothing is left unpublished
+    assert published("pi_tilde") == [1, 2]
+
+
 def test_an_empty_array_of_events_counts_nothing_and_the_estimator_runs_on(pioneer, tmp_path):
     system = System(pioneer, tmp_path)
     system.step(1.0)
