@@ -83,7 +83,7 @@ class EstimatorAgent:
         saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
         self.incoming: dict[str, list[bytes]] = {}  # per events key, payloads waiting for tick
-        self.rest: dict[str, tuple[KeyOf, Iterator[tuple[str, dict]]]] = {}  # per name, an estimate's messages after μ
+        self.rest: list[tuple[str, KeyOf, Iterator[tuple[str, dict]]]] = []  # estimates' messages after μ, in order
         self.routes: dict[str, tuple[str, str]] = {}
         if saved:
             self.core.restore(saved)
@@ -215,8 +215,7 @@ class EstimatorAgent:
 
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
-        for name in list(self.rest):  # the rest of the last estimates, before any new event changes the counts
-            self._finish(name)
+        self._finish()  # the rest of the last estimates, before any new event changes the counts
         if self.incoming:
             incoming, self.incoming = self.incoming, {}
             for key, payloads in incoming.items():
@@ -264,12 +263,13 @@ class EstimatorAgent:
         stream = self.core.message_stream(name, seq, now, status)
         kind, fields = next(stream)
         self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
-        self.rest[name] = (key_of, stream)
+        self.rest.append((name, key_of, stream))
 
-    def _finish(self, name: str) -> None:
-        key_of, stream = self.rest.pop(name)
-        for kind, fields in stream:
-            self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
+    def _finish(self) -> None:
+        rest, self.rest = self.rest, []
+        for name, key_of, stream in rest:
+            for kind, fields in stream:
+                self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
 
     def _checkpoint(self) -> None:
         self.writer.submit(self.core.state())
@@ -277,8 +277,7 @@ class EstimatorAgent:
     def close(self, now: float) -> None:
         if self.incoming:
             self.tick(now)
-        for name in list(self.rest):
-            self._finish(name)
+        self._finish()
         self.writer.close(self.core.state())
 
 
