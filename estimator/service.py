@@ -182,9 +182,7 @@ class EstimatorCore:
             except ValueError as exc:
                 reason, _, detail = str(exc).partition(": ")
                 result.rejected.append((robot, reason, detail))
-        if not rows:
-            return EventColumns.empty()
-        return EventColumns(*np.array(rows, dtype=np.int64).T)
+        return EventColumns.of_rows(rows)
 
     def _count(self, robot: str, columns: EventColumns, result: Ingested) -> None:
         """Count valid events exactly once, in seq order, holding back those after a gap."""
@@ -227,9 +225,7 @@ class EstimatorCore:
                 track.last_seq += 1
                 counted.append((track.last_seq, *track.held.pop(track.last_seq)))
         result.accepted += len(counted)
-        if not counted:
-            return EventColumns.empty()
-        return EventColumns(*np.array(counted, dtype=np.int64).T)
+        return EventColumns.of_rows(counted)
 
     def _follow(self, robot: str, counted: EventColumns, versions_seen: list[int], result: Ingested) -> None:
         """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""

@@ -33,8 +33,10 @@ class EventColumns(NamedTuple):
     policy: np.ndarray
 
     @classmethod
-    def empty(cls) -> EventColumns:
-        return cls(*(np.zeros(0, dtype=np.int64) for _ in range(4)))
+    def of_rows(cls, rows: list[tuple[int, int, int, int]]) -> EventColumns:
+        """Columns of (seq, state, event, policy) rows; none gives empty columns."""
+        table = np.array(rows, dtype=np.int64).reshape(len(rows), 4)
+        return cls(*(np.ascontiguousarray(column) for column in table.T))
 
     @classmethod
     def joined(cls, parts: list[EventColumns]) -> EventColumns:
