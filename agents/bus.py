@@ -16,6 +16,11 @@ never waiting; a burst of events costs a few list appends per sample, against 1.
   Queries are answered inside `poll`/`drain`, by the handler `serve` registered. An exception
   raised in a callback or a waiter is queued too, and `poll`/`drain` raise it as a `BusError` in
   the main loop: nothing is printed and dropped.
+- `request` sends a get (or `alive_request` a liveliness get) without waiting: the replies are
+  gathered on zenoh's thread, and the `done` callback runs with them on the main thread, inside
+  `poll`/`drain`, once the get is complete. An agent never stalls on a peer that does not answer.
+  Gets never consolidate replies: a queryable may answer in several replies on one key (a replay
+  in chunks), and every one is delivered.
 
 `publish(..., latest=True)` keeps the last payload of that key and answers gets on it, so a late
 subscriber that asks with `subscribe(..., history=True)` gets the latest estimate or policy at once.
@@ -32,7 +37,6 @@ from typing import Any, NamedTuple, Protocol
 import zenoh
 
 from protocol.errors import LmidError
-from protocol.keys import matches
 
 
 class Sample(NamedTuple):
@@ -43,6 +47,8 @@ class Sample(NamedTuple):
 
 
 Handler = Callable[[str, dict[str, str]], list[tuple[str, bytes]]]
+Done = Callable[[list["Sample"]], None]
+AliveDone = Callable[[bool], None]
 
 
 class BusError(LmidError):
@@ -54,6 +60,8 @@ class Bus(Protocol):
     def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None: ...
     def serve(self, key: str, handler: Handler) -> None: ...
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]: ...
+    def request(self, selector: str, done: Done, timeout_s: float = 2.0) -> None: ...
+    def alive_request(self, key: str, done: AliveDone, timeout_s: float = 1.0) -> None: ...
     def poll(self, timeout_s: float) -> Sample | None: ...
     def drain(self, limit: int) -> list[Sample]: ...
     def token(self, key: str) -> None: ...
@@ -136,7 +144,6 @@ class ZenohBus:
         self._burst = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._latest: dict[str, bytes] = {}
-        self._handlers: list[tuple[str, Handler]] = []
         self._entities: list[Any] = []  # subscribers, queryables, tokens: kept alive until close
 
     def publish(self, key: str, payload: bytes, *, latest: bool = False) -> None:
@@ -152,7 +159,7 @@ class ZenohBus:
         publisher.put(payload)
 
     def _answer_latest(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
-        return [(k, v) for k, v in self._latest.items() if matches(key, k) or matches(k, key)]
+        return [(key, self._latest[key])]
 
     def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None:
         """`stream`: a high-rate key (events), read from a FIFO feed; otherwise a callback delivers
@@ -177,15 +184,42 @@ class ZenohBus:
         self._wake.set()
 
     def serve(self, key: str, handler: Handler) -> None:
-        self._handlers.append((key, handler))
-        self._entities.append(self.session.declare_queryable(key, self._deliver))
+        """Answer gets on `key` (one concrete key): `handler(key, parameters)` gives the replies, in
+        `poll`/`drain`. It is called with the key it was declared for, whatever the query's key
+        expression (`lmid/*/plant` reaches every robot's plant queryable, each with its own key)."""
+        queryable = self.session.declare_queryable(key, lambda query: self._deliver(_Query(key, handler, query)))
+        self._entities.append(queryable)
 
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]:
+        """Every reply to a get, waiting for all of them (or `timeout_s`)."""
         samples = []
-        for reply in self.session.get(selector, timeout=timeout_s):
+        for reply in self.session.get(selector, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is not None:
                 samples.append(_converted(reply.ok))
         return samples
+
+    def request(self, selector: str, done: Done, timeout_s: float = 2.0) -> None:
+        """A get that does not wait: `done(replies)` runs in `poll`/`drain` once it is complete."""
+        replies: list[Sample] = []
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            try:
+                if reply.ok is not None:
+                    replies.append(_converted(reply.ok))
+            except Exception as exc:  # raised in the agent's main loop by poll
+                self._deliver(exc)
+
+        handler = zenoh.handlers.Callback(on_reply, lambda: self._deliver(_Finished(done, replies)))
+        self.session.get(selector, handler, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
+
+    def alive_request(self, key: str, done: AliveDone, timeout_s: float = 1.0) -> None:
+        """Whether a liveliness token matching `key` is declared anywhere, without waiting: `done(alive)`."""
+        seen: list[bool] = []
+        handler = zenoh.handlers.Callback(
+            lambda reply: seen.append(reply.ok is not None),
+            lambda: self._deliver(_Finished(lambda _: done(any(seen)), [])),
+        )
+        self.session.liveliness().get(key, handler, timeout=timeout_s)
 
     def poll(self, timeout_s: float) -> Sample | None:
         """The next sample, answering any queries that come first; None after `timeout_s`."""
@@ -218,6 +252,10 @@ class ZenohBus:
             item = inbox.popleft()
             if isinstance(item, Sample):
                 ready.append(item)
+            elif isinstance(item, _Finished):
+                item.done(item.replies)
+            elif isinstance(item, _Query):
+                self._answer(item)
             elif isinstance(item, tuple):  # a waiter's sample: its feed is the main thread's again
                 feed, sample = item
                 feed.lent = False
@@ -227,8 +265,7 @@ class ZenohBus:
                     inbox.appendleft(item)
                     break
                 raise BusError(f"a zenoh callback failed: {item!r}") from item
-            else:
-                self._answer(item)
+
         return ready
 
     def _take_feeds(self, ready: list[Sample], limit: int) -> bool:
@@ -248,16 +285,12 @@ class ZenohBus:
                 return True
         return False
 
-    def _answer(self, query: zenoh.Query) -> None:
-        key = str(query.key_expr)
-        parameters = parse_parameters(str(query.parameters))
+    def _answer(self, item: _Query) -> None:
         try:
-            for pattern, handler in self._handlers:
-                if matches(pattern, key) or matches(key, pattern):
-                    for reply_key, payload in handler(key, parameters):
-                        query.reply(reply_key, payload)
+            for reply_key, payload in item.handler(item.key, parse_parameters(str(item.query.parameters))):
+                item.query.reply(reply_key, payload)
         finally:
-            query.drop()
+            item.query.drop()
 
     def token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
@@ -276,6 +309,21 @@ class ZenohBus:
             publisher.undeclare()
         self._entities.clear()
         self._publishers.clear()
+
+
+class _Query(NamedTuple):
+    """A get to answer: the key its queryable was declared for, the handler, zenoh's query."""
+
+    key: str
+    handler: Handler
+    query: zenoh.Query
+
+
+class _Finished(NamedTuple):
+    """A complete `request`: its callback and replies, run on the main thread."""
+
+    done: Done
+    replies: list[Sample]
 
 
 def _converted(sample: zenoh.Sample) -> Sample:

@@ -130,8 +130,12 @@ def _run_agent(name: str, argv: list[str]) -> int:
     """Agents import zenoh, so they load only when asked for; their errors read like ours."""
     module = importlib.import_module(AGENTS[name][0])
     zenoh = importlib.import_module("zenoh")
+    runtime = importlib.import_module("agents.runtime")
+    runtime.follow_parent()
     try:
         return int(module.main(argv))
+    except runtime.Interrupted:
+        return 130
     except LmidError as exc:
         print(f"lmid {name}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE

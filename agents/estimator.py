@@ -5,21 +5,32 @@ exactly once (`estimator.service`), and publishes, at most every `--publish-inte
 `lmid/<robot>/estimate/{pi_tilde,mu,status}`, plus the pooled `lmid/fleet/estimate/<plant>/...`.
 μ, which the supervisor waits on, goes out at once; Π̃ and the status follow at the next tick, at
 most 1 ms later and before any new event is counted, so that on a busy machine the CPU first goes
-to delivering μ (on this 2-core VM the event → μ p99 fell from 4.0–9.0 to 3.5–4.7 ms).
+to delivering μ.
+
+A robot is counted only once it is known to be real: its event generator's liveliness token is
+present and its plant queryable answers with this estimator's plant model (asked without waiting,
+so one silent robot stalls nobody). Until then its events are dropped, not lost: once admitted, the
+robot's durable log gives them all.
 
 Nothing is lost or counted twice:
-- a checkpoint (`--state-dir`) is written atomically every `--checkpoint-interval-s` and on exit;
-  after a kill -9 the estimator restores it and asks each robot's log for what came after;
-- a gap in seq, or an `events/head` ahead of what was counted (after a router restart, or on a
-  late start), makes it fetch the missing events from the log; duplicates are refused by seq.
-Before counting a robot's first event it gets `lmid/<robot>/plant`; a robot with another plant
-model is reported on diagnostics and nothing of it is counted.
+- a checkpoint (`--state-dir`) is sealed with a checksum and written atomically every
+  `--checkpoint-interval-s` and on exit; after a kill -9 the estimator restores it and asks each
+  robot's log for what came after. A checkpoint that fails its checksum or its invariants is never
+  used: the estimator says so in one line, moves it aside, and recounts from the logs (`--rebuild`
+  does the same on purpose);
+- a gap in seq, or an `events/head` ahead of what was counted (after an outage, or on a late start),
+  makes it page through the log (`events/log?after=SEQ;limit=N`, consolidation off) until it is
+  back in step, whatever the gap's size; duplicates are dropped by seq, declared gaps are recorded
+  as known-missing and reported in the status.
+One estimator per state dir: a second one refuses to start, in one line.
 """
 
 from __future__ import annotations
 
 import argparse
-import operator
+import shutil
+import sys
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,20 +40,28 @@ from agents.parsing import Parser
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import checkpoint
 from estimator.modes import MODES
-from estimator.service import EstimatorCore
+from estimator.service import EstimatorCore, Ingested
 from estimator.stopping import StoppingConfig
-from protocol import keys, messages
-from protocol.errors import InputError, PlantError
-from protocol.event_columns import ColumnDecoder, EventColumns
+from protocol import inbound, keys, messages
+from protocol.durable import DirectoryLock, Locked
+from protocol.errors import InputError, Reason, Rejected
+from protocol.event_columns import EventDecoder
+from protocol.keys import Fleet, Robot, Route, Target
 from protocol.plant import Plant
-from protocol.plant_io import load_plant, plant_fingerprint, plant_from_mapping
+from protocol.plant_io import load_plant, plant_fingerprint
 
-REPLAY_LIMIT = 100_000
-REPLAY_RETRY_S = 0.5
+REPLAY_PAGE = 20_000  # events asked for at once; the log answers in chunks of 2000
+REPLAY_RETRY_S = 0.5  # after a page that brought nothing new; doubling up to REPLAY_RETRY_MAX_S
+REPLAY_RETRY_MAX_S = 5.0
+REPLAYS_IN_FLIGHT = 8  # robots whose log is being asked at once
+REPLAY_OVERLAP_S = 1.0  # live events this soon after a replay may repeat what it counted: no diagnostic
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
 STATUS_INTERVAL_S = 0.1
-MAX_ROUTES = 100_000  # keys whose (robot, kind) is remembered
-KeyOf = Callable[[str, str], str]  # (robot or fleet name, kind) → key
+MAX_ROUTES = 100_000  # keys whose route is remembered
+MAX_ROBOTS = 10_000  # robots counted by one estimator
+VERIFY_IN_FLIGHT = 64  # robots being verified at once
+VERIFY_RETRY_S = 1.0  # doubling up to VERIFY_RETRY_MAX_S while a robot cannot be verified
+VERIFY_RETRY_MAX_S = 30.0
 REST_DELAY_S = 0.001  # μ leaves first; the rest of an estimate waits this long, the CPU left to deliver μ
 FLEET_INTERVAL_S = 1.0  # the pooled estimate is a summary: once a second keeps it off the hot path
 
@@ -58,10 +77,13 @@ class EstimatorConfig:
     mode: str = "cumulative"
     forgetting_rate: float = 0.99
     duration_s: float | None = None
+    rebuild: bool = False
 
     def __post_init__(self) -> None:
         for robot in self.robots or ():
             keys.check_id(robot)
+        if self.robots is not None and not self.robots:
+            raise InputError("--robots names no robot (use '*' for every robot)")
         if self.publish_interval_s < 0 or self.checkpoint_interval_s <= 0:
             raise InputError("intervals must be positive")
         if self.mode not in MODES:
@@ -70,223 +92,356 @@ class EstimatorConfig:
             raise InputError(f"--forgetting-rate must lie in (0, 1], got {self.forgetting_rate}")
 
 
+@dataclass
+class Admission:
+    """Robots being checked before they are counted, and when to try again those that failed."""
+
+    pending: dict[str, dict[str, object]] = field(default_factory=dict)  # robot → answers so far
+    retry_at: dict[str, float] = field(default_factory=dict)
+    backoff: dict[str, float] = field(default_factory=dict)
+
+
 class EstimatorAgent:
-    def __init__(self, config: EstimatorConfig, bus: Bus, plant: Plant) -> None:
+    def __init__(
+        self, config: EstimatorConfig, bus: Bus, plant: Plant, saved: dict | None = None, rebuilt: str = ""
+    ) -> None:
         self.config = config
         self.bus = bus
         self.plant = plant
         self.fingerprint = plant_fingerprint(plant)
         self.core = EstimatorCore(plant, config.stopping, config.mode, config.forgetting_rate)
-        self.parser = ColumnDecoder(plant)
+        self.decoder = EventDecoder(plant)
         self.diagnostics = Diagnostics(bus, "estimator")
-        self.checkpoint_path = config.state_dir / f"estimator-{plant.name}.ckpt"
-        saved = checkpoint.load(self.checkpoint_path, self.fingerprint)
+        self.checkpoint_path = checkpoint_path(config.state_dir, plant)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
-        self.incoming: dict[str, list[bytes]] = {}  # per events key, payloads waiting for tick
-        self.rest: list[tuple[str, KeyOf, Iterator[tuple[str, dict]]]] = []  # estimates' messages after μ, in order
-        self.routes: dict[str, tuple[str, str]] = {}
+        self.incoming: dict[str, list[bytes]] = {}  # per robot, event payloads waiting for tick
+        self.rest: list[tuple[Target, Iterator[tuple[str, dict]]]] = []  # estimates' messages after μ, in order
+        self.routes: dict[str, Route] = {}
         if saved:
             self.core.restore(saved)
-        self.verified: set[str] = set(self.core.robots)
-        self.wanted: dict[str, int] = {r: t.last_seq for r, t in self.core.robots.items()}
+        self.admitted: set[str] = set(self.core.robots)
+        self.admission = Admission()
+        self.wanted: set[str] = set(self.admitted)  # robots whose log to ask for what came after
+        self.replaying: set[str] = set()
         self.replay_at: dict[str, float] = {}
-        self.head_seen: dict[str, tuple[int, float]] = {}
-        self.published_at: dict[str, float] = {}
-        self.publish_seq: dict[str, int] = {}
-        self.status_at: dict[str, float] = {}
-        self.status_stale: set[str] = set()
+        self.replay_backoff: dict[str, float] = {}
+        self.replayed_at: dict[str, float] = {}
+        self.head_seen: dict[str, float] = {}
+        self.published_at: dict[Target, float] = {}
+        self.publish_seq: dict[Target, int] = {}
+        self.status_at: dict[Target, float] = {}
+        self.status_stale: set[Target] = set()
+        self.fleet = Fleet(plant.name)
         self.next_checkpoint = 0.0
         self.next_fleet = 0.0
         self.fleet_changed = False
+        self.now = 0.0
+        self.rebuilt = rebuilt  # why the checkpoint was not used: told on each robot's diagnostics
         robots = list(config.robots) if config.robots else None
         for what in ("events", "events/head", "policy"):
             for key in keys.robot_pattern(robots, *what.split("/")):
                 bus.subscribe(key, history=what != "events", stream=what == "events")
-        for robot in robots or ():
-            bus.token(keys.alive(robot, "estimator"))
+        self.tokens: set[str] = set()
+        for robot in robots or sorted(self.admitted):
+            self._token(robot)
+
+    def _token(self, robot: str) -> None:
+        """Say on the network that this estimator counts `robot` (with '*': once it is admitted)."""
+        if robot not in self.tokens:
+            self.tokens.add(robot)
+            self.bus.token(keys.alive(robot, "estimator"))
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, sample: Sample, now: float) -> None:
-        waiting = self.incoming.get(sample.key)
-        if waiting is not None:  # the hot path, once per event: more events of a key already waiting
-            waiting.append(sample.payload)
-            return
         route = self.routes.get(sample.key)
-        if route is None:  # (robot, kind) of a key, remembered: a key's first sample in every tick comes here
-            if len(self.routes) >= MAX_ROUTES:
-                self.routes.clear()
-            route = self.routes[sample.key] = (keys.robot_of(sample.key), sample.key.split("/", 2)[2])
-        robot, kind = route
-        try:
-            if kind == "events":  # parsed and counted in tick, in one batch with the rest of the drained inbox
-                self.incoming[sample.key] = [sample.payload]
-            elif kind == "events/head":
-                head = messages.decode("head", sample.payload)
-                if self.core.note_head(head["robot"], head["seq"]) is not None:
-                    self.head_seen.setdefault(head["robot"], (head["seq"], now))
-            elif kind == "policy":
-                policy = messages.decode("policy", sample.payload)
-                self.core.note_policy(policy["robot"], policy["version"], policy["disabled"])
-        except messages.DecodeError as exc:
-            self.diagnostics.report(robot, exc.reason, exc.detail, now)
-        except ValueError as exc:
-            reason, _, detail = str(exc).partition(": ")
-            self.diagnostics.report(robot, reason, detail, now)
-
-    def _ingest(self, robot: str, payloads: list[bytes], now: float, replayed: bool) -> None:
-        """Count a robot's event payloads, in order. The common case, every payload plain and valid,
-        is one pass of the compiled parser (`protocol.event_columns`); otherwise each payload goes on
-        its own, and one the parser refuses takes the reference decoder, which names what is wrong.
-        A malformed payload, or one naming another robot, is refused whole."""
-        columns = self.parser.decode(payloads, robot)
-        if columns is not None:
-            self._events(robot, columns, now, replayed)
-            return
-        parsed: list[EventColumns] = []  # the valid payloads since the last refused one, counted together
-        for payload in payloads:
-            columns = self.parser.decode([payload], robot)
-            if columns is not None:
-                parsed.append(columns)
-                continue
-            if parsed:
-                self._events(robot, EventColumns.joined(parsed), now, replayed)
-                parsed = []
-            try:
-                decoded = messages.decode_many("event", payload)
-            except messages.DecodeError as exc:
-                self.diagnostics.report(robot, exc.reason, exc.detail, now)
-                continue
-            if _all_of(robot, decoded):
-                self._events(robot, decoded, now, replayed)
+        if route is not None and route.kind == "events":  # the hot path, once per event
+            waiting = self.incoming.get(route.target.id)  # type: ignore[union-attr]
+            if waiting is not None:
+                waiting.append(sample.payload)
             else:
-                self.diagnostics.report(robot, "wrong_robot", f"events of another robot on {keys.events(robot)}", now)
-        if parsed:
-            self._events(robot, EventColumns.joined(parsed), now, replayed)
+                self.incoming[route.target.id] = [sample.payload]  # type: ignore[union-attr]
+            return
+        self.now = now
+        try:
+            if route is None:
+                route = self._route(sample.key)
+            robot = route.robot
+            if route.kind == "events":
+                self.incoming.setdefault(robot, []).append(sample.payload)
+                return
+            message = inbound.read(sample.key, sample.payload)
+            if isinstance(message, inbound.Head):
+                if robot in self.admitted:
+                    if self.core.note_head(robot, message.seq):
+                        self.head_seen.setdefault(robot, now)
+                else:
+                    self._admit(robot, now)
+            elif isinstance(message, inbound.Policy) and robot in self.admitted:
+                self.core.note_policy(robot, message.version, message.disabled)
+        except Rejected as exc:
+            self.diagnostics.rejected(keys.robot_of(sample.key), exc, now)
 
-    def _events(self, robot: str, events: EventColumns | list[dict], now: float, replayed: bool) -> None:
-        """Count events that all name `robot`: parsed columns, or maps that the core checks one by one."""
-        if robot not in self.verified:
-            self._verify(robot, now)
-        if isinstance(events, EventColumns):
-            result = self.core.ingest_columns(robot, events)
-        else:
-            result = self.core.ingest(events, robot)
-        for name, reason, detail in result.rejected:
-            if not (replayed and reason == "seq_not_increasing"):  # replays overlap by design
-                self.diagnostics.report(name, reason, detail, now)
-        self.wanted.update(result.gaps)
-        for name, alarm in result.alarms:
+    def _route(self, key: str) -> Route:
+        if len(self.routes) >= MAX_ROUTES:
+            self.routes.clear()
+        route = self.routes[key] = keys.route(key)
+        return route
+
+    def _ingest(self, robot: str, payloads: list[bytes], now: float, trusted: bool) -> int:
+        """Count a robot's event payloads, in order; each payload the parser refuses is reported.
+        Returns how many events were counted."""
+        decoded = self.decoder.decode(payloads, robot)
+        for exc in decoded.rejected:
+            self.diagnostics.rejected(robot, exc, now)
+        if not decoded.columns.size:
+            return 0
+        result = self.core.ingest(robot, decoded.columns, trusted)
+        self._took(robot, result, now, trusted)
+        return result.accepted
+
+    def _took(self, robot: str, result: Ingested, now: float, trusted: bool) -> None:
+        for exc in result.refused:
+            self.diagnostics.rejected(robot, exc, now)
+        if result.repeats and not trusted and now - self.replayed_at.get(robot, -1e9) > REPLAY_OVERLAP_S:
+            # live events a replay counted first are expected; other repeats are worth a count
+            self.diagnostics.report(robot, Reason.SEQ_NOT_INCREASING, f"{result.repeats} events already counted", now)
+        for gap in result.gaps:
+            detail = f"seqs {gap.first}..{gap.last} declared lost ({gap.reason}); {gap.missing} never counted"
+            self.diagnostics.report(robot, Reason.GAP, detail, now)
+        for alarm in result.alarms:
             detail = (
                 f"state {self.plant.state_names[alarm.state]}: G = {alarm.statistic:.1f} > {alarm.threshold:.1f} "
                 f"over its last visits, at event {alarm.event_index}"
             )
-            self.diagnostics.report(name, "drift", detail, now)
-        if result.accepted:
+            self.diagnostics.report(robot, Reason.DRIFT, detail, now)
+        if result.accepted or result.gaps:
             self.fleet_changed = True
+        if result.behind:
+            self.wanted.add(robot)
 
-    def _verify(self, robot: str, now: float) -> None:
-        """Compare the robot's plant with ours; a mismatch stops all counting for that robot."""
-        self.verified.add(robot)
-        try:
-            keys.check_id(robot)
-        except keys.KeyExprError:
+    # -- admission -----------------------------------------------------------------------------
+    def _admit(self, robot: str, now: float) -> None:
+        """Start checking a robot not counted yet: its generator alive, its plant ours."""
+        admission = self.admission
+        if robot in admission.pending or now < admission.retry_at.get(robot, 0.0):
             return
-        for sample in self.bus.get(keys.plant(robot), timeout_s=1.0):
-            try:
-                theirs = plant_from_mapping(messages.decode("plant", sample.payload)["plant"], source=robot)
-            except (messages.DecodeError, PlantError) as exc:
-                self.diagnostics.report(robot, "bad_plant", str(exc), now)
-                continue
-            if plant_fingerprint(theirs) != self.fingerprint:
-                detail = f"robot runs plant {theirs.name!r}, this estimator {self.plant.name!r}; counting nothing"
-                self.core.track(robot).mismatch = detail
-                self.diagnostics.report(robot, "plant_mismatch", detail, now)
+        if len(admission.pending) >= VERIFY_IN_FLIGHT:
+            return
+        if len(self.admitted) >= MAX_ROBOTS:
+            self.diagnostics.report(robot, Reason.TOO_MANY_ROBOTS, f"this estimator counts {MAX_ROBOTS} robots", now)
+            admission.retry_at[robot] = now + VERIFY_RETRY_MAX_S
+            return
+        answers: dict[str, object] = {}
+        admission.pending[robot] = answers
 
+        def alive(is_alive: bool) -> None:
+            answers["alive"] = is_alive
+            self._verdict(robot)
+
+        def plant(replies: list[Sample]) -> None:
+            answers["plant"] = replies
+            self._verdict(robot)
+
+        self.bus.alive_request(keys.alive(robot, "eventgen"), alive)
+        self.bus.request(keys.plant(robot), plant, timeout_s=2.0)
+
+    def _verdict(self, robot: str) -> None:
+        answers = self.admission.pending[robot]
+        if "alive" not in answers or "plant" not in answers:
+            return
+        del self.admission.pending[robot]
+        now, plants = self.now, []
+        for sample in answers["plant"]:  # type: ignore[attr-defined]
+            try:
+                plants.append(inbound.read(sample.key, sample.payload))
+            except Rejected as exc:
+                self.diagnostics.rejected(robot, exc, now)
+        theirs = [p.plant for p in plants if isinstance(p, inbound.PlantReply)]
+        if answers["alive"] and theirs:
+            other = next((p for p in theirs if plant_fingerprint(p) != self.fingerprint), None)
+            if other is not None:
+                detail = f"robot runs plant {other.name!r}, this estimator {self.plant.name!r}; counting nothing"
+                self.core.track(robot).mismatch = detail
+                self.diagnostics.report(robot, Reason.PLANT_MISMATCH, detail, now)
+            self.admitted.add(robot)
+            self._token(robot)
+            self.wanted.add(robot)  # from its first seq: the log has everything
+            if self.rebuilt:
+                self.diagnostics.report(robot, Reason.CHECKPOINT, f"recounted from the event log: {self.rebuilt}", now)
+            self.admission.backoff.pop(robot, None)
+            return
+        missing = "its event generator is not alive" if not answers["alive"] else "its plant queryable did not answer"
+        self.diagnostics.report(robot, Reason.UNVERIFIED_ROBOT, f"not counted yet: {missing}", now)
+        wait = min(self.admission.backoff.get(robot, VERIFY_RETRY_S / 2) * 2, VERIFY_RETRY_MAX_S)
+        self.admission.backoff[robot] = wait
+        self.admission.retry_at[robot] = now + wait
+
+    # -- replays -------------------------------------------------------------------------------
     def _replay(self, now: float) -> None:
-        """Fetch what each robot's log has after the last counted seq; retry at most every 0.5 s."""
-        for robot, after in list(self.wanted.items()):
-            if now < self.replay_at.get(robot, 0.0):
+        """Ask each robot that is behind for the next page of its log (one page in flight per robot)."""
+        for robot in list(self.wanted):
+            if len(self.replaying) >= REPLAYS_IN_FLIGHT:
+                return
+            if robot in self.replaying or now < self.replay_at.get(robot, 0.0):
                 continue
-            del self.wanted[robot]
-            self.replay_at[robot] = now + REPLAY_RETRY_S
-            selector = f"{keys.event_log(robot)}?after={after};limit={REPLAY_LIMIT}"
-            for sample in self.bus.get(selector, timeout_s=2.0):
-                self._ingest(robot, [sample.payload], now, replayed=True)
+            self.wanted.discard(robot)
+            track = self.core.robots.get(robot)
+            if track is None or track.mismatch:
+                continue
+            after = track.last_seq
+            self.replaying.add(robot)
+            selector = f"{keys.event_log(robot)}?after={after};limit={REPLAY_PAGE}"
+            self.bus.request(selector, lambda replies, r=robot, a=after: self._replayed(r, a, replies), timeout_s=5.0)
+
+    def _replayed(self, robot: str, after: int, replies: list[Sample]) -> None:
+        """A page of the log: policy records, declared gaps and events, counted in order."""
+        self.replaying.discard(robot)
+        now = self.now
+        self.replayed_at[robot] = now
+        brought = 0  # seqs this page let us count or skip: progress, whatever the live stream did meanwhile
+        for sample in replies:
+            if inbound.is_array(sample.payload):
+                brought += self._ingest(robot, [sample.payload], now, trusted=True)
+                continue
+            try:
+                item = inbound.log_item(robot, sample.payload)
+            except Rejected as exc:
+                self.diagnostics.rejected(robot, exc, now)
+                continue
+            if isinstance(item, inbound.Gap):
+                result = self.core.declare_gap(robot, item.first, item.last, item.reason)
+                brought += result.accepted + sum(g.missing for g in result.gaps)
+                self._took(robot, result, now, True)
+            elif isinstance(item, inbound.PolicyAck):
+                try:
+                    self.core.note_policy(robot, item.version, item.disabled)
+                except Rejected as exc:
+                    self.diagnostics.rejected(robot, exc, now)
+            else:
+                brought += self._ingest(robot, [sample.payload], now, trusted=True)
+        track = self.core.robots[robot]
+        if not track.sequence.behind:
+            self.replay_backoff.pop(robot, None)
+            return
+        if brought:  # progress: the next page at once
+            self.replay_backoff.pop(robot, None)
+            self.wanted.add(robot)
+            return
+        wait = min(self.replay_backoff.get(robot, REPLAY_RETRY_S / 2) * 2, REPLAY_RETRY_MAX_S)
+        self.replay_backoff[robot] = wait
+        self.replay_at[robot] = now + wait
+        self.wanted.add(robot)
 
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
+        self.now = now
         self._finish()  # the rest of the last estimates, before any new event changes the counts
         if self.incoming:
             incoming, self.incoming = self.incoming, {}
-            for key, payloads in incoming.items():
-                self._ingest(keys.robot_of(key), payloads, now, replayed=False)
+            for robot, payloads in incoming.items():
+                if robot in self.admitted:
+                    self._ingest(robot, payloads, now, trusted=False)
+                else:
+                    self._admit(robot, now)
         wait = 0.1
-        for robot, (seq, seen_at) in list(self.head_seen.items()):
+        for robot, seen_at in list(self.head_seen.items()):
             if now - seen_at >= HEAD_GRACE_S:
                 del self.head_seen[robot]
-                if self.core.robots[robot].last_seq < seq:
-                    self.wanted[robot] = self.core.robots[robot].last_seq
+                if self.core.robots[robot].sequence.behind:
+                    self.wanted.add(robot)
             else:
                 wait = min(wait, HEAD_GRACE_S)
         if self.wanted:
             self._replay(now)
+            if self.wanted:
+                wait = min(wait, REPLAY_RETRY_S)
         for robot, track in self.core.robots.items():
-            if track.mismatch or not (track.changed or robot in self.status_stale):
+            target = Robot(robot)
+            if track.mismatch or not (track.changed or target in self.status_stale):
                 continue
-            due = self.published_at.get(robot, 0.0) + self.config.publish_interval_s
-            status_due = self.status_at.get(robot, 0.0) + STATUS_INTERVAL_S
-            if (track.changed and now >= due) or (robot in self.status_stale and now >= status_due):
+            due = self.published_at.get(target, 0.0) + self.config.publish_interval_s
+            status_due = self.status_at.get(target, 0.0) + STATUS_INTERVAL_S
+            if (track.changed and now >= due) or (target in self.status_stale and now >= status_due):
                 with_status = now >= status_due
-                self._publish(robot, keys.estimate, now, with_status)
+                self._publish(target, now, with_status)
                 if track.changed:  # only news is rate-limited: a status on its timer must not hold back the next μ
-                    self.published_at[robot] = now
+                    self.published_at[target] = now
                 track.changed = False
                 if with_status:
-                    self.status_at[robot] = now
-                    self.status_stale.discard(robot)
+                    self.status_at[target] = now
+                    self.status_stale.discard(target)
                 else:
-                    self.status_stale.add(robot)
+                    self.status_stale.add(target)
             wait = min(wait, max(0.0, (due if track.changed else status_due) - now))
         if self.fleet_changed and now >= self.next_fleet and self.core.robots:
-            self._publish(self.plant.name, keys.fleet_estimate, now)
+            self._publish(self.fleet, now)
             self.fleet_changed = False
             self.next_fleet = now + FLEET_INTERVAL_S
         if now >= self.next_checkpoint:
-            self._checkpoint()
+            self.writer.submit(self.core.state())
             self.next_checkpoint = now + self.config.checkpoint_interval_s
+        wait = min(wait, self.diagnostics.flush(now))
         return min(wait, REST_DELAY_S) if self.rest else wait
 
-    def _publish(self, name: str, key_of: KeyOf, now: float, status: bool = True) -> None:
-        """Publish μ now and the rest of the estimate (Π̃, status) at the next tick."""
-        seq = self.publish_seq.get(name, 0) + 1
-        self.publish_seq[name] = seq
-        stream = self.core.message_stream(name, seq, now, status)
+    def _publish(self, target: Target, now: float, status: bool = True) -> None:
+        """Publish μ now and the rest of the estimate (Π̃, status) at the next tick. An estimate's seq is
+        the clock in ms (or one more than the last), so it rises across restarts of the estimator."""
+        seq = max(self.publish_seq.get(target, 0) + 1, int(now * 1000))
+        self.publish_seq[target] = seq
+        stream = self.core.message_stream(target, seq, now, status)
         kind, fields = next(stream)
-        self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
-        self.rest.append((name, key_of, stream))
+        self.bus.publish(keys.estimate(target, kind), messages.encode(kind, fields), latest=True)
+        self.rest.append((target, stream))
 
     def _finish(self) -> None:
         rest, self.rest = self.rest, []
-        for name, key_of, stream in rest:
+        for target, stream in rest:
             for kind, fields in stream:
-                self.bus.publish(key_of(name, kind), messages.encode(kind, fields), latest=True)
-
-    def _checkpoint(self) -> None:
-        self.writer.submit(self.core.state())
+                self.bus.publish(keys.estimate(target, kind), messages.encode(kind, fields), latest=True)
 
     def close(self, now: float) -> None:
         if self.incoming:
             self.tick(now)
         self._finish()
+        self.diagnostics.flush(now + 1.0)
         self.writer.close(self.core.state())
 
 
-_ROBOT = operator.itemgetter("robot")
+def checkpoint_path(state_dir: Path, plant: Plant) -> Path:
+    return state_dir / f"estimator-{plant.name}.ckpt"
 
 
-def _all_of(robot: str, events: list[dict]) -> bool:
-    """Whether every event names `robot`."""
-    return set(map(_ROBOT, events)) <= {robot}
+def open_state(
+    config: EstimatorConfig, plant: Plant, say: Callable[[str], None]
+) -> tuple[DirectoryLock, dict | None, str]:
+    """Lock the state dir for this estimator and read its checkpoint; a bad one (or `--rebuild`) is
+    moved aside, said in one line, and the estimator starts from nothing, to recount from the logs.
+    Returns the lock, the saved state, and why it was not used (empty if it was, or there was none)."""
+    try:
+        config.state_dir.mkdir(parents=True, exist_ok=True)
+        lock = DirectoryLock(config.state_dir / "estimator.lock", f"state dir {config.state_dir}")
+    except Locked as exc:
+        raise InputError(f"{exc}: only one estimator may use a state dir") from None
+    except OSError as exc:
+        raise InputError(f"cannot use state dir {config.state_dir}: {exc.strerror or exc}") from None
+    path = checkpoint_path(config.state_dir, plant)
+    try:
+        saved = None if config.rebuild else checkpoint.load(path, plant, plant_fingerprint(plant))
+    except checkpoint.CheckpointError as exc:
+        aside = _move_aside(path)
+        say(f"lmid estimator: {exc}; moved it to {aside.name} and recounting from the event logs")
+        return lock, None, str(exc)
+    if config.rebuild and path.exists():
+        aside = _move_aside(path)
+        say(f"lmid estimator: --rebuild: moved {path.name} to {aside.name}; recounting from the event logs")
+        return lock, None, "--rebuild"
+    return lock, saved, ""
+
+
+def _move_aside(path: Path) -> Path:
+    aside = path.with_name(f"{path.name}.bad-{time.strftime('%Y%m%dT%H%M%S')}")
+    shutil.move(path, aside)
+    return aside
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -305,6 +460,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--epsilon", type=float, default=0.05, help="stopping rule 1 error bound")
     parser.add_argument("--lambda", dest="lam", type=float, default=0.05, help="stopping rule 1 risk")
     parser.add_argument("--eta", type=float, default=0.01, help="stopping rule 2 tolerance")
+    parser.add_argument(
+        "--rebuild", action="store_true", help="ignore the checkpoint (moved aside) and recount from the event logs"
+    )
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
@@ -321,6 +479,7 @@ def config_from(args: argparse.Namespace) -> EstimatorConfig:
         mode=args.mode,
         forgetting_rate=args.forgetting_rate,
         duration_s=args.duration_s,
+        rebuild=args.rebuild,
     )
 
 
@@ -328,5 +487,10 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     config = config_from(args)
     plant = load_plant(config.plant)
+    lock, saved, rebuilt = open_state(config, plant, lambda line: print(line, file=sys.stderr, flush=True))
     ready = f"lmid estimator: ready, {len(config.robots or ()) or 'all'} robot(s), mode {config.mode}"
-    return run_agent(args, config.duration_s, lambda bus: EstimatorAgent(config, bus, plant), ready)
+    make = lambda bus: EstimatorAgent(config, bus, plant, saved, rebuilt)  # noqa: E731 - one line is clearer
+    try:
+        return run_agent(args, config.duration_s, make, ready)
+    finally:
+        lock.close()

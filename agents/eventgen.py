@@ -5,11 +5,21 @@ DFSA: it is the single authority that assigns seq numbers and tracks the DFSA st
 `--sim physics` it also reads the robot's sensors (`lmid/<robot>/sensors/*`) and runs the C/D
 generator of robot_sim.cd on them (particle-filter tracking, hysteresis); the robot's commands on
 `raw` must then have been decided in the state the generator is in, or they are refused as stale.
-Events carry the policy version the robot last acknowledged on `policy/active`. Every event
-is written to the robot's durable log (`--log-dir`) and committed before it is published on
-`lmid/<robot>/events`; the log answers replays on `lmid/<robot>/events/log?after=SEQ;limit=N`, and
-`events/head` announces the latest seq twice a second, so an estimator notices what it missed even
-when no new event comes.
+
+Nothing the robot executed is lost to an outage: the robot keeps its raw reports until this
+generator's receipt on `lmid/<robot>/raw/ack` says they are logged, and sends them again after an
+outage; reports the robot had to drop become a declared gap (`robot_sim.outbox`). Events carry the
+policy version the robot reported; the disabled pairs of each version the robot acknowledged on
+`policy/active` are kept in the log too. Every event is written to the robot's durable log
+(`--log-dir`, `robot_sim.eventlog`) and committed before it is published on `lmid/<robot>/events`;
+the log answers replays on `lmid/<robot>/events/log?after=SEQ;limit=N` (events, declared gaps and
+policy records), and `events/head` announces the latest seq twice a second, so an estimator notices
+what it missed even when no new event comes. Like the robot, it answers gets on `lmid/<robot>/plant`
+with the plant it checks events against, so an estimator can verify a robot whose log it replays
+while the robot itself is off.
+
+One generator per robot: it refuses to start, in one line, when another process holds the robot's
+log, or when another generator of that robot is alive on the network.
 """
 
 from __future__ import annotations
@@ -23,18 +33,21 @@ import numpy as np
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
-from protocol import keys, messages
-from protocol.errors import InputError
+from protocol import inbound, keys, messages
+from protocol.errors import InputError, LmidError, Reason, Rejected
 from protocol.plant import Plant
-from protocol.plant_io import load_plant
+from protocol.plant_io import load_plant, plant_to_mapping
 from robot_sim.cd.generator import CDConfig, CDGenerator, check_plant
-from robot_sim.eventgen import EventGenerator, Rejected
-from robot_sim.eventlog import EventLog
+from robot_sim.eventgen import EventGenerator, published
+from robot_sim.eventlog import EventLog, LogError
 
 HEAD_INTERVAL_S = 0.5
 SIMS = ("markov", "physics")
 REPLAY_CHUNK = 2000
-REPLAY_MAX = 100_000
+
+
+class AlreadyRunning(LmidError):
+    """Another event generator already serves one of these robots."""
 
 
 @dataclass(frozen=True)
@@ -47,98 +60,200 @@ class EventGenConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
+        if not self.robots:
+            raise InputError("--id names no robot")
         for robot in self.robots:
             keys.check_id(robot)
+        if len(set(self.robots)) != len(self.robots):
+            raise InputError("--id names a robot twice")
         if self.sim not in SIMS:
             raise InputError(f"{self.sim!r} is not a robot simulation; choose one of {SIMS}")
 
 
+def open_logs(config: EventGenConfig) -> dict[str, EventLog]:
+    """Every robot's log, locked for this process; a clear error if one is held or unusable."""
+    logs: dict[str, EventLog] = {}
+    try:
+        for robot in config.robots:
+            logs[robot] = EventLog(config.log_dir / f"{robot}.events", robot)
+    except (LogError, OSError) as exc:
+        for log in logs.values():
+            log.close()
+        if isinstance(exc, OSError):
+            raise InputError(f"cannot write the event logs in {config.log_dir}: {exc.strerror or exc}") from None
+        raise
+    return logs
+
+
 class EventGenAgent:
-    def __init__(self, config: EventGenConfig, bus: Bus, plant: Plant) -> None:
+    def __init__(self, config: EventGenConfig, bus: Bus, plant: Plant, logs: dict[str, EventLog] | None = None) -> None:
         self.bus = bus
+        logs = open_logs(config) if logs is None else logs
         self.diagnostics = Diagnostics(bus, "eventgen")
-        self.generators = {r: EventGenerator(plant, r, EventLog(config.log_dir / f"{r}.events")) for r in config.robots}
+        for robot in config.robots:
+            if bus.alive(keys.alive(robot, "eventgen")):
+                raise AlreadyRunning(f"an event generator of {robot} is already running on this network")
+        self.generators = {r: EventGenerator(plant, r, logs[r]) for r in config.robots}
         self.next_head = 0.0
+        self.now = 0.0
         self.cd: dict[str, CDGenerator] = {}
         self.policy = dict.fromkeys(config.robots, 0)
+        self.acked: dict[str, tuple[int, int]] = {}  # the receipt last published per robot
+        self.asked_policy: set[tuple[str, int]] = set()
+        for robot, generator in self.generators.items():
+            for gap in generator.log.declared:
+                detail = f"seqs {gap['first']}..{gap['last']} declared lost ({gap['reason']})"
+                self.diagnostics.report(robot, Reason.GAP, detail, 0.0)
         if config.sim == "physics":
             seeds = np.random.SeedSequence(config.seed).spawn(len(config.robots))
             for robot, seed in zip(config.robots, seeds, strict=True):
                 state = self.generators[robot].state  # where the durable log left off
                 self.cd[robot] = CDGenerator(plant, CDConfig(), np.random.default_rng(seed), state)
                 bus.subscribe(keys.sensor(robot, "*"))
-                bus.subscribe(keys.policy_active(robot), history=True)
+        self.plant_answers = {
+            r: messages.encode("plant", {"robot": r, "plant": plant_to_mapping(plant)}) for r in config.robots
+        }
         for robot in config.robots:
+            bus.subscribe(keys.policy_active(robot), history=True)
             bus.subscribe(keys.raw(robot))
             bus.serve(keys.event_log(robot), self._replay)
+            bus.serve(keys.plant(robot), self._answer_plant)  # the plant its events are checked against
             bus.token(keys.alive(robot, "eventgen"))
 
+    def _answer_plant(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
+        return [(key, self.plant_answers[keys.robot_of(key)])]
+
     def handle(self, sample: Sample, now: float) -> None:
+        self.now = now
         robot = keys.robot_of(sample.key)
         try:
-            if sample.key == keys.raw(robot):
-                events = self._commands(robot, messages.decode_many("raw", sample.payload), now)
-            elif sample.key == keys.policy_active(robot):
-                acked = messages.decode("policy_active", sample.payload)["version"]
-                self.policy[robot] = max(self.policy[robot], acked)
+            message = inbound.read(sample.key, sample.payload)
+            if robot not in self.generators:
+                raise Rejected(Reason.BAD_KEY, f"this generator does not serve {robot[:64]!r}")
+            if isinstance(message, inbound.RawBatch):
+                events = self._reports(robot, message, now)
+                self.acked.pop(robot, None)  # resends mean the robot missed a receipt: it gets one either way
+            elif isinstance(message, inbound.PolicyAck):
+                self._policy(robot, message, now)
                 return
-            else:  # a sensor reading (only physics robots' generators subscribe to them)
-                sensor = sample.key.rsplit("/", 1)[1]
-                reading = messages.decode_sensor(sensor, sample.payload)
+            elif isinstance(message, inbound.SensorReading) and robot in self.cd:
                 events = [
                     self.generators[robot].emit(s, e, self.policy[robot], now)
-                    for s, e in self.cd[robot].feed(sensor, reading)
+                    for s, e in self.cd[robot].feed(message.name, message.reading)
                 ]
-        except messages.DecodeError as exc:
-            self.diagnostics.report(robot, exc.reason, exc.detail, now)
+            else:
+                raise Rejected(Reason.BAD_KEY, f"the event generator reads nothing on {sample.key[:200]!r}")
+        except Rejected as exc:
+            self.diagnostics.rejected(robot, exc, now)
             return
-        if events:
-            self.generators[robot].log.commit(now)
-            self.bus.publish(keys.events(robot), messages.encode_many("event", [_fields(e) for e in events]))
+        self._publish(robot, events, now)
 
-    def _commands(self, robot: str, raws: list[dict], now: float) -> list[dict]:
-        """What the robot executed: checked against the DFSA (Markov) or the C/D generator's state."""
+    def _publish(self, robot: str, events: list[dict], now: float) -> None:
+        self.generators[robot].log.commit(now)
+        if events:
+            self.bus.publish(keys.events(robot), messages.encode_many("event", [published(e) for e in events]))
+        self._ack(robot, now)
+
+    def _ack(self, robot: str, now: float) -> None:
+        """Tell the robot which of its reports are logged (after the commit, never before): the receipt
+        of the epoch it heard from last."""
+        order = self.generators[robot].order
+        receipt = (order.epoch, order.logged)
+        if order.epoch >= 0 and receipt != self.acked.get(robot):
+            self.acked[robot] = receipt
+            ack = {"robot": robot, "epoch": order.epoch, "rseq": order.logged, "t": now}
+            self.bus.publish(keys.raw_ack(robot), messages.encode("raw_ack", ack), latest=True)
+
+    def _reports(self, robot: str, batch: inbound.RawBatch, now: float) -> list[dict]:
+        """What the robot executed, in its order: checked against the DFSA (Markov) or the C/D
+        generator's state (physics); reports its outbox lost become a declared gap."""
         generator, cd, events = self.generators[robot], self.cd.get(robot), []
-        for raw in raws:
+        ordered = generator.order_reports(list(batch.reports))
+        for lost, report in ordered.reports:
+            if lost:
+                gap = generator.declare_lost(lost, "outbox_overflow", now)
+                self.diagnostics.report(robot, Reason.GAP, f"{lost} executed events lost by the robot's outbox "
+                                        f"(seqs {gap['first']}..{gap['last']})", now)  # fmt: skip
             try:
+                if report.policy > 0:
+                    self._want_policy(robot, report.policy)
                 if cd is None:
-                    events.append(generator.feed_raw(raw, now))
+                    events.append(generator.feed_raw(report, now))
                 else:
-                    state, event = cd.command(raw["state"], raw["event"])
-                    events.append(generator.emit(state, event, raw["policy"], now))
+                    state, event = cd.command(report.state, report.event)
+                    events.append(generator.emit(state, event, report.policy, now, (report.epoch, report.rseq)))
             except Rejected as exc:
-                self.diagnostics.report(robot, exc.reason, exc.detail, now)
+                self.diagnostics.rejected(robot, exc, now)
         return events
 
+    def _policy(self, robot: str, ack: inbound.PolicyAck, now: float) -> None:
+        self.policy[robot] = max(self.policy[robot], ack.version)
+        if ack.version > 0:
+            self.generators[robot].note_policy(ack.version, [list(p) for p in ack.disabled], now)
+
+    def _want_policy(self, robot: str, version: int) -> None:
+        """A report under a policy version the log has no record of (its ack was lost): ask for it."""
+        if version in self.generators[robot].log.policies or (robot, version) in self.asked_policy:
+            return
+        self.asked_policy.add((robot, version))
+        self.bus.request(keys.policy_active(robot), lambda replies: self._policy_replies(robot, replies))
+
+    def _policy_replies(self, robot: str, replies: list[Sample]) -> None:
+        for sample in replies:
+            try:
+                message = inbound.read(sample.key, sample.payload)
+            except Rejected as exc:
+                self.diagnostics.rejected(robot, exc, self.now)
+                continue
+            if isinstance(message, inbound.PolicyAck):
+                self._policy(robot, message, self.now)
+
     def _replay(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
+        """Answer a replay: event arrays of up to REPLAY_CHUNK events, gap and policy records as maps."""
         robot = keys.robot_of(key)
         try:
-            after = int(parameters.get("after", "0"))
-            limit = min(int(parameters.get("limit", str(REPLAY_MAX))), REPLAY_MAX)
-        except ValueError:
-            raise InputError(f"bad replay parameters {parameters}") from None
-        events = self.generators[robot].log.read_after(after, limit)
-        return [
-            (keys.event_log(robot), messages.encode_many("event", [_fields(e) for e in events[k : k + REPLAY_CHUNK]]))
-            for k in range(0, len(events), REPLAY_CHUNK)
-        ]
+            query = inbound.replay_query(parameters)
+        except Rejected as exc:
+            self.diagnostics.rejected(robot, exc, self.now)
+            return []
+        replies, run = [], []
+        for record in self.generators[robot].log.read_after(query.after, query.limit):
+            if record.kind == "event":
+                run.append(published(record.fields))
+                if len(run) < REPLAY_CHUNK:
+                    continue
+            if run:
+                replies.append((key, messages.encode_array("event", run)))
+                run = []
+            if record.kind == "gap":
+                replies.append((key, messages.encode("gap", _body(record.fields))))
+            elif record.kind == "policy":
+                replies.append((key, messages.encode("policy_active", _body(record.fields))))
+        if run:
+            replies.append((key, messages.encode_array("event", run)))
+        return replies
 
     def tick(self, now: float) -> float:
+        self.now = now
         if now >= self.next_head:
             for robot, generator in self.generators.items():
                 state = generator.plant.state_names[generator.state]
                 head = messages.encode("head", {"robot": robot, "seq": generator.seq, "t": now, "state": state})
                 self.bus.publish(keys.event_head(robot), head, latest=True)
+                self.acked.pop(robot, None)  # the receipt goes out again with the head: a lost one is not final
+                self._ack(robot, now)
             self.next_head = now + HEAD_INTERVAL_S
-        return max(0.0, self.next_head - now)
+        wait = self.diagnostics.flush(now)
+        return max(0.0, min(self.next_head - now, wait))
 
     def close(self, now: float) -> None:
+        self.diagnostics.flush(now + 1.0)
         for generator in self.generators.values():
             generator.log.close()
 
 
-def _fields(event: dict) -> dict:
-    return {k: v for k, v in event.items() if k != "v"}
+def _body(fields: dict) -> dict:
+    return {k: v for k, v in fields.items() if k != "v"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -158,11 +273,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def config_from(args: argparse.Namespace) -> EventGenConfig:
+    return EventGenConfig(parse_ids(args.id), args.log_dir, args.plant, args.duration_s, args.sim, args.seed)
+
+
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    config = EventGenConfig(parse_ids(args.id), args.log_dir, args.plant, args.duration_s, args.sim, args.seed)
+    config = config_from(args)
     plant = load_plant(config.plant)
     if config.sim == "physics":
         check_plant(plant)  # before any session: a plant the physics robot cannot produce is an input error
+    logs = open_logs(config)  # before any session: a log another process holds is an input error
     ready = f"lmid eventgen: ready for {', '.join(config.robots)}"
-    return run_agent(args, config.duration_s, lambda bus: EventGenAgent(config, bus, plant), ready)
+    try:
+        return run_agent(args, config.duration_s, lambda bus: EventGenAgent(config, bus, plant, logs), ready)
+    finally:
+        for log in logs.values():
+            log.close()

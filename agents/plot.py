@@ -25,7 +25,7 @@ from estimator.frequency import FrequencyEstimator
 from protocol.errors import InputError
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
-from robot_sim.eventlog import scan
+from robot_sim.eventlog import LogError, scan
 from robot_sim.mission import Mission, MissionRecord
 from robot_sim.physics.velocity_model import DT_S
 from robot_sim.pilot import MissionConfig
@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     plant = load_plant(args.plant)
+    if not args.file.parent.is_dir():
+        raise InputError(f"cannot write {args.file}: no folder {args.file.parent}")
     if args.what == "world":
         if not 0 < args.duration_s <= 1e6:
             raise InputError(f"--duration-s must lie in (0, 1e6], got {args.duration_s}")
@@ -117,8 +119,7 @@ def draw_world(mission: Mission, record: MissionRecord, file: Path) -> None:
     ax.set(xlim=(0, cfg.width_m), ylim=(0, cfg.height_m), aspect="equal", xlabel="x (m)", ylabel="y (m)")
     ax.set_title(f"{record.sim_s:.0f} s simulated: {len(record.events)} events, {len(record.delivered)} deliveries")
     ax.legend(loc="upper right", fontsize=8)
-    fig.savefig(file, dpi=120, bbox_inches="tight")
-    plt.close(fig)
+    _save(fig, file, bbox_inches="tight")
 
 
 def draw_convergence(plant: Plant, log: Path, elements: list[tuple[str, str]], file: Path) -> int:
@@ -127,7 +128,11 @@ def draw_convergence(plant: Plant, log: Path, elements: list[tuple[str, str]], f
     estimator = FrequencyEstimator(plant)
     n_events: list[int] = []
     curves: dict[tuple[str, str], list[float]] = {pair: [] for pair in elements}
-    for _, _, event in scan(log):
+    try:
+        records = [r.fields for r in scan(log) if r.kind == "event"]
+    except (LogError, OSError) as exc:
+        raise InputError(f"--log {log}: {exc}") from None
+    for event in records:
         s, e = plant.state_index.get(str(event.get("state"))), plant.event_index.get(str(event.get("event")))
         if s is None or e is None:
             raise InputError(f"{log}: event {event.get('seq')} is not of plant {plant.name!r}; pass its --plant")
@@ -137,7 +142,7 @@ def draw_convergence(plant: Plant, log: Path, elements: list[tuple[str, str]], f
         for state, ev in elements:
             curves[(state, ev)].append(pi[plant.state_index[state], plant.event_index[ev]])
     if not n_events:
-        raise InputError(f"{log} holds no events")
+        raise InputError(f"{log} holds no events (is it an lmid event log?)")
     columns = min(3, len(elements))
     rows = -(-len(elements) // columns)
     fig, axes = plt.subplots(rows, columns, figsize=(4 * columns, 3 * rows), squeeze=False)
@@ -147,6 +152,14 @@ def draw_convergence(plant: Plant, log: Path, elements: list[tuple[str, str]], f
     for ax in axes.ravel()[len(elements) :]:
         ax.set_visible(False)
     fig.tight_layout()
-    fig.savefig(file, dpi=120)
-    plt.close(fig)
+    _save(fig, file)
     return len(n_events)
+
+
+def _save(fig: plt.Figure, file: Path, **options: str) -> None:
+    try:
+        fig.savefig(file, dpi=120, **options)
+    except OSError as exc:
+        raise InputError(f"cannot write {file}: {exc.strerror or exc}") from None
+    finally:
+        plt.close(fig)

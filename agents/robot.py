@@ -6,10 +6,19 @@ the mission and restarts it at the initial state (its generator records the jump
 `--sim physics` runs the pymunk world `--speed` times faster than real time, publishes its sensors
 on `lmid/<robot>/sensors/<name>`, sends the commands it executes on `raw`, and hears its DFSA state
 back on `lmid/<robot>/events` (agents.robot_physics). Either way a disabled controllable event is
-never executed, and a robot starts only once its event generator is alive, so nothing is lost.
-It applies each newer policy version from `lmid/<robot>/policy`, acknowledges
-it on `policy/active`, and answers gets on `lmid/<robot>/plant` with its plant model.
-A policy that names unknown or uncontrollable events is rejected on diagnostics and not applied.
+never executed.
+
+A robot starts once its event generator is alive, and from then on never waits for it: every
+report stays in the robot's outbox until the generator's receipt (`raw/ack`) covers it, and what is
+unacknowledged is sent again after an outage (`robot_sim.outbox`). Each start of the process is
+counted in `--state-dir` (`<robot>.starts`), and the count, the epoch, seeds the robot's randomness
+with `--seed`: a restarted robot draws fresh events, and the same seed and epoch give the same run.
+
+It applies each newer policy version from `lmid/<robot>/policy`, acknowledges it on
+`policy/active` (with the pairs it disables), and answers gets on `lmid/<robot>/plant` with its
+plant model. A policy that names unknown or uncontrollable events, or that leaves the Markov
+robot's initial state nothing to do (so that it could never move again), is refused on
+diagnostics and not applied.
 """
 
 from __future__ import annotations
@@ -25,14 +34,16 @@ from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.robot_physics import PhysicsHost
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
-from protocol import keys, messages
-from protocol.errors import InputError
+from protocol import inbound, keys, messages
+from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_to_mapping
 from robot_sim.cd.generator import check_plant
 from robot_sim.markov import MarkovRobot
+from robot_sim.outbox import RESEND_BATCH, Outbox
 from robot_sim.physics.velocity_model import VelocityModelConfig
-from robot_sim.policy import disabled_pairs, enabled_matrix
+from robot_sim.policy import blocks_start, disabled_pairs, enabled_matrix
+from robot_sim.restarts import next_epoch, robot_seed
 from robot_sim.scenario import Scenario
 
 SIMS = ("markov", "physics")
@@ -52,10 +63,15 @@ class RobotConfig:
     scenario: Path | None = None
     speed: float = 20.0  # the physics robot's simulated seconds per wall second
     friction_noise: float = VelocityModelConfig.friction_noise
+    state_dir: Path = Path("lmid-state/robots")
 
     def __post_init__(self) -> None:
+        if not self.robots:
+            raise InputError("--id names no robot")
         for robot in self.robots:
             keys.check_id(robot)
+        if len(set(self.robots)) != len(self.robots):
+            raise InputError("--id names a robot twice")
         if self.sim not in SIMS:
             raise InputError(f"{self.sim!r} is not a robot simulation; choose one of {SIMS}")
         if not 0 < self.rate_hz <= 1e6:
@@ -71,20 +87,36 @@ class MarkovHost:
     """One Markov robot: its simulator, its policy version, its event clock."""
 
     def __init__(
-        self, name: str, plant: Plant, rng: np.random.Generator, rate_hz: float, scenario: Scenario | None = None
+        self,
+        name: str,
+        plant: Plant,
+        rng: np.random.Generator,
+        rate_hz: float,
+        epoch: int,
+        scenario: Scenario | None = None,
     ) -> None:
         self.name = name
         self.rate_hz = rate_hz
         self.plant = plant
         self.scenario = scenario
         self.sim = MarkovRobot(plant, plant.nominal_pi_tilde(), rng, restart_when_blocked=True)
+        self.outbox = Outbox(epoch)
         self.policy = 0
+        self.disabled: frozenset[tuple[str, str]] = frozenset()
         self.emitted = 0
         self.start: float | None = None
 
-    def apply(self, policy: dict[str, Any]) -> None:
-        self.sim.set_enabled(enabled_matrix(self.plant, disabled_pairs(self.plant, policy["disabled"])))
-        self.policy = policy["version"]
+    def check(self, pairs: frozenset[tuple[str, str]]) -> None:
+        """Refuse a policy this robot cannot run under."""
+        if blocks_start(self.plant, self.sim.pi_tilde, enabled_matrix(self.plant, pairs)):
+            start = self.plant.state_names[self.plant.initial]
+            raise Rejected(
+                Reason.POLICY_BLOCKS, f"it leaves the initial state {start} no event: the robot could not move"
+            )
+
+    def apply(self, version: int, pairs: frozenset[tuple[str, str]]) -> None:
+        self.sim.set_enabled(enabled_matrix(self.plant, pairs))
+        self.policy, self.disabled = version, pairs
 
     def hear(self, seq: int, state: str) -> None:
         pass  # the Markov robot keeps its own DFSA state
@@ -93,9 +125,12 @@ class MarkovHost:
         return max(0.0005, 1.0 / self.rate_hz / 2)
 
     def advance(self, now: float) -> list[tuple[str, bytes]]:
-        """The events due by `now`, as one raw message for the event generator."""
-        raws = self.due_events(now)
-        return [(keys.raw(self.name), messages.encode_many("raw", raws))] if raws else []
+        """The events due by `now`, and what the outbox sends again, as raw messages for the generator."""
+        reports = [self.outbox.add(r, now) for r in self.due_events(now)] + self.outbox.due(now)
+        return [
+            (keys.raw(self.name), messages.encode_many("raw", reports[k : k + RESEND_BATCH]))
+            for k in range(0, len(reports), RESEND_BATCH)
+        ]
 
     def due_events(self, now: float) -> list[dict[str, Any]]:
         due = min(int((now - (self.start or now)) * self.rate_hz) - self.emitted, MAX_EVENTS_PER_TICK)
@@ -125,83 +160,100 @@ class MarkovHost:
 
 
 class RobotAgent:
-    def __init__(self, config: RobotConfig, bus: Bus, plant: Plant, scenario: Scenario | None = None) -> None:
+    def __init__(
+        self,
+        config: RobotConfig,
+        bus: Bus,
+        plant: Plant,
+        epochs: dict[str, int] | None = None,
+        scenario: Scenario | None = None,
+    ) -> None:
+        epochs = epochs or dict.fromkeys(config.robots, 1)
         self.config = config
         self.bus = bus
         self.plant = plant
         self.diagnostics = Diagnostics(bus, "robot")
         self.next_alive_check = 0.0
-        seeds = np.random.SeedSequence(config.seed).spawn(len(config.robots))
-        self.robots: dict[str, MarkovHost | PhysicsHost] = {
-            name: PhysicsHost(name, plant, s, config.speed, config.friction_noise)
-            if config.sim == "physics"
-            else MarkovHost(name, plant, np.random.default_rng(s), config.rate_hz, scenario)
-            for name, s in zip(config.robots, seeds, strict=True)
-        }
+        self.checking: set[str] = set()
+        self.robots: dict[str, MarkovHost | PhysicsHost] = {}
+        for name in config.robots:
+            seed = robot_seed(config.seed, name, epochs[name])
+            self.robots[name] = (
+                PhysicsHost(name, plant, seed, config.speed, config.friction_noise, epochs[name])
+                if config.sim == "physics"
+                else MarkovHost(name, plant, np.random.default_rng(seed), config.rate_hz, epochs[name], scenario)
+            )
         mapping = plant_to_mapping(plant)
         self.plant_answers = {n: messages.encode("plant", {"robot": n, "plant": mapping}) for n in config.robots}
+        self.now = 0.0
         for name in config.robots:
             bus.serve(keys.plant(name), self._answer_plant)
             bus.subscribe(keys.policy(name), history=True)
+            bus.subscribe(keys.raw_ack(name), history=True)
             if config.sim == "physics":
                 bus.subscribe(keys.events(name))  # the DFSA state, from the C/D generator
                 bus.subscribe(keys.event_head(name), history=True)
             bus.token(keys.alive(name, "robot"))
 
     def _answer_plant(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
-        robot = keys.robot_of(key)
-        return [(keys.plant(robot), self.plant_answers[robot])] if robot in self.plant_answers else []
+        return [(key, self.plant_answers[keys.robot_of(key)])]
 
     def handle(self, sample: Sample, now: float) -> None:
+        self.now = now
         robot = keys.robot_of(sample.key)
-        if sample.key in (keys.events(robot), keys.event_head(robot)):
-            self._hear(robot, sample, now)
-            return
         try:
-            policy = messages.decode("policy", sample.payload)
-            target = self.robots.get(policy["robot"])
-            if target is None or policy["robot"] != robot:
-                raise InputError(f"wrong_robot: policy for {policy['robot']!r} on {sample.key}")
-            if policy["version"] <= target.policy:
-                return  # an older or repeated policy (e.g. from history): nothing to do
-            target.apply(policy)
-        except (messages.DecodeError, InputError) as exc:
-            reason = exc.reason if isinstance(exc, messages.DecodeError) else str(exc).partition(":")[0]
-            self.diagnostics.report(robot, reason, str(exc), now)
-            return
-        ack = messages.encode("policy_active", {"robot": robot, "version": target.policy, "t": now})
-        self.bus.publish(keys.policy_active(robot), ack, latest=True)
+            message = inbound.read(sample.key, sample.payload)
+            host = self.robots.get(robot)
+            if host is None:
+                raise Rejected(Reason.BAD_KEY, f"this process hosts no robot {robot[:64]!r}")
+            if isinstance(message, inbound.Policy):
+                self._policy(host, message, now)
+            elif isinstance(message, inbound.RawAck):
+                host.outbox.ack(message.epoch, message.rseq, now)
+            elif isinstance(message, inbound.Head):
+                host.hear(message.seq, message.state)
+            elif isinstance(message, inbound.EventMaps) and message.events:
+                host.hear(message.events[-1]["seq"], message.events[-1]["next"])
+        except Rejected as exc:
+            self.diagnostics.rejected(robot, exc, now)
 
-    def _hear(self, robot: str, sample: Sample, now: float) -> None:
-        try:
-            if sample.key == keys.event_head(robot):
-                head = messages.decode("head", sample.payload)
-                seq, state = head["seq"], head["state"]
-            else:
-                last = messages.decode_many("event", sample.payload)[-1]
-                seq, state = last["seq"], last["next"]
-        except messages.DecodeError as exc:
-            self.diagnostics.report(robot, exc.reason, exc.detail, now)
-            return
-        if robot in self.robots:
-            self.robots[robot].hear(seq, state)
+    def _policy(self, host: MarkovHost | PhysicsHost, policy: inbound.Policy, now: float) -> None:
+        if policy.version <= host.policy:
+            return  # an older or repeated policy (e.g. from history): nothing to do
+        pairs = disabled_pairs(self.plant, list(policy.disabled))
+        host.check(pairs)
+        host.apply(policy.version, pairs)
+        ack = {"robot": host.name, "version": host.policy, "t": now, "disabled": [list(p) for p in sorted(pairs)]}
+        self.bus.publish(keys.policy_active(host.name), messages.encode("policy_active", ack), latest=True)
 
     def tick(self, now: float) -> float:
+        self.now = now
         for robot in self.robots.values():
             if robot.start is None:
-                if now < self.next_alive_check:
-                    continue
-                if not self.bus.alive(keys.alive(robot.name, "eventgen")):
-                    self.next_alive_check = now + ALIVE_CHECK_S
-                    continue
-                robot.start = now
-                print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
+                self._check_generator(robot, now)
+                continue
             for key, payload in robot.advance(now):
                 self.bus.publish(key, payload)
-        return min(robot.wait_s() for robot in self.robots.values())
+        wait = min(robot.wait_s() for robot in self.robots.values())
+        return min(wait, self.diagnostics.flush(now))
+
+    def _check_generator(self, robot: MarkovHost | PhysicsHost, now: float) -> None:
+        """Start a robot once its event generator is alive (asked without waiting, every 0.2 s)."""
+        if now < self.next_alive_check or robot.name in self.checking:
+            return
+        self.checking.add(robot.name)
+
+        def answered(alive: bool) -> None:
+            self.checking.discard(robot.name)
+            if alive and robot.start is None:
+                robot.start = self.now
+                print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
+
+        self.bus.alive_request(keys.alive(robot.name, "eventgen"), answered)
+        self.next_alive_check = now + ALIVE_CHECK_S
 
     def close(self, now: float) -> None:
-        pass
+        self.diagnostics.flush(now + 1.0)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -221,8 +273,14 @@ def build_parser() -> argparse.ArgumentParser:
         default=VelocityModelConfig.friction_noise,
         help=f"physics robot: floor-friction process noise, relative (default {VelocityModelConfig.friction_noise})",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the robots' randomness (with their start count)")
     parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi (robot_sim.scenario)")
+    parser.add_argument(
+        "--state-dir",
+        type=Path,
+        default=Path("lmid-state/robots"),
+        help="where each robot's start count is kept (default lmid-state/robots)",
+    )
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
@@ -239,7 +297,16 @@ def config_from(args: argparse.Namespace) -> RobotConfig:
         args.scenario,
         args.speed,
         args.friction_noise,
+        args.state_dir,
     )
+
+
+def count_starts(config: RobotConfig) -> dict[str, int]:
+    """Each robot's epoch: this start, counted durably (before any session)."""
+    try:
+        return {robot: next_epoch(config.state_dir, robot) for robot in config.robots}
+    except OSError as exc:
+        raise InputError(f"cannot keep the robots' start counts in {config.state_dir}: {exc.strerror or exc}") from None
 
 
 def main(argv: list[str]) -> int:
@@ -249,5 +316,6 @@ def main(argv: list[str]) -> int:
     if config.sim == "physics":
         check_plant(plant)  # before any session
     scenario = Scenario.load(plant, config.scenario) if config.scenario else None  # errors before any session
+    epochs = count_starts(config)
     ready = f"lmid robot: {', '.join(config.robots)} waiting for their event generators"
-    return run_agent(args, config.duration_s, lambda bus: RobotAgent(config, bus, plant, scenario), ready)
+    return run_agent(args, config.duration_s, lambda bus: RobotAgent(config, bus, plant, epochs, scenario), ready)

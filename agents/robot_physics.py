@@ -11,17 +11,15 @@ a few milliseconds of round trip into simulated seconds, and the robot would act
 
 from __future__ import annotations
 
-from typing import Any
-
 import numpy as np
 
 from protocol import keys, messages
 from protocol.plant import Plant
 from robot_sim.cd.generator import check_plant
+from robot_sim.outbox import Outbox
 from robot_sim.physics.env import PhysicsConfig
 from robot_sim.physics.velocity_model import DT_S, VelocityModelConfig
 from robot_sim.pilot import MissionConfig, PhysicsPilot
-from robot_sim.policy import disabled_pairs
 
 MAX_STEPS_PER_TICK = 200
 ANSWER_TIMEOUT_S = 1.0
@@ -29,13 +27,14 @@ ANSWER_TIMEOUT_S = 1.0
 
 class PhysicsHost:
     def __init__(
-        self, name: str, plant: Plant, seed: np.random.SeedSequence, speed: float, friction_noise: float
+        self, name: str, plant: Plant, seed: np.random.SeedSequence, speed: float, friction_noise: float, epoch: int
     ) -> None:
         self.name = name
         self.plant = plant
         self.speed = speed
         physics = PhysicsConfig(velocity=VelocityModelConfig(friction_noise))
         self.pilot = PhysicsPilot(check_plant(plant), MissionConfig(physics=physics), seed)
+        self.outbox = Outbox(epoch)
         self.policy = 0
         self.heard = -1  # seq of the latest event heard
         self.awaiting: tuple[float, int] | None = None  # (wall time, seq heard) when a command went out
@@ -43,9 +42,12 @@ class PhysicsHost:
         self.start: float | None = None
         self.sensor_keys = {s: keys.sensor(name, s) for s in messages.SENSORS}
 
-    def apply(self, policy: dict[str, Any]) -> None:
-        self.pilot.disabled = disabled_pairs(self.plant, policy["disabled"])
-        self.policy = policy["version"]
+    def check(self, pairs: frozenset[tuple[str, str]]) -> None:
+        """Any policy will do: where it enables no command, the robot goes on searching."""
+
+    def apply(self, version: int, pairs: frozenset[tuple[str, str]]) -> None:
+        self.pilot.disabled = pairs
+        self.policy = version
 
     def hear(self, seq: int, state: str) -> None:
         """The DFSA state after event `seq`, from an event or the generator's heartbeat."""
@@ -55,7 +57,9 @@ class PhysicsHost:
 
     def advance(self, now: float) -> list[tuple[str, bytes]]:
         """Step the simulation up to the wall clock's `now`; what to publish, in order."""
-        out: list[tuple[str, bytes]] = []
+        out = [
+            (keys.raw(self.name), messages.encode_many("raw", resent)) for resent in [self.outbox.due(now)] if resent
+        ]
         last, self.last_tick = self.last_tick, now
         if self.awaiting is not None:
             sent, seq = self.awaiting
@@ -75,7 +79,7 @@ class PhysicsHost:
                     self.plant.delta[self.plant.state_index[state], self.plant.event_index[event]]
                 ]
                 raw = {"robot": self.name, "t": now, "state": state, "event": event, "next": nxt, "policy": self.policy}
-                out.append((keys.raw(self.name), messages.encode("raw", raw)))
+                out.append((keys.raw(self.name), messages.encode("raw", self.outbox.add(raw, now))))
             for sensor, reading in self.pilot.act(command).items():
                 out.append((self.sensor_keys[sensor], messages.encode(sensor, {"robot": self.name, **reading})))
             if event:

@@ -14,11 +14,14 @@ from dataclasses import dataclass
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
-from protocol import keys, messages
-from protocol.errors import InputError
+from protocol import inbound, keys, messages
+from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
 from supervisor.service import SupervisorCore
+
+MAX_ROBOTS = 10_000  # robots one supervisor serves
+FUTURE_TOLERANCE_MS = 60_000  # estimates' seqs are the estimator's clock in ms; clocks may differ this much
 
 
 @dataclass(frozen=True)
@@ -44,56 +47,75 @@ class SupervisorAgent:
         self.core = SupervisorCore(plant, config.min_events, config.confidence)
         self.diagnostics = Diagnostics(bus, "supervisor")
         self.latest_seen: dict[str, int] = {}
-        self.pending: dict[str, dict] = {}
+        self.pending: dict[str, inbound.PiTildeEstimate] = {}
+        self.robots = set(config.robots) if config.robots else None
         robots = list(config.robots) if config.robots else None
         for key in keys.robot_pattern(robots, "policy", "active"):
             for sample in bus.get(key):
                 self._resume(sample)
         for key in keys.robot_pattern(robots, "estimate", "pi_tilde"):
             bus.subscribe(key, history=True)
+        self.tokens: set[str] = set()
         for robot in robots or ():
-            bus.token(keys.alive(robot, "supervisor"))
+            self._token(robot)
+
+    def _token(self, robot: str) -> None:
+        """Say on the network that this supervisor serves `robot` (with '*': from its first estimate)."""
+        if robot not in self.tokens and len(self.tokens) < MAX_ROBOTS:
+            self.tokens.add(robot)
+            self.bus.token(keys.alive(robot, "supervisor"))
 
     def _resume(self, sample: Sample) -> None:
         try:
-            ack = messages.decode("policy_active", sample.payload)
-        except messages.DecodeError:
+            ack = inbound.read(sample.key, sample.payload)
+        except Rejected as exc:
+            self.diagnostics.rejected(keys.robot_of(sample.key), exc, 0.0)
             return
-        self.core.resume(ack["robot"], ack["version"], [])
+        if isinstance(ack, inbound.PolicyAck):
+            self.core.resume(ack.robot, ack.version, [list(p) for p in ack.disabled])
 
     def handle(self, sample: Sample, now: float) -> None:
         robot = keys.robot_of(sample.key)
         try:
-            estimate = messages.decode("pi_tilde", sample.payload)
-            if estimate["robot"] != robot:
-                raise InputError(f"wrong_robot: estimate of {estimate['robot']!r} on {sample.key}")
-            if estimate["seq"] <= self.latest_seen.get(robot, 0):
+            estimate = inbound.read(sample.key, sample.payload)
+            if not isinstance(estimate, inbound.PiTildeEstimate) or not isinstance(estimate.target, keys.Robot):
+                raise Rejected(Reason.BAD_KEY, f"the supervisor reads robots' pi_tilde, not {sample.key[:200]!r}")
+            if estimate.seq > now * 1000 + FUTURE_TOLERANCE_MS:
+                raise Rejected(Reason.BAD_FIELD, f"estimate seq {estimate.seq} is ahead of this clock")
+            if estimate.seq <= self.latest_seen.get(robot, 0):
                 return  # an older estimate (history after a live one): nothing new
-            self.latest_seen[robot] = estimate["seq"]
+            self.latest_seen[robot] = estimate.seq
             self.pending[robot] = estimate  # a burst of estimates is synthesised once, at tick
-        except messages.DecodeError as exc:
-            self.diagnostics.report(robot, exc.reason, exc.detail, now)
-        except InputError as exc:
-            self._reject(robot, exc, now)
-
-    def _reject(self, robot: str, exc: Exception, now: float) -> None:
-        reason, _, detail = str(exc).partition(": ")
-        self.diagnostics.report(robot, reason, detail, now)
+            self._token(robot)
+        except Rejected as exc:
+            self.diagnostics.rejected(robot, exc, now)
 
     def tick(self, now: float) -> float:
         for robot, estimate in self.pending.items():
             try:
-                policy = self.core.on_estimate(estimate, now)
-            except InputError as exc:
-                self._reject(robot, exc, now)
+                policy = self.core.on_estimate(_as_fields(estimate), now)
+            except Rejected as exc:
+                self.diagnostics.rejected(robot, exc, now)
                 continue
             if policy is not None:
                 self.bus.publish(keys.policy(robot), messages.encode("policy", policy), latest=True)
         self.pending.clear()
-        return 0.1
+        return min(0.1, self.diagnostics.flush(now))
 
     def close(self, now: float) -> None:
-        pass
+        self.diagnostics.flush(now + 1.0)
+
+
+def _as_fields(estimate: inbound.PiTildeEstimate) -> dict:
+    """The estimate as the core reads it."""
+    return {
+        "robot": estimate.target.label,
+        "n_events": estimate.n_events,
+        "states": list(estimate.states),
+        "events": list(estimate.events),
+        "pi_tilde": estimate.pi_tilde,
+        "concentration": estimate.concentration.tolist(),
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:

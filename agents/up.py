@@ -2,19 +2,25 @@
 
 The plan (`plan_processes`) is data: one router; robot and event-generator processes hosting up
 to `--robots-per-process` robots each (every robot keeps its own keys); one estimator; one
-supervisor. Each child is started with `subprocess` in a session of its own, with its output in
-`<state-dir>/logs/`, and knows up's pid, so it stops by itself if up dies. Live progress shows
-events and policies per robot. Ctrl-C, SIGTERM or `--duration-s` stop the agents first (so they
-write their checkpoints), then the router, waiting on each and killing what does not stop; a
-summary follows. State (event logs, checkpoints) persists in `--state-dir` across runs, unless
-`--fresh`.
+supervisor. Before anything starts, every child's arguments are checked by that agent's own parser
+and config, the state dir is locked (one `lmid up` per state dir), and the listen endpoint must be
+free: `up` never attaches to a router that is already running there unless asked to with
+`--connect ENDPOINT` (then it starts no router of its own). Each child is started with `subprocess`
+in a session of its own, with its output in `<state-dir>/logs/`, and dies with `up` however `up`
+dies (the kernel's parent-death signal, see `agents.runtime`). Live progress shows events and
+policies per robot. Ctrl-C, SIGTERM or `--duration-s` stop the agents first (so they write their
+checkpoints), then the router, waiting on each and killing what does not stop; a summary follows. A
+child that fails is named with the last line of its log. State (event logs, checkpoints) persists
+in `--state-dir` across runs, unless `--fresh`.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import os
 import shutil
+import socket
 import subprocess
 import sys
 import time
@@ -25,11 +31,20 @@ from rich.console import Console
 from rich.live import Live
 
 from agents.parsing import Parser
-from agents.runtime import DEFAULT_ENDPOINT, PARENT_ENV, StopFlag, ZenohSettings, open_bus
+from agents.runtime import DEFAULT_ENDPOINT, PARENT_ENV, Interrupted, StopFlag, ZenohSettings, open_bus
 from agents.watch import WatchModel, subscribe_all
-from protocol.errors import InputError
+from protocol.durable import DirectoryLock, Locked
+from protocol.errors import InputError, LmidError
+from protocol.plant_io import load_plant
+from robot_sim.cd.generator import check_plant
+from robot_sim.scenario import Scenario
 
 STOP_GRACE_S = 10.0
+ROUTER_READY_S = 15.0
+
+
+class ChildFailed(LmidError):
+    """A child process exited before `up` was done with it."""
 
 
 @dataclass(frozen=True)
@@ -48,6 +63,7 @@ class UpConfig:
     mode: str = "cumulative"
     scenario: Path | None = None
     speed: float = 20.0
+    connect: str | None = None  # attach to this running router instead of starting one
 
     def __post_init__(self) -> None:
         if not 1 <= self.robots <= 1000:
@@ -56,6 +72,23 @@ class UpConfig:
             raise InputError("--robots-per-process must be at least 1")
         if self.duration_s is not None and self.duration_s <= 0:
             raise InputError("--duration-s must be positive")
+        for endpoint in (self.listen, self.connect):
+            if endpoint is not None:
+                tcp_address(endpoint)
+
+    @property
+    def endpoint(self) -> str:
+        """The router every agent connects to."""
+        return self.connect or self.listen
+
+
+def tcp_address(endpoint: str) -> tuple[str, int]:
+    """(host, port) of a `tcp/HOST:PORT` endpoint; `InputError` for anything else."""
+    proto, _, address = endpoint.partition("/")
+    host, _, port = address.rpartition(":")
+    if proto != "tcp" or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise InputError(f"endpoint {endpoint!r} is not tcp/HOST:PORT (lmid up runs on plain TCP)")
+    return host.strip("[]"), int(port)
 
 
 @dataclass(frozen=True)
@@ -63,83 +96,71 @@ class ProcessSpec:
     name: str
     argv: tuple[str, ...]
 
+    @property
+    def agent(self) -> str:
+        """The `lmid` subcommand this process runs."""
+        return self.argv[3]
+
 
 def robot_ids(n: int) -> list[str]:
     return [f"r{k}" for k in range(1, n + 1)]
 
 
 def plan_processes(config: UpConfig) -> list[ProcessSpec]:
-    """Every child of `lmid up`, router first."""
+    """Every child of `lmid up`, router first (none when attaching to a running one)."""
     lmid = (sys.executable, "-m", "agents.cli")
-    connect = ("--connect", config.listen)
+    connect = ("--connect", config.endpoint)
     plant = ("--plant", config.plant)
     ids = robot_ids(config.robots)
     groups = [ids[k : k + config.robots_per_process] for k in range(0, len(ids), config.robots_per_process)]
-    specs = [ProcessSpec("router", (*lmid, "router", "--listen", config.listen))]
+    specs = [] if config.connect else [ProcessSpec("router", (*lmid, "router", "--listen", config.listen))]
     for k, group in enumerate(groups, start=1):
         robots = ",".join(group)
+        eventgen = ("eventgen", "--id", robots, *plant, "--sim", config.sim, "--seed", str(config.seed + k))
         specs.append(
-            ProcessSpec(
-                f"eventgen-{k}",
-                (
-                    *lmid,
-                    "eventgen",
-                    "--id",
-                    robots,
-                    *plant,
-                    "--sim",
-                    config.sim,
-                    "--seed",
-                    str(config.seed + k),
-                    "--log-dir",
-                    str(config.state_dir / "events"),
-                    *connect,
-                ),
-            )
+            ProcessSpec(f"eventgen-{k}", (*lmid, *eventgen, "--log-dir", str(config.state_dir / "events"), *connect))
         )
-        specs.append(
-            ProcessSpec(
-                f"robot-{k}",
-                (
-                    *lmid,
-                    "robot",
-                    "--id",
-                    robots,
-                    "--sim",
-                    config.sim,
-                    *plant,
-                    "--rate-hz",
-                    str(config.rate_hz),
-                    "--speed",
-                    str(config.speed),
-                    "--seed",
-                    str(config.seed + k),
-                    *(("--scenario", str(config.scenario)) if config.scenario else ()),
-                    *connect,
-                ),
-            )
-        )
-    specs.append(
-        ProcessSpec(
-            "estimator",
-            (
-                *lmid,
-                "estimator",
-                "--robots",
-                ",".join(ids),
-                *plant,
-                "--state-dir",
-                str(config.state_dir),
-                "--publish-interval-s",
-                str(config.publish_interval_s),
-                "--mode",
-                config.mode,
-                *connect,
-            ),
-        )
-    )
+        robot = (
+            "robot", "--id", robots, "--sim", config.sim, *plant, "--rate-hz", str(config.rate_hz),
+            "--speed", str(config.speed), "--seed", str(config.seed + k),
+            "--state-dir", str(config.state_dir / "robots"),
+            *(("--scenario", str(config.scenario)) if config.scenario else ()),
+        )  # fmt: skip
+        specs.append(ProcessSpec(f"robot-{k}", (*lmid, *robot, *connect)))
+    estimator = (
+        "estimator", "--robots", ",".join(ids), *plant, "--state-dir", str(config.state_dir),
+        "--publish-interval-s", str(config.publish_interval_s), "--mode", config.mode,
+    )  # fmt: skip
+    specs.append(ProcessSpec("estimator", (*lmid, *estimator, *connect)))
     specs.append(ProcessSpec("supervisor", (*lmid, "supervisor", "--robots", ",".join(ids), *plant, *connect)))
     return specs
+
+
+def check_plan(specs: list[ProcessSpec]) -> None:
+    """Parse every child's arguments with its own agent's parser and config, before anything starts."""
+    from agents.cli import AGENTS
+
+    for spec in specs:
+        module = importlib.import_module(AGENTS[spec.agent][0])
+        if hasattr(module, "config_from"):
+            try:
+                module.config_from(module.build_parser().parse_args(list(spec.argv[4:])))
+            except SystemExit:
+                raise InputError(f"{spec.name}: its arguments do not parse: {' '.join(spec.argv[3:])}") from None
+            except LmidError as exc:
+                raise InputError(f"{spec.name}: {exc}") from None
+
+
+def check_free(endpoint: str) -> None:
+    """Refuse an endpoint something already listens on (another router, or any server)."""
+    host, port = tcp_address(endpoint)
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.settimeout(0.5)
+        if probe.connect_ex((host, port)) == 0:
+            raise InputError(
+                f"something already listens on {endpoint} (another lmid up or router?): "
+                f"pick a free --listen, or attach to that router with --connect {endpoint}"
+            )
 
 
 class Children:
@@ -156,8 +177,19 @@ class Children:
         log.close()
         self.running.append((spec, process))
 
+    def last_line(self, spec: ProcessSpec) -> str:
+        try:
+            lines = (self.log_dir / f"{spec.name}.log").read_text(errors="replace").strip().splitlines()
+        except OSError:
+            return ""
+        return lines[-1] if lines else ""
+
     def failed(self) -> list[str]:
-        return [f"{spec.name} exited with code {p.returncode}" for spec, p in self.running if p.poll() is not None]
+        return [
+            f"{spec.name} exited with code {p.returncode}: {self.last_line(spec)}"
+            for spec, p in self.running
+            if p.poll() is not None
+        ]
 
     def stop(self) -> list[str]:
         """SIGTERM the agents, then the router; kill whatever outlives the grace period."""
@@ -178,6 +210,23 @@ class Children:
                     problems.append(f"{spec.name} did not stop within {STOP_GRACE_S:g} s and was killed")
         return problems
 
+    def wait_listening(self, spec: ProcessSpec, endpoint: str, stop: StopFlag) -> None:
+        """Wait until the router accepts connections; `ChildFailed` if it exits first."""
+        host, port = tcp_address(endpoint)
+        deadline = time.monotonic() + ROUTER_READY_S
+        process = next(p for s, p in self.running if s is spec)
+        while time.monotonic() < deadline:
+            if process.poll() is not None:
+                raise ChildFailed(f"the router exited with code {process.returncode}: {self.last_line(spec)}")
+            if stop.is_set():
+                raise Interrupted("stopped while the router started")
+            with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+                probe.settimeout(0.2)
+                if probe.connect_ex((host, port)) == 0:
+                    return
+            stop.wait(0.05)
+        raise ChildFailed(f"the router did not listen on {endpoint} within {ROUTER_READY_S:g} s")
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="lmid up", description=__doc__.split("\n\n")[0])
@@ -193,6 +242,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--duration-s", "--duration", type=float, help="stop after this many seconds")
     parser.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     parser.add_argument(
+        "--connect", metavar="ENDPOINT", help="start no router: attach every agent to the one running there"
+    )
+    parser.add_argument(
         "--state-dir",
         type=Path,
         default=Path("lmid-state"),
@@ -205,9 +257,8 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str]) -> int:
-    args = build_parser().parse_args(argv)
-    config = UpConfig(
+def config_from(args: argparse.Namespace) -> UpConfig:
+    return UpConfig(
         args.robots,
         args.sim,
         args.plant,
@@ -222,21 +273,68 @@ def main(argv: list[str]) -> int:
         args.mode,
         args.scenario,
         args.speed,
+        args.connect,
     )
-    if config.fresh and config.state_dir.exists():
-        shutil.rmtree(config.state_dir)
-    (config.state_dir / "logs").mkdir(parents=True, exist_ok=True)
+
+
+def lock_state_dir(config: UpConfig) -> DirectoryLock:
+    """One `lmid up` per state dir; `--fresh` empties it only once the lock is ours."""
+    try:
+        config.state_dir.mkdir(parents=True, exist_ok=True)
+        lock = DirectoryLock(config.state_dir / "up.lock", f"state dir {config.state_dir}")
+    except Locked as exc:
+        raise InputError(f"{exc}: another lmid up runs on it") from None
+    except OSError as exc:
+        raise InputError(f"cannot use state dir {config.state_dir}: {exc.strerror or exc}") from None
+    if config.fresh:
+        for entry in config.state_dir.iterdir():
+            if entry.name != "up.lock":
+                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    try:
+        (config.state_dir / "logs").mkdir(parents=True, exist_ok=True)
+        probe = config.state_dir / "logs" / ".writable"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        lock.close()
+        raise InputError(f"cannot write in state dir {config.state_dir}: {exc.strerror or exc}") from None
+    return lock
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    config = config_from(args)
+    plant = load_plant(config.plant)
+    if config.sim == "physics":
+        check_plant(plant)
+    if config.scenario is not None:
+        Scenario.load(plant, config.scenario)
+    specs = plan_processes(config)
+    check_plan(specs)
+    if not config.connect:
+        check_free(config.listen)
+    lock = lock_state_dir(config)
+    try:
+        return _run(config, specs)
+    finally:
+        lock.close()
+
+
+def _run(config: UpConfig, specs: list[ProcessSpec]) -> int:
     console = Console()
     stop = StopFlag().install()
     children = Children(config.state_dir / "logs")
     started = time.monotonic()
     model = WatchModel()
     failures: list[str] = []
+    interrupted = False
     try:
-        for spec in plan_processes(config):
+        for spec in specs:
             children.start(spec)
-        console.print(f"lmid up: {config.robots} robot(s), router on {config.listen}, state in {config.state_dir}")
-        with open_bus(ZenohSettings((config.listen,))) as bus:
+            if spec.name == "router":
+                children.wait_listening(spec, config.listen, stop)
+        console.print(f"lmid up: {config.robots} robot(s), router on {config.endpoint}, state in {config.state_dir}")
+        with open_bus(ZenohSettings((config.endpoint,)), stop) as bus:
             subscribe_all(bus, None)
             with Live(model.overview(), console=console, refresh_per_second=2, transient=False) as live:
                 while not stop.is_set() and not (config.duration_s and time.monotonic() - started >= config.duration_s):
@@ -248,17 +346,27 @@ def main(argv: list[str]) -> int:
                     failures = children.failed()
                     if failures:
                         break
+    except Interrupted:
+        interrupted = True
+    except ChildFailed as exc:
+        failures = [str(exc)]
     finally:
         problems = children.stop()
-    _summary(console, model, time.monotonic() - started, failures + problems, config)
+    _summary(console, model, time.monotonic() - started, failures + problems, config, interrupted)
+    if failures and all(": lmid " in f and " error: " in f for f in failures):
+        print(f"lmid up: error: {failures[0]}", file=sys.stderr)
+        return 2
     return 1 if failures or problems else 0
 
 
-def _summary(console: Console, model: WatchModel, elapsed: float, problems: list[str], config: UpConfig) -> None:
+def _summary(
+    console: Console, model: WatchModel, elapsed: float, problems: list[str], config: UpConfig, interrupted: bool
+) -> None:
     console.line()
-    total = sum(int(v.get("estimate/mu", {}).get("n_events", 0)) for v in model.latest.values())
+    total = sum(int(getattr(v.get("estimate/mu"), "n_events", 0)) for v in model.latest.values())
+    how = "interrupted while starting" if interrupted else "stopped"
     console.print(
-        f"lmid up: stopped after {elapsed:.1f} s; {total} events counted over "
+        f"lmid up: {how} after {elapsed:.1f} s; {total} events counted over "
         f"{len(model.latest)} robot(s); logs in {config.state_dir / 'logs'}"
     )
     for problem in problems:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from rich.console import Console, Group
@@ -20,55 +20,51 @@ from rich.table import Table
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
-from protocol import keys, messages
+from protocol import inbound, keys
+from protocol.errors import Rejected
 
-KINDS = {
-    "estimate/pi_tilde": "pi_tilde",
-    "estimate/mu": "mu",
-    "estimate/status": "status",
-    "policy": "policy",
-    "policy/active": "policy_active",
-    "diagnostics": "diagnostics",
-}
+KINDS = ("estimate/pi_tilde", "estimate/mu", "estimate/status", "policy", "policy/active", "diagnostics/*")
 
 
 @dataclass
 class WatchModel:
-    """The latest message of each kind, per robot."""
+    """The latest message of each kind, per robot (diagnostics: per agent), as typed values."""
 
-    latest: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    latest: dict[str, dict[str, Any]] = field(default_factory=dict)
+    refused: int = 0  # samples that did not decode (shown, never fatal)
 
     def take(self, sample: Sample) -> None:
-        parts = sample.key.split("/")
-        robot, kind = parts[1], "/".join(parts[2:])
-        if kind not in KINDS:
-            return
         try:
-            message = messages.decode(KINDS[kind], sample.payload)
-        except messages.DecodeError:
+            message = inbound.read(sample.key, sample.payload)
+        except Rejected:
+            self.refused += 1
             return
-        self.latest.setdefault(robot, {})[kind] = message
+        route = keys.route(sample.key)
+        if isinstance(route.target, keys.Robot):
+            self.latest.setdefault(route.target.id, {})[route.kind] = message
 
     def overview(self) -> Table:
         table = Table(title="lmid: robots")
         for column in ("robot", "events", "rule 1 met", "μ(initial)", "policy (active)", "disabled", "diagnostics"):
             table.add_column(column)
         for robot, latest in sorted(self.latest.items()):
-            status, mu = latest.get("estimate/status", {}), latest.get("estimate/mu", {})
-            per_state = status.get("gaussian", {}).get("per_state", [])
-            met = sum(1 for s in per_state if s.get("met_at"))
-            visited = sum(1 for s in per_state if s.get("visits"))
-            policy, active = latest.get("policy", {}), latest.get("policy/active", {})
-            diagnostics = latest.get("diagnostics", {})
-            rejects = sum(diagnostics.get("counts", {}).values())
-            last = f" (last: {diagnostics['agent']} {diagnostics['reason']})" if rejects else ""
+            status, mu = latest.get("estimate/status"), latest.get("estimate/mu")
+            per_state = status.gaussian.get("per_state", []) if status else []
+            met = sum(1 for s in per_state if isinstance(s, dict) and s.get("met_at"))
+            visited = sum(1 for s in per_state if isinstance(s, dict) and s.get("visits"))
+            policy, active = latest.get("policy"), latest.get("policy/active")
+            diagnostics = [m for kind, m in latest.items() if kind.startswith("diagnostics/")]
+            rejects = sum(sum(d.counts.values()) for d in diagnostics)
+            newest = max(diagnostics, key=lambda d: d.t) if diagnostics else None
+            last = f" (last: {newest.agent} {newest.reason})" if rejects and newest else ""
+            n_events = mu.n_events if mu else status.n_events if status else "—"
             table.add_row(
                 robot,
-                str(mu.get("n_events", status.get("n_events", "—"))),
+                str(n_events),
                 f"{met}/{visited} visited" if per_state else "—",
-                f"{mu['mu'][0]:.4f}" if mu.get("mu") else "—",
-                f"{policy.get('version', '—')} ({active.get('version', '—')})",
-                " ".join(f"{s}:{e}" for s, e in policy.get("disabled", [])) or "—",
+                f"{mu.mu[0]:.4f}" if mu is not None and mu.mu.size else "—",
+                f"{policy.version if policy else '—'} ({active.version if active else '—'})",
+                " ".join(f"{s}:{e}" for s, e in (policy.disabled if policy else ())) or "—",
                 f"{rejects}{last}",
             )
         return table
@@ -79,15 +75,15 @@ class WatchModel:
         table = Table(title=f"{robot}: Π̃ rows and μ")
         for column in ("state", "μ", "μ supervised", "Π̃ row (event: estimate, count)"):
             table.add_column(column)
-        if not pi or not mu:
+        if pi is None or mu is None or len(mu.mu) != len(pi.states):
             return table
-        for i, state in enumerate(pi["states"]):
+        for i, state in enumerate(pi.states):
             row = ", ".join(
-                f"{e}: {pi['pi_tilde'][i][j]:.3f} ({pi['counts'][i][j]})"
-                for j, e in enumerate(pi["events"])
-                if pi["counts"][i][j] or pi["pi_tilde"][i][j]
+                f"{e}: {pi.pi_tilde[i][j]:.3f} ({pi.counts[i][j]})"
+                for j, e in enumerate(pi.events)
+                if pi.counts[i][j] or pi.pi_tilde[i][j]
             )
-            table.add_row(state, f"{mu['mu'][i]:.4f}", f"{mu['mu_supervised'][i]:.4f}", row or "—")
+            table.add_row(state, f"{mu.mu[i]:.4f}", f"{mu.mu_supervised[i]:.4f}", row or "—")
         return table
 
     def view(self, robot: str | None) -> Group:
@@ -104,7 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="lmid watch", description=__doc__.split("\n\n")[0])
     parser.add_argument("--robot", help="show this robot in detail (default: every robot, in one table)")
     parser.add_argument("--once", action="store_true", help="print one snapshot and exit")
-    parser.add_argument("--timeout-s", type=float, default=10.0, help="with --once: how long to wait for data")
+    parser.add_argument(
+        "--timeout-s", type=float, default=10.0, help="with --once: how long to wait for data, connecting included"
+    )
     add_zenoh_flags(parser)
     return parser
 
@@ -116,11 +114,18 @@ def main(argv: list[str]) -> int:
     model = WatchModel()
     stop = StopFlag().install()
     console = Console()
-    with open_bus(zenoh_settings(args)) as bus:
+    deadline = time.monotonic() + args.timeout_s
+    settings = zenoh_settings(args)
+    if args.once:  # --timeout-s bounds the whole wait, connecting included
+        settings = replace(settings, connect_timeout_s=min(settings.connect_timeout_s, args.timeout_s))
+    with open_bus(settings, stop) as bus:
         subscribe_all(bus, args.robot)
         if args.once:
-            deadline = time.monotonic() + args.timeout_s
-            while time.monotonic() < deadline and not any("estimate/mu" in v for v in model.latest.values()):
+            while (
+                time.monotonic() < deadline
+                and not stop.is_set()
+                and not any("estimate/mu" in v for v in model.latest.values())
+            ):
                 sample = bus.poll(0.1)
                 while sample is not None:
                     model.take(sample)

@@ -1,61 +1,112 @@
-"""Checkpoints on disk, written atomically: a reader sees the old file or the new one, never half.
+"""Checkpoints on disk: written atomically, sealed with a checksum, checked before they are used.
 
-The bytes go to a temporary file in the same folder, are fsynced, and replace the old file by
-`os.replace`; the folder is fsynced too, so the rename survives a crash. `CheckpointWriter` does
-this on a thread of its own, so an fsync never stalls the agent's loop; it writes the newest
-state handed to it, and `close` writes the last one before returning.
+`save` seals the estimator's state (`protocol.durable.seal`: tag, format version, length, SHA-256)
+and replaces the file atomically, through a temporary file unique to this process. `load` gives the
+state back only if the seal holds, the plant fingerprint is this estimator's, and the state keeps
+its own invariants (`check_state`): per robot, shapes that fit the plant, counts only on
+transitions the plant has, the counts summing to `last_seq` less the seqs its declared gaps left
+uncounted, the stopping-rule monitor agreeing with the counts, policies naming controllable pairs.
+Anything else is `CheckpointError`, and the agent recounts from the durable logs instead: a bad
+checkpoint is never used, not even in part. `CheckpointWriter` does the writing on a thread of its
+own, so an fsync never stalls the agent's loop.
 """
 
 from __future__ import annotations
 
 import contextlib
-import os
 import queue
 import threading
 from pathlib import Path
 from typing import Any
 
 import msgpack
+import numpy as np
 
+from protocol.durable import Damaged, seal, unseal, write_atomic
 from protocol.errors import LmidError
+from protocol.plant import Plant
 
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
+_TAG = b"lmidckpt"
 
 
 class CheckpointError(LmidError):
-    """A checkpoint that cannot be used: unreadable, or written for another plant."""
+    """A checkpoint that cannot be used: unreadable, damaged, inconsistent, or for another plant."""
 
 
 def save(path: Path, fingerprint: str, state: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = msgpack.packb({"v": CHECKPOINT_VERSION, "plant": fingerprint, "state": state}, use_bin_type=True)
-    temporary = path.with_suffix(path.suffix + ".tmp")
-    with open(temporary, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(temporary, path)
-    folder = os.open(path.parent, os.O_RDONLY)
+    payload = msgpack.packb({"plant": fingerprint, "state": state}, use_bin_type=True)
+    write_atomic(path, seal(_TAG, CHECKPOINT_VERSION, payload))
+
+
+def load(path: Path, plant: Plant, fingerprint: str) -> dict[str, Any] | None:
+    """The saved state, checked; None if there is no checkpoint yet; `CheckpointError` if it is bad."""
     try:
-        os.fsync(folder)
-    finally:
-        os.close(folder)
-
-
-def load(path: Path, fingerprint: str) -> dict[str, Any] | None:
-    """The saved state, or None if there is no checkpoint yet."""
-    if not path.exists():
+        sealed = path.read_bytes()
+    except FileNotFoundError:
         return None
+    except OSError as exc:
+        raise CheckpointError(f"checkpoint {path} is unreadable: {exc.strerror or exc}") from None
     try:
-        data = msgpack.unpackb(path.read_bytes(), raw=False, strict_map_key=False)
-    except (OSError, msgpack.UnpackException, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {path} is unreadable: {exc}; move it away to start afresh") from exc
-    if not isinstance(data, dict) or data.get("v") != CHECKPOINT_VERSION:
-        raise CheckpointError(f"checkpoint {path} has an unknown format")
-    if data.get("plant") != fingerprint:
-        raise CheckpointError(f"checkpoint {path} was written for another plant model; use another --state-dir")
-    state: dict[str, Any] = data["state"]
+        data = msgpack.unpackb(unseal(_TAG, CHECKPOINT_VERSION, sealed, f"checkpoint {path}"), strict_map_key=False)
+    except Damaged as exc:
+        raise CheckpointError(str(exc)) from None
+    except (msgpack.UnpackException, ValueError) as exc:
+        raise CheckpointError(f"checkpoint {path} is sealed but not readable: {exc}") from None
+    if not isinstance(data, dict) or data.get("plant") != fingerprint:
+        raise CheckpointError(f"checkpoint {path} was written for another plant model")
+    state = data.get("state")
+    try:
+        check_state(plant, state)
+    except (TypeError, ValueError, KeyError, AttributeError) as exc:
+        raise CheckpointError(f"checkpoint {path} is inconsistent: {exc}") from None
     return state
+
+
+def check_state(plant: Plant, state: Any) -> None:
+    """Raise ValueError (or TypeError, KeyError) unless `state` is one an estimator of `plant` could have saved."""
+    n, m = plant.delta.shape
+    if not isinstance(state, dict) or set(state) != {"robots", "policies"}:
+        raise ValueError("not an estimator state")
+    for robot, track in state["robots"].items():
+        last, head = _whole(track["last_seq"]), _whole(track["head_seq"])
+        if head < last:
+            raise ValueError(f"{robot}: head_seq {head} below last_seq {last}")
+        missing = 0
+        for first, gap_last, _reason, counted in track["gaps"]:
+            if not (1 <= _whole(first) <= _whole(gap_last) <= last and 0 <= _whole(counted) <= gap_last - first + 1):
+                raise ValueError(f"{robot}: gap {first}..{gap_last} does not fit")
+            missing += gap_last - first + 1 - counted
+        total = np.zeros((n, m), dtype=np.int64)
+        for version, flat in track["by_version"].items():
+            _whole(int(version))
+            counts = np.array(flat, dtype=np.int64)
+            if counts.shape != (n * m,) or (counts < 0).any():
+                raise ValueError(f"{robot}: counts of version {version} have the wrong shape or sign")
+            total += counts.reshape(n, m)
+        if (total[~plant.defined] != 0).any():
+            raise ValueError(f"{robot}: counts on transitions the plant does not have")
+        if int(total.sum()) != last - missing:
+            raise ValueError(f"{robot}: {int(total.sum())} events counted, but last_seq {last} less {missing} missing")
+        monitor = track["monitor"]
+        if _whole(monitor["n_events"]) != total.sum() or monitor["visits"] != total.sum(axis=1).tolist():
+            raise ValueError(f"{robot}: the stopping-rule monitor disagrees with the counts")
+        if len(monitor["imbalance"]) != n or len(monitor["gaussian_met_at"]) != n:
+            raise ValueError(f"{robot}: the stopping-rule monitor does not fit the plant")
+    allowed = plant.defined & plant.controllable[None, :]
+    for robot, versions in state["policies"].items():
+        for version, pairs in versions.items():
+            _whole(int(version))
+            for i, j in pairs:
+                if not (0 <= i < n and 0 <= j < m and allowed[i, j]):
+                    raise ValueError(f"{robot}: policy {version} disables ({i}, {j}), not a controllable pair")
+
+
+def _whole(value: Any) -> int:
+    if value.__class__ is not int or value < 0:
+        raise ValueError(f"{value!r:.40} is not a whole number >= 0")
+    return value
 
 
 class CheckpointWriter:

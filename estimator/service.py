@@ -1,21 +1,18 @@
 """The estimator as a service: many robots, exactly-once counting, open-loop estimates.
 
-`EstimatorCore.ingest(events)` takes decoded event maps from any robot of one plant, and
-`ingest_columns(robot, columns)` one robot's events as columns (`protocol.event_columns`, the
-agent's hot path, where every event is known to be valid). Counting is numpy on columns either way:
-- each event map is checked against the plant (names, transition, `next`); a bad one is rejected
-  with a reason and changes nothing;
-- seq must rise by one per robot. A seq at or below the last counted one is rejected
-  ("seq_not_increasing"), which is also what makes replays safe: nothing is counted twice. A seq
-  further ahead is held back and the gap is reported, so the agent can fetch the missing events
-  from the robot's durable log; held events are counted once the gap is filled;
+`EstimatorCore.ingest(robot, columns)` takes one robot's events as columns (`protocol.event_columns`
+has checked each against the plant), and counts them with numpy:
+- each robot's `estimator.sequence.Sequence` decides what to count: every seq exactly once, in
+  order, repeats dropped (which makes replays safe), seqs ahead of a gap held back (bounded) until
+  the agent has fetched the missing ones from the robot's durable log, declared gaps known-missing;
 - counts are kept per policy version, so the published Π̃ is the open-loop estimate
   (`estimator.censored`), not the closed-loop frequencies;
 - a state never visited has no data: its row carries the prior, the plant's nominal π̃ (or π̃
   spread evenly over its events), never zeros, since a zero row would tell the supervisor that
   the state ends every string. Such rows are listed in the status as `prior_rows`.
-`state()`/`restore()` give everything a checkpoint needs; held-back events are not in it, since
-they are fetched again from the log.
+`state()`/`restore()` give everything a checkpoint needs, and `restore` checks it first
+(`estimator.checkpoint.check_state`); held-back events are not in it, since they are fetched again
+from the log. Estimates are about a `Target`: a `Robot`, or the `Fleet` of every robot of the plant.
 
 Modes (`estimator.modes`): "cumulative" (default) publishes the exact censored MLE above; "forgetting"
 and "pf" track drifting plants, fed every counted event in seq order with the enabled events of its
@@ -37,13 +34,14 @@ from estimator.censored import open_loop_row
 from estimator.drift import Alarm, DriftDetector
 from estimator.measure import measure_of
 from estimator.modes import PRIOR, Mode, make_mode
+from estimator.sequence import DeclaredGap, Sequence
 from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
 from estimator.uncertainty import dirichlet_draws, mu_intervals, pi_tilde_intervals
+from protocol.errors import Reason, Rejected
 from protocol.event_columns import EventColumns
-from protocol.keys import KeyExprError, check_id
+from protocol.keys import Fleet, Robot, Target
 from protocol.plant import Plant
 
-MAX_HELD_EVENTS = 1_000_000
 INTERVAL_LEVEL = 0.9
 INTERVAL_DRAWS = 64
 INTERVAL_REFRESH_S = 1.0  # μ intervals take 64 solves: refresh them at most this often per robot
@@ -51,12 +49,14 @@ INTERVAL_REFRESH_S = 1.0  # μ intervals take 64 solves: refresh them at most th
 
 @dataclass
 class Ingested:
-    """What one `ingest` call did."""
+    """What one `ingest` (or `declare_gap`) call did for one robot."""
 
     accepted: int = 0
-    rejected: list[tuple[str, str, str]] = field(default_factory=list)  # (robot, reason, detail)
-    gaps: dict[str, int] = field(default_factory=dict)  # robot → last counted seq
-    alarms: list[tuple[str, Alarm]] = field(default_factory=list)  # (robot, drift alarm)
+    repeats: int = 0  # seqs already counted (replays overlap by design)
+    refused: list[Rejected] = field(default_factory=list)
+    behind: bool = False  # seqs are known that are not counted yet: fetch them from the log
+    alarms: list[Alarm] = field(default_factory=list)
+    gaps: list[DeclaredGap] = field(default_factory=list)  # gaps opened
 
 
 class RobotTrack:
@@ -66,13 +66,15 @@ class RobotTrack:
         self.plant = plant
         self.mode = mode
         self.drift = DriftDetector(plant)
-        self.last_seq = 0
+        self.sequence = Sequence()
         self.by_version: dict[int, np.ndarray] = {}
-        self.held: dict[int, tuple[int, int, int]] = {}
         self.monitor = StoppingMonitor(plant, config)
-        self.head_seq = 0
         self.mismatch = ""
         self.changed = False
+
+    @property
+    def last_seq(self) -> int:
+        return self.sequence.last_seq
 
     @property
     def counts(self) -> np.ndarray:
@@ -98,15 +100,13 @@ class RobotTrack:
 
     def state(self) -> dict[str, Any]:
         return {
-            "last_seq": self.last_seq,
-            "head_seq": self.head_seq,
+            **self.sequence.state(),
             "by_version": {str(k): v.ravel().tolist() for k, v in self.by_version.items()},
             "monitor": self.monitor.state(),
         }
 
     def restore(self, state: dict[str, Any]) -> None:
-        self.last_seq = int(state["last_seq"])
-        self.head_seq = int(state["head_seq"])
+        self.sequence.restore(state)
         shape = self.plant.delta.shape
         self.by_version = {int(k): np.array(v, dtype=np.int64).reshape(shape) for k, v in state["by_version"].items()}
         self.monitor.restore(state["monitor"])
@@ -130,10 +130,9 @@ class EstimatorCore:
         self.rng = np.random.default_rng(seed)
         make_mode(mode, plant, forgetting_rate)  # an unknown mode fails here, listing the known ones
         self.robots: dict[str, RobotTrack] = {}
-        self.checked_ids: set[str] = set()  # robot ids that passed check_id (a regex: not per event)
         self.policies: dict[str, dict[int, np.ndarray]] = {}
         self.active_policy: dict[str, int] = {}
-        self.interval_cache: dict[str, tuple[float, dict[str, Any]]] = {}
+        self.interval_cache: dict[Target, tuple[float, dict[str, Any]]] = {}
 
     def track(self, robot: str) -> RobotTrack:
         if robot not in self.robots:
@@ -141,91 +140,39 @@ class EstimatorCore:
             self.robots[robot] = RobotTrack(self.plant, self.config, mode)
         return self.robots[robot]
 
-    def ingest(self, events: list[dict[str, Any]], robot: str | None = None) -> Ingested:
-        """Count decoded event maps, each checked against the plant. `robot`: the caller has checked
-        that every event names this robot (the agent checks each against its key)."""
-        result = Ingested()
-        by_robot: dict[str, list[dict[str, Any]]] = {robot: events} if robot is not None and events else {}
-        if robot is None:
-            for event in events:
-                by_robot.setdefault(str(event["robot"]), []).append(event)
-        for name, group in by_robot.items():
-            if self._known(name, len(group), result):
-                self._count(name, self._columns(name, group, result), result)
-        return result
-
-    def ingest_columns(self, robot: str, columns: EventColumns) -> Ingested:
-        """Count one robot's events, already checked against the plant (`protocol.event_columns`)."""
-        result = Ingested()
-        if columns.size and self._known(robot, columns.size, result):
-            self._count(robot, columns, result)
-        return result
-
-    def _known(self, robot: str, n_events: int, result: Ingested) -> bool:
-        """Whether `robot` is a valid id (checked once per robot: it is a regex); its events are refused if not."""
-        if robot not in self.checked_ids:
-            try:
-                check_id(robot)
-            except KeyExprError as exc:
-                result.rejected += [(robot, "bad_robot", str(exc))] * n_events
-                return False
-            self.checked_ids.add(robot)
-            self.track(robot)
-        return True
-
-    def _columns(self, robot: str, events: list[dict[str, Any]], result: Ingested) -> EventColumns:
-        """The events that the plant allows, as columns; each other one is rejected with its reason."""
-        rows = []
-        for event in events:
-            try:
-                rows.append((int(event["seq"]), *self._transition(event), int(event["policy"])))
-            except ValueError as exc:
-                reason, _, detail = str(exc).partition(": ")
-                result.rejected.append((robot, reason, detail))
-        return EventColumns.of_rows(rows)
-
-    def _count(self, robot: str, columns: EventColumns, result: Ingested) -> None:
-        """Count valid events exactly once, in seq order, holding back those after a gap."""
-        track = self.robots[robot]
+    def ingest(self, robot: str, columns: EventColumns, trusted: bool = False) -> Ingested:
+        """Count one robot's events (valid events of the plant, as `protocol.event_columns` gives
+        them); `trusted`: they come from the robot's durable log."""
+        track = self.track(robot)
         if track.mismatch:
-            result.rejected += [(robot, "plant_mismatch", track.mismatch)] * columns.size
-            return
-        seq = columns.seq
-        if not columns.size:
-            return
-        if not track.held and seq[0] == track.last_seq + 1 and (seq[1:] - seq[:-1] == 1).all():  # the common case
-            counted = columns
-            track.last_seq = int(seq[-1])
-            result.accepted += counted.size
-        else:
-            counted = self._one_by_one(robot, columns, result)
-        track.head_seq = max(track.head_seq, track.last_seq)
+            return Ingested(refused=[Rejected(Reason.PLANT_MISMATCH, track.mismatch)] if columns.size else [])
+        taken = track.sequence.take(columns, trusted)
+        result = Ingested(repeats=taken.repeats)
+        if taken.too_far:
+            last = track.last_seq
+            result.refused.append(Rejected(Reason.SEQ_TOO_FAR, f"{taken.too_far} events beyond seq {last + 1}"))
+        self._count(robot, taken.counted, result)
+        return result
+
+    def declare_gap(self, robot: str, first: int, last: int, reason: str) -> Ingested:
+        """Seqs `first`..`last` of `robot` name no event anyone can give: known-missing from now on."""
+        track = self.track(robot)
+        taken = track.sequence.declare(first, last, reason)
+        result = Ingested(gaps=taken.gaps)
+        self._count(robot, taken.counted, result)
+        if taken.gaps:
+            track.changed = True
+        return result
+
+    def _count(self, robot: str, counted: EventColumns, result: Ingested) -> None:
+        track = self.robots[robot]
         if counted.size:
             v = counted.policy
             versions = [int(v[0])] if (v == v[0]).all() else np.unique(v).tolist()  # mostly one
             track.count(counted, versions)
             self._follow(robot, counted, versions, result)
-        if track.held:
-            result.gaps[robot] = track.last_seq
-
-    def _one_by_one(self, robot: str, columns: EventColumns, result: Ingested) -> EventColumns:
-        """Each event on its own: refused as a repeat, held back for a gap, or counted; what is counted, in order."""
-        counted = []
-        track = self.robots[robot]
-        for seq, state, event, policy in zip(*(c.tolist() for c in columns), strict=True):
-            if seq <= track.last_seq or seq in track.held:
-                result.rejected.append((robot, "seq_not_increasing", f"seq {seq} after {track.last_seq}"))
-                continue
-            if len(track.held) >= MAX_HELD_EVENTS:
-                result.rejected.append((robot, "backlog_full", f"{len(track.held)} events wait for a gap"))
-                continue
-            track.head_seq = max(track.head_seq, seq)
-            track.held[seq] = (state, event, policy)
-            while track.last_seq + 1 in track.held:
-                track.last_seq += 1
-                counted.append((track.last_seq, *track.held.pop(track.last_seq)))
-        result.accepted += len(counted)
-        return EventColumns.of_rows(counted)
+            result.accepted = counted.size
+        result.behind = track.sequence.behind
 
     def _follow(self, robot: str, counted: EventColumns, versions_seen: list[int], result: Ingested) -> None:
         """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
@@ -242,38 +189,26 @@ class EstimatorCore:
             alarms = track.drift.observe_many(states[~censored], events[~censored])
         else:
             alarms = track.drift.observe_many(states, events)
-        result.alarms += [(robot, alarm) for alarm in alarms]
+        result.alarms += alarms
         if track.mode is not None:
             for s, e, v in zip(states.tolist(), events.tolist(), versions.tolist(), strict=True):
                 track.mode.observe(s, e, ~known[v][s] if v in censoring and censoring[v][s] else None)
 
-    def _transition(self, event: dict[str, Any]) -> tuple[int, int]:
-        plant = self.plant
-        if event["state"] not in plant.state_index:
-            raise ValueError(f"unknown_state: {event['state']!r}")
-        if event["event"] not in plant.event_index:
-            raise ValueError(f"unknown_event: {event['event']!r}")
-        state, ev = plant.state_index[event["state"]], plant.event_index[event["event"]]
-        target = plant.delta[state, ev]
-        if target < 0 or plant.state_names[target] != event["next"]:
-            raise ValueError(f"no_transition: {event['state']} --{event['event']}--> {event['next']}")
-        if event["seq"] < 1 or event["policy"] < 0:
-            raise ValueError(f"bad_field: seq {event['seq']} / policy {event['policy']} out of range")
-        return state, ev
-
-    def note_head(self, robot: str, seq: int) -> int | None:
-        """The generator's latest seq; returns the last counted seq if events are missing."""
+    def note_head(self, robot: str, seq: int) -> bool:
+        """The generator's latest seq; whether events are known that are not counted yet."""
         track = self.track(robot)
-        track.head_seq = max(track.head_seq, seq)
-        return track.last_seq if not track.mismatch and track.head_seq > track.last_seq else None
+        track.sequence.note_head(seq)
+        return not track.mismatch and track.sequence.behind
 
-    def note_policy(self, robot: str, version: int, disabled: list[list[str]]) -> None:
-        """Remember which events policy `version` disables; raises ValueError on unknown pairs."""
+    def note_policy(self, robot: str, version: int, disabled: tuple[tuple[str, str], ...] | list) -> None:
+        """Remember which events policy `version` disables; `Rejected` for pairs the plant lacks."""
         mask = np.zeros(self.plant.delta.shape, dtype=bool)
-        for pair in disabled:
-            if len(pair) != 2 or pair[0] not in self.plant.state_index or pair[1] not in self.plant.event_index:
-                raise ValueError(f"unknown_pair: {pair!r} is not a (state, event) of the plant")
-            mask[self.plant.state_index[pair[0]], self.plant.event_index[pair[1]]] = True
+        for state, event in disabled:
+            if state not in self.plant.state_index:
+                raise Rejected(Reason.UNKNOWN_STATE, f"{state!r:.64} in policy {version}")
+            if event not in self.plant.event_index:
+                raise Rejected(Reason.UNKNOWN_EVENT, f"{event!r:.64} in policy {version}")
+            mask[self.plant.state_index[state], self.plant.event_index[event]] = True
         self.policies.setdefault(robot, {})[version] = mask
         self.active_policy[robot] = max(version, self.active_policy.get(robot, 0))
         self.track(robot).changed = True
@@ -335,15 +270,18 @@ class EstimatorCore:
             plant.defined * (1.0 - plant.theta)[:, None], per_row, out=np.zeros(plant.delta.shape), where=per_row > 0
         )
 
-    def messages(self, robot: str, seq: int, now: float, status: bool = True) -> dict[str, dict[str, Any]]:
-        """The estimate messages of one robot (`robot` may be a fleet name with all robots), by kind."""
-        return dict(self.message_stream(robot, seq, now, status))
+    def messages(self, target: Target, seq: int, now: float, status: bool = True) -> dict[str, dict[str, Any]]:
+        """The estimate messages of a robot or of the fleet, by kind."""
+        return dict(self.message_stream(target, seq, now, status))
 
-    def message_stream(self, robot: str, seq: int, now: float, status: bool = True) -> Iterator[tuple[str, dict]]:
+    def message_stream(self, target: Target, seq: int, now: float, status: bool = True) -> Iterator[tuple[str, dict]]:
         """The same, built lazily in the order to publish them: μ first, since the supervisor waits on
         it, then Π̃, then (if `status`) the stopping rules and intervals, which cost the most. A caller
         that publishes each as it comes puts μ on the wire before the status is computed."""
-        robots = [robot] if robot in self.robots else [r for r, t in self.robots.items() if not t.mismatch]
+        if isinstance(target, Fleet) and target.plant != self.plant.name:
+            raise ValueError(f"the fleet of {target.plant!r} is not this estimator's ({self.plant.name!r})")
+        robots = [target.id] if isinstance(target, Robot) else [r for r, t in self.robots.items() if not t.mismatch]
+        robot = target.id if isinstance(target, Robot) else None
         pi_tilde = self.pi_tilde(robots)
         counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
         n_events = int(counts.sum())
@@ -353,7 +291,7 @@ class EstimatorCore:
         mu_supervised = (
             mu if disabled is None or not disabled.any() else measure_of(self.plant, pi_tilde, ~disabled, x0=mu)
         )
-        head = {"robot": robot, "seq": seq, "t": now}
+        head = {"robot": target.label, "plant": self.plant.name, "seq": seq, "t": now}
         yield (
             "mu",
             {
@@ -377,11 +315,11 @@ class EstimatorCore:
                 "counts": counts.tolist(),
                 "n_events": n_events,
                 "concentration": concentration.tolist(),
-                "mode": self.mode if robot in self.robots else "cumulative",
+                "mode": self.mode if robot is not None else "cumulative",
             },
         )
         if status:
-            report = stopping_report(self.robots[robot].monitor, pi_tilde) if robot in self.robots else {}
+            report = stopping_report(self.robots[robot].monitor, pi_tilde) if robot is not None else {}
             yield (
                 "status",
                 {
@@ -390,12 +328,21 @@ class EstimatorCore:
                     "gaussian": report.get("gaussian", {}),
                     "perron_frobenius": report.get("perron_frobenius", {}),
                     "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
-                    "intervals": self._intervals(robot, now, pi_tilde, concentration, disabled),
+                    "intervals": self._intervals(target, now, pi_tilde, concentration, disabled),
+                    "gaps": self._gaps(robots),
                 },
             )
 
+    def _gaps(self, robots: list[str]) -> dict[str, Any]:
+        """The declared gaps of these robots: seqs known-missing, never counted, never waited for."""
+        gaps = [(r, g) for r in robots for g in self.robots[r].sequence.gaps]
+        return {
+            "missing": sum(g.missing for _, g in gaps),
+            "declared": [[r, g.first, g.last, g.reason, g.counted] for r, g in gaps[-100:]],
+        }
+
     def _intervals(
-        self, name: str, now: float, pi_tilde: np.ndarray, concentration: np.ndarray, disabled: np.ndarray | None
+        self, name: Target, now: float, pi_tilde: np.ndarray, concentration: np.ndarray, disabled: np.ndarray | None
     ) -> dict[str, Any]:
         """Intervals on π̃ (cheap, always fresh) and on μ (64 solves, refreshed every INTERVAL_REFRESH_S)."""
         lo, hi = pi_tilde_intervals(self.plant, pi_tilde, concentration, INTERVAL_LEVEL)

@@ -3,14 +3,15 @@
  * A burst of msgpack event payloads of one robot becomes four int64 columns (seq, state index,
  * event index, policy version) in one pass, with no Python object made per event. It accepts only
  * the plain case, every event a map holding exactly the schema's eight fields, each once:
- *   v 1 (an int) · robot the expected one · seq ≥ 1 · t a finite number ·
+ *   v the schema version (an int) · robot the expected one · seq ≥ 1 · t a finite number ·
  *   state, event, next names of the plant with δ(state, event) = next · policy ≥ 0.
  * Anything else, malformed or merely unusual (an extra field, a repeated key, v sent as 1.0, an
  * int beyond int64), makes `columns` return None, and the caller takes the reference path
  * (protocol.messages), which accepts or rejects each payload and names the reason. So this parser
  * must never accept what the reference rejects; it may refuse what the reference accepts.
  *
- * table(states, events, delta) → capsule: the plant's names in two hash tables, and δ.
+ * table(states, events, delta, version) → capsule: the plant's names in two hash tables, δ, and the
+ *     schema version events must carry.
  * columns(table, payloads, robot, max_payload_bytes, max_events_per_message)
  *     → (seq, state, event, policy), each column int64 as bytes, or None.
  */
@@ -102,6 +103,7 @@ typedef struct {
     Names states, events;
     int64_t *delta; /* n×m, row-major, −1 where undefined */
     int64_t n_states, n_events;
+    int64_t version; /* the schema version an event's "v" must equal */
 } Table;
 
 static void table_free(PyObject *capsule) {
@@ -116,7 +118,10 @@ static void table_free(PyObject *capsule) {
 static PyObject *table_new(PyObject *Py_UNUSED(module), PyObject *args) {
     PyObject *states, *events;
     Py_buffer delta;
-    if (!PyArg_ParseTuple(args, "O!O!y*", &PyList_Type, &states, &PyList_Type, &events, &delta)) return NULL;
+    long long version;
+    if (!PyArg_ParseTuple(args, "O!O!y*L", &PyList_Type, &states, &PyList_Type, &events, &delta, &version)) {
+        return NULL;
+    }
     Table *table = PyMem_Calloc(1, sizeof(Table));
     if (table == NULL) {
         PyBuffer_Release(&delta);
@@ -124,6 +129,7 @@ static PyObject *table_new(PyObject *Py_UNUSED(module), PyObject *args) {
     }
     table->n_states = PyList_GET_SIZE(states);
     table->n_events = PyList_GET_SIZE(events);
+    table->version = (int64_t)version;
     PyObject *capsule = PyCapsule_New(table, "lmid.event_table", table_free);
     if (capsule == NULL) {
         PyMem_Free(table);
@@ -293,7 +299,7 @@ static int read_event(Reader *r, const Table *table, const Expect *expect, int64
         int failed;
         switch (f) {
             case F_V:
-                failed = read_int(r, &value) < 0 || value != 1;
+                failed = read_int(r, &value) < 0 || value != table->version;
                 break;
             case F_ROBOT:
                 failed = read_str(r, &text, &text_size) < 0 || text_size != expect->robot_size ||
@@ -398,7 +404,7 @@ fail:
 }
 
 static PyMethodDef METHODS[] = {
-    {"table", table_new, METH_VARARGS, "table(states, events, delta) -> the plant's lookup table"},
+    {"table", table_new, METH_VARARGS, "table(states, events, delta, version) -> the plant's lookup table"},
     {"columns", columns, METH_VARARGS,
      "columns(table, payloads, robot, max_payload_bytes, max_events_per_message) -> (seq, state, event, policy) "
      "as int64 bytes, or None if any payload is not a plain valid event message of that robot"},

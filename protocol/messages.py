@@ -1,114 +1,116 @@
-"""Versioned msgpack messages: one schema per kind, checked on every decode.
+"""Versioned msgpack messages: one complete schema per kind, checked on every encode and decode.
 
-Every payload is a msgpack map carrying "v", the schema version. `decode` rejects, with a
-`DecodeError` whose `reason` is a short stable word for counting on diagnostics:
+Every payload is a msgpack map carrying "v", the schema version. A schema lists every field any
+lmid code reads, required or optional, with its types; a field that is not in the schema is
+ignored (newer senders may add fields). `decode` refuses a payload with `Rejected`, whose reason
+is one of:
 - "oversized": more than `MAX_PAYLOAD_BYTES`;
 - "not_msgpack": not decodable;
 - "not_a_map", "version": wrong shape or schema version;
-- "missing_field", "bad_field": a field absent or of the wrong type;
+- "missing_field", "bad_field": a required field absent, or a field of the wrong type;
 - "nan": a NaN or infinity anywhere in a number field.
-Meaning (an unknown state, a seq that goes back) is checked by the cores that own it.
+This is the wire layer. `protocol.inbound` builds on it: typed values, the key's robot checked
+against the payload's, nested shapes (matrices, pairs) checked. Meaning (an unknown state, a seq
+that goes back) is checked by the cores that own it.
+
+Version 2 (this one) added to version 1: `raw` reports carry `epoch`, `rseq` and `floor` (the
+robot's outbox); the generator's receipt `raw_ack`; declared `gap`s of seqs; estimates name their
+`plant`; `policy_active` carries the disabled pairs it acknowledges; `status` carries `gaps`.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Iterable
+from dataclasses import dataclass
 from typing import Any
 
 import msgpack
 
-from protocol.errors import LmidError
+from protocol.errors import Reason, Rejected
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
 MAX_EVENTS_PER_MESSAGE = 100_000
 
 _NUM = (int, float)
-_MISSING = object()
+_INT = (int,)
+_STR = (str,)
 _LIST = (list,)
 _MAP = (dict,)
 
-SCHEMAS: dict[str, dict[str, tuple[type, ...]]] = {
-    "event": {
-        "robot": (str,),
-        "seq": (int,),
-        "t": _NUM,
-        "state": (str,),
-        "event": (str,),
-        "next": (str,),
-        "policy": (int,),
-    },
-    "raw": {"robot": (str,), "t": _NUM, "state": (str,), "event": (str,), "next": (str,), "policy": (int,)},
-    "head": {"robot": (str,), "seq": (int,), "t": _NUM, "state": (str,)},  # state: the DFSA state after seq
-    "pi_tilde": {
-        "robot": (str,),
-        "seq": (int,),
-        "t": _NUM,
-        "theta": _LIST,
-        "states": _LIST,
-        "events": _LIST,
-        "pi_tilde": _LIST,
-        "counts": _LIST,
-        "n_events": (int,),
-    },
-    "mu": {
-        "robot": (str,),
-        "seq": (int,),
-        "t": _NUM,
-        "states": _LIST,
-        "mu": _LIST,
-        "mu_supervised": _LIST,
-        "policy": (int,),
-        "n_events": (int,),
-    },
-    "status": {
-        "robot": (str,),
-        "seq": (int,),
-        "t": _NUM,
-        "n_events": (int,),
-        "gaussian": _MAP,
-        "perron_frobenius": _MAP,
-    },
-    "policy": {"robot": (str,), "version": (int,), "t": _NUM, "disabled": _LIST, "based_on": (int,)},
-    "policy_active": {"robot": (str,), "version": (int,), "t": _NUM},
-    "diagnostics": {"robot": (str,), "agent": (str,), "t": _NUM, "counts": _MAP, "reason": (str,), "detail": (str,)},
-    "plant": {"robot": (str,), "plant": _MAP},
+
+@dataclass(frozen=True, slots=True)
+class Field:
+    types: tuple[type, ...]
+    optional: bool = False
+
+    @property
+    def nested(self) -> bool:
+        """Whether values of this field hold numbers inside lists or maps (checked for NaN)."""
+        return any(t in (list, dict) for t in self.types)
+
+
+def _fields(**spec: tuple[type, ...] | Field) -> dict[str, Field]:
+    return {name: s if isinstance(s, Field) else Field(s) for name, s in spec.items()}
+
+
+_ESTIMATE_HEAD = {"robot": _STR, "plant": _STR, "seq": _INT, "t": _NUM}
+
+SCHEMAS: dict[str, dict[str, Field]] = {
+    "event": _fields(robot=_STR, seq=_INT, t=_NUM, state=_STR, event=_STR, next=_STR, policy=_INT),
+    # epoch: the robot process's start counter; rseq: the report's number in that epoch (from 1);
+    # floor: the oldest rseq the robot's outbox still holds, so reports below it are known lost
+    "raw": _fields(
+        robot=_STR, t=_NUM, state=_STR, event=_STR, next=_STR, policy=_INT, epoch=_INT, rseq=_INT, floor=_INT
+    ),
+    "raw_ack": _fields(robot=_STR, epoch=_INT, rseq=_INT, t=_NUM),
+    "head": _fields(robot=_STR, seq=_INT, t=_NUM, state=_STR),  # state: the DFSA state after seq
+    # seqs first..last that name no event the log can give: lost before they were logged
+    "gap": _fields(robot=_STR, first=_INT, last=_INT, reason=_STR, t=_NUM),
+    "pi_tilde": _fields(
+        **_ESTIMATE_HEAD,
+        theta=_LIST,
+        states=_LIST,
+        events=_LIST,
+        pi_tilde=_LIST,
+        counts=_LIST,
+        n_events=_INT,
+        concentration=_LIST,
+        mode=_STR,
+    ),
+    "mu": _fields(**_ESTIMATE_HEAD, states=_LIST, mu=_LIST, mu_supervised=_LIST, policy=_INT, n_events=_INT),
+    "status": _fields(
+        **_ESTIMATE_HEAD,
+        n_events=_INT,
+        gaussian=_MAP,
+        perron_frobenius=_MAP,
+        prior_rows=_LIST,
+        intervals=_MAP,
+        gaps=_MAP,
+    ),
+    "policy": _fields(robot=_STR, version=_INT, t=_NUM, disabled=_LIST, based_on=_INT),
+    "policy_active": _fields(robot=_STR, version=_INT, t=_NUM, disabled=_LIST),
+    "diagnostics": _fields(robot=_STR, agent=_STR, t=_NUM, counts=_MAP, reason=_STR, detail=_STR),
+    "plant": _fields(robot=_STR, plant=_MAP),
     # the physics robot's sensors, on lmid/<robot>/sensors/<name>; t is simulated time in seconds
-    "odometry": {
-        "robot": (str,),
-        "t": _NUM,
-        "x_m": _NUM,
-        "y_m": _NUM,
-        "heading_rad": _NUM,
-        "v_mm_s": _NUM,
-        "omega_deg_s": _NUM,
-    },
-    "sonar": {"robot": (str,), "t": _NUM, "angles_rad": _LIST, "ranges_m": _LIST},
-    "laser": {
-        "robot": (str,),
-        "t": _NUM,
-        "angle_min_rad": _NUM,
-        "angle_max_rad": _NUM,
-        "angle_increment_rad": _NUM,
-        "range_min_m": _NUM,
-        "range_max_m": _NUM,
-        "ranges_m": _LIST,
-    },
-    "camera": {"robot": (str,), "t": _NUM, "lighting": _NUM, "detections": _LIST},
-    "gripper": {"robot": (str,), "t": _NUM, "holding": (str,), "result": (str,), "results": (int,)},
+    "odometry": _fields(robot=_STR, t=_NUM, x_m=_NUM, y_m=_NUM, heading_rad=_NUM, v_mm_s=_NUM, omega_deg_s=_NUM),
+    "sonar": _fields(robot=_STR, t=_NUM, angles_rad=_LIST, ranges_m=_LIST),
+    "laser": _fields(
+        robot=_STR,
+        t=_NUM,
+        angle_min_rad=_NUM,
+        angle_max_rad=_NUM,
+        angle_increment_rad=_NUM,
+        range_min_m=_NUM,
+        range_max_m=_NUM,
+        ranges_m=_LIST,
+    ),
+    "camera": _fields(robot=_STR, t=_NUM, lighting=_NUM, detections=_LIST),
+    "gripper": _fields(robot=_STR, t=_NUM, holding=_STR, result=_STR, results=_INT),
 }
 SENSORS = ("odometry", "sonar", "laser", "camera", "gripper")
-DETECTION = {"kind": (str,), "bearing_rad": _NUM, "range_m": _NUM}
-
-
-class DecodeError(LmidError):
-    """A payload that is not a valid message; `reason` is a stable word for counting."""
-
-    def __init__(self, reason: str, detail: str) -> None:
-        super().__init__(f"{reason}: {detail}")
-        self.reason = reason
-        self.detail = detail
+DETECTION = {"kind": _STR, "bearing_rad": _NUM, "range_m": _NUM}
 
 
 def encode(kind: str, fields: dict[str, Any]) -> bytes:
@@ -119,86 +121,101 @@ def encode(kind: str, fields: dict[str, Any]) -> bytes:
 
 
 def encode_many(kind: str, items: list[dict[str, Any]]) -> bytes:
-    """One message as a map, several as an array of maps (events and raw events travel so)."""
+    """One message as a map, several as an array of maps (events and raw reports travel so)."""
     messages = [{"v": SCHEMA_VERSION, **e} for e in items]
     for m in messages:
         check(kind, m)
     return msgpack.packb(messages[0] if len(messages) == 1 else messages, use_bin_type=True)
 
 
+def encode_array(kind: str, items: list[dict[str, Any]]) -> bytes:
+    """Messages as an array, even one alone (the event log's replies tell events from records so)."""
+    messages = [{"v": SCHEMA_VERSION, **e} for e in items]
+    for m in messages:
+        check(kind, m)
+    return msgpack.packb(messages, use_bin_type=True)
+
+
 def decode(kind: str, payload: bytes) -> dict[str, Any]:
-    message = _unpack(payload)
+    message = unpack(payload)
     check(kind, message)
     return message
 
 
 def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
-    """A map or an array of maps; the whole payload is rejected on any error. (The estimator's hot
-    path parses events to columns in C, `protocol.event_columns`, and comes here for what it refuses.)"""
-    data = _unpack(payload)
+    """A map or an array of maps; the whole payload is refused on any error."""
+    data = unpack(payload)
     messages = data if isinstance(data, list) else [data]
     if len(messages) > MAX_EVENTS_PER_MESSAGE:
-        raise DecodeError("oversized", f"{len(messages)} messages in one payload")
+        raise Rejected(Reason.OVERSIZED, f"{len(messages)} messages in one payload")
     for m in messages:
         check(kind, m)
     return messages
 
 
-# per kind: (field, accepted types, whether the value nests numbers that must be finite)
-_PLANS = {
-    kind: tuple((name, types, any(t in (list, dict) for t in types)) for name, types in schema.items())
-    for kind, schema in SCHEMAS.items()
-}
-
-
 def check(kind: str, message: Any) -> None:
     if not isinstance(message, dict):
-        raise DecodeError("not_a_map", f"a {kind} message must be a map, got {type(message).__name__}")
-    if message.get("v") != SCHEMA_VERSION:
-        raise DecodeError("version", f"{kind} schema version {message.get('v')!r}, expected {SCHEMA_VERSION}")
-    for name, types, nested in _PLANS[kind]:  # the hot path of every agent: keep it lean
+        raise Rejected(Reason.NOT_A_MAP, f"a {kind} message must be a map, got {type(message).__name__}")
+    version = message.get("v")
+    if version.__class__ is not int or version != SCHEMA_VERSION:
+        raise Rejected(Reason.VERSION, f"{kind} schema version {version!r:.40}, expected {SCHEMA_VERSION}")
+    for name, spec in SCHEMAS[kind].items():  # the hot path of every agent: keep it lean
         value = message.get(name, _MISSING)
         if value is _MISSING:
-            raise DecodeError("missing_field", f"{kind} message lacks {name!r}")
-        if value.__class__ is bool or not isinstance(value, types):
-            raise DecodeError(
-                "bad_field", f"{kind}.{name} must be {'/'.join(t.__name__ for t in types)}, got {type(value).__name__}"
-            )
-        if (nested and not _finite(value)) or (value.__class__ is float and not math.isfinite(value)):
-            raise DecodeError("nan", f"{kind}.{name} holds NaN or infinity")
+            if spec.optional:
+                continue
+            raise Rejected(Reason.MISSING_FIELD, f"{kind} message lacks {name!r}")
+        if value.__class__ is bool or not isinstance(value, spec.types):
+            wanted = "/".join(t.__name__ for t in spec.types)
+            raise Rejected(Reason.BAD_FIELD, f"{kind}.{name} must be {wanted}, got {type(value).__name__}")
+        if (spec.nested and not _finite_nested(value)) or (value.__class__ is float and not math.isfinite(value)):
+            raise Rejected(Reason.NAN, f"{kind}.{name} holds NaN or infinity")
+
+
+_MISSING = object()
 
 
 def decode_sensor(name: str, payload: bytes) -> dict[str, Any]:
     """A sensor reading; numeric vectors must hold numbers, camera detections their three fields."""
     if name not in SENSORS:
-        raise DecodeError("unknown_sensor", f"{name!r} is not one of {SENSORS}")
+        raise Rejected(Reason.BAD_KEY, f"{name!r:.40} is not one of {SENSORS}")
     message = decode(name, payload)
     for field in ("angles_rad", "ranges_m"):
         values = message.get(field, [])
         if not all(isinstance(x, int | float) and not isinstance(x, bool) for x in values):
-            raise DecodeError("bad_field", f"{name}.{field} must hold numbers")
+            raise Rejected(Reason.BAD_FIELD, f"{name}.{field} must hold numbers")
     if name == "sonar" and len(message["angles_rad"]) != len(message["ranges_m"]):
-        raise DecodeError("bad_field", "sonar angles_rad and ranges_m differ in length")
+        raise Rejected(Reason.BAD_FIELD, "sonar angles_rad and ranges_m differ in length")
     for detection in message.get("detections", []):
         if not isinstance(detection, dict):
-            raise DecodeError("bad_field", "camera detections must be maps")
+            raise Rejected(Reason.BAD_FIELD, "camera detections must be maps")
         for field, types in DETECTION.items():
             value = detection.get(field)
             if isinstance(value, bool) or not isinstance(value, types):
-                raise DecodeError("bad_field", f"camera detection {field!r} missing or not {types[0].__name__}")
+                raise Rejected(Reason.BAD_FIELD, f"camera detection {field!r} missing or not {types[0].__name__}")
+        if not all(math.isfinite(detection[f]) for f in ("bearing_rad", "range_m")):
+            raise Rejected(Reason.NAN, "camera detection holds NaN or infinity")
     return message
 
 
-def _unpack(payload: bytes) -> Any:
+def unpack(payload: bytes) -> Any:
+    """Msgpack to Python values, bounded in size; `Rejected` if it is not msgpack."""
     if len(payload) > MAX_PAYLOAD_BYTES:
-        raise DecodeError("oversized", f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
+        raise Rejected(Reason.OVERSIZED, f"{len(payload)} bytes > {MAX_PAYLOAD_BYTES}")
     try:
         return msgpack.unpackb(payload, raw=False, strict_map_key=False)
-    except (msgpack.UnpackException, ValueError, TypeError) as exc:
-        raise DecodeError("not_msgpack", str(exc) or type(exc).__name__) from exc
+    except (msgpack.UnpackException, ValueError, TypeError, RecursionError) as exc:
+        raise Rejected(Reason.NOT_MSGPACK, str(exc)[:200] or type(exc).__name__) from None
 
 
 _PLAIN = (int, str, bool, type(None))  # nothing in them can be NaN
+
+
+def _finite_nested(value: Any) -> bool:
+    try:
+        return _finite(value)
+    except RecursionError:  # nested deeper than anything lmid sends
+        raise Rejected(Reason.BAD_FIELD, "values nested too deeply") from None
 
 
 def _finite(value: Any) -> bool:

@@ -1,98 +1,351 @@
-"""The durable event log on the robot's side: every generated event, in seq order, on disk.
+"""The durable event log on the robot's side: the source of truth of a robot's event sequence.
 
-Records are msgpack event maps appended to one file. Each batch is committed (flushed to the
-OS) before its events are published, so a killed process loses nothing it published; `fsync_interval_s`
-bounds what a power cut could lose. On open, the file is scanned: the last seq and the DFSA state
-are recovered, so a restarted generator continues the sequence, and a torn final record (a kill
-in mid-write) is cut off. `read_after(seq)` serves replays to estimators that missed events;
-`scan(path)` reads a log without touching it (`lmid plot convergence` reads a live one so).
+One file per robot, `<robot>.events`: a header, then records, each framed as
+
+    magic (2 bytes) | length (u32) | CRC-32 of the payload (u32) | payload (msgpack map)
+
+A record is an event (the map as published, with its seq), a declared gap (`first`..`last`: seqs
+that name no event anyone can give), or a policy record (the disabled pairs of a policy version the
+robot acknowledged, so that a log replayed from scratch still says what was censored).
+
+What it guarantees:
+- **Nothing published is lost by a killed process.** Each batch is flushed to the OS before its
+  events are published (`commit`), and fsynced every `fsync_interval_s`.
+- **A flipped or torn record is found, never read as an event.** On open the file is scanned and
+  every record's CRC checked. A bad stretch in the middle is skipped, its seqs become a declared gap
+  ("corrupt"); a bad tail is cut off.
+- **A seq never names two different events.** Seqs are handed out against a reservation kept in
+  `<robot>.seq` (written atomically, fsynced, with a checksum) before any of them is used, in blocks
+  of `reserve_block`. After an unclean stop the seqs between the log's last one and the reservation
+  may have been published before the log lost them (a power cut, a truncated file), so they become a
+  declared gap ("unlogged") and the sequence resumes after it. A clean `close` shrinks the
+  reservation to the last seq, so a clean restart leaves no gap. A missing or damaged reservation
+  file beside a non-empty log is answered with a jump of `LOST_RESERVATION_JUMP` seqs.
+- **One writer.** The log is locked (`<robot>.events.lock`, flock) for as long as it is open; a
+  second writer gets `LogLocked`.
+
+`read_after(seq, limit)` serves replays; `scan(path)` reads a log without touching it.
 """
 
 from __future__ import annotations
 
+import bisect
 import os
+import struct
+import zlib
 from array import array
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import msgpack
 
+from protocol.durable import DirectoryLock, Locked, write_atomic
+from protocol.errors import LmidError
+from protocol.messages import SCHEMA_VERSION
 
-def scan(path: Path) -> Iterator[tuple[int, int, dict[str, Any]]]:
-    """(start, end, record) of every whole record of a log, read-only; stops at a torn tail."""
-    with open(path, "rb") as f:
-        unpacker = msgpack.Unpacker(f, raw=False)
-        start = 0
-        while True:
-            try:
-                record = unpacker.unpack()
-            except (msgpack.OutOfData, msgpack.UnpackException, ValueError):
-                return
-            end = unpacker.tell()
-            yield start, end, record
-            start = end
+HEADER = b"LMIDLOG\x02"
+MAGIC = b"\xd5\x4c"
+FRAME = struct.Struct("<2sII")  # magic, payload length, CRC-32 of the payload
+MAX_RECORD_BYTES = 1 << 20
+RESERVE_BLOCK = 256
+LOST_RESERVATION_JUMP = 1_000_000
+
+
+class LogError(LmidError):
+    """An event log that cannot be used as it is."""
+
+
+class LogLocked(LogError):
+    """Another process has this log open for writing."""
+
+
+@dataclass(frozen=True)
+class Record:
+    """One record of a log: kind "event", "gap" or "policy", its map, and where it lies in the file."""
+
+    kind: str
+    fields: dict[str, Any]
+    start: int
+    end: int
+
+
+def _kind(fields: Any) -> str | None:
+    if not isinstance(fields, dict):
+        return None
+    if "seq" in fields:
+        return "event" if isinstance(fields["seq"], int) else None
+    if "first" in fields:
+        return "gap" if isinstance(fields["first"], int) and isinstance(fields.get("last"), int) else None
+    if "version" in fields:
+        return "policy"
+    return None
+
+
+def frame(fields: dict[str, Any]) -> bytes:
+    payload = msgpack.packb(fields, use_bin_type=True)
+    return FRAME.pack(MAGIC, len(payload), zlib.crc32(payload)) + payload
+
+
+def _read_frame(data: bytes | memoryview, at: int) -> tuple[Any, int] | None:
+    """The record at `at` and where the next one starts, or None if none whole and sound starts there."""
+    if len(data) - at < FRAME.size:
+        return None
+    magic, size, crc = FRAME.unpack_from(data, at)
+    end = at + FRAME.size + size
+    if magic != MAGIC or size > MAX_RECORD_BYTES or end > len(data):
+        return None
+    payload = bytes(data[at + FRAME.size : end])
+    if zlib.crc32(payload) != crc:
+        return None
+    try:
+        fields = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except (msgpack.UnpackException, ValueError):
+        return None
+    return (fields, end) if _kind(fields) else None
+
+
+def scan(path: Path) -> Iterator[Record]:
+    """Every sound record of a log, in file order, read-only; bad stretches are skipped."""
+    data = path.read_bytes()
+    if data.startswith(HEADER):
+        at = len(HEADER)
+    elif data[:1] in (b"\x87", b"\x88"):  # a bare msgpack map: the format before records were framed
+        raise LogError(f"{path} was written by an older lmid (format 1): move it away to start a new log")
+    else:  # a damaged header, or not a log at all: whatever sound records it holds still count
+        at = _resync(data, 0)
+    while at < len(data):
+        found = _read_frame(data, at)
+        if found is None:
+            at = _resync(data, at + 1)
+            continue
+        fields, end = found
+        yield Record(_kind(fields) or "", fields, at, end)
+        at = end
+
+
+def _resync(data: bytes, at: int) -> int:
+    """The start of the next sound record after a bad stretch (len(data) if there is none)."""
+    while True:
+        at = data.find(MAGIC, at)
+        if at < 0:
+            return len(data)
+        if _read_frame(data, at) is not None:
+            return at
+        at += 1
+
+
+def _reservation_path(path: Path) -> Path:
+    return path.with_suffix(".seq")
+
+
+def read_reservation(path: Path) -> int | None:
+    """The reserved seq of a log, or None if its file is missing or damaged."""
+    try:
+        data = _reservation_path(path).read_bytes()
+    except OSError:
+        return None
+    if len(data) != 12:
+        return None
+    reserved, crc = struct.unpack("<qI", data)
+    return reserved if zlib.crc32(data[:8]) == crc and reserved >= 0 else None
+
+
+def _write_reservation(path: Path, reserved: int) -> None:
+    head = struct.pack("<q", reserved)
+    write_atomic(_reservation_path(path), head + struct.pack("<I", zlib.crc32(head)))
 
 
 class EventLog:
-    """Append-only, seq-indexed log of event maps."""
+    """Append-only, seq-indexed log of one robot's events, gaps and policy records."""
 
-    def __init__(self, path: Path, fsync_interval_s: float = 0.2) -> None:
+    def __init__(
+        self, path: Path, robot: str, fsync_interval_s: float = 0.2, reserve_block: int = RESERVE_BLOCK
+    ) -> None:
         self.path = path
+        self.robot = robot
         self.fsync_interval_s = fsync_interval_s
-        self.offsets = array("q")  # offsets[k] is where the event with seq k + 1 starts
+        self.reserve_block = reserve_block
+        self.offsets = array("q")  # offsets[k]: the record of seq k + 1 (a gap's seqs all point at it)
+        self.gaps: dict[int, dict[str, Any]] = {}  # first seq → gap map, of every gap in the log
+        self._gap_starts: list[int] = []
+        self.policies: dict[int, dict[str, Any]] = {}  # version → policy record
         self.last_event: dict[str, Any] | None = None
+        self.last_origin: tuple[int, int] | None = None  # (epoch, rseq) of the last raw report logged
+        self.declared: list[dict[str, Any]] = []  # gaps this open found and declared
         path.parent.mkdir(parents=True, exist_ok=True)
-        self._recover()
-        self._file = open(path, "ab")  # noqa: SIM115 - lives as long as the log
-        self._last_sync = 0.0
+        try:
+            self._lock = DirectoryLock(path.with_name(path.name + ".lock"), str(path))
+        except Locked as exc:
+            raise LogLocked(f"{exc}: only one event generator may write a robot's log") from None
+        try:
+            self._recover()
+            self._file: BinaryIO = open(path, "ab")  # noqa: SIM115 - lives as long as the log
+            self._last_sync, self._synced_at = 0.0, -1
+            self._resume()
+        except BaseException:
+            self._lock.close()
+            raise
 
     @property
     def last_seq(self) -> int:
         return len(self.offsets)
 
+    # -- opening -------------------------------------------------------------------------------
     def _recover(self) -> None:
-        if not self.path.exists():
+        if not self.path.exists() or self.path.stat().st_size == 0:
+            with open(self.path, "wb") as f:
+                f.write(HEADER)
+            self._sound_end = len(HEADER)
             return
-        good = 0
-        for offset, end, record in scan(self.path):
-            self.offsets.append(offset)
-            good = end
-            self.last_event = record
-        if good < self.path.stat().st_size:
+        good = len(HEADER)
+        for record in scan(self.path):
+            if record.start > good and record.kind in ("event", "gap"):
+                first = int(record.fields["seq"] if record.kind == "event" else record.fields["first"])
+                if first > self.last_seq + 1:  # a bad stretch before this record hid these seqs
+                    self.declared.append(self._index_gap(self._gap(self.last_seq + 1, first - 1, "corrupt", 0.0), -1))
+            self._index(record)
+            good = record.end
+        self._sound_end = good
+        if good < self.path.stat().st_size:  # a torn or damaged tail: cut it off
             os.truncate(self.path, good)
 
+    def _index(self, record: Record) -> None:
+        fields = record.fields
+        if record.kind == "policy":
+            self.policies[int(fields["version"])] = fields
+            return
+        first = int(fields["seq"] if record.kind == "event" else fields["first"])
+        if first != self.last_seq + 1:  # out of order: damaged in a way the CRC cannot see; skip it
+            return
+        if record.kind == "event":
+            self.offsets.append(record.start)
+            self._took(fields)
+        elif int(fields["last"]) >= first:
+            self._index_gap(fields, record.start)
+
+    def _gap(self, first: int, last: int, reason: str, t: float) -> dict[str, Any]:
+        return {"v": SCHEMA_VERSION, "robot": self.robot, "first": first, "last": last, "reason": reason, "t": t}
+
+    def _index_gap(self, gap: dict[str, Any], offset: int) -> dict[str, Any]:
+        """Index a gap's seqs (`offset`: its record, or −1 for a stretch found damaged on open)."""
+        self.gaps[int(gap["first"])] = gap
+        self._gap_starts.append(int(gap["first"]))
+        self.offsets.extend([offset] * (int(gap["last"]) - int(gap["first"]) + 1))
+        return gap
+
+    def _resume(self) -> None:
+        """Declare the seqs an unclean stop may have used, and reserve the next block."""
+        reserved = found = read_reservation(self.path)
+        if reserved is None and self.last_seq > 0:
+            reserved = self.last_seq + LOST_RESERVATION_JUMP
+            reason = "reservation_lost"
+        else:
+            reason = "unlogged"
+        if reserved is not None and reserved > self.last_seq:
+            self.declare_gap(self.last_seq + 1, reserved, reason, 0.0)
+        self.commit(0.0, force_sync=True)
+        self._reserved = self.last_seq  # nothing beyond is used yet: the first append reserves
+        if found != self.last_seq:
+            _write_reservation(self.path, self._reserved)
+
+    # -- writing -------------------------------------------------------------------------------
     def append(self, events: list[dict[str, Any]]) -> None:
         """Write events whose seqs continue the log; `commit` before publishing them."""
-        position = self._file.tell()
+        if events and events[-1]["seq"] > self._reserved:  # reserve durably before any of them is used
+            self._reserved = events[-1]["seq"] + self.reserve_block
+            _write_reservation(self.path, self._reserved)
         for event in events:
             if event["seq"] != self.last_seq + 1:
-                raise ValueError(f"event log {self.path}: seq {event['seq']} after {self.last_seq}")
-            record = msgpack.packb(event, use_bin_type=True)
-            self.offsets.append(position)
-            position += len(record)
-            self._file.write(record)
-            self.last_event = event
+                raise LogError(f"event log {self.path}: seq {event['seq']} after {self.last_seq}")
+            self.offsets.append(self._file.tell())
+            self._file.write(frame(event))
+            self._took(event)
 
-    def commit(self, now: float) -> None:
-        """Flush to the OS (survives a killed process) and fsync when `fsync_interval_s` is due."""
+    def _took(self, event: dict[str, Any]) -> None:
+        self.last_event = event
+        if isinstance(event.get("raw_epoch"), int) and isinstance(event.get("raw_rseq"), int):
+            self.last_origin = (event["raw_epoch"], event["raw_rseq"])
+
+    def declare_gap(self, first: int, last: int, reason: str, t: float) -> dict[str, Any]:
+        """Record that seqs `first`..`last` name no event this log can give."""
+        if first != self.last_seq + 1 or last < first:
+            raise LogError(f"event log {self.path}: gap {first}..{last} after {self.last_seq}")
+        gap = self._gap(first, last, reason, t)
+        offset = self._file.tell()
+        self._file.write(frame(gap))
+        self.declared.append(self._index_gap(gap, offset))
+        return gap
+
+    def record_policy(self, version: int, disabled: list[list[str]], t: float) -> bool:
+        """Keep the disabled pairs of a policy version (once per version); whether it was new."""
+        if version in self.policies:
+            return False
+        record = {"v": SCHEMA_VERSION, "robot": self.robot, "version": version, "t": t, "disabled": disabled}
+        self._file.write(frame(record))
+        self.policies[version] = record
+        return True
+
+    def commit(self, now: float, force_sync: bool = False) -> None:
+        """Flush to the OS (survives a killed process) and fsync when `fsync_interval_s` is due (and
+        something was written since the last fsync)."""
         self._file.flush()
-        if now - self._last_sync >= self.fsync_interval_s:
+        unsynced = self._file.tell() != self._synced_at
+        if force_sync or (unsynced and now - self._last_sync >= self.fsync_interval_s):
             os.fsync(self._file.fileno())
-            self._last_sync = now
+            self._last_sync, self._synced_at = now, self._file.tell()
 
-    def read_after(self, seq: int, limit: int) -> list[dict[str, Any]]:
-        """Up to `limit` events with seq > `seq`, in order."""
+    # -- reading -------------------------------------------------------------------------------
+    def read_after(self, seq: int, limit: int) -> list[Record]:
+        """Up to `limit` seqs after `seq`, in order: event records, and a gap record once for a gap
+        (counting its seqs); then the policy records the events' versions name, ahead of them."""
         start = max(seq, 0)
         if start >= self.last_seq or limit <= 0:
             return []
         self._file.flush()
-        with open(self.path, "rb") as f:
-            f.seek(self.offsets[start])
-            unpacker = msgpack.Unpacker(f, raw=False)
-            return [unpacker.unpack() for _ in range(min(limit, self.last_seq - start))]
+        out: list[Record] = []
+        stop = min(self.last_seq, start + limit)
+        low = next((self.offsets[k] for k in range(start, stop) if self.offsets[k] >= 0), None)
+        high = next((self.offsets[k] for k in range(stop, self.last_seq) if self.offsets[k] >= 0), None)
+        data = b""
+        if low is not None:
+            with open(self.path, "rb") as f:
+                f.seek(low)
+                data = f.read() if high is None else f.read(high - low)
+        k = start
+        while k < stop:
+            gap = self._gap_at(k + 1)
+            if gap is not None:
+                out.append(Record("gap", gap, self.offsets[k], self.offsets[k]))
+                k = int(gap["last"])
+                continue
+            offset = self.offsets[k]
+            found = _read_frame(data, offset - (low or 0))
+            if found is None:  # damaged since it was opened: that seq is lost now
+                raise LogError(f"event log {self.path}: the record of seq {k + 1} is damaged")
+            out.append(Record("event", found[0], offset, offset + found[1] - (offset - (low or 0))))
+            k += 1
+        versions = {int(r.fields["policy"]) for r in out if r.kind == "event"}
+        policies = [Record("policy", self.policies[v], -1, -1) for v in sorted(versions) if v in self.policies]
+        return policies + out
+
+    def _gap_at(self, seq: int) -> dict[str, Any] | None:
+        k = bisect.bisect_right(self._gap_starts, seq) - 1
+        if k < 0:
+            return None
+        gap = self.gaps[self._gap_starts[k]]
+        return gap if gap["first"] <= seq <= gap["last"] else None
 
     def close(self) -> None:
-        self._file.flush()
-        os.fsync(self._file.fileno())
-        self._file.close()
+        """Flush, fsync, shrink the reservation to the last seq (a clean stop), and unlock. Twice is once."""
+        if self._file.closed:
+            return
+        try:
+            self._file.flush()
+            os.fsync(self._file.fileno())
+            self._file.close()
+            if self._reserved != self.last_seq:
+                _write_reservation(self.path, self.last_seq)
+        finally:
+            self._lock.close()

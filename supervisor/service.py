@@ -24,7 +24,7 @@ import numpy as np
 
 from estimator.stopping import StoppingConfig, perron_frobenius_n_stop
 from estimator.uncertainty import dirichlet_draws
-from protocol.errors import InputError
+from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant
 from supervisor.confident import confident_policy
 from supervisor.optimal import synthesize
@@ -96,13 +96,13 @@ class SupervisorCore:
     def _pi_tilde(self, estimate: dict[str, Any]) -> np.ndarray:
         plant = self.plant
         if estimate["states"] != list(plant.state_names) or estimate["events"] != list(plant.event_names):
-            raise InputError("plant_mismatch: the estimate's states or events differ from the supervisor's plant")
+            raise Rejected(Reason.PLANT_MISMATCH, "the estimate's states or events differ from the supervisor's plant")
         try:
             pi = np.array(estimate["pi_tilde"], dtype=float)
         except (TypeError, ValueError) as exc:
-            raise InputError(f"bad_field: pi_tilde is not a numeric matrix ({exc})") from None
+            raise Rejected(Reason.BAD_FIELD, f"pi_tilde is not a numeric matrix ({exc})") from None
         if pi.shape != plant.delta.shape or (pi < 0).any() or (pi[~plant.defined] != 0).any():
-            raise InputError(f"bad_field: pi_tilde of shape {pi.shape} does not fit the plant")
-        if (pi.sum(axis=1) >= 1.0).any():
-            raise InputError("bad_field: a row of pi_tilde sums to 1 or more")
+            raise Rejected(Reason.BAD_FIELD, f"pi_tilde of shape {pi.shape} does not fit the plant")
+        if not np.isfinite(pi).all() or (pi.sum(axis=1) >= 1.0).any():
+            raise Rejected(Reason.BAD_FIELD, "a row of pi_tilde sums to 1 or more")
         return pi

@@ -13,7 +13,7 @@ from agents.runtime import ZenohSettings, open_bus
 from estimator import checkpoint
 from protocol import keys, messages
 from protocol.plant_io import load_plant, plant_fingerprint
-from robot_sim.eventlog import EventLog
+from robot_sim.eventlog import scan
 from tests.integration.processes import LMID, Agents, free_endpoint, wait_until
 
 
@@ -39,12 +39,16 @@ class Client:
 
 def log_counts(path: Path) -> np.ndarray:
     plant = load_plant("pioneer-2at")
-    log = EventLog(path)
     counts = np.zeros(plant.delta.shape, dtype=np.int64)
-    for e in log.read_after(0, log.last_seq):
-        counts[plant.state_index[e["state"]], plant.event_index[e["event"]]] += 1
-    log.close()
+    for record in scan(path):
+        if record.kind == "event":
+            e = record.fields
+            counts[plant.state_index[e["state"]], plant.event_index[e["event"]]] += 1
     return counts
+
+
+def log_last_seq(path: Path) -> int:
+    return max((r.fields.get("seq", r.fields.get("last", 0)) for r in scan(path) if r.kind != "policy"), default=0)
 
 
 @pytest.fixture
@@ -99,20 +103,33 @@ def test_nothing_lost_through_kill9_late_start_and_router_restart(agents, tmp_pa
     assert agents.stop("estimator") == 0
     assert agents.stop("eventgen") == 0
     plant = load_plant("pioneer-2at")
-    saved = checkpoint.load(tmp_path / "state" / "estimator-pioneer-2at.ckpt", plant_fingerprint(plant))
+    saved = checkpoint.load(tmp_path / "state" / "estimator-pioneer-2at.ckpt", plant, plant_fingerprint(plant))
     track = saved["robots"]["r1"]
     counted = sum(np.array(v, dtype=np.int64).reshape(17, 22) for v in track["by_version"].values())
     np.testing.assert_array_equal(counted, log_counts(tmp_path / "events" / "r1.events"))
-    assert track["last_seq"] == EventLog(tmp_path / "events" / "r1.events").last_seq > 1000
+    assert track["last_seq"] == log_last_seq(tmp_path / "events" / "r1.events") > 1000
 
 
-def test_up_runs_everything_and_leaves_no_process_behind(tmp_path):
+def test_up_runs_everything_and_stops_cleanly_leaving_no_process_behind(tmp_path):
+    """Every agent for 3 robots counts and supervises; SIGTERM stops them all, agents first, exit 0."""
     endpoint = free_endpoint()
-    argv = (*LMID, "up", "--robots", "3", "--duration-s", "8", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
+    argv = (*LMID, "up", "--robots", "3", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
     up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    output, _ = up.communicate(timeout=90)
+    with open_bus(ZenohSettings((endpoint,), connect_timeout_s=60)) as bus:
+        client = Client(bus)
+        bus.subscribe("lmid/*/estimate/mu")
+        bus.subscribe("lmid/*/policy/active")
+
+        def counting_and_supervised() -> bool:
+            mus = [client.value(keys.estimate(r, "mu"), "mu") for r in ("r1", "r2", "r3")]
+            acks = [client.value(keys.policy_active(r), "policy_active") for r in ("r1", "r2", "r3")]
+            return all(m and m["n_events"] > 100 for m in mus) and all(acks)
+
+        wait_until(counting_and_supervised, 120, "every robot to be counted and under a policy")
+    up.terminate()
+    output, _ = up.communicate(timeout=60)
     assert up.returncode == 0, output
-    assert "events counted over 3 robot(s)" in output
+    assert "events counted over 3 robot(s)" in output and "problem" not in output
     counted = int(output.split(" events counted")[0].rsplit(" ", 1)[-1])
     assert counted > 300
     logs = sorted(p.name for p in (tmp_path / "s" / "logs").iterdir())
@@ -135,7 +152,7 @@ def test_up_runs_the_physics_robot_end_to_end(tmp_path, pioneer):
     output, _ = up.communicate(timeout=90)
     assert up.returncode == 0, output
     counted = int(output.split(" events counted")[0].rsplit(" ", 1)[-1])
-    events = [record for _, _, record in scan(state / "events" / "r1.events")]
+    events = [r.fields for r in scan(state / "events" / "r1.events") if r.kind == "event"]
     assert counted >= 20 and len(events) >= counted
     assert [e["seq"] for e in events] == list(range(1, len(events) + 1))
     current = pioneer.state_names[pioneer.initial]
@@ -158,50 +175,3 @@ def children_of(up_pid: int) -> list[int]:
             if marker in environ.split(b"\0"):
                 found.append(int(entry))
     return found
-
-
-def test_malformed_payloads_over_zenoh_are_counted_and_the_agents_keep_running(agents, tmp_path):
-    endpoint = free_endpoint()
-    connect = ("--connect", endpoint)
-    agents.start("router", "router", "--listen", endpoint)
-    agents.start("estimator", "estimator", "--robots", "r1", "--state-dir", str(tmp_path / "state"), *connect)
-    agents.start("supervisor", "supervisor", "--robots", "r1", *connect)
-    garbage = [
-        ("lmid/r1/events", b"\xc1", "estimator", "not_msgpack"),
-        ("lmid/r1/events", b"\x81\xa1v\x07", "estimator", "version"),
-        ("lmid/r1/events", b"\x00" * (messages.MAX_PAYLOAD_BYTES + 10), "estimator", "oversized"),
-        ("lmid/r1/events/head", b"\x90", "estimator", "not_a_map"),
-        ("lmid/r1/estimate/pi_tilde", b"\xc1", "supervisor", "not_msgpack"),
-    ]
-    with open_bus(ZenohSettings((endpoint,))) as bus:
-        bus.subscribe(keys.diagnostics("r1"))
-        for agent in ("estimator", "supervisor"):  # tokens are declared after the subscriptions
-            wait_until(lambda agent=agent: bus.alive(keys.alive("r1", agent)), 30, f"the {agent} to subscribe")
-        for key, payload, _, _ in garbage:
-            bus.publish(key, payload)
-        seen: dict[tuple[str, str], int] = {}
-
-        def all_counted() -> bool:
-            while (sample := bus.poll(0)) is not None:
-                report = messages.decode("diagnostics", sample.payload)
-                for reason, count in report["counts"].items():
-                    seen[report["agent"], reason] = max(seen.get((report["agent"], reason), 0), count)
-            return all(seen.get((agent, reason), 0) >= 1 for _, _, agent, reason in garbage)
-
-        wait_until(all_counted, 30, "every malformed payload to be counted on diagnostics")
-        assert agents.processes["estimator"].poll() is None and agents.processes["supervisor"].poll() is None
-    assert agents.stop("estimator") == 0 and agents.stop("supervisor") == 0
-
-
-def test_up_stops_cleanly_on_sigterm(tmp_path):
-    endpoint = free_endpoint()
-    argv = (*LMID, "up", "--robots", "2", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
-    up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    with open_bus(ZenohSettings((endpoint,))) as bus:
-        bus.subscribe("lmid/*/estimate/mu")
-        wait_until(lambda: bus.poll(0.1), 60, "the first estimate")
-    up.terminate()
-    output, _ = up.communicate(timeout=60)
-    assert up.returncode == 0, output
-    assert "stopped after" in output and "problem" not in output
-    assert children_of(up.pid) == []

@@ -24,3 +24,22 @@ def events_from(plant, robot, rng, n, enabled=None, policy=0, start_seq=1, start
         }
         for k, (s, e) in enumerate(zip(states.tolist(), evs.tolist(), strict=True))
     ]
+
+
+def columns_of(plant, events):
+    """Event maps of one robot as the columns the estimator counts (each checked by the reference path)."""
+    from protocol import messages
+    from protocol.event_columns import EventColumns, event_rows
+
+    rows = []
+    for k in range(0, len(events), 10_000):  # payloads of a size the wire allows
+        rows += event_rows(plant, messages.encode_array("event", events[k : k + 10_000]), events[0]["robot"])
+    return EventColumns.of_rows(rows)
+
+
+def ingest(core, events, trusted=False):
+    """Count event maps of any robots, robot by robot in order of first appearance; the results by robot."""
+    by_robot: dict[str, list] = {}
+    for event in events:
+        by_robot.setdefault(event["robot"], []).append(event)
+    return {robot: core.ingest(robot, columns_of(core.plant, group), trusted) for robot, group in by_robot.items()}

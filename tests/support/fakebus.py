@@ -1,14 +1,17 @@
 """An in-memory `Bus` for driving real agents in tests, with zenoh's matching and delivery rules.
 
 Buses joined to one `FakeNetwork` see each other's publications (and their own, as zenoh
-delivers to local subscribers); `get` calls the serving bus's handler synchronously.
+delivers to local subscribers). `get` calls the serving buses' handlers synchronously, each with
+the key it was declared for; `request` does the same but hands the replies to its callback at the
+caller's next `poll`/`drain`, as the real bus does. A bus can be cut off (`connected = False`).
 """
 
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Callable
 
-from agents.bus import Handler, Sample
+from agents.bus import AliveDone, Done, Handler, Sample, parse_parameters
 from protocol.keys import matches
 
 
@@ -30,11 +33,13 @@ class FakeBus:
     def __init__(self, network: FakeNetwork) -> None:
         self.network = network
         self.inbox: deque[Sample] = deque()
+        self.pending: deque[Callable[[], None]] = deque()  # finished requests, run at the next poll/drain
         self.subscriptions: list[str] = []
         self.handlers: list[tuple[str, Handler]] = []
         self.latest: dict[str, bytes] = {}
         self.tokens: list[str] = []
         self.connected = True
+        self.closed = False
 
     def publish(self, key: str, payload: bytes, *, latest: bool = False) -> None:
         if latest:
@@ -57,22 +62,34 @@ class FakeBus:
 
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]:
         key, _, params = selector.partition("?")
-        from agents.bus import parse_parameters
-
         replies = []
         for bus in self.network.buses:
             if not (bus.connected and self.connected):
                 continue
             replies += [Sample(k, v) for k, v in bus.latest.items() if matches(key, k)]
-            for pattern, handler in bus.handlers:
-                if matches(pattern, key) or matches(key, pattern):
-                    replies += [Sample(k, v) for k, v in handler(key, parse_parameters(params))]
+            for declared, handler in bus.handlers:
+                if matches(declared, key) or matches(key, declared):
+                    replies += [Sample(k, v) for k, v in handler(declared, parse_parameters(params))]
         return replies
 
+    def request(self, selector: str, done: Done, timeout_s: float = 2.0) -> None:
+        replies = self.get(selector, timeout_s)
+        self.pending.append(lambda: done(replies))
+
+    def alive_request(self, key: str, done: AliveDone, timeout_s: float = 1.0) -> None:
+        alive = self.alive(key)
+        self.pending.append(lambda: done(alive))
+
+    def _run_pending(self) -> None:
+        while self.pending:
+            self.pending.popleft()()
+
     def poll(self, timeout_s: float) -> Sample | None:
+        self._run_pending()
         return self.inbox.popleft() if self.inbox else None
 
     def drain(self, limit: int) -> list[Sample]:
+        self._run_pending()
         return [self.inbox.popleft() for _ in range(min(limit, len(self.inbox)))]
 
     def token(self, key: str) -> None:
@@ -80,3 +97,7 @@ class FakeBus:
 
     def alive(self, key: str) -> bool:
         return any(matches(key, t) for bus in self.network.buses if bus.connected for t in bus.tokens)
+
+    def close(self) -> None:
+        self.closed = True
+        self.network.buses.remove(self)

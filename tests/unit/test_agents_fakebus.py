@@ -10,7 +10,7 @@ from agents.eventgen import EventGenAgent, EventGenConfig
 from agents.robot import RobotAgent, RobotConfig
 from agents.supervisor import SupervisorAgent, SupervisorConfig
 from protocol import keys, messages, plant_from_mapping, plant_to_mapping
-from robot_sim.eventlog import EventLog
+from robot_sim.eventlog import scan
 from robot_sim.scenario import Scenario
 from tests.support.events import events_from
 from tests.support.fakebus import FakeNetwork
@@ -42,10 +42,7 @@ class System:
     def step(self, seconds, dt=0.01):
         for _ in range(round(seconds / dt)):
             self.now += dt
-            for agent in list(self.agents):
-                while (sample := agent.bus.poll(0)) is not None:
-                    agent.handle(sample, self.now)
-                agent.tick(self.now)
+            pump(list(self.agents), self.now)
 
     def logged(self, robot="r1"):
         return self.eventgen.generators[robot].seq
@@ -55,12 +52,25 @@ class System:
         return messages.decode(kind, samples[-1].payload) if samples else None
 
 
+V = messages.SCHEMA_VERSION
+
+
+def logged_events(path):
+    return [r.fields for r in scan(path) if r.kind == "event"]
+
+
 def log_counts(plant, path):
-    log = EventLog(path)
     counts = np.zeros(plant.delta.shape, dtype=np.int64)
-    for e in log.read_after(0, log.last_seq):
+    for e in logged_events(path):
         counts[plant.state_index[e["state"]], plant.event_index[e["event"]]] += 1
     return counts
+
+
+def pump(agents, now):
+    for agent in agents:
+        while (sample := agent.bus.poll(0)) is not None:
+            agent.handle(sample, now)
+        agent.tick(now)
 
 
 def test_the_pipeline_counts_every_generated_event_once(pioneer, tmp_path):
@@ -72,7 +82,7 @@ def test_the_pipeline_counts_every_generated_event_once(pioneer, tmp_path):
         assert track.last_seq == system.logged(robot)
         np.testing.assert_array_equal(track.counts, log_counts(pioneer, tmp_path / "events" / f"{robot}.events"))
         mu = system.latest(keys.estimate(robot, "mu"), "mu")
-        assert mu["n_events"] == system.logged(robot) and len(mu["mu"]) == 17
+        assert mu["n_events"] == system.logged(robot) and len(mu["mu"]) == 17 and mu["plant"] == "pioneer-2at"
         assert system.latest(keys.policy_active(robot), "policy_active")["version"] >= 1
     fleet = system.latest(keys.fleet_estimate("pioneer-2at", "pi_tilde"), "pi_tilde")
     assert fleet["n_events"] <= system.logged("r1") + system.logged("r2")
@@ -85,6 +95,7 @@ def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer,
     drifted[q16, pioneer.event_index["X"]], drifted[q16, pioneer.event_index["s"]] = 0.70, 0.25
     estimate = {
         "robot": "r1",
+        "plant": "pioneer-2at",
         "seq": 10**6,
         "t": 0.0,
         "theta": [0.05] * 17,
@@ -93,6 +104,8 @@ def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer,
         "pi_tilde": drifted.tolist(),
         "counts": [[0] * 22] * 17,
         "n_events": 5,
+        "concentration": [1e6] * 17,
+        "mode": "cumulative",
     }
     system.estimator.bus.subscriptions.clear()  # no live estimates: the drifted one decides
     system.supervisor.handle(Sample("lmid/r1/estimate/pi_tilde", messages.encode("pi_tilde", estimate)), system.now)
@@ -100,7 +113,7 @@ def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer,
     policy = system.latest(keys.policy("r1"), "policy")
     assert sorted(map(tuple, policy["disabled"])) == [("q14", "i"), ("q17", "i"), ("q2", "i"), ("q3", "i")]
     assert system.latest(keys.policy_active("r1"), "policy_active")["version"] == policy["version"]
-    log = EventLog(tmp_path / "events" / "r1.events").read_after(0, 10**6)
+    log = logged_events(tmp_path / "events" / "r1.events")
     after = [e for e in log if e["policy"] == policy["version"]]
     assert len(after) > 200
     assert not [e for e in after if e["event"] == "i" and e["state"] in ("q2", "q3", "q14", "q17")]
@@ -111,7 +124,7 @@ def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer,
     [
         ("lmid/r1/events", b"\xc1", "not_msgpack"),
         ("lmid/r1/events", msgpack.packb({"v": 7}), "version"),
-        ("lmid/r1/events", msgpack.packb({"v": 1, "robot": "r1"}), "missing_field"),
+        ("lmid/r1/events", msgpack.packb({"v": V, "robot": "r1"}), "missing_field"),
         (
             "lmid/r1/events",
             messages.encode_many(
@@ -124,7 +137,7 @@ def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer,
             "lmid/r1/events",
             msgpack.packb(
                 {
-                    "v": 1,
+                    "v": V,
                     "robot": "r1",
                     "seq": 1,
                     "t": float("nan"),
@@ -139,8 +152,8 @@ def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer,
         ("lmid/r1/events", b"\x00" * (messages.MAX_PAYLOAD_BYTES + 1), "oversized"),
         (
             "lmid/r1/policy",
-            msgpack.packb({"v": 1, "robot": "r1", "version": 1, "t": 0.0, "disabled": [["q0", "zz"]], "based_on": 0}),
-            "unknown_pair",
+            msgpack.packb({"v": V, "robot": "r1", "version": 1, "t": 0.0, "disabled": [["q0", "zz"]], "based_on": 0}),
+            "unknown_event",
         ),
         ("lmid/r1/events/head", b"not msgpack at all \xc1", "not_msgpack"),
         (
@@ -160,13 +173,16 @@ def test_malformed_input_to_the_estimator_is_counted_and_changes_nothing(pioneer
     system.estimator.tick(system.now)
     assert system.estimator.diagnostics.counts["r1"][reason] == 1
     np.testing.assert_array_equal(system.estimator.core.robots["r1"].counts, before)
+    report = messages.decode("diagnostics", system.network.on(keys.diagnostics("r1", "estimator"))[-1].payload)
+    assert report["counts"][reason] == 1 and report["agent"] == "estimator"
     system.step(1.0)  # and it keeps running
     assert system.estimator.core.robots["r1"].last_seq == system.logged()
 
 
 def test_in_one_burst_a_bad_payload_is_refused_alone_and_the_good_ones_count(pioneer, tmp_path):
     estimator = EstimatorAgent(EstimatorConfig(("r1",), tmp_path), FakeNetwork().bus(), pioneer)
-    estimator.verified.add("r1")  # no robot answers the plant query here
+    estimator.admitted.add("r1")  # no robot answers the plant query here
+    estimator.core.track("r1")
     events = events_from(pioneer, "r1", np.random.default_rng(0), 5)
     one, two, _, four, five = (messages.encode_many("event", [e]) for e in events)
     three = messages.encode_many("event", [{**events[2], "note": "a field the parser leaves to the reference"}])
@@ -182,6 +198,8 @@ def test_in_one_burst_a_bad_payload_is_refused_alone_and_the_good_ones_count(pio
 def test_a_status_on_its_timer_does_not_hold_back_the_next_events_estimate(pioneer, tmp_path):
     network = FakeNetwork()
     estimator = EstimatorAgent(EstimatorConfig(("r1",), tmp_path, publish_interval_s=0.005), network.bus(), pioneer)
+    estimator.admitted.add("r1")
+    estimator.core.track("r1")
     sender = network.bus()
     events = events_from(pioneer, "r1", np.random.default_rng(0), 3)
     for event, now in zip(events, (1000.0, 1000.05, 1000.101), strict=True):
@@ -200,7 +218,8 @@ def test_a_status_on_its_timer_does_not_hold_back_the_next_events_estimate(pione
 def test_mu_goes_out_first_and_the_rest_of_its_estimate_at_the_next_tick_before_new_counts(pioneer, tmp_path):
     network = FakeNetwork()
     estimator = EstimatorAgent(EstimatorConfig(("r1",), tmp_path), network.bus(), pioneer)
-    estimator.verified.add("r1")
+    estimator.admitted.add("r1")
+    estimator.core.track("r1")
     first, second = (
         messages.encode_many("event", [e]) for e in events_from(pioneer, "r1", np.random.default_rng(0), 2)
     )
@@ -246,12 +265,33 @@ def test_every_agent_survives_garbage(pioneer, tmp_path, agent, key, reason):
     assert system.estimator.core.robots["r1"].last_seq == system.logged() > 0
 
 
-def test_a_robot_refuses_a_policy_that_disables_an_uncontrollable_event(pioneer, tmp_path):
+@pytest.mark.parametrize(
+    ("disabled", "reason"),
+    [([["q1", "X"]], "uncontrollable"), ([["q0", "s"]], "policy_blocks"), ([["qq", "s"]], "unknown_state")],
+)
+def test_a_robot_refuses_a_policy_it_cannot_run_and_keeps_running(pioneer, tmp_path, disabled, reason):
+    """Disabling an uncontrollable event, or the initial state's only event (which would stop the robot
+    for good), is refused with a diagnostic; the robot process runs on under its old policy."""
     system = System(pioneer, tmp_path)
-    bad = messages.encode("policy", {"robot": "r1", "version": 99, "t": 0.0, "disabled": [["q1", "X"]], "based_on": 0})
+    bad = messages.encode("policy", {"robot": "r1", "version": 99, "t": 0.0, "disabled": disabled, "based_on": 0})
     system.robot.handle(Sample("lmid/r1/policy", bad), system.now)
-    assert system.robot.diagnostics.counts["r1"]["uncontrollable"] == 1
+    assert system.robot.diagnostics.counts["r1"][reason] == 1
     assert system.robot.robots["r1"].policy == 0
+    before = system.logged()
+    system.step(1.0)
+    assert system.logged() > before
+
+
+def test_a_policy_that_blocks_a_later_state_restarts_the_mission(pioneer, tmp_path):
+    """q3's only event with π̃ > 0 is `i`: disabling it leaves q3 nothing to do, and the Markov robot
+    aborts its mission there and starts again at q0, as documented; nothing crashes."""
+    system = System(pioneer, tmp_path)
+    blocks = messages.encode(
+        "policy", {"robot": "r1", "version": 50, "t": 0.0, "disabled": [["q3", "i"]], "based_on": 0}
+    )
+    system.robot.handle(Sample("lmid/r1/policy", blocks), system.now)
+    system.step(4.0)
+    assert system.robot.robots["r1"].policy == 50 and system.robot.robots["r1"].sim.restarts >= 1
 
 
 def test_estimator_restarts_from_its_checkpoint_and_replays_the_rest(pioneer, tmp_path):
@@ -321,13 +361,48 @@ def test_a_robot_waits_for_its_event_generator_then_starts(pioneer, tmp_path):
     now = 0.0
     for _ in range(50):  # a second with no generator: nothing is sent, so nothing is lost
         now += 0.02
-        robot.tick(now)
+        pump([robot], now)
     assert not network.on("lmid/r1/raw")
-    EventGenAgent(EventGenConfig(("r1",), tmp_path / "events"), network.bus(), pioneer)
+    eventgen = EventGenAgent(EventGenConfig(("r1",), tmp_path / "events"), network.bus(), pioneer)
     for _ in range(50):
         now += 0.02
-        robot.tick(now)
+        pump([robot, eventgen], now)
     assert network.on("lmid/r1/raw") and robot.robots["r1"].start is not None
+
+
+def test_a_generator_outage_ten_times_the_resend_delay_loses_no_executed_event(pioneer, tmp_path):
+    """The robot never waits: it executes through 10 s without its generator, keeps every report in its
+    outbox, and the generator logs them all, once each, when it is back."""
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    system.eventgen.bus.connected = False
+    system.step(10.0)
+    executed_while_out = system.robot.robots["r1"].emitted
+    system.eventgen.bus.connected = True
+    system.step(3.0)
+    host = system.robot.robots["r1"]
+    assert host.emitted > executed_while_out and host.outbox.resent > 0
+    system.agents.remove(system.robot)  # the robot stops; what it sent last reaches the generator
+    system.step(1.0)
+    events = logged_events(tmp_path / "events" / "r1.events")
+    assert len(events) == host.emitted and [e["raw_rseq"] for e in events] == list(range(1, host.emitted + 1))
+    assert system.estimator.core.robots["r1"].last_seq == len(events)
+
+
+def test_a_restarted_robot_draws_a_fresh_stream_and_the_generator_follows_its_epoch(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    first = [(e["state"], e["event"]) for e in logged_events(tmp_path / "events" / "r1.events")]
+    system.network.buses.remove(system.robot.bus)  # the robot process dies ...
+    system.agents.remove(system.robot)
+    system.robot = system._add(
+        RobotAgent(RobotConfig(("r1",), rate_hz=200.0), system.network.bus(), pioneer, {"r1": 2})
+    )
+    system.step(1.0)  # ... and starts again, as its second epoch
+    events = logged_events(tmp_path / "events" / "r1.events")
+    second = [(e["state"], e["event"]) for e in events if e["raw_epoch"] == 2]
+    assert len(second) > 100 and second[: len(first)] != first[: len(second)]
+    assert system.estimator.core.robots["r1"].last_seq == len(events)
 
 
 def test_a_drifting_robot_raises_a_drift_alarm_and_estimates_carry_intervals(pioneer, tmp_path):
@@ -336,7 +411,9 @@ def test_a_drifting_robot_raises_a_drift_alarm_and_estimates_carry_intervals(pio
     network = FakeNetwork()
     agents = [
         EventGenAgent(EventGenConfig(("r1",), tmp_path / "events"), network.bus(), pioneer),
-        RobotAgent(RobotConfig(("r1",), rate_hz=500.0), network.bus(), pioneer, Scenario.load(pioneer, scenario)),
+        RobotAgent(
+            RobotConfig(("r1",), rate_hz=500.0), network.bus(), pioneer, scenario=Scenario.load(pioneer, scenario)
+        ),
         EstimatorAgent(
             EstimatorConfig(("r1",), tmp_path / "state", publish_interval_s=0.0, mode="forgetting"),
             network.bus(),
@@ -352,7 +429,7 @@ def test_a_drifting_robot_raises_a_drift_alarm_and_estimates_carry_intervals(pio
             agent.tick(now)
     estimator = agents[2]
     assert estimator.diagnostics.counts["r1"].get("drift", 0) >= 1
-    reports = [messages.decode("diagnostics", s.payload) for s in network.on("lmid/r1/diagnostics")]
+    reports = [messages.decode("diagnostics", s.payload) for s in network.on("lmid/r1/diagnostics/estimator")]
     assert any(r["reason"] == "drift" and "q1" in r["detail"] for r in reports)
     estimate = [s for s in network.published if s.key == "lmid/r1/estimate/pi_tilde"][-1]
     pi = messages.decode("pi_tilde", estimate.payload)
@@ -415,23 +492,25 @@ def test_the_physics_event_generator_refuses_bad_readings_and_stale_commands(pio
     network = FakeNetwork()
     eventgen = EventGenAgent(EventGenConfig(("r1",), tmp_path / "events", sim="physics"), network.bus(), pioneer)
     sender = network.bus()
-    good = {"v": 1, "robot": "r1", "t": 0.1, "lighting": 1.0, "detections": []}
+    good = {"v": V, "robot": "r1", "t": 0.1, "lighting": 1.0, "detections": []}
     stale = {"robot": "r1", "t": 0.1, "state": "q2", "event": "a", "next": "q4", "policy": 0}
+    numbered = {"epoch": 1, "floor": 1}
     inputs = [
         (keys.sensor("r1", "camera"), b"\xc1", "not_msgpack"),
         (keys.sensor("r1", "camera"), msgpack.packb({**good, "detections": [{"kind": "goal"}]}), "bad_field"),
         (keys.sensor("r1", "camera"), msgpack.packb({**good, "lighting": float("nan")}), "nan"),
-        (keys.sensor("r1", "radar"), msgpack.packb(good), "unknown_sensor"),
-        (keys.raw("r1"), messages.encode("raw", stale), "stale_command"),
+        (keys.sensor("r1", "radar"), msgpack.packb(good), "bad_key"),
+        (keys.raw("r1"), messages.encode("raw", {**stale, **numbered, "rseq": 1}), "stale_command"),
     ]
     for key, payload, reason in inputs:
+        before = eventgen.diagnostics.counts.get("r1", {}).get(reason, 0)
         sender.publish(key, payload)
         while (sample := eventgen.bus.poll(0)) is not None:
             eventgen.handle(sample, 1.0)
-        report = messages.decode("diagnostics", network.on(keys.diagnostics("r1"))[-1].payload)
-        assert report["reason"] == reason
+        assert eventgen.diagnostics.counts["r1"][reason] == before + 1
     assert eventgen.generators["r1"].seq == 0  # nothing counted, and the generator is still in q0
-    sender.publish(keys.raw("r1"), messages.encode("raw", {**stale, "state": "q0", "event": "s", "next": "q1"}))
+    command = {**stale, **numbered, "rseq": 2, "state": "q0", "event": "s", "next": "q1"}
+    sender.publish(keys.raw("r1"), messages.encode("raw", command))
     while (sample := eventgen.bus.poll(0)) is not None:
         eventgen.handle(sample, 1.0)
     assert eventgen.generators["r1"].seq == 1 and eventgen.cd["r1"].state_name == "q1"

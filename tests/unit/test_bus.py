@@ -114,3 +114,59 @@ def test_a_callback_error_is_raised_after_the_samples_that_came_before_it(bus):
     assert [s.payload for s in bus.drain(10)] == [b"second"]
     with pytest.raises(BusError, match="boom"):
         bus.drain(10)
+
+
+def answer_in_the_background(bus, until):
+    """Poll on another thread so that queries get answered while the test thread waits in a get."""
+    stop = threading.Event()
+
+    def loop():
+        while not stop.is_set():
+            bus.poll(0.02)
+
+    thread = threading.Thread(target=loop, daemon=True)
+    thread.start()
+    try:
+        return until()
+    finally:
+        stop.set()
+        thread.join()
+
+
+def test_a_get_delivers_every_reply_on_one_key_not_only_the_last(bus):
+    """A replay answers in chunks on one key; zenoh's default consolidation would keep only the last."""
+    bus.serve("t/log", lambda key, parameters: [(key, str(k).encode()) for k in range(30)])
+    other = ZenohBus(bus.session)
+    replies = answer_in_the_background(bus, lambda: other.get("t/log?after=0", timeout_s=5.0))
+    assert [r.payload for r in replies] == [str(k).encode() for k in range(30)]
+
+
+def test_a_request_never_waits_and_its_callback_runs_on_the_polling_thread(bus):
+    bus.serve("t/plant", lambda key, parameters: [(key, b"plant"), (key, b"again")])
+    answers = []
+    bus.request("t/plant", lambda replies: answers.append((threading.get_ident(), [r.payload for r in replies])))
+    bus.request("t/nobody", lambda replies: answers.append((threading.get_ident(), [r.payload for r in replies])))
+    assert answers == []  # nothing ran yet: requests return at once
+    wait_until(lambda: bus.poll(0.05) is None and len(answers) == 2, 10, "both requests to finish")
+    assert sorted(payloads for _, payloads in answers) == [[], [b"plant", b"again"]]
+    assert {ident for ident, _ in answers} == {threading.get_ident()}
+
+
+def test_a_wildcard_query_reaches_each_queryable_with_its_own_key(bus):
+    """`lmid/*/plant` reaches every robot's queryable, each called with the key it was declared for."""
+    seen = []
+    for robot in ("r1", "r2"):
+        bus.serve(f"lmid/{robot}/plant", lambda key, parameters: seen.append(key) or [(key, key.encode())])
+    other = ZenohBus(bus.session)
+    replies = answer_in_the_background(bus, lambda: other.get("lmid/*/plant", timeout_s=5.0))
+    assert sorted(seen) == ["lmid/r1/plant", "lmid/r2/plant"]
+    assert sorted(r.payload for r in replies) == [b"lmid/r1/plant", b"lmid/r2/plant"]
+
+
+def test_liveliness_is_asked_without_waiting(bus):
+    bus.token("t/alive/one")
+    answers = []
+    bus.alive_request("t/alive/*", answers.append)
+    bus.alive_request("t/dead/*", answers.append)
+    wait_until(lambda: bus.poll(0.05) is None and len(answers) == 2, 10, "both liveliness requests")
+    assert sorted(answers) == [False, True]

@@ -1,104 +1,65 @@
-"""The estimator service: exactly-once counting, gaps, rejects, checkpoints, and the closed loop."""
+"""The estimator service: exactly-once counting, gaps, checkpoints, targets, and the closed loop."""
 
 import numpy as np
 import pytest
 
 from estimator.censored import open_loop_row
 from estimator.service import EstimatorCore
-from tests.support.events import events_from
+from protocol.keys import Fleet, Robot
+from tests.support.events import columns_of, events_from, ingest
 
 
 def test_every_event_counted_exactly_once_whatever_the_order(pioneer, rng):
     events = events_from(pioneer, "r1", rng, 2000)
     shuffled = [events[i] for i in rng.permutation(len(events))]
     core = EstimatorCore(pioneer)
-    result = core.ingest(shuffled[:1500])
-    assert result.gaps.get("r1", 0) < 2000
-    core.ingest(shuffled[1500:] + events[:700])  # the rest, plus a replay that overlaps
+    for k in range(0, 1500, 100):
+        core.ingest("r1", columns_of(pioneer, shuffled[k : k + 100]))
+    assert core.robots["r1"].last_seq < 2000 and core.robots["r1"].sequence.behind
+    ingest(core, shuffled[1500:] + events[:700])  # the rest, plus a replay that overlaps
     reference = EstimatorCore(pioneer)
-    reference.ingest(events)
+    ingest(reference, events)
     np.testing.assert_array_equal(core.robots["r1"].counts, reference.robots["r1"].counts)
-    assert core.robots["r1"].last_seq == 2000 and not core.robots["r1"].held
+    assert core.robots["r1"].last_seq == 2000 and not core.robots["r1"].sequence.held
 
 
 def test_a_gap_is_reported_and_filled(pioneer, rng):
     events = events_from(pioneer, "r1", rng, 100)
     core = EstimatorCore(pioneer)
-    result = core.ingest(events[:40] + events[60:])
-    assert result.accepted == 40 and result.gaps == {"r1": 40}
-    assert core.ingest(events[40:60]).accepted == 60
-    assert core.robots["r1"].counts.sum() == 100
+    result = ingest(core, events[:40] + events[60:])["r1"]
+    assert result.accepted == 40 and result.behind and core.robots["r1"].last_seq == 40
+    assert ingest(core, events[40:60])["r1"].accepted == 60
+    assert core.robots["r1"].counts.sum() == 100 and not core.robots["r1"].sequence.behind
 
 
-@pytest.mark.parametrize(
-    ("change", "reason"),
-    [
-        ({"state": "q99"}, "unknown_state"),
-        ({"event": "zz"}, "unknown_event"),
-        ({"event": "X"}, "no_transition"),
-        ({"next": "q5"}, "no_transition"),
-        ({"robot": "bad/id"}, "bad_robot"),
-        ({"seq": 0}, "bad_field"),
-    ],
-)
-def test_bad_events_are_rejected_and_change_nothing(pioneer, change, reason):
-    core = EstimatorCore(pioneer)
-    event = {"robot": "r1", "seq": 1, "t": 0.0, "state": "q0", "event": "s", "next": "q1", "policy": 0}
-    result = core.ingest([{**event, **change}])
-    assert result.accepted == 0 and [r[1] for r in result.rejected] == [reason]
-    assert sum(t.counts.sum() for t in core.robots.values()) == 0
-
-
-@pytest.mark.parametrize(
-    ("change", "reason"),
-    [
-        ({"state": "q99"}, "unknown_state"),
-        ({"event": "X"}, "no_transition"),
-        ({"robot": "bad/id"}, "bad_robot"),
-        ({"seq": 7}, "seq_not_increasing"),
-        ({"policy": -1}, "bad_field"),
-    ],
-)
-def test_one_bad_event_in_a_running_batch_is_rejected_and_the_rest_counted(pioneer, rng, change, reason):
-    events = events_from(pioneer, "r1", rng, 120)
-    core = EstimatorCore(pioneer)
-    core.ingest(events[:20])  # a known robot: its next batches take the in-order path
-    batch = events[20:120]
-    batch[50] = {**batch[50], **change}
-    result = core.ingest(batch)
-    assert [r[1] for r in result.rejected] == [reason]
-    reference = EstimatorCore(pioneer)
-    reference.ingest(events[:70] + events[71:])  # the same events, one by one, the bad one left out
-    np.testing.assert_array_equal(core.robots["r1"].counts, reference.robots["r1"].counts)
-    assert core.robots["r1"].last_seq == 70 and result.gaps == {"r1": 70}  # held after the gap the bad one left
-
-
-def test_repeated_and_backward_seqs_are_rejected(pioneer, rng):
+def test_repeated_and_backward_seqs_are_dropped(pioneer, rng):
     events = events_from(pioneer, "r1", rng, 10)
     core = EstimatorCore(pioneer)
-    core.ingest(events)
-    result = core.ingest([events[3], events[9]])
-    assert [r[1] for r in result.rejected] == ["seq_not_increasing"] * 2
+    ingest(core, events)
+    result = ingest(core, [events[3], events[9]])["r1"]
+    assert result.repeats == 2 and result.accepted == 0
     assert core.robots["r1"].counts.sum() == 10
 
 
 def test_checkpoint_state_round_trips(pioneer, rng):
     core = EstimatorCore(pioneer)
-    core.ingest(events_from(pioneer, "r1", rng, 3000))
-    core.note_policy("r1", 1, [["q2", "i"]])
+    ingest(core, events_from(pioneer, "r1", rng, 3000))
+    core.note_policy("r1", 1, [("q2", "i")])
+    core.declare_gap("r1", 3001, 3010, "unlogged")
     again = EstimatorCore(pioneer)
     again.restore(core.state())
     np.testing.assert_array_equal(again.robots["r1"].counts, core.robots["r1"].counts)
-    assert again.messages("r1", 1, 0.0) == core.messages("r1", 1, 0.0)
+    assert again.robots["r1"].last_seq == 3010 and again.robots["r1"].sequence.missing == 10
+    assert again.messages(Robot("r1"), 1, 0.0) == core.messages(Robot("r1"), 1, 0.0)
 
 
 def test_unvisited_rows_carry_the_nominal_prior(pioneer, rng):
     core = EstimatorCore(pioneer)
-    core.ingest(events_from(pioneer, "r1", rng, 50))
+    ingest(core, events_from(pioneer, "r1", rng, 50))
     pi = core.pi_tilde(["r1"])
     q13 = pioneer.state_index["q13"]
     np.testing.assert_allclose(pi[q13], pioneer.nominal_pi_tilde()[q13])
-    assert "q13" in core.messages("r1", 1, 0.0)["status"]["prior_rows"]
+    assert "q13" in core.messages(Robot("r1"), 1, 0.0)["status"]["prior_rows"]
 
 
 def test_censored_mle_single_group_is_the_frequency():
@@ -118,8 +79,8 @@ def test_closed_loop_estimate_converges_to_the_open_loop_one(pioneer):
     last = pioneer.state_index[before[-1]["next"]]
     after = events_from(pioneer, "r1", rng, 60_000, enabled=enabled, policy=1, start_seq=20_001, start_state=last)
     core = EstimatorCore(pioneer)
-    core.note_policy("r1", 1, [[s, "i"] for s in ("q2", "q14", "q17")])
-    core.ingest(before + after)
+    core.note_policy("r1", 1, [(s, "i") for s in ("q2", "q14", "q17")])
+    ingest(core, before + after)
     estimate = core.pi_tilde(["r1"])
     naive = core.robots["r1"].counts / np.maximum(core.robots["r1"].counts.sum(axis=1, keepdims=True), 1) * 0.95
     q2, i = pioneer.state_index["q2"], pioneer.event_index["i"]
@@ -132,10 +93,20 @@ def test_closed_loop_estimate_converges_to_the_open_loop_one(pioneer):
 
 def test_fleet_estimate_pools_counts_exactly(pioneer, rng):
     core = EstimatorCore(pioneer)
-    core.ingest(events_from(pioneer, "r1", rng, 500) + events_from(pioneer, "r2", rng, 700))
-    fleet = core.messages("pioneer-2at", 1, 0.0)["pi_tilde"]
-    assert fleet["n_events"] == 1200
+    ingest(core, events_from(pioneer, "r1", rng, 500) + events_from(pioneer, "r2", rng, 700))
+    fleet = core.messages(Fleet("pioneer-2at"), 1, 0.0)["pi_tilde"]
+    assert fleet["n_events"] == 1200 and fleet["robot"] == "fleet" and fleet["plant"] == "pioneer-2at"
     np.testing.assert_array_equal(np.array(fleet["counts"]), core.robots["r1"].counts + core.robots["r2"].counts)
+
+
+def test_a_robot_named_like_its_plant_is_not_the_fleet(pioneer, rng):
+    """Robot and fleet are different targets: a robot called `pioneer-2at` cannot stand for the fleet."""
+    core = EstimatorCore(pioneer)
+    ingest(core, events_from(pioneer, "pioneer-2at", rng, 10) + events_from(pioneer, "r2", rng, 500))
+    robot = core.messages(Robot("pioneer-2at"), 1, 0.0)["pi_tilde"]
+    fleet = core.messages(Fleet("pioneer-2at"), 1, 0.0)["pi_tilde"]
+    assert (robot["robot"], robot["n_events"]) == ("pioneer-2at", 10)
+    assert (fleet["robot"], fleet["n_events"]) == ("fleet", 510)
 
 
 def test_a_policy_change_is_not_mistaken_for_drift(pioneer):
@@ -148,6 +119,6 @@ def test_a_policy_change_is_not_mistaken_for_drift(pioneer):
     last = pioneer.state_index[before[-1]["next"]]
     after = events_from(pioneer, "r1", rng, 30_000, enabled=enabled, policy=1, start_seq=20_001, start_state=last)
     core = EstimatorCore(pioneer, mode="pf")
-    core.note_policy("r1", 1, [[s, "i"] for s in censored])
-    alarms = core.ingest(before + after).alarms
-    assert not [a for _, a in alarms if pioneer.state_names[a.state] in censored]
+    core.note_policy("r1", 1, [(s, "i") for s in censored])
+    alarms = ingest(core, before + after)["r1"].alarms
+    assert not [a for a in alarms if pioneer.state_names[a.state] in censored]

@@ -1,7 +1,8 @@
-"""The compiled event parser against the reference decoder, on valid and on mutated payloads.
+"""The two event parsers: the compiled one against the reference, on valid and on mutated payloads.
 
-The parser may refuse what the reference accepts (the caller then takes the reference path), but it
-must never accept what the reference rejects, and what it accepts must read the same.
+The compiled pass may refuse what the reference accepts (the decoder then takes the reference path),
+but it must never accept what the reference rejects, and what it accepts must read the same. The
+two `EventDecoder`s, compiled and pure Python, must then give identical results on any burst.
 """
 
 from __future__ import annotations
@@ -15,7 +16,8 @@ import numpy as np
 import pytest
 
 from protocol import _event_columns, messages
-from protocol.event_columns import ColumnDecoder, EventColumns
+from protocol.errors import InputError, Rejected
+from protocol.event_columns import EventColumns, EventDecoder, event_rows
 from tests.support.events import events_from
 
 ROBOT = "r1"
@@ -37,23 +39,30 @@ def int_forms(value: int) -> list[bytes]:
     return forms
 
 
+V = messages.SCHEMA_VERSION
+
+
 def reference(plant, payload: bytes, robot: str) -> list[tuple[int, int, int, int]] | None:
-    """What the estimator's reference path counts from `payload` alone: (seq, state, event, policy) per
-    event, or None if it refuses any part of it (the payload, the robot, or an event's meaning)."""
+    """What the reference path reads from `payload` alone: (seq, state, event, policy) per event,
+    or None if it refuses any part of it (the payload, the robot, or an event's meaning)."""
     try:
-        events = messages.decode_many("event", payload)
-    except messages.DecodeError:
+        return event_rows(plant, payload, robot)
+    except Rejected:
         return None
-    rows = []
-    for e in events:
-        if e["robot"] != robot or e["state"] not in plant.state_index or e["event"] not in plant.event_index:
-            return None
-        s, j = plant.state_index[e["state"]], plant.event_index[e["event"]]
-        target = plant.delta[s, j]
-        if target < 0 or plant.state_names[target] != e["next"] or e["seq"] < 1 or e["policy"] < 0:
-            return None
-        rows.append((e["seq"], s, j, e["policy"]))
-    return rows
+
+
+class Compiled:
+    """The compiled pass alone (what the decoder tries first): columns, or None."""
+
+    def __init__(self, plant) -> None:
+        delta = np.ascontiguousarray(plant.delta, dtype=np.int64).tobytes()
+        self.table = _event_columns.table(list(plant.state_names), list(plant.event_names), delta, V)
+
+    def decode(self, payloads, robot):
+        parsed = _event_columns.columns(
+            self.table, payloads, robot, messages.MAX_PAYLOAD_BYTES, messages.MAX_EVENTS_PER_MESSAGE
+        )
+        return None if parsed is None else EventColumns(*(np.frombuffer(c, dtype=np.int64) for c in parsed))
 
 
 def rows_of(columns: EventColumns) -> list[tuple[int, int, int, int]]:
@@ -66,7 +75,7 @@ def mutations(event: dict, rng: np.random.Generator) -> bytes:
         "q0", "q99", "", ROBOT, "r2", 0, 1, -1, 2**63, 2**64 - 1, 1.0, 0.5, math.nan, math.inf, -math.inf,
         True, False, None, b"q0", [1], {"a": 1},
     ]  # fmt: skip
-    fields = [(k, msgpack.packb(v)) for k, v in {"v": 1, **event}.items()]
+    fields = [(k, msgpack.packb(v)) for k, v in {"v": V, **event}.items()]
     kind = int(rng.integers(9))
     name = fields[int(rng.integers(len(fields)))][0]
     if kind == 0:  # a field takes another value
@@ -91,14 +100,14 @@ def mutations(event: dict, rng: np.random.Generator) -> bytes:
     elif kind == 7:  # truncated, or with bytes trailing
         payload = payload[: int(rng.integers(len(payload)))] if rng.random() < 0.5 else payload + b"\x00"
     elif kind == 8:  # inside an array, maybe with a valid neighbour, maybe nested once more
-        valid = msgpack.packb({"v": 1, **event})
+        valid = msgpack.packb({"v": V, **event})
         payload = b"\x92" + payload + valid if rng.random() < 0.7 else b"\x91\x91" + payload
     return payload
 
 
 @pytest.fixture
 def parser(pioneer):
-    return ColumnDecoder(pioneer)
+    return Compiled(pioneer)
 
 
 def test_valid_bursts_read_as_the_reference_reads_them(pioneer, parser, rng):
@@ -119,7 +128,7 @@ def test_every_integer_encoding_and_float32_time_are_read(pioneer, parser, rng):
     event = {**events_from(pioneer, ROBOT, rng, 1)[0], "seq": 7, "policy": 3}
     for seq in int_forms(7):
         for policy in int_forms(3):
-            fields = {k: msgpack.packb(v) for k, v in {"v": 1, **event}.items()} | {"seq": seq, "policy": policy}
+            fields = {k: msgpack.packb(v) for k, v in {"v": V, **event}.items()} | {"seq": seq, "policy": policy}
             fields["t"] = b"\xca" + struct.pack(">f", 1.5)
             columns = parser.decode([pairs_map(list(fields.items()))], ROBOT)
             assert columns is not None and rows_of(columns)[0][::3] == (7, 3)
@@ -158,8 +167,38 @@ def test_a_count_beyond_what_the_payload_can_hold_is_refused_before_allocating(p
 def test_the_table_refuses_repeated_names_and_a_delta_of_the_wrong_size():
     delta = np.zeros((2, 1), dtype=np.int64).tobytes()
     with pytest.raises(ValueError, match="twice"):
-        _event_columns.table(["a", "a"], ["x"], delta)
+        _event_columns.table(["a", "a"], ["x"], delta, V)
     with pytest.raises(ValueError, match="n_states"):
-        _event_columns.table(["a", "b"], ["x"], delta[:8])
+        _event_columns.table(["a", "b"], ["x"], delta[:8], V)
     with pytest.raises(TypeError):
-        _event_columns.columns(_event_columns.table(["a", "b"], ["x"], delta), ["not bytes"], ROBOT, 10, 10)
+        _event_columns.columns(_event_columns.table(["a", "b"], ["x"], delta, V), ["not bytes"], ROBOT, 10, 10)
+
+
+def test_the_compiled_and_the_pure_python_decoders_give_identical_results(pioneer, rng):
+    """The one interface, two implementations: on bursts mixing valid, unusual and broken payloads,
+    the same events counted in the same order, and the same payloads refused for the same reasons."""
+    compiled, pure = EventDecoder(pioneer, "compiled"), EventDecoder(pioneer, "python")
+    events = events_from(pioneer, ROBOT, rng, 4000)
+    for start in range(0, 4000, 40):
+        burst = [
+            messages.encode_many("event", [e]) if rng.random() < 0.6 else mutations(e, rng)
+            for e in events[start : start + 40]
+        ]
+        a, b = compiled.decode(burst, ROBOT), pure.decode(burst, ROBOT)
+        assert rows_of(a.columns) == rows_of(b.columns)
+        assert [(r.reason, r.detail) for r in a.rejected] == [(r.reason, r.detail) for r in b.rejected]
+    assert compiled.parser == "compiled" and pure.parser == "python"
+
+
+def test_a_refused_payload_is_refused_alone_with_its_reason(pioneer, rng):
+    for decoder in (EventDecoder(pioneer, "compiled"), EventDecoder(pioneer, "python")):
+        good = [messages.encode_many("event", [e]) for e in events_from(pioneer, ROBOT, rng, 3)]
+        other = messages.encode_many("event", events_from(pioneer, "r2", rng, 1))
+        decoded = decoder.decode([good[0], b"\xc1", good[1], other, good[2]], ROBOT)
+        assert decoded.columns.size == 3
+        assert [r.reason for r in decoded.rejected] == ["not_msgpack", "wrong_robot"]
+
+
+def test_an_unknown_parser_name_lists_the_known_ones(pioneer):
+    with pytest.raises(InputError, match="choose one of"):
+        EventDecoder(pioneer, "fortran")

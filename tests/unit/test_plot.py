@@ -1,11 +1,12 @@
 """`lmid plot`: the world picture of a physics run and the convergence picture from an event log."""
 
+import numpy as np
 import pytest
 
 from agents.cli import main
+from protocol import messages
 from robot_sim.eventlog import EventLog
-from robot_sim.mission import Mission
-from robot_sim.pilot import MissionConfig
+from tests.support.events import events_from
 
 PNG = b"\x89PNG\r\n\x1a\n"
 
@@ -18,19 +19,14 @@ def test_plot_world_draws_a_run(tmp_path, capsys):
 
 
 def test_plot_convergence_reads_an_event_log(tmp_path, pioneer, capsys):
-    record = Mission(pioneer, MissionConfig(), seed=4).run(300.0)
-    log = EventLog(tmp_path / "r1.events")
-    log.append(
-        [
-            {"v": 1, "robot": "r1", "seq": k, "t": t, "state": s, "event": e, "next": n, "policy": 0}
-            for k, (t, s, e, n) in enumerate(record.events, start=1)
-        ]
-    )
+    events = events_from(pioneer, "r1", np.random.default_rng(4), 3000)
+    log = EventLog(tmp_path / "r1.events", "r1")
+    log.append([{"v": messages.SCHEMA_VERSION, **e} for e in events])
     log.close()
     out = tmp_path / "conv.png"
     assert main(["plot", "convergence", str(out), "--log", str(tmp_path / "r1.events")]) == 0
     assert out.read_bytes()[:8] == PNG
-    assert f"{len(record.events)} events" in capsys.readouterr().out
+    assert f"{len(events)} events" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize(
@@ -39,6 +35,8 @@ def test_plot_convergence_reads_an_event_log(tmp_path, pioneer, capsys):
         (["plot", "convergence", "x.png", "--log", "/nonexistent.events"], "no event log"),
         (["plot", "convergence", "x.png", "--log", "/dev/null", "--elements", "q1:Z"], "not a transition"),
         (["plot", "world", "x.png", "--duration-s", "0"], "--duration-s must lie in"),
+        (["plot", "world", "/nonexistent/x.png", "--duration-s", "1"], "cannot write"),
+        (["plot", "convergence", "x.png", "--log", "README.md"], "holds no events"),
     ],
 )
 def test_plot_mistakes_are_one_line(capsys, argv, message):

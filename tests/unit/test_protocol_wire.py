@@ -6,13 +6,29 @@ import msgpack
 import pytest
 
 from protocol import keys, messages
+from protocol.errors import Rejected
+
+V = messages.SCHEMA_VERSION
 
 EXAMPLES = {
     "event": {"robot": "r1", "seq": 1, "t": 1.5, "state": "q0", "event": "s", "next": "q1", "policy": 0},
-    "raw": {"robot": "r1", "t": 1.5, "state": "q0", "event": "s", "next": "q1", "policy": 0},
+    "raw": {
+        "robot": "r1",
+        "t": 1.5,
+        "state": "q0",
+        "event": "s",
+        "next": "q1",
+        "policy": 0,
+        "epoch": 1,
+        "rseq": 4,
+        "floor": 2,
+    },
+    "raw_ack": {"robot": "r1", "epoch": 1, "rseq": 3, "t": 1.6},
+    "gap": {"robot": "r1", "first": 10, "last": 20, "reason": "unlogged", "t": 0.0},
     "head": {"robot": "r1", "seq": 9, "t": 2.0, "state": "q1"},
     "pi_tilde": {
         "robot": "r1",
+        "plant": "p",
         "seq": 1,
         "t": 0.0,
         "theta": [0.05],
@@ -21,9 +37,12 @@ EXAMPLES = {
         "pi_tilde": [[0.95]],
         "counts": [[3]],
         "n_events": 3,
+        "concentration": [3.5],
+        "mode": "cumulative",
     },
     "mu": {
         "robot": "r1",
+        "plant": "p",
         "seq": 1,
         "t": 0.0,
         "states": ["q0"],
@@ -34,15 +53,18 @@ EXAMPLES = {
     },
     "status": {
         "robot": "r1",
+        "plant": "p",
         "seq": 1,
         "t": 0.0,
         "n_events": 3,
         "gaussian": {},
         "perron_frobenius": {},
         "prior_rows": [],
+        "intervals": {},
+        "gaps": {"missing": 0, "declared": []},
     },
     "policy": {"robot": "r1", "version": 2, "t": 0.0, "disabled": [["q2", "i"]], "based_on": 1700},
-    "policy_active": {"robot": "r1", "version": 2, "t": 0.0},
+    "policy_active": {"robot": "r1", "version": 2, "t": 0.0, "disabled": [["q2", "i"]]},
     "diagnostics": {
         "robot": "r1",
         "agent": "estimator",
@@ -108,28 +130,29 @@ def pack(obj) -> bytes:
         (b"\xc1\x00", "not_msgpack"),
         (pack([1, 2]), "not_a_map"),
         (pack({**EXAMPLES["head"], "v": 99}), "version"),
-        (pack({"v": 1, "robot": "r1", "t": 1.0}), "missing_field"),
-        (pack({"v": 1, "robot": "r1", "seq": "9", "t": 1.0}), "bad_field"),
-        (pack({"v": 1, "robot": "r1", "seq": True, "t": 1.0}), "bad_field"),
-        (pack({"v": 1, "robot": "r1", "seq": 9, "t": math.nan}), "nan"),
+        (pack({"v": V, "robot": "r1", "t": 1.0}), "missing_field"),
+        (pack({"v": V, "robot": "r1", "seq": "9", "t": 1.0}), "bad_field"),
+        (pack({"v": V, "robot": "r1", "seq": True, "t": 1.0}), "bad_field"),
+        (pack({"v": V, "robot": "r1", "seq": 9, "t": math.nan}), "nan"),
+        (pack({**EXAMPLES["head"], "v": float(V)}), "version"),
         (b"\x00" * (messages.MAX_PAYLOAD_BYTES + 1), "oversized"),
     ],
 )
 def test_malformed_payloads_have_reasons(payload, reason):
-    with pytest.raises(messages.DecodeError) as info:
+    with pytest.raises(Rejected) as info:
         messages.decode("head", payload)
     assert info.value.reason == reason
 
 
 def test_nan_deep_inside_a_matrix_is_caught():
-    bad = {**EXAMPLES["pi_tilde"], "v": 1, "pi_tilde": [[math.inf]]}
-    with pytest.raises(messages.DecodeError, match="nan"):
+    bad = {**EXAMPLES["pi_tilde"], "v": V, "pi_tilde": [[math.inf]]}
+    with pytest.raises(Rejected, match="nan"):
         messages.decode("pi_tilde", pack(bad))
 
 
 def test_an_array_with_one_bad_event_is_rejected_whole():
-    payload = pack([{**EXAMPLES["event"], "v": 1}, {**EXAMPLES["event"], "v": 1, "seq": "2"}])
-    with pytest.raises(messages.DecodeError, match="bad_field"):
+    payload = pack([{**EXAMPLES["event"], "v": V}, {**EXAMPLES["event"], "v": V, "seq": "2"}])
+    with pytest.raises(Rejected, match="bad_field"):
         messages.decode_many("event", payload)
 
 
@@ -142,6 +165,10 @@ def test_invalid_robot_ids(robot):
 def test_keys_and_matching():
     assert keys.events("r1") == "lmid/r1/events"
     assert keys.fleet_estimate("pioneer-2at", "mu") == "lmid/fleet/estimate/pioneer-2at/mu"
+    assert keys.estimate(keys.Robot("pioneer-2at"), "mu") == "lmid/pioneer-2at/estimate/mu"
+    assert keys.route("lmid/fleet/estimate/pioneer-2at/mu").target == keys.Fleet("pioneer-2at")
+    assert keys.route("lmid/pioneer-2at/estimate/mu").target == keys.Robot("pioneer-2at")
+    assert keys.diagnostics("r1", "estimator") == "lmid/r1/diagnostics/estimator"
     assert keys.robot_pattern(None, "events") == ["lmid/*/events"]
     assert keys.matches("lmid/*/events", "lmid/r1/events")
     assert not keys.matches("lmid/*/events", "lmid/r1/events/log")
@@ -178,18 +205,18 @@ def test_every_reading_of_the_physics_robot_is_a_valid_sensor_message():
     ],
 )
 def test_malformed_sensor_readings_are_refused_with_a_reason(name, change, reason):
-    with pytest.raises(messages.DecodeError) as info:
-        messages.decode_sensor(name, pack({"v": 1, **EXAMPLES[name], **change}))
+    with pytest.raises(Rejected) as info:
+        messages.decode_sensor(name, pack({"v": V, **EXAMPLES[name], **change}))
     assert info.value.reason == reason
 
 
 def test_an_unknown_sensor_is_refused():
-    with pytest.raises(messages.DecodeError) as info:
-        messages.decode_sensor("radar", pack({"v": 1, **EXAMPLES["sonar"]}))
-    assert info.value.reason == "unknown_sensor"
+    with pytest.raises(Rejected) as info:
+        messages.decode_sensor("radar", pack({"v": V, **EXAMPLES["sonar"]}))
+    assert info.value.reason == "bad_key"
 
 
-EVENT = {**EXAMPLES["event"], "v": 1}
+EVENT = {**EXAMPLES["event"], "v": V}
 
 
 @pytest.mark.parametrize(
@@ -197,9 +224,9 @@ EVENT = {**EXAMPLES["event"], "v": 1}
     [
         ({}, None),
         ({"t": 3}, None),
-        ({"v": 1.0}, None),  # equal to 1: accepted (the compiled parser refuses it, and leaves it to this path)
+        ({"v": float(V)}, "version"),  # the version is a whole number, as both parsers read it
         ({"note": "x"}, None),  # a field the schema does not name travels on
-        ({"v": 2}, "version"),
+        ({"v": V + 1}, "version"),
         ({"seq": True}, "bad_field"),
         ({"seq": "1"}, "bad_field"),
         ({"state": 3}, "bad_field"),
@@ -215,8 +242,8 @@ def test_event_payloads_alone_or_in_an_array_are_refused_with_their_reason(chang
         if reason is None:
             assert messages.decode_many("event", payload)[-1] == event
         else:
-            with pytest.raises(messages.DecodeError) as info:
+            with pytest.raises(Rejected) as info:
                 messages.decode_many("event", payload)
             assert info.value.reason == reason
-    with pytest.raises(messages.DecodeError, match="missing_field"):
+    with pytest.raises(Rejected, match="missing_field"):
         messages.decode_many("event", pack({k: v for k, v in EVENT.items() if k != "seq"}))

@@ -1,0 +1,446 @@
+"""The one inbound seam: a received (key, payload) becomes a typed value, or `Rejected`.
+
+Every key an lmid agent reads, and every reply it gets, comes through `read(key, payload)`:
+1. the key is parsed (`keys.route`): its target (a `Robot` or a `Fleet`) and its kind;
+2. the payload is decoded against the kind's complete schema (`protocol.messages`);
+3. the robot the payload names must be the key's robot (for a fleet estimate: "fleet", and the
+   key's plant) — checked here, once, for every kind;
+4. nested shapes are checked (matrices rectangular and of the sizes the message declares, pairs of
+   names), and the value is built: frozen dataclasses, numpy arrays for matrices.
+A refusal is `Rejected(reason, detail)`; agents catch it once per input. Events are the exception
+on the hot path: the estimator turns event payloads into columns with `protocol.event_columns`,
+which makes the same checks; `read` on an events key gives their maps, for everything else.
+
+Queryables take their parameters through `replay_query`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from protocol import keys, messages
+from protocol.errors import PlantError, Reason, Rejected
+from protocol.keys import Fleet, Robot, Target
+from protocol.plant import Plant
+from protocol.plant_io import plant_from_mapping
+
+MAX_REPLAY_LIMIT = 100_000
+
+
+@dataclass(frozen=True, slots=True)
+class EventMaps:
+    """Events as validated maps (schema only: the plant's meaning is checked by whoever counts them)."""
+
+    robot: str
+    events: tuple[dict[str, Any], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Head:
+    robot: str
+    seq: int
+    t: float
+    state: str
+
+
+@dataclass(frozen=True, slots=True)
+class RawReport:
+    robot: str
+    t: float
+    state: str
+    event: str
+    next: str
+    policy: int
+    epoch: int
+    rseq: int
+    floor: int
+
+
+@dataclass(frozen=True, slots=True)
+class RawBatch:
+    robot: str
+    reports: tuple[RawReport, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class RawAck:
+    robot: str
+    epoch: int
+    rseq: int
+    t: float
+
+
+@dataclass(frozen=True, slots=True)
+class Gap:
+    """Seqs `first`..`last` of `robot` that name no event anyone can give any more."""
+
+    robot: str
+    first: int
+    last: int
+    reason: str
+    t: float
+
+    @property
+    def size(self) -> int:
+        return self.last - self.first + 1
+
+
+Pairs = tuple[tuple[str, str], ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Policy:
+    robot: str
+    version: int
+    t: float
+    disabled: Pairs
+    based_on: int
+
+
+@dataclass(frozen=True, slots=True)
+class PolicyAck:
+    robot: str
+    version: int
+    t: float
+    disabled: Pairs
+
+
+@dataclass(frozen=True, slots=True)
+class PiTildeEstimate:
+    target: Target
+    plant: str
+    seq: int
+    t: float
+    theta: np.ndarray
+    states: tuple[str, ...]
+    events: tuple[str, ...]
+    pi_tilde: np.ndarray
+    counts: np.ndarray
+    n_events: int
+    concentration: np.ndarray
+    mode: str
+
+
+@dataclass(frozen=True, slots=True)
+class MuEstimate:
+    target: Target
+    plant: str
+    seq: int
+    t: float
+    states: tuple[str, ...]
+    mu: np.ndarray
+    mu_supervised: np.ndarray
+    policy: int
+    n_events: int
+
+
+@dataclass(frozen=True, slots=True)
+class StatusEstimate:
+    target: Target
+    plant: str
+    seq: int
+    t: float
+    n_events: int
+    gaussian: dict[str, Any]
+    perron_frobenius: dict[str, Any]
+    prior_rows: tuple[str, ...]
+    intervals: dict[str, Any]
+    gaps: dict[str, Any]
+
+
+Estimate = PiTildeEstimate | MuEstimate | StatusEstimate
+
+
+@dataclass(frozen=True, slots=True)
+class Diagnostic:
+    robot: str
+    agent: str
+    t: float
+    counts: dict[str, int]
+    reason: str
+    detail: str
+
+
+@dataclass(frozen=True, slots=True)
+class PlantReply:
+    robot: str
+    plant: Plant
+
+
+@dataclass(frozen=True, slots=True)
+class SensorReading:
+    robot: str
+    name: str
+    reading: dict[str, Any]
+
+
+@dataclass(frozen=True, slots=True)
+class ReplayQuery:
+    after: int
+    limit: int
+
+
+Inbound = (
+    EventMaps | Head | RawBatch | RawAck | Gap | Policy | PolicyAck | Estimate | Diagnostic | PlantReply | SensorReading
+)
+
+
+def read(key: str, payload: bytes) -> Inbound:
+    """The typed value of a payload received on `key`; `Rejected` if anything about it is wrong."""
+    route = keys.route(key)
+    kind = route.kind
+    if kind.startswith("estimate/"):
+        return _estimate(route.target, kind.removeprefix("estimate/"), payload)
+    robot = route.robot
+    if kind == "events/log":
+        return log_item(robot, payload)
+    reader = _READERS.get(kind)
+    if reader is not None:
+        return reader(robot, payload)
+    if kind.startswith("sensors/"):
+        name = kind.removeprefix("sensors/")
+        reading = messages.decode_sensor(name, payload)
+        _same_robot(robot, reading["robot"], name)
+        return SensorReading(robot, name, reading)
+    if kind.startswith("diagnostics/"):
+        return _diagnostic(robot, kind.removeprefix("diagnostics/"), payload)
+    raise Rejected(Reason.BAD_KEY, f"lmid agents read nothing on {key[:200]!r}")
+
+
+def log_item(robot: str, payload: bytes) -> EventMaps | Gap | PolicyAck:
+    """A reply of the event log: events (an array, or one event map), a declared gap, or a policy
+    record (the disabled pairs of a version the robot acknowledged)."""
+    data = messages.unpack(payload)
+    if isinstance(data, dict) and "first" in data:
+        return _gap(robot, data)
+    if isinstance(data, dict) and "version" in data:
+        return _policy_ack(robot, data)
+    return _event_maps(robot, data)
+
+
+def is_array(payload: bytes) -> bool:
+    """Whether a payload is a msgpack array: how the event log sends events, apart from its gap and
+    policy records (maps), so the estimator hands arrays to the event parser whole."""
+    return bool(payload) and ((payload[0] & 0xF0) == 0x90 or payload[0] in (0xDC, 0xDD))
+
+
+def replay_query(parameters: dict[str, str]) -> ReplayQuery:
+    """`after=SEQ;limit=N` of a replay query: whole numbers, after ≥ 0, 1 ≤ limit (capped)."""
+    unknown = sorted(set(parameters) - {"after", "limit"})
+    if unknown:
+        raise Rejected(Reason.BAD_QUERY, f"unknown replay parameters {unknown!r:.100} (use after=SEQ;limit=N)")
+    values = {}
+    for name, default in (("after", "0"), ("limit", str(MAX_REPLAY_LIMIT))):
+        text = parameters.get(name, default)
+        if not (text.isascii() and text.isdigit() and len(text) <= 18):
+            raise Rejected(Reason.BAD_QUERY, f"replay parameter {name}={text[:40]!r} is not a whole number >= 0")
+        values[name] = int(text)
+    if values["limit"] < 1:
+        raise Rejected(Reason.BAD_QUERY, "replay limit must be at least 1")
+    return ReplayQuery(values["after"], min(values["limit"], MAX_REPLAY_LIMIT))
+
+
+# -- the kinds --------------------------------------------------------------------------------------
+
+
+def _same_robot(robot: str, named: str, kind: str) -> None:
+    if named != robot:
+        raise Rejected(Reason.WRONG_ROBOT, f"{kind} of {named[:64]!r} on a key of {robot!r}")
+
+
+def _events(robot: str, payload: bytes) -> EventMaps:
+    return _event_maps(robot, messages.unpack(payload))
+
+
+def _event_maps(robot: str, data: Any) -> EventMaps:
+    items = data if isinstance(data, list) else [data]
+    if len(items) > messages.MAX_EVENTS_PER_MESSAGE:
+        raise Rejected(Reason.OVERSIZED, f"{len(items)} events in one payload")
+    for item in items:
+        messages.check("event", item)
+        _same_robot(robot, item["robot"], "event")
+    return EventMaps(robot, tuple(items))
+
+
+def _head(robot: str, payload: bytes) -> Head:
+    m = messages.decode("head", payload)
+    _same_robot(robot, m["robot"], "head")
+    if m["seq"] < 0:
+        raise Rejected(Reason.BAD_FIELD, f"head seq {m['seq']} < 0")
+    return Head(robot, m["seq"], float(m["t"]), m["state"])
+
+
+def _raw(robot: str, payload: bytes) -> RawBatch:
+    data = messages.unpack(payload)
+    items = data if isinstance(data, list) else [data]
+    if len(items) > messages.MAX_EVENTS_PER_MESSAGE:
+        raise Rejected(Reason.OVERSIZED, f"{len(items)} raw reports in one payload")
+    reports = []
+    for m in items:
+        messages.check("raw", m)
+        _same_robot(robot, m["robot"], "raw report")
+        if m["epoch"] < 0 or m["rseq"] < 1 or not 1 <= m["floor"] <= m["rseq"] or m["policy"] < 0:
+            raise Rejected(Reason.BAD_FIELD, f"raw report epoch/rseq/floor/policy out of range: {m['rseq']}")
+        reports.append(
+            RawReport(
+                robot, float(m["t"]), m["state"], m["event"], m["next"], m["policy"], m["epoch"], m["rseq"], m["floor"]
+            )
+        )
+    return RawBatch(robot, tuple(reports))
+
+
+def _raw_ack(robot: str, payload: bytes) -> RawAck:
+    m = messages.decode("raw_ack", payload)
+    _same_robot(robot, m["robot"], "raw ack")
+    if m["epoch"] < 0 or m["rseq"] < 0:
+        raise Rejected(Reason.BAD_FIELD, "raw ack epoch/rseq < 0")
+    return RawAck(robot, m["epoch"], m["rseq"], float(m["t"]))
+
+
+def _gap(robot: str, data: Any) -> Gap:
+    messages.check("gap", data)
+    _same_robot(robot, data["robot"], "gap")
+    if not 1 <= data["first"] <= data["last"]:
+        raise Rejected(Reason.BAD_FIELD, f"gap {data['first']}..{data['last']} is not a range of seqs >= 1")
+    return Gap(robot, data["first"], data["last"], data["reason"][:100], float(data["t"]))
+
+
+def _pairs(value: list[Any], kind: str) -> Pairs:
+    pairs = []
+    for pair in value:
+        if not (isinstance(pair, list) and len(pair) == 2 and all(isinstance(x, str) for x in pair)):
+            raise Rejected(Reason.BAD_FIELD, f"{kind}.disabled holds {pair!r:.60}, not a [state, event] pair")
+        pairs.append((pair[0], pair[1]))
+    return tuple(pairs)
+
+
+def _policy(robot: str, payload: bytes) -> Policy:
+    m = messages.decode("policy", payload)
+    _same_robot(robot, m["robot"], "policy")
+    if m["version"] < 1:
+        raise Rejected(Reason.BAD_FIELD, f"policy version {m['version']} < 1")
+    return Policy(robot, m["version"], float(m["t"]), _pairs(m["disabled"], "policy"), m["based_on"])
+
+
+def _policy_ack(robot: str, data: Any) -> PolicyAck:
+    messages.check("policy_active", data)
+    _same_robot(robot, data["robot"], "policy ack")
+    if data["version"] < 0:
+        raise Rejected(Reason.BAD_FIELD, f"policy ack version {data['version']} < 0")
+    return PolicyAck(robot, data["version"], float(data["t"]), _pairs(data["disabled"], "policy_active"))
+
+
+def _policy_active(robot: str, payload: bytes) -> PolicyAck:
+    return _policy_ack(robot, messages.unpack(payload))
+
+
+def _plant(robot: str, payload: bytes) -> PlantReply:
+    m = messages.decode("plant", payload)
+    _same_robot(robot, m["robot"], "plant")
+    try:
+        return PlantReply(robot, plant_from_mapping(m["plant"], source=f"the plant of {robot}"))
+    except PlantError as exc:
+        raise Rejected(Reason.BAD_PLANT, str(exc)[:300]) from None
+
+
+def _diagnostic(robot: str, agent: str, payload: bytes) -> Diagnostic:
+    m = messages.decode("diagnostics", payload)
+    _same_robot(robot, m["robot"], "diagnostics")
+    if m["agent"] != agent:
+        raise Rejected(Reason.WRONG_ROBOT, f"diagnostics of agent {m['agent'][:40]!r} on the key of {agent!r}")
+    counts = m["counts"]
+    if not all(isinstance(k, str) and v.__class__ is int and v >= 0 for k, v in counts.items()):
+        raise Rejected(Reason.BAD_FIELD, "diagnostics counts must map reasons to whole numbers")
+    return Diagnostic(robot, agent, float(m["t"]), dict(counts), m["reason"], m["detail"])
+
+
+_READERS = {
+    "events": _events,
+    "events/head": _head,
+    "raw": _raw,
+    "raw/ack": _raw_ack,
+    "policy": _policy,
+    "policy/active": _policy_active,
+    "plant": _plant,
+}
+
+
+# -- estimates ---------------------------------------------------------------------------------------
+
+
+def _names(value: list[Any], what: str) -> tuple[str, ...]:
+    if not all(isinstance(x, str) for x in value):
+        raise Rejected(Reason.BAD_FIELD, f"{what} must be names")
+    return tuple(value)
+
+
+def _vector(value: list[Any], size: int, what: str) -> np.ndarray:
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise Rejected(Reason.BAD_FIELD, f"{what} is not a list of numbers") from None
+    if array.shape != (size,):
+        raise Rejected(Reason.BAD_FIELD, f"{what} has shape {array.shape}, expected ({size},)")
+    return array
+
+
+def _matrix(value: list[Any], shape: tuple[int, int], what: str, dtype: type = float) -> np.ndarray:
+    try:
+        array = np.array(value, dtype=float)
+    except (TypeError, ValueError, OverflowError):
+        raise Rejected(Reason.BAD_FIELD, f"{what} is not a numeric matrix") from None
+    if array.shape != shape:
+        raise Rejected(Reason.BAD_FIELD, f"{what} has shape {array.shape}, expected {shape}")
+    if dtype is int:
+        if (array < 0).any() or (array != np.round(array)).any() or (array > 2**62).any():
+            raise Rejected(Reason.BAD_FIELD, f"{what} must hold whole numbers >= 0")
+        return array.astype(np.int64)
+    return array
+
+
+def _estimate(target: Target, what: str, payload: bytes) -> Estimate:
+    m = messages.decode(what, payload)
+    if m["robot"] != target.label or (isinstance(target, Fleet) and m["plant"] != target.plant):
+        raise Rejected(Reason.WRONG_ROBOT, f"estimate of {m['robot'][:64]!r}/{m['plant'][:64]!r} on a key of {target}")
+    if m["seq"] < 1 or m.get("n_events", 0) < 0:
+        raise Rejected(Reason.BAD_FIELD, "estimate seq < 1 or n_events < 0")
+    head = (target, m["plant"], m["seq"], float(m["t"]))
+    if what == "mu":
+        states = _names(m["states"], "mu.states")
+        n = len(states)
+        return MuEstimate(
+            *head, states, _vector(m["mu"], n, "mu.mu"), _vector(m["mu_supervised"], n, "mu.mu_supervised"),
+            m["policy"], m["n_events"],
+        )  # fmt: skip
+    if what == "status":
+        return StatusEstimate(
+            *head, m["n_events"], m["gaussian"], m["perron_frobenius"], _names(m["prior_rows"], "status.prior_rows"),
+            m["intervals"], m["gaps"],
+        )  # fmt: skip
+    states, events = _names(m["states"], "pi_tilde.states"), _names(m["events"], "pi_tilde.events")
+    shape = (len(states), len(events))
+    return PiTildeEstimate(
+        *head,
+        theta=_vector(m["theta"], shape[0], "pi_tilde.theta"),
+        states=states,
+        events=events,
+        pi_tilde=_matrix(m["pi_tilde"], shape, "pi_tilde.pi_tilde"),
+        counts=_matrix(m["counts"], shape, "pi_tilde.counts", int),
+        n_events=m["n_events"],
+        concentration=_vector(m["concentration"], shape[0], "pi_tilde.concentration"),
+        mode=m["mode"],
+    )
+
+
+def target_of(key: str) -> Target:
+    """The target of an estimate key (`Rejected` for any other key)."""
+    route = keys.route(key)
+    if not route.kind.startswith("estimate/"):
+        raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not an estimate key")
+    return route.target
+
+
+__all__ = ["Fleet", "Robot", "Target"]

@@ -1,0 +1,113 @@
+"""Agents that survive anything on the wire: mutated payloads on every key each agent reads, and
+malformed selectors on every queryable, over real zenoh. Afterwards every agent is alive (its
+liveliness token stands), the estimator still counts, and the refusals are counted by reason."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+import numpy as np
+
+from agents.runtime import ZenohSettings, open_bus
+from protocol import inbound, keys, messages
+from tests.integration.processes import free_endpoint, wait_until
+from tests.integration.test_processes import Client, agents  # noqa: F401 - the fixture
+from tests.unit.test_protocol_wire import EXAMPLES
+
+V = messages.SCHEMA_VERSION
+PER_KEY = 150
+STRANGE = [None, True, -1, 0, 2**63, 2**64 - 1, 1e308, -math.inf, "", "q99", "x" * 5000, [], {}, [[1, [2]]], b"\xff"]
+
+# what each agent reads, with a valid payload of it to mutate
+TARGETS = {
+    "lmid/r1/events": ("estimator", "event"),
+    "lmid/r1/events/head": ("estimator", "head"),
+    "lmid/r1/policy": ("robot", "policy"),
+    "lmid/r1/raw": ("eventgen", "raw"),
+    "lmid/r1/raw/ack": ("robot", "raw_ack"),
+    "lmid/r1/policy/active": ("eventgen", "policy_active"),
+    "lmid/r1/estimate/pi_tilde": ("supervisor", "pi_tilde"),
+}
+QUERIES = [
+    "lmid/r1/events/log?after=abc",
+    "lmid/r1/events/log?after=-5;limit=10",
+    "lmid/r1/events/log?limit=0",
+    "lmid/r1/events/log?after=99999999999999999999999",
+    "lmid/r1/events/log?after=1;after=2;limit=3",
+    "lmid/r1/events/log?drop=table",
+    "lmid/r1/events/log?" + "a" * 3000,
+    "lmid/r1/events/log?after=\u0661",
+    "lmid/*/events/log?after=0;limit=1",
+    "lmid/**",
+    "lmid/r1/plant?x=1",
+    "lmid/*/plant",
+    "lmid/r1/estimate/*?after=1",
+]
+
+
+def mutated(kind: str, rng: np.random.Generator) -> bytes:
+    valid = {"v": V, **EXAMPLES[kind]}
+    payload = msgpack.packb(valid)
+    choice = int(rng.integers(7))
+    if choice == 0:
+        at = int(rng.integers(len(payload)))
+        return payload[:at] + bytes([int(rng.integers(256))]) + payload[at + 1 :]
+    if choice == 1:
+        return payload[: int(rng.integers(len(payload)))]
+    if choice == 2:
+        field = list(valid)[int(rng.integers(len(valid)))]
+        return msgpack.packb({**valid, field: STRANGE[int(rng.integers(len(STRANGE)))]})
+    if choice == 3:
+        return b"\x91" * 3000 + b"\x90"  # nested far deeper than anything lmid sends
+    if choice == 4:
+        return msgpack.packb({**valid, "robot": "r2"})
+    if choice == 5:
+        return msgpack.packb([valid] * int(rng.integers(2, 50)))
+    return bytes(rng.integers(0, 256, int(rng.integers(1, 300))).astype(np.uint8))
+
+
+def test_every_agent_survives_mutated_payloads_and_malformed_queries(agents, tmp_path):  # noqa: F811
+    endpoint = free_endpoint()
+    connect = ("--connect", endpoint)
+    agents.start("router", "router", "--listen", endpoint)
+    agents.start("eventgen", "eventgen", "--id", "r1", "--log-dir", str(tmp_path / "events"), *connect)
+    agents.start("robot", "robot", "--id", "r1", "--rate-hz", "100", "--state-dir", str(tmp_path / "robots"), *connect)
+    agents.start("estimator", "estimator", "--robots", "*", "--state-dir", str(tmp_path / "state"), *connect)
+    agents.start("supervisor", "supervisor", "--robots", "*", *connect)
+    rng = np.random.default_rng(20261216)
+    with open_bus(ZenohSettings((endpoint,))) as bus:
+        client = Client(bus)
+        mu = keys.estimate("r1", "mu")
+        bus.subscribe(mu)
+        bus.subscribe("lmid/*/diagnostics/*")
+        wait_until(lambda: (client.value(mu, "mu") or {}).get("n_events", 0) > 100, 60, "the estimator to count")
+        for key, (_, kind) in TARGETS.items():
+            for _ in range(PER_KEY):
+                bus.publish(key, mutated(kind, rng))
+        bus.publish("lmid/not a valid id/events/head", msgpack.packb({"v": V, **EXAMPLES["head"]}))
+        for selector in QUERIES:
+            bus.get(selector, timeout_s=2.0)
+        seen: dict[str, dict[str, int]] = {}
+
+        def counted_everywhere() -> bool:
+            client.pump()
+            seen.clear()
+            for sample_key, payload in list(client.latest.items()):
+                if "/diagnostics/" in sample_key:
+                    report = inbound.read(sample_key, payload)
+                    for reason, count in report.counts.items():
+                        seen.setdefault(report.agent, {})[reason] = seen.get(report.agent, {}).get(reason, 0) + count
+            return all(sum(seen.get(agent, {}).values()) >= PER_KEY // 3 for agent, _ in TARGETS.values())
+
+        wait_until(counted_everywhere, 60, "every agent to count most refusals on diagnostics")
+        for agent in ("robot", "eventgen", "estimator", "supervisor"):
+            assert agents.processes[agent].poll() is None, f"{agent} died"
+            assert bus.alive(keys.alive("r1", agent)), f"{agent}'s liveliness token is gone"
+        after = client.value(mu, "mu")["n_events"]
+        wait_until(lambda: client.value(mu, "mu")["n_events"] > after + 100, 60, "the estimator to count on")
+    for agent in ("estimator", "supervisor", "robot", "eventgen"):
+        assert {"not_msgpack", "wrong_robot"} <= set(seen[agent]), (agent, seen)
+    assert "bad_query" in seen["eventgen"] and "bad_key" in seen["estimator"]
+    for agent in ("robot", "eventgen", "estimator", "supervisor"):
+        assert agents.stop(agent) == 0

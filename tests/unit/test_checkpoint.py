@@ -1,0 +1,68 @@
+"""Checkpoints: a flipped, truncated or hand-edited checkpoint is never used, not even in part."""
+
+import msgpack
+import pytest
+
+from estimator import checkpoint
+from estimator.service import EstimatorCore
+from protocol.durable import seal
+from protocol.plant_io import plant_fingerprint
+from tests.support.events import events_from, ingest
+
+
+@pytest.fixture
+def saved(pioneer, rng, tmp_path):
+    core = EstimatorCore(pioneer)
+    ingest(core, events_from(pioneer, "r1", rng, 400) + events_from(pioneer, "r2", rng, 300))
+    core.note_policy("r1", 1, [("q2", "i")])
+    core.declare_gap("r2", 301, 320, "unlogged")
+    path = tmp_path / "estimator.ckpt"
+    checkpoint.save(path, plant_fingerprint(pioneer), core.state())
+    return path, core.state()
+
+
+def test_a_sound_checkpoint_loads_exactly(pioneer, saved):
+    path, state = saved
+    assert checkpoint.load(path, pioneer, plant_fingerprint(pioneer)) == state
+
+
+def test_every_bit_flip_and_every_truncation_is_refused(pioneer, saved):
+    path, _ = saved
+    pristine, fingerprint = path.read_bytes(), plant_fingerprint(pioneer)
+    flip = lambda at: pristine[:at] + bytes([pristine[at] ^ (1 << (at % 8))]) + pristine[at + 1 :]  # noqa: E731
+    damaged = [flip(at) for at in range(len(pristine))]
+    damaged += [pristine[:size] for size in range(0, len(pristine), 7)]
+    for data in damaged:
+        path.write_bytes(data)
+        with pytest.raises(checkpoint.CheckpointError):
+            checkpoint.load(path, pioneer, fingerprint)
+
+
+@pytest.mark.parametrize(
+    "edit",
+    [
+        lambda s: s["robots"]["r1"].update(last_seq=s["robots"]["r1"]["last_seq"] - 500),
+        lambda s: s["robots"]["r1"].update(last_seq=s["robots"]["r1"]["last_seq"] + 1),
+        lambda s: s["robots"]["r1"]["by_version"]["0"].__setitem__(0, 7),  # q0 --a--> is no transition
+        lambda s: s["robots"]["r1"]["by_version"]["0"].pop(),
+        lambda s: s["robots"]["r2"]["gaps"][0].__setitem__(3, 5),  # the gap's counted seqs
+        lambda s: s["robots"]["r2"]["monitor"].update(n_events=1),
+        lambda s: s["robots"]["r1"].update(head_seq=0),
+        lambda s: s["policies"]["r1"]["1"].append([0, 1]),  # (q0, A): A cannot be disabled
+        lambda s: s.update(extra=1),
+    ],
+)
+def test_a_resealed_hand_edit_fails_the_invariants(pioneer, saved, edit):
+    """Even a tool that rewrites the checksum cannot make an inconsistent state pass."""
+    path, state = saved
+    edit(state)
+    payload = msgpack.packb({"plant": plant_fingerprint(pioneer), "state": state}, use_bin_type=True)
+    path.write_bytes(seal(b"lmidckpt", checkpoint.CHECKPOINT_VERSION, payload))
+    with pytest.raises(checkpoint.CheckpointError, match="inconsistent"):
+        checkpoint.load(path, pioneer, plant_fingerprint(pioneer))
+
+
+def test_two_writers_never_share_a_temporary_file(pioneer, saved, tmp_path):
+    path, state = saved
+    checkpoint.save(path, plant_fingerprint(pioneer), state)
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left, none shared by name
