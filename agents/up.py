@@ -18,10 +18,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import shutil
 import socket
-import subprocess
 import sys
 import time
 from dataclasses import dataclass
@@ -30,21 +28,15 @@ from pathlib import Path
 from rich.console import Console
 from rich.live import Live
 
+from agents.children import ChildFailed, Children, ProcessSpec, tcp_address
 from agents.parsing import Parser
-from agents.runtime import DEFAULT_ENDPOINT, PARENT_ENV, Interrupted, StopFlag, ZenohSettings, open_bus
+from agents.runtime import DEFAULT_ENDPOINT, Interrupted, StopFlag, ZenohSettings, open_bus
 from agents.watch import WatchModel, subscribe_all
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError, LmidError
 from protocol.plant_io import load_plant
 from robot_sim.cd.generator import check_plant
 from robot_sim.scenario import Scenario
-
-STOP_GRACE_S = 10.0
-ROUTER_READY_S = 15.0
-
-
-class ChildFailed(LmidError):
-    """A child process exited before `up` was done with it."""
 
 
 @dataclass(frozen=True)
@@ -80,26 +72,6 @@ class UpConfig:
     def endpoint(self) -> str:
         """The router every agent connects to."""
         return self.connect or self.listen
-
-
-def tcp_address(endpoint: str) -> tuple[str, int]:
-    """(host, port) of a `tcp/HOST:PORT` endpoint; `InputError` for anything else."""
-    proto, _, address = endpoint.partition("/")
-    host, _, port = address.rpartition(":")
-    if proto != "tcp" or not host or not port.isdigit() or not 0 < int(port) < 65536:
-        raise InputError(f"endpoint {endpoint!r} is not tcp/HOST:PORT (lmid up runs on plain TCP)")
-    return host.strip("[]"), int(port)
-
-
-@dataclass(frozen=True)
-class ProcessSpec:
-    name: str
-    argv: tuple[str, ...]
-
-    @property
-    def agent(self) -> str:
-        """The `lmid` subcommand this process runs."""
-        return self.argv[3]
 
 
 def robot_ids(n: int) -> list[str]:
@@ -161,71 +133,6 @@ def check_free(endpoint: str) -> None:
                 f"something already listens on {endpoint} (another lmid up or router?): "
                 f"pick a free --listen, or attach to that router with --connect {endpoint}"
             )
-
-
-class Children:
-    """The running children: start, check, stop in order."""
-
-    def __init__(self, log_dir: Path) -> None:
-        self.log_dir = log_dir
-        self.running: list[tuple[ProcessSpec, subprocess.Popen[bytes]]] = []
-
-    def start(self, spec: ProcessSpec) -> None:
-        log = open(self.log_dir / f"{spec.name}.log", "wb")  # noqa: SIM115 - handed to the child
-        env = {**os.environ, PARENT_ENV: str(os.getpid())}
-        process = subprocess.Popen(spec.argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
-        log.close()
-        self.running.append((spec, process))
-
-    def last_line(self, spec: ProcessSpec) -> str:
-        try:
-            lines = (self.log_dir / f"{spec.name}.log").read_text(errors="replace").strip().splitlines()
-        except OSError:
-            return ""
-        return lines[-1] if lines else ""
-
-    def failed(self) -> list[str]:
-        return [
-            f"{spec.name} exited with code {p.returncode}: {self.last_line(spec)}"
-            for spec, p in self.running
-            if p.poll() is not None
-        ]
-
-    def stop(self) -> list[str]:
-        """SIGTERM the agents, then the router; kill whatever outlives the grace period."""
-        problems = []
-        agents = [(s, p) for s, p in self.running if s.name != "router"]
-        routers = [(s, p) for s, p in self.running if s.name == "router"]
-        for batch in (agents, routers):
-            for _, process in batch:
-                if process.poll() is None:
-                    process.terminate()
-            deadline = time.monotonic() + STOP_GRACE_S
-            for spec, process in batch:
-                try:
-                    process.wait(max(0.0, deadline - time.monotonic()))
-                except subprocess.TimeoutExpired:
-                    process.kill()
-                    process.wait()
-                    problems.append(f"{spec.name} did not stop within {STOP_GRACE_S:g} s and was killed")
-        return problems
-
-    def wait_listening(self, spec: ProcessSpec, endpoint: str, stop: StopFlag) -> None:
-        """Wait until the router accepts connections; `ChildFailed` if it exits first."""
-        host, port = tcp_address(endpoint)
-        deadline = time.monotonic() + ROUTER_READY_S
-        process = next(p for s, p in self.running if s is spec)
-        while time.monotonic() < deadline:
-            if process.poll() is not None:
-                raise ChildFailed(f"the router exited with code {process.returncode}: {self.last_line(spec)}")
-            if stop.is_set():
-                raise Interrupted("stopped while the router started")
-            with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
-                probe.settimeout(0.2)
-                if probe.connect_ex((host, port)) == 0:
-                    return
-            stop.wait(0.05)
-        raise ChildFailed(f"the router did not listen on {endpoint} within {ROUTER_READY_S:g} s")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -227,6 +227,22 @@ class EstimatorCore:
                     groups.append((mask, counts))
         return groups
 
+    def _wire_groups(self, robots: list[str]) -> list[list[Any]]:
+        """The counts behind the estimate, one group per disabled set observed under (versions with the
+        same set merged): what a pool of several estimators adds up to estimate a fleet exactly."""
+        merged: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        for mask, counts in self._groups(robots):
+            key = mask.tobytes()
+            if key in merged:
+                merged[key] = (mask, merged[key][1] + counts)
+            else:
+                merged[key] = (mask, counts.copy())
+        names, events = self.plant.state_names, self.plant.event_names
+        return [
+            [[[names[i], events[j]] for i, j in np.argwhere(mask).tolist()], counts.tolist()]
+            for mask, counts in merged.values()
+        ]
+
     def pi_tilde(self, robots: list[str]) -> np.ndarray:
         """The open-loop π̃̂ from these robots' events (pooled, and cumulative, when several)."""
         mode = self.robots[robots[0]].mode if len(robots) == 1 else None
@@ -316,6 +332,7 @@ class EstimatorCore:
                 "n_events": n_events,
                 "concentration": concentration.tolist(),
                 "mode": self.mode if robot is not None else "cumulative",
+                "groups": self._wire_groups(robots),
             },
         )
         if status:

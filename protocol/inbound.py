@@ -122,6 +122,7 @@ class PiTildeEstimate:
     n_events: int
     concentration: np.ndarray
     mode: str
+    groups: tuple[tuple[Pairs, np.ndarray], ...] = ()  # the counts by the disabled set they were seen under
 
 
 @dataclass(frozen=True, slots=True)
@@ -432,7 +433,17 @@ def _estimate(target: Target, what: str, payload: bytes) -> Estimate:
         n_events=m["n_events"],
         concentration=_vector(m["concentration"], shape[0], "pi_tilde.concentration"),
         mode=m["mode"],
+        groups=_groups(m.get("groups", []), shape),
     )
+
+
+def _groups(value: list[Any], shape: tuple[int, int]) -> tuple[tuple[Pairs, np.ndarray], ...]:
+    groups = []
+    for group in value:
+        if not (isinstance(group, list) and len(group) == 2 and isinstance(group[0], list)):
+            raise Rejected(Reason.BAD_FIELD, "pi_tilde.groups holds something other than [pairs, counts]")
+        groups.append((_pairs(group[0], "pi_tilde.groups"), _matrix(group[1], shape, "pi_tilde.groups", int)))
+    return tuple(groups)
 
 
 def target_of(key: str) -> Target:

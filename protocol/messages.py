@@ -78,6 +78,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         n_events=_INT,
         concentration=_LIST,
         mode=_STR,
+        groups=Field(_LIST, optional=True),  # [[disabled pairs, counts n×m], ...]: the counts by censoring
     ),
     "mu": _fields(**_ESTIMATE_HEAD, states=_LIST, mu=_LIST, mu_supervised=_LIST, policy=_INT, n_events=_INT),
     "status": _fields(

@@ -24,8 +24,9 @@ import numpy as np
 import zenoh
 
 from agents.bus import ZenohBus
+from agents.children import Children, ProcessSpec
 from agents.runtime import ZenohSettings, client_config, open_bus
-from agents.up import Children, ProcessSpec, UpConfig, plan_processes
+from agents.up import UpConfig, plan_processes
 from protocol import keys, messages
 from protocol.plant_io import load_plant
 from tests.benchmarks.harness import Measured, Row
