@@ -28,6 +28,7 @@ One estimator per state dir: a second one refuses to start, in one line.
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import time
@@ -45,7 +46,7 @@ from estimator.stopping import StoppingConfig
 from protocol import inbound, keys, messages
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError, Reason, Rejected
-from protocol.event_columns import EventDecoder
+from protocol.event_columns import EventDecoder, compiled_available, parser_name
 from protocol.keys import Fleet, Robot, Route, Target
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_fingerprint
@@ -487,6 +488,13 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     config = config_from(args)
     plant = load_plant(config.plant)
+    if not compiled_available() and parser_name() == "python" and "LMID_EVENT_PARSER" not in os.environ:
+        print(
+            "lmid estimator: notice: the compiled event parser was not built (no C compiler at install); "
+            "using the pure-Python one, which counts the same at a few times the CPU per event",
+            file=sys.stderr,
+            flush=True,
+        )
     lock, saved, rebuilt = open_state(config, plant, lambda line: print(line, file=sys.stderr, flush=True))
     ready = f"lmid estimator: ready, {len(config.robots or ()) or 'all'} robot(s), mode {config.mode}"
     make = lambda bus: EstimatorAgent(config, bus, plant, saved, rebuilt)  # noqa: E731 - one line is clearer

@@ -24,6 +24,7 @@ diagnostics and not applied.
 from __future__ import annotations
 
 import argparse
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -50,6 +51,7 @@ SIMS = ("markov", "physics")
 MAX_EVENTS_PER_TICK = 10_000
 ALIVE_CHECK_S = 0.2
 SCENARIO_STEP = 50
+CLOSE_GRACE_S = 2.0  # on stop, how long to wait for the generator to acknowledge what is outstanding
 
 
 @dataclass(frozen=True)
@@ -253,7 +255,30 @@ class RobotAgent:
         self.next_alive_check = now + ALIVE_CHECK_S
 
     def close(self, now: float) -> None:
+        """Before the process ends, give the generator a moment to log what is still unacknowledged, and
+        say what was executed (a report still unacknowledged at exit is lost with the process)."""
+        deadline = time.monotonic() + CLOSE_GRACE_S
+        while any(r.outbox.reports for r in self.robots.values()) and time.monotonic() < deadline:
+            for robot in self.robots.values():
+                if robot.outbox.reports:
+                    reports = list(robot.outbox.reports)[:RESEND_BATCH]
+                    self.bus.publish(keys.raw(robot.name), messages.encode_many("raw", _with_floor(robot, reports)))
+            sample = self.bus.poll(0.2)
+            while sample is not None:
+                self.handle(sample, now)
+                sample = self.bus.poll(0)
+        for robot in self.robots.values():
+            print(
+                f"lmid robot: {robot.name}: {robot.outbox.next_rseq - 1} events executed in epoch "
+                f"{robot.outbox.epoch}, {len(robot.outbox.reports)} unacknowledged at exit",
+                flush=True,
+            )
         self.diagnostics.flush(now + 1.0)
+
+
+def _with_floor(robot: MarkovHost | PhysicsHost, reports: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    floor = robot.outbox.floor
+    return [{**r, "floor": floor} for r in reports]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -29,7 +29,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Protocol
 
@@ -106,7 +106,10 @@ def run_agent(args: argparse.Namespace, duration_s: float | None, make: Callable
     """
     faulthandler.register(signal.SIGUSR1, all_threads=True)
     stop = StopFlag().install()
-    with open_bus(zenoh_settings(args), stop) as bus:
+    settings = zenoh_settings(args)
+    if duration_s is not None:  # --duration-s bounds the whole run, connecting included
+        settings = replace(settings, connect_timeout_s=min(settings.connect_timeout_s, duration_s))
+    with open_bus(settings, stop) as bus:
         agent = make(bus)
         print(ready, flush=True)
         run_loop(bus, agent, stop, duration_s)

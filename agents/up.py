@@ -184,6 +184,15 @@ def config_from(args: argparse.Namespace) -> UpConfig:
     )
 
 
+def check_listening(endpoint: str) -> None:
+    """`--connect`: something must listen there (whether it is a zenoh router shows when agents connect)."""
+    host, port = tcp_address(endpoint)
+    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+        probe.settimeout(2.0)
+        if probe.connect_ex((host, port)) != 0:
+            raise InputError(f"no zenoh router answered at {endpoint}: start one there, or drop --connect")
+
+
 def lock_state_dir(config: UpConfig) -> DirectoryLock:
     """One `lmid up` per state dir; `--fresh` empties it only once the lock is ours."""
     try:
@@ -218,7 +227,9 @@ def main(argv: list[str]) -> int:
         Scenario.load(plant, config.scenario)
     specs = plan_processes(config)
     check_plan(specs)
-    if not config.connect:
+    if config.connect:
+        check_listening(config.connect)
+    else:
         check_free(config.listen)
     lock = lock_state_dir(config)
     try:

@@ -63,10 +63,16 @@ def read_structured_file(path: Path) -> Any:
 
 
 def _parse(text: str, kind: str, source: str) -> Any:
+    """Parse JSON or YAML; a syntax error is one line that names the file, the line and the column."""
     try:
         return json.loads(text) if kind == "json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise PlantError(f"{source}: not valid {kind.upper()}: {exc}") from exc
+    except json.JSONDecodeError as exc:
+        raise PlantError(f"{source}:{exc.lineno}:{exc.colno}: not valid JSON: {exc.msg}") from None
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark is not None else source
+        problem = getattr(exc, "problem", None) or str(exc).splitlines()[0]
+        raise PlantError(f"{where}: not valid YAML: {problem}") from None
 
 
 def plant_from_mapping(data: Any, source: str = "plant") -> Plant:

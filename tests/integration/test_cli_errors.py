@@ -1,0 +1,188 @@
+"""Every user-facing error through the real CLI: one line on stderr, exit code 2, in bounded time.
+
+The time limits are generous on purpose (the suite must pass beside two busy processes on two
+cores, where starting Python and numpy alone can take ten seconds): they catch a hang, as a
+connect that never gave up once did for ten minutes, not a slow machine.
+
+And processes that are always interruptible: SIGINT and SIGTERM stop a process while it connects,
+`--timeout-s` and `--duration-s` hold, and children die with `lmid up` even when it is SIGKILLed.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.integration.processes import LMID, Agents, free_endpoint, wait_until
+from tests.integration.test_processes import children_of
+
+
+@pytest.fixture(scope="module")
+def silent_server():
+    """A TCP server that accepts and never speaks: not a zenoh router."""
+    server = socket.socket()
+    server.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    server.bind(("127.0.0.1", 0))
+    server.listen(64)
+    held: list = []
+
+    def accept():
+        while True:
+            try:
+                held.append(server.accept())
+            except OSError:
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    yield Silent(f"tcp/127.0.0.1:{server.getsockname()[1]}", held)
+    server.close()
+
+
+class Silent(str):
+    """The server's endpoint, which also knows how many connections it accepted."""
+
+    def __new__(cls, endpoint: str, held: list) -> Silent:
+        made = super().__new__(cls, endpoint)
+        made.held = held
+        return made
+
+
+def run(*args: str, timeout_s: float = 60.0, cwd: Path | None = None) -> tuple[int, str, float]:
+    started = time.monotonic()
+    done = subprocess.run((*LMID, *args), capture_output=True, text=True, timeout=timeout_s, cwd=cwd)
+    return done.returncode, done.stderr, time.monotonic() - started
+
+
+def one_line(stderr: str) -> str:
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, f"expected one line on stderr, got:\n{stderr}"
+    assert "Traceback" not in stderr
+    return lines[0]
+
+
+def bad_plant(tmp_path: Path) -> str:
+    path = tmp_path / "bad.yaml"
+    path.write_text("name: x\n  theta: 0.1\n")
+    return str(path)
+
+
+CASES = {
+    "watch, no router": (
+        ["watch", "--once", "--connect", "{dead}", "--timeout-s", "2"],
+        "no zenoh router answered",
+        45,
+    ),
+    "watch, not a router": (["watch", "--once", "--connect", "{silent}", "--timeout-s", "2"], "no zenoh router", 45),
+    "estimator, no router": (
+        ["estimator", "--robots", "r1", "--state-dir", "{tmp}/e", "--connect", "{dead}", "--connect-timeout-s", "1"],
+        "no zenoh router answered",
+        45,
+    ),
+    "up, unknown sim": (["up", "--sim", "gazebo", "--state-dir", "{tmp}/u"], "not a robot simulation", 15),
+    "up, unknown mode": (["up", "--mode", "fast", "--state-dir", "{tmp}/u"], "not an estimator mode", 15),
+    "up, port taken": (["up", "--listen", "{silent}", "--state-dir", "{tmp}/u"], "already listens", 15),
+    "up, state dir a file": (["up", "--listen", "{free}", "--state-dir", "{tmp}/a-file"], "state dir", 15),
+    "up, bad plant": (["up", "--plant", "{badplant}", "--state-dir", "{tmp}/u"], "bad.yaml:2:8", 15),
+    "up, dead router to attach to": (
+        ["up", "--connect", "{dead}", "--state-dir", "{tmp}/u", "--duration-s", "5"],
+        "no zenoh router answered",
+        45,
+    ),
+    "robot, bad rate": (["robot", "--id", "r1", "--rate-hz", "-1"], "--rate-hz", 10),
+    "estimator, bad id": (["estimator", "--robots", "a/b"], "invalid robot id", 10),
+    "eventgen, no id": (["eventgen", "--id", ","], "names no robot", 10),
+    "any agent, missing config": (["supervisor", "--config", "{tmp}/nothing.json5"], "no zenoh config file", 10),
+    "solve, bad yaml": (["solve", "{badplant}"], "bad.yaml:2:8: not valid YAML", 10),
+    "plot world, no folder": (["plot", "world", "/nonexistent/x.png"], "cannot write", 20),
+    "plot convergence, not a log": (["plot", "convergence", "x.png", "--log", "README.md"], "holds no events", 20),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CASES))
+def test_a_users_mistake_is_one_line_and_exit_code_2(name, tmp_path, silent_server):
+    argv, message, limit_s = CASES[name]
+    (tmp_path / "a-file").write_text("not a folder")
+    fields = {
+        "dead": free_endpoint(),
+        "silent": silent_server,
+        "free": free_endpoint(),
+        "tmp": str(tmp_path),
+        "badplant": bad_plant(tmp_path),
+    }
+    code, stderr, took = run(*(a.format(**fields) for a in argv), cwd=Path(__file__).resolve().parents[2])
+    line = one_line(stderr)
+    assert code == 2 and message in line, (code, line)
+    assert took < limit_s, f"took {took:.1f} s"
+    assert not (tmp_path / "u" / "logs").exists() or not list((tmp_path / "u" / "logs").iterdir())  # nothing started
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_stops_a_process_that_is_still_connecting(sig, silent_server):
+    argv = (*LMID, "watch", "--connect", silent_server, "--connect-timeout-s", "300")
+    accepted = len(silent_server.held)
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_until(lambda: len(silent_server.held) > accepted, 60, "the process to be connecting")
+    started = time.monotonic()
+    process.send_signal(sig)
+    _, stderr = process.communicate(timeout=30)
+    assert time.monotonic() - started < 10 and process.returncode == 130, stderr
+    assert "Traceback" not in stderr
+
+
+def test_duration_holds_even_while_waiting_for_a_router(silent_server, tmp_path):
+    argv = ["estimator", "--robots", "r1", "--state-dir", str(tmp_path), "--connect", silent_server]
+    code, stderr, took = run(*argv, "--connect-timeout-s", "300", "--duration-s", "2")
+    assert code == 2 and took < 60 and "within 2 s" in one_line(stderr)
+
+
+def test_a_second_copy_of_each_process_refuses_to_start(tmp_path):
+    """A second generator of a robot, a second estimator on a state dir, a second `lmid up` on a state
+    dir: each refuses in one line with exit code 2, and the first runs on."""
+    endpoint = free_endpoint()
+    connect = ("--connect", endpoint)
+    agents = Agents(tmp_path)
+    try:
+        agents.start("router", "router", "--listen", endpoint)
+        agents.start("eventgen", "eventgen", "--id", "r1", "--log-dir", str(tmp_path / "events"), *connect)
+        agents.start("estimator", "estimator", "--robots", "r1", "--state-dir", str(tmp_path / "state"), *connect)
+        wait_until(lambda: "ready" in agents.log("eventgen") and "ready" in agents.log("estimator"), 60, "both ready")
+        same_log = ("eventgen", "--id", "r1", "--log-dir", str(tmp_path / "events"), *connect)
+        code, stderr, _ = run(*same_log)
+        assert code == 2 and "in use by pid" in one_line(stderr)
+        other_log = ("eventgen", "--id", "r1", "--log-dir", str(tmp_path / "elsewhere"), *connect)
+        code, stderr, _ = run(*other_log)  # no shared file: the network says one is running
+        assert code == 2 and "already running" in one_line(stderr)
+        code, stderr, _ = run("estimator", "--robots", "r1", "--state-dir", str(tmp_path / "state"), *connect)
+        assert code == 2 and "only one estimator" in one_line(stderr)
+        assert agents.processes["eventgen"].poll() is None and agents.processes["estimator"].poll() is None
+    finally:
+        agents.stop_all()
+    up_dir = tmp_path / "up"
+    first = subprocess.Popen((*LMID, "up", "--listen", free_endpoint(), "--state-dir", str(up_dir)), text=True,
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        wait_until(lambda: len(children_of(first.pid)) >= 5, 90, "the first up to start everything")
+        before = sorted(p.name for p in (up_dir / "logs").iterdir())
+        code, stderr, _ = run("up", "--listen", free_endpoint(), "--state-dir", str(up_dir))
+        assert code == 2 and "another lmid up" in one_line(stderr)
+        assert sorted(p.name for p in (up_dir / "logs").iterdir()) == before  # it started nothing
+    finally:
+        first.terminate()
+        first.wait(60)
+
+
+def test_children_die_with_up_even_when_up_is_killed(tmp_path):
+    endpoint = free_endpoint()
+    up = subprocess.Popen((*LMID, "up", "--listen", endpoint, "--state-dir", str(tmp_path)),
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    wait_until(lambda: len(children_of(up.pid)) >= 5, 60, "every child of up to run")
+    os.kill(up.pid, signal.SIGKILL)
+    up.wait(10)
+    wait_until(lambda: children_of(up.pid) == [], 30, "every child to stop after up was killed")
