@@ -55,6 +55,7 @@ REPLAY_PAGE = 20_000  # events asked for at once; the log answers in chunks of 2
 REPLAY_RETRY_S = 0.5  # after a page that brought nothing new; doubling up to REPLAY_RETRY_MAX_S
 REPLAY_RETRY_MAX_S = 5.0
 REPLAYS_IN_FLIGHT = 8  # robots whose log is being asked at once
+ASK_TIMEOUT_S = 8.0  # a get or liveliness query whose answer has not come by then is asked again
 REPLAY_OVERLAP_S = 1.0  # live events this soon after a replay may repeat what it counted: no diagnostic
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
 STATUS_INTERVAL_S = 0.1
@@ -98,6 +99,7 @@ class Admission:
     """Robots being checked before they are counted, and when to try again those that failed."""
 
     pending: dict[str, dict[str, object]] = field(default_factory=dict)  # robot → answers so far
+    asked_at: dict[str, float] = field(default_factory=dict)
     retry_at: dict[str, float] = field(default_factory=dict)
     backoff: dict[str, float] = field(default_factory=dict)
 
@@ -123,7 +125,7 @@ class EstimatorAgent:
         self.admitted: set[str] = set(self.core.robots)
         self.admission = Admission()
         self.wanted: set[str] = set(self.admitted)  # robots whose log to ask for what came after
-        self.replaying: set[str] = set()
+        self.replaying: dict[str, float] = {}  # robot → when its page was asked for
         self.replay_at: dict[str, float] = {}
         self.replay_backoff: dict[str, float] = {}
         self.replayed_at: dict[str, float] = {}
@@ -224,6 +226,9 @@ class EstimatorAgent:
     def _admit(self, robot: str, now: float) -> None:
         """Start checking a robot not counted yet: its generator alive, its plant ours."""
         admission = self.admission
+        for stale in [r for r, at in admission.asked_at.items() if now - at >= ASK_TIMEOUT_S]:
+            admission.pending.pop(stale, None)  # its answers never came: it may be asked again
+            del admission.asked_at[stale]
         if robot in admission.pending or now < admission.retry_at.get(robot, 0.0):
             return
         if len(admission.pending) >= VERIFY_IN_FLIGHT:
@@ -234,6 +239,7 @@ class EstimatorAgent:
             return
         answers: dict[str, object] = {}
         admission.pending[robot] = answers
+        admission.asked_at[robot] = now
 
         def alive(is_alive: bool) -> None:
             answers["alive"] = is_alive
@@ -247,10 +253,11 @@ class EstimatorAgent:
         self.bus.request(keys.plant(robot), plant, timeout_s=2.0)
 
     def _verdict(self, robot: str) -> None:
-        answers = self.admission.pending[robot]
-        if "alive" not in answers or "plant" not in answers:
-            return
+        answers = self.admission.pending.get(robot)
+        if answers is None or "alive" not in answers or "plant" not in answers:
+            return  # still waiting (or given up on, and asked again: the newer answers decide)
         del self.admission.pending[robot]
+        self.admission.asked_at.pop(robot, None)
         now, plants = self.now, []
         for sample in answers["plant"]:  # type: ignore[attr-defined]
             try:
@@ -283,20 +290,21 @@ class EstimatorAgent:
         for robot in list(self.wanted):
             if len(self.replaying) >= REPLAYS_IN_FLIGHT:
                 return
-            if robot in self.replaying or now < self.replay_at.get(robot, 0.0):
-                continue
+            asked = self.replaying.get(robot)
+            if (asked is not None and now - asked < ASK_TIMEOUT_S) or now < self.replay_at.get(robot, 0.0):
+                continue  # one page in flight per robot; one whose answer never came is asked again
             self.wanted.discard(robot)
             track = self.core.robots.get(robot)
             if track is None or track.mismatch:
                 continue
             after = track.last_seq
-            self.replaying.add(robot)
+            self.replaying[robot] = now
             selector = f"{keys.event_log(robot)}?after={after};limit={REPLAY_PAGE}"
             self.bus.request(selector, lambda replies, r=robot, a=after: self._replayed(r, a, replies), timeout_s=5.0)
 
     def _replayed(self, robot: str, after: int, replies: list[Sample]) -> None:
         """A page of the log: policy records, declared gaps and events, counted in order."""
-        self.replaying.discard(robot)
+        self.replaying.pop(robot, None)
         now = self.now
         self.replayed_at[robot] = now
         brought = 0  # seqs this page let us count or skip: progress, whatever the live stream did meanwhile

@@ -50,6 +50,7 @@ from robot_sim.scenario import Scenario
 SIMS = ("markov", "physics")
 MAX_EVENTS_PER_TICK = 10_000
 ALIVE_CHECK_S = 0.2
+ASK_TIMEOUT_S = 5.0
 SCENARIO_STEP = 50
 CLOSE_GRACE_S = 2.0  # on stop, how long to wait for the generator to acknowledge what is outstanding
 
@@ -176,7 +177,7 @@ class RobotAgent:
         self.plant = plant
         self.diagnostics = Diagnostics(bus, "robot")
         self.next_alive_check = 0.0
-        self.checking: set[str] = set()
+        self.checking: dict[str, float] = {}  # robot → when its generator was asked about
         self.robots: dict[str, MarkovHost | PhysicsHost] = {}
         for name in config.robots:
             seed = robot_seed(config.seed, name, epochs[name])
@@ -241,12 +242,13 @@ class RobotAgent:
 
     def _check_generator(self, robot: MarkovHost | PhysicsHost, now: float) -> None:
         """Start a robot once its event generator is alive (asked without waiting, every 0.2 s)."""
-        if now < self.next_alive_check or robot.name in self.checking:
-            return
-        self.checking.add(robot.name)
+        asked = self.checking.get(robot.name)
+        if now < self.next_alive_check or (asked is not None and now - asked < ASK_TIMEOUT_S):
+            return  # an answer that never comes does not hold the robot back longer than ASK_TIMEOUT_S
+        self.checking[robot.name] = now
 
         def answered(alive: bool) -> None:
-            self.checking.discard(robot.name)
+            self.checking.pop(robot.name, None)
             if alive and robot.start is None:
                 robot.start = self.now
                 print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)

@@ -45,11 +45,6 @@ class Field:
     types: tuple[type, ...]
     optional: bool = False
 
-    @property
-    def nested(self) -> bool:
-        """Whether values of this field hold numbers inside lists or maps (checked for NaN)."""
-        return any(t in (list, dict) for t in self.types)
-
 
 def _fields(**spec: tuple[type, ...] | Field) -> dict[str, Field]:
     return {name: s if isinstance(s, Field) else Field(s) for name, s in spec.items()}
@@ -154,22 +149,31 @@ def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
     return messages
 
 
+# per kind: (field, accepted types, optional, whether the value nests numbers that must be finite)
+_PLANS = {
+    kind: tuple((name, f.types, f.optional, any(t in (list, dict) for t in f.types)) for name, f in schema.items())
+    for kind, schema in SCHEMAS.items()
+}
+
+
 def check(kind: str, message: Any) -> None:
-    if not isinstance(message, dict):
+    if message.__class__ is not dict:
         raise Rejected(Reason.NOT_A_MAP, f"a {kind} message must be a map, got {type(message).__name__}")
     version = message.get("v")
     if version.__class__ is not int or version != SCHEMA_VERSION:
         raise Rejected(Reason.VERSION, f"{kind} schema version {version!r:.40}, expected {SCHEMA_VERSION}")
-    for name, spec in SCHEMAS[kind].items():  # the hot path of every agent: keep it lean
-        value = message.get(name, _MISSING)
+    get = message.get
+    for name, types, optional, nested in _PLANS[kind]:  # the hot path of every agent: keep it lean
+        value = get(name, _MISSING)
         if value is _MISSING:
-            if spec.optional:
+            if optional:
                 continue
             raise Rejected(Reason.MISSING_FIELD, f"{kind} message lacks {name!r}")
-        if value.__class__ is bool or not isinstance(value, spec.types):
-            wanted = "/".join(t.__name__ for t in spec.types)
+        cls = value.__class__
+        if cls is bool or not isinstance(value, types):
+            wanted = "/".join(t.__name__ for t in types)
             raise Rejected(Reason.BAD_FIELD, f"{kind}.{name} must be {wanted}, got {type(value).__name__}")
-        if (spec.nested and not _finite_nested(value)) or (value.__class__ is float and not math.isfinite(value)):
+        if (cls is float and not math.isfinite(value)) or (nested and not _finite_nested(value)):
             raise Rejected(Reason.NAN, f"{kind}.{name} holds NaN or infinity")
 
 

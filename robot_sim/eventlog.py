@@ -49,7 +49,7 @@ HEADER = b"LMIDLOG\x02"
 MAGIC = b"\xd5\x4c"
 FRAME = struct.Struct("<2sII")  # magic, payload length, CRC-32 of the payload
 MAX_RECORD_BYTES = 1 << 20
-RESERVE_BLOCK = 256
+RESERVE_BLOCK = 4096  # seqs reserved at a time: one small fsynced write per block
 LOST_RESERVATION_JUMP = 1_000_000
 
 
