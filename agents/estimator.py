@@ -351,6 +351,8 @@ class EstimatorAgent:
                 if robot in self.admitted:
                     self._ingest(robot, payloads, now, trusted=False)
                 else:
+                    detail = "its events wait in its log until it is verified (generator alive, plant ours)"
+                    self.diagnostics.report(robot, Reason.UNVERIFIED_ROBOT, detail, now)
                     self._admit(robot, now)
         wait = 0.1
         for robot, seen_at in list(self.head_seen.items()):

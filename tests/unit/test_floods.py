@@ -1,0 +1,78 @@
+"""Floods that cannot freeze counting, through the real agents on the in-memory bus: far-future events past
+every bound, made-up robots, old events replayed by the thousand, a robot nobody answers for."""
+
+import msgpack
+import numpy as np
+
+from agents.bus import Sample
+from agents.estimator import EstimatorAgent, EstimatorConfig
+from protocol import keys, messages
+from tests.support.events import events_from
+from tests.unit.test_agents_fakebus import System, log_counts
+
+
+def test_a_million_far_future_events_do_not_stop_the_real_ones(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    rng = np.random.default_rng(1)
+    forged = [{"v": messages.SCHEMA_VERSION, **e} for e in events_from(pioneer, "r1", rng, 1000)]
+    for k in range(1000):  # 10^6 valid-looking events, seqs spread far past the hold's distance bound
+        start = int(rng.integers(10_000, 5_000_000))
+        batch = [{**e, "seq": start + j} for j, e in enumerate(forged)]
+        system.estimator.handle(Sample("lmid/r1/events", msgpack.packb(batch)), system.now)
+        if k % 100 == 0:
+            system.estimator.tick(system.now)
+    system.step(2.0)
+    track = system.estimator.core.robots["r1"]
+    assert len(track.sequence.held) <= track.sequence.max_held
+    assert track.last_seq == system.logged() and system.logged() > 500  # the real events are all counted
+    np.testing.assert_array_equal(track.counts, log_counts(pioneer, tmp_path / "events" / "r1.events"))
+    assert system.estimator.diagnostics.counts["r1"]["seq_too_far"] >= 1
+
+
+def test_made_up_robots_are_neither_counted_nor_pooled(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    estimator = EstimatorAgent(EstimatorConfig(None, tmp_path / "star"), system.network.bus(), pioneer)
+    system.agents.append(estimator)
+    rng = np.random.default_rng(2)
+    for k in range(300):  # events of robots that do not exist: no generator alive, no plant answered
+        fake = f"ghost{k}"
+        system.network.buses[0].publish(
+            keys.events(fake), messages.encode_many("event", events_from(pioneer, fake, rng, 50))
+        )
+    system.step(2.0)
+    assert set(estimator.core.robots) == {"r1"} and estimator.admitted == {"r1"}
+    fleet = [s for s in system.network.published if s.key == keys.fleet_estimate("pioneer-2at", "pi_tilde")]
+    assert messages.decode("pi_tilde", fleet[-1].payload)["n_events"] <= system.logged()
+    assert sum(c.get("unverified_robot", 0) for c in estimator.diagnostics.counts.values()) >= 300
+
+
+def test_old_events_by_the_thousand_cost_a_few_diagnostics_messages(pioneer, tmp_path):
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    old = messages.encode_many("event", events_from(pioneer, "r1", np.random.default_rng(3), 100))
+    published_before = len(system.network.on("lmid/r1/diagnostics/"))
+    for _ in range(100):  # ten seconds in which 1108 payloads of old events arrive every 0.1 s
+        for _ in range(1108 // 100 + 1):
+            system.estimator.handle(Sample("lmid/r1/events", old), system.now)
+        system.step(0.1)
+    sent = len(system.network.on("lmid/r1/diagnostics/")) - published_before
+    assert system.estimator.diagnostics.counts["r1"]["seq_not_increasing"] >= 100
+    assert sent <= 10 / 0.25 + 2  # at most every 0.25 s, however much comes
+    assert system.estimator.core.robots["r1"].last_seq == system.logged()
+
+
+def test_a_robot_nobody_answers_for_stalls_no_other_robot(pioneer, tmp_path):
+    """A robot whose plant query is never answered waits alone; the others go on being counted."""
+    system = System(pioneer, tmp_path)
+    estimator = EstimatorAgent(EstimatorConfig(None, tmp_path / "star"), system.network.bus(), pioneer)
+    silent = system.network.buses[0]
+    silent.token(keys.alive("mute", "eventgen"))  # alive, but nothing serves its plant
+    system.agents.append(estimator)
+    for _ in range(20):
+        silent.publish(
+            keys.event_head("mute"), messages.encode("head", {"robot": "mute", "seq": 9, "t": 0.0, "state": "q0"})
+        )
+        system.step(0.1)
+    assert "mute" not in estimator.admitted
+    assert estimator.core.robots["r1"].last_seq == system.logged() > 100
