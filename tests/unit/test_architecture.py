@@ -1,8 +1,10 @@
 """Project-wide promises: pure cores, and the README's test command is the one CI runs."""
 
+import os
 import re
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -35,3 +37,24 @@ def test_readme_test_command_is_what_ci_runs():
     blocks = re.findall(r"```\n(.*?)\n```", readme, flags=re.S)
     test_command = next(b for b in blocks if "pytest" in b)
     assert test_command in (ROOT / ".ci" / "run").read_text()
+
+
+def test_the_install_builds_without_a_c_compiler(tmp_path):
+    """The compiled event parser is optional: with no usable compiler the build warns and succeeds,
+    and lmid then parses events in pure Python (which gives identical results)."""
+    import shutil
+
+    tracked = subprocess.run(["git", "ls-files"], cwd=ROOT, capture_output=True, text=True, check=True).stdout.split()
+    for name in tracked:  # the sources as a clone has them, without this checkout's build
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(ROOT / name, tmp_path / name)
+    env = {**os.environ, "CC": "/bin/false", "LDSHARED": "/bin/false"}
+    wheel = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-cache-dir", "-v", "-w", "wheels", "."]
+    build = subprocess.run(wheel, cwd=tmp_path, capture_output=True, text=True, env=env)
+    assert build.returncode == 0, build.stderr[-2000:]
+    assert "building extension \"protocol._event_columns\" failed" in build.stdout + build.stderr
+    built = list((tmp_path / "wheels").glob("lmid-*.whl"))
+    assert len(built) == 1 and not [n for n in zipfile.ZipFile(built[0]).namelist() if "_event_columns" in n]
+    code = "import protocol.event_columns as ec; print(ec.compiled_available(), ec.parser_name())"
+    probe = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
+    assert probe.stdout.split() == ["False", "python"]
