@@ -54,7 +54,7 @@ def test_the_install_builds_without_a_c_compiler(tmp_path):
     assert build.returncode == 0, build.stderr[-2000:]
     assert "building extension \"protocol._event_columns\" failed" in build.stdout + build.stderr
     built = list((tmp_path / "wheels").glob("lmid-*.whl"))
-    assert len(built) == 1 and not [n for n in zipfile.ZipFile(built[0]).namelist() if "_event_columns" in n]
+    assert len(built) == 1 and not [n for n in zipfile.ZipFile(built[0]).namelist() if n.endswith(".so")]
     code = "import protocol.event_columns as ec; print(ec.compiled_available(), ec.parser_name())"
     probe = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
     assert probe.stdout.split() == ["False", "python"]
