@@ -52,9 +52,17 @@ def test_the_install_builds_without_a_c_compiler(tmp_path):
     wheel = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-cache-dir", "-v", "-w", "wheels", "."]
     build = subprocess.run(wheel, cwd=tmp_path, capture_output=True, text=True, env=env)
     assert build.returncode == 0, build.stderr[-2000:]
-    assert "building extension \"protocol._event_columns\" failed" in build.stdout + build.stderr
+    assert 'building extension "protocol._event_columns" failed' in build.stdout + build.stderr
     built = list((tmp_path / "wheels").glob("lmid-*.whl"))
     assert len(built) == 1 and not [n for n in zipfile.ZipFile(built[0]).namelist() if n.endswith(".so")]
-    code = "import protocol.event_columns as ec; print(ec.compiled_available(), ec.parser_name())"
-    probe = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, check=True)
-    assert probe.stdout.split() == ["False", "python"]
+
+
+def test_without_the_extension_the_pure_parser_serves(monkeypatch, pioneer):
+    import protocol.event_columns as ec
+    from protocol import messages
+    from tests.support.events import events_from
+
+    monkeypatch.setattr(ec, "_compiled", None)  # as an install without a compiler leaves it
+    assert not ec.compiled_available() and ec.parser_name() == "python"
+    payload = messages.encode_many("event", events_from(pioneer, "r1", __import__("numpy").random.default_rng(0), 9))
+    assert ec.EventDecoder(pioneer).decode([payload], "r1").columns.size == 9
