@@ -41,6 +41,7 @@ from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_to_mapping
 from robot_sim.cd.generator import check_plant
 from robot_sim.markov import MarkovRobot
+from robot_sim.outbox import CAPACITY as OUTBOX_EVENTS
 from robot_sim.outbox import RESEND_BATCH, Outbox
 from robot_sim.physics.velocity_model import VelocityModelConfig
 from robot_sim.policy import blocks_start, disabled_pairs, enabled_matrix
@@ -67,6 +68,7 @@ class RobotConfig:
     speed: float = 20.0  # the physics robot's simulated seconds per wall second
     friction_noise: float = VelocityModelConfig.friction_noise
     state_dir: Path = Path("lmid-state/robots")
+    outbox_events: int = OUTBOX_EVENTS
 
     def __post_init__(self) -> None:
         if not self.robots:
@@ -84,6 +86,8 @@ class RobotConfig:
         VelocityModelConfig(self.friction_noise)  # validates it
         if self.sim == "physics" and self.scenario is not None:
             raise InputError("--scenario drives the Markov robot; the physics robot's plant is its world")
+        if not 1 <= self.outbox_events <= 10_000_000:
+            raise InputError(f"--outbox-events must lie in [1, 10^7], got {self.outbox_events}")
 
 
 class MarkovHost:
@@ -97,13 +101,14 @@ class MarkovHost:
         rate_hz: float,
         epoch: int,
         scenario: Scenario | None = None,
+        outbox_events: int = OUTBOX_EVENTS,
     ) -> None:
         self.name = name
         self.rate_hz = rate_hz
         self.plant = plant
         self.scenario = scenario
         self.sim = MarkovRobot(plant, plant.nominal_pi_tilde(), rng, restart_when_blocked=True)
-        self.outbox = Outbox(epoch)
+        self.outbox = Outbox(epoch, outbox_events)
         self.policy = 0
         self.disabled: frozenset[tuple[str, str]] = frozenset()
         self.emitted = 0
@@ -184,7 +189,15 @@ class RobotAgent:
             self.robots[name] = (
                 PhysicsHost(name, plant, seed, config.speed, config.friction_noise, epochs[name])
                 if config.sim == "physics"
-                else MarkovHost(name, plant, np.random.default_rng(seed), config.rate_hz, epochs[name], scenario)
+                else MarkovHost(
+                    name,
+                    plant,
+                    np.random.default_rng(seed),
+                    config.rate_hz,
+                    epochs[name],
+                    scenario,
+                    config.outbox_events,
+                )
             )
         mapping = plant_to_mapping(plant)
         self.plant_answers = {n: messages.encode("plant", {"robot": n, "plant": mapping}) for n in config.robots}
@@ -308,6 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
         default=Path("lmid-state/robots"),
         help="where each robot's start count is kept (default lmid-state/robots)",
     )
+    parser.add_argument(
+        "--outbox-events",
+        type=int,
+        default=OUTBOX_EVENTS,
+        help=f"raw reports kept until the generator logs them: rate × the outage to ride out (default {OUTBOX_EVENTS})",
+    )
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
@@ -325,6 +344,7 @@ def config_from(args: argparse.Namespace) -> RobotConfig:
         args.speed,
         args.friction_noise,
         args.state_dir,
+        args.outbox_events,
     )
 
 

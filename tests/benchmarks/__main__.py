@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import distributed, numerics, physics, tracking
+from tests.benchmarks import distributed, faults, numerics, physics, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -24,6 +24,7 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "physics-speed": physics.speed_rows,
     "physics-tracking": physics.tracking_rows,
     "physics-mission": physics.mission_rows,
+    "faults": faults.fault_rows,
 }
 
 

@@ -514,3 +514,56 @@ def test_the_physics_event_generator_refuses_bad_readings_and_stale_commands(pio
     while (sample := eventgen.bus.poll(0)) is not None:
         eventgen.handle(sample, 1.0)
     assert eventgen.generators["r1"].seq == 1 and eventgen.cd["r1"].state_name == "q1"
+
+
+def test_an_outage_longer_than_the_outbox_becomes_a_declared_gap_and_nothing_else_is_lost(pioneer, tmp_path):
+    """With room for 100 reports and 10 s of outage at 200 events/s, 1900 executed events cannot be
+    kept: the generator declares them lost, the estimator records them known-missing, and every
+    other event is logged and counted once."""
+    system = System(pioneer, tmp_path)
+    system.agents.remove(system.robot)
+    system.network.buses.remove(system.robot.bus)
+    config = RobotConfig(("r1",), rate_hz=200.0, outbox_events=100)
+    system.robot = system._add(RobotAgent(config, system.network.bus(), pioneer))
+    system.step(1.0)
+    system.eventgen.bus.connected = False
+    system.step(10.0)
+    system.eventgen.bus.connected = True
+    system.step(3.0)
+    system.agents.remove(system.robot)  # the robot stops; what it sent last reaches the generator
+    system.step(1.0)
+    records = list(scan(tmp_path / "events" / "r1.events"))
+    lost = sum(r.fields["last"] - r.fields["first"] + 1 for r in records if r.fields.get("reason") == "outbox_overflow")
+    events = [r for r in records if r.kind == "event"]
+    assert lost > 1500 and len(events) + lost == system.robot.robots["r1"].emitted  # each executed: logged or declared
+    track = system.estimator.core.robots["r1"]
+    assert track.sequence.missing == lost and track.last_seq == system.logged()
+    np.testing.assert_array_equal(track.counts, log_counts(pioneer, tmp_path / "events" / "r1.events"))
+    assert system.estimator.diagnostics.counts["r1"]["gap"] >= 1
+
+
+def test_a_damaged_checkpoint_is_said_moved_aside_and_recounted_from_the_log(pioneer, tmp_path):
+    from agents.estimator import open_state
+
+    system = System(pioneer, tmp_path)
+    system.step(1.5)
+    system.agents.remove(system.estimator)
+    system.estimator.close(system.now)
+    system.network.buses.remove(system.estimator.bus)
+    path = tmp_path / "state" / "estimator-pioneer-2at.ckpt"
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x10
+    path.write_bytes(bytes(data))
+    said = []
+    config = EstimatorConfig(None, tmp_path / "state", publish_interval_s=0.0)
+    lock, saved, why = open_state(config, pioneer, said.append)
+    assert saved is None and len(said) == 1 and "recounting from the event logs" in said[0]
+    assert not path.exists() and list((tmp_path / "state").glob("*.bad-*"))
+    estimator = system._add(EstimatorAgent(config, system.network.bus(), pioneer, saved, why))
+    system.step(1.0)
+    assert estimator.core.robots["r1"].last_seq == system.logged()
+    np.testing.assert_array_equal(
+        estimator.core.robots["r1"].counts, log_counts(pioneer, tmp_path / "events" / "r1.events")
+    )
+    assert estimator.diagnostics.counts["r1"]["checkpoint"] == 1
+    lock.close()

@@ -1,5 +1,8 @@
 """Checkpoints: a flipped, truncated or hand-edited checkpoint is never used, not even in part."""
 
+import multiprocessing
+from pathlib import Path
+
 import msgpack
 import pytest
 
@@ -62,7 +65,24 @@ def test_a_resealed_hand_edit_fails_the_invariants(pioneer, saved, edit):
         checkpoint.load(path, pioneer, plant_fingerprint(pioneer))
 
 
-def test_two_writers_never_share_a_temporary_file(pioneer, saved, tmp_path):
+def _save_many(path: str, fingerprint: str, state: dict, times: int, start) -> None:
+    start.wait(60)  # both writers begin together, so their saves overlap
+    for _ in range(times):
+        checkpoint.save(Path(path), fingerprint, state)
+
+
+def test_two_writers_of_one_checkpoint_never_share_a_temporary_file(pioneer, saved, tmp_path):
+    """Two processes saving the same checkpoint at once (the old shared `.ckpt.tmp` killed both):
+    every save succeeds, the file is always whole, and no temporary is left behind."""
     path, state = saved
-    checkpoint.save(path, plant_fingerprint(pioneer), state)
-    assert [p.name for p in tmp_path.iterdir()] == [path.name]  # no temporary left, none shared by name
+    context = multiprocessing.get_context("spawn")
+    start = context.Barrier(2)
+    arguments = (str(path), plant_fingerprint(pioneer), state, 30, start)
+    writers = [context.Process(target=_save_many, args=arguments) for _ in range(2)]
+    for writer in writers:
+        writer.start()
+    for writer in writers:
+        writer.join(120)
+    assert [w.exitcode for w in writers] == [0, 0]
+    assert checkpoint.load(path, pioneer, plant_fingerprint(pioneer)) == state
+    assert [p.name for p in tmp_path.iterdir()] == [path.name]
