@@ -14,9 +14,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from protocol.errors import Rejected
 from protocol.plant import Plant
 from robot_sim.cd.generator import CDGenerator
-from robot_sim.eventgen import Rejected
 from robot_sim.pilot import Disabled, MissionConfig, PhysicsPilot
 
 PolicyFor = Callable[["MissionRecord"], Disabled]

@@ -28,12 +28,12 @@ from typing import Any
 
 import numpy as np
 
-from protocol.errors import InputError, PlantError
+from protocol.errors import InputError, PlantError, Reason, Rejected
 from protocol.plant import Plant
+from robot_sim.cd import readings
 from robot_sim.cd.obstacle import ObstacleConfig, ObstacleFilter
 from robot_sim.cd.threshold import ThresholdTracker
 from robot_sim.cd.tracker import TargetTracker, TrackerConfig
-from robot_sim.eventgen import Rejected
 
 TRACKED = ("object1", "object2", "goal")
 TRACKING = ("particle", "threshold")
@@ -108,7 +108,9 @@ class CDGenerator:
 
     # -- inputs --------------------------------------------------------------------------------
     def feed(self, sensor: str, reading: dict[str, Any]) -> list[tuple[int, int]]:
-        """One sensor reading → the events it causes, as (state, event) indices, in order."""
+        """One sensor reading → the events it causes, as (state, event) indices, in order. An absurd
+        reading is `Rejected` before any filter sees it (`robot_sim.cd.readings`)."""
+        readings.check(sensor, reading)
         self.now = float(reading["t"])
         out: list[tuple[int, int]] = []
         if sensor == "odometry":
@@ -129,8 +131,10 @@ class CDGenerator:
     def command(self, state: str, event: str) -> tuple[int, int]:
         """A controllable event the robot executed in `state`. Raises `Rejected` if it cannot be."""
         plant = self.plant
-        if event not in plant.event_index or state not in plant.state_index:
-            raise Rejected("unknown_name", f"unknown state or event in command {state} --{event}-->")
+        if state not in plant.state_index:
+            raise Rejected(Reason.UNKNOWN_STATE, f"{state[:64]!r} in a command")
+        if event not in plant.event_index:
+            raise Rejected(Reason.UNKNOWN_EVENT, f"{event[:64]!r} in a command")
         e = plant.event_index[event]
         if not plant.events[e].controllable:
             raise Rejected("uncontrollable", f"{event!r} is not a command")

@@ -28,6 +28,9 @@ TARGETS = {
     "lmid/r1/raw/ack": ("robot", "raw_ack"),
     "lmid/r1/policy/active": ("eventgen", "policy_active"),
     "lmid/r1/estimate/pi_tilde": ("supervisor", "pi_tilde"),
+    # a physics robot's generator (p1) reads its sensors and its commands
+    **{f"lmid/p1/sensors/{name}": ("eventgen", name) for name in messages.SENSORS},
+    "lmid/p1/raw": ("eventgen", "raw"),
 }
 QUERIES = [
     "lmid/r1/events/log?after=abc",
@@ -46,8 +49,8 @@ QUERIES = [
 ]
 
 
-def mutated(kind: str, rng: np.random.Generator) -> bytes:
-    valid = {"v": V, **EXAMPLES[kind]}
+def mutated(kind: str, rng: np.random.Generator, robot: str = "r1") -> bytes:
+    valid = {"v": V, **EXAMPLES[kind], "robot": robot}
     payload = msgpack.packb(valid)
     choice = int(rng.integers(7))
     if choice == 0:
@@ -72,6 +75,8 @@ def test_every_agent_survives_mutated_payloads_and_malformed_queries(agents, tmp
     connect = ("--connect", endpoint)
     agents.start("router", "router", "--listen", endpoint)
     agents.start("eventgen", "eventgen", "--id", "r1", "--log-dir", str(tmp_path / "events"), *connect)
+    physics = ("eventgen", "--id", "p1", "--sim", "physics", "--log-dir", str(tmp_path / "physics"), *connect)
+    agents.start("physics-eventgen", *physics)
     agents.start("robot", "robot", "--id", "r1", "--rate-hz", "100", "--state-dir", str(tmp_path / "robots"), *connect)
     agents.start("estimator", "estimator", "--robots", "*", "--state-dir", str(tmp_path / "state"), *connect)
     agents.start("supervisor", "supervisor", "--robots", "*", *connect)
@@ -82,13 +87,16 @@ def test_every_agent_survives_mutated_payloads_and_malformed_queries(agents, tmp
         bus.subscribe(mu)
         bus.subscribe("lmid/*/diagnostics/*")
         wait_until(lambda: (client.value(mu, "mu") or {}).get("n_events", 0) > 100, 60, "the estimator to count")
+        wait_until(lambda: bus.alive(keys.alive("p1", "eventgen")), 60, "the physics generator")
         for key, (_, kind) in TARGETS.items():
             for _ in range(PER_KEY):
-                bus.publish(key, mutated(kind, rng))
+                bus.publish(key, mutated(kind, rng, keys.robot_of(key)))
         bus.publish("lmid/not a valid id/events/head", msgpack.packb({"v": V, **EXAMPLES["head"]}))
         for selector in QUERIES:
             bus.get(selector, timeout_s=2.0)
         seen: dict[str, dict[str, int]] = {}
+
+        by_robot: dict[tuple[str, str], int] = {}
 
         def counted_everywhere() -> bool:
             client.pump()
@@ -96,18 +104,21 @@ def test_every_agent_survives_mutated_payloads_and_malformed_queries(agents, tmp
             for sample_key, payload in list(client.latest.items()):
                 if "/diagnostics/" in sample_key:
                     report = inbound.read(sample_key, payload)
+                    by_robot[report.robot, report.agent] = sum(report.counts.values())
                     for reason, count in report.counts.items():
                         seen.setdefault(report.agent, {})[reason] = seen.get(report.agent, {}).get(reason, 0) + count
-            return all(sum(seen.get(agent, {}).values()) >= PER_KEY // 3 for agent, _ in TARGETS.values())
+            physics = by_robot.get(("p1", "eventgen"), 0) >= len(messages.SENSORS) * PER_KEY // 3
+            return physics and all(sum(seen.get(agent, {}).values()) >= PER_KEY // 3 for agent, _ in TARGETS.values())
 
         wait_until(counted_everywhere, 60, "every agent to count most refusals on diagnostics")
         for agent in ("robot", "eventgen", "estimator", "supervisor"):
             assert agents.processes[agent].poll() is None, f"{agent} died"
             assert bus.alive(keys.alive("r1", agent)), f"{agent}'s liveliness token is gone"
+        assert agents.processes["physics-eventgen"].poll() is None and bus.alive(keys.alive("p1", "eventgen"))
         after = client.value(mu, "mu")["n_events"]
         wait_until(lambda: client.value(mu, "mu")["n_events"] > after + 100, 60, "the estimator to count on")
     for agent in ("estimator", "supervisor", "robot", "eventgen"):
         assert {"not_msgpack", "wrong_robot"} <= set(seen[agent]), (agent, seen)
     assert "bad_query" in seen["eventgen"] and "bad_key" in seen["estimator"]
-    for agent in ("robot", "eventgen", "estimator", "supervisor"):
+    for agent in ("robot", "eventgen", "physics-eventgen", "estimator", "supervisor"):
         assert agents.stop(agent) == 0

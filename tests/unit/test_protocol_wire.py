@@ -178,6 +178,7 @@ def test_keys_and_matching():
 
 
 def test_every_reading_of_the_physics_robot_is_a_valid_sensor_message():
+    from robot_sim.cd import readings
     from robot_sim.physics.env import Command, PhysicsRobot
 
     robot = PhysicsRobot()
@@ -187,6 +188,7 @@ def test_every_reading_of_the_physics_robot_is_a_valid_sensor_message():
         for name, reading in observation.items():
             decoded = messages.decode_sensor(name, messages.encode(name, {"robot": "r1", **reading}))
             assert decoded["t"] == reading["t"]
+            readings.check(name, decoded)  # and plausible: the C/D generator's bounds refuse no real reading
             seen.add(name)
         observation, *_ = robot.step(Command(200.0, 10.0, "grab"))
     assert seen == set(messages.SENSORS)
@@ -247,3 +249,22 @@ def test_event_payloads_alone_or_in_an_array_are_refused_with_their_reason(chang
             assert info.value.reason == reason
     with pytest.raises(Rejected, match="missing_field"):
         messages.decode_many("event", pack({k: v for k, v in EVENT.items() if k != "seq"}))
+
+
+@pytest.mark.parametrize(
+    ("name", "change"),
+    [
+        ("odometry", {"x_m": 1e30}),
+        ("odometry", {"t": 1e300}),
+        ("laser", {"ranges_m": [1.0] * 20_000}),
+        ("laser", {"angle_increment_rad": 1e15}),
+        ("sonar", {"ranges_m": [-1.0, 2.0]}),
+        ("camera", {"detections": [{"kind": "goal", "bearing_rad": 1e15, "range_m": 3.0}]}),
+        ("camera", {"detections": [{"kind": "goal", "bearing_rad": 0.1, "range_m": 3.0}] * 1000}),
+    ],
+)
+def test_absurd_readings_are_refused_before_any_filter_sees_them(name, change):
+    from robot_sim.cd import readings
+
+    with pytest.raises(Rejected, match="bad_field"):
+        readings.check(name, {**EXAMPLES[name], **change})
