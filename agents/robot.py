@@ -53,7 +53,9 @@ MAX_EVENTS_PER_TICK = 10_000
 ALIVE_CHECK_S = 0.2
 ASK_TIMEOUT_S = 5.0
 SCENARIO_STEP = 50
-CLOSE_GRACE_S = 2.0  # on stop, how long to wait for the generator to acknowledge what is outstanding
+CLOSE_GRACE_S = 2.0  # on stop, how long to wait for the generator's receipts to move before giving up
+CLOSE_MAX_S = 8.0  # and at most this long in all (lmid up kills what has not stopped in 10 s)
+OUTBOX_INTERVAL_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -182,6 +184,7 @@ class RobotAgent:
         self.plant = plant
         self.diagnostics = Diagnostics(bus, "robot")
         self.next_alive_check = 0.0
+        self.next_outbox = 0.0
         self.checking: dict[str, float] = {}  # robot → when its generator was asked about
         self.robots: dict[str, MarkovHost | PhysicsHost] = {}
         for name in config.robots:
@@ -244,12 +247,18 @@ class RobotAgent:
 
     def tick(self, now: float) -> float:
         self.now = now
+        say_outbox = now >= self.next_outbox
         for robot in self.robots.values():
             if robot.start is None:
                 self._check_generator(robot, now)
                 continue
             for key, payload in robot.advance(now):
                 self.bus.publish(key, payload)
+            if say_outbox:
+                status = {"robot": robot.name, **robot.outbox.status(), "t": now}
+                self.bus.publish(keys.raw_outbox(robot.name), messages.encode("outbox", status), latest=True)
+        if say_outbox:
+            self.next_outbox = now + OUTBOX_INTERVAL_S
         wait = min(robot.wait_s() for robot in self.robots.values())
         return min(wait, self.diagnostics.flush(now))
 
@@ -272,8 +281,10 @@ class RobotAgent:
     def close(self, now: float) -> None:
         """Before the process ends, give the generator a moment to log what is still unacknowledged, and
         say what was executed (a report still unacknowledged at exit is lost with the process)."""
+        give_up = time.monotonic() + CLOSE_MAX_S
         deadline = time.monotonic() + CLOSE_GRACE_S
-        while any(r.outbox.reports for r in self.robots.values()) and time.monotonic() < deadline:
+        while any(r.outbox.reports for r in self.robots.values()) and time.monotonic() < min(deadline, give_up):
+            outstanding = sum(len(r.outbox.reports) for r in self.robots.values())
             for robot in self.robots.values():
                 if robot.outbox.reports:
                     reports = list(robot.outbox.reports)[:RESEND_BATCH]
@@ -282,6 +293,8 @@ class RobotAgent:
             while sample is not None:
                 self.handle(sample, now)
                 sample = self.bus.poll(0)
+            if sum(len(r.outbox.reports) for r in self.robots.values()) < outstanding:
+                deadline = time.monotonic() + CLOSE_GRACE_S  # receipts still come: keep waiting
         for robot in self.robots.values():
             print(
                 f"lmid robot: {robot.name}: {robot.outbox.next_rseq - 1} events executed in epoch "

@@ -74,6 +74,16 @@ class RawAck:
 
 
 @dataclass(frozen=True, slots=True)
+class OutboxStatus:
+    robot: str
+    epoch: int
+    executed: int
+    unacknowledged: int
+    dropped: int
+    t: float
+
+
+@dataclass(frozen=True, slots=True)
 class Gap:
     """Seqs `first`..`last` of `robot` that name no event anyone can give any more."""
 
@@ -301,6 +311,14 @@ def _raw_ack(robot: str, payload: bytes) -> RawAck:
     return RawAck(robot, m["epoch"], m["rseq"], float(m["t"]))
 
 
+def _outbox(robot: str, payload: bytes) -> OutboxStatus:
+    m = messages.decode("outbox", payload)
+    _same_robot(robot, m["robot"], "outbox")
+    if min(m["epoch"], m["executed"], m["unacknowledged"], m["dropped"]) < 0:
+        raise Rejected(Reason.BAD_FIELD, "outbox counts < 0")
+    return OutboxStatus(robot, m["epoch"], m["executed"], m["unacknowledged"], m["dropped"], float(m["t"]))
+
+
 def _gap(robot: str, data: Any) -> Gap:
     messages.check("gap", data)
     _same_robot(robot, data["robot"], "gap")
@@ -363,6 +381,7 @@ _READERS = {
     "events/head": _head,
     "raw": _raw,
     "raw/ack": _raw_ack,
+    "raw/outbox": _outbox,
     "policy": _policy,
     "policy/active": _policy_active,
     "plant": _plant,

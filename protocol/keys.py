@@ -5,6 +5,7 @@
     lmid/<robot>/events/head             the generator's latest seq, as a heartbeat
     lmid/<robot>/raw                     what the robot executed, for its event generator
     lmid/<robot>/raw/ack                 the generator's receipt: raw reports logged up to here
+    lmid/<robot>/raw/outbox              the robot's outbox: executed, unacknowledged, dropped
     lmid/<robot>/sensors/<name>          the physics robot's sensors (odometry sonar laser camera gripper)
     lmid/<robot>/estimate/{pi_tilde,mu,status}
     lmid/<robot>/policy                  the supervisor's policy; policy/active, the robot's ack
@@ -103,6 +104,10 @@ def raw(robot: str) -> str:
 
 def raw_ack(robot: str) -> str:
     return robot_key(robot, "raw", "ack")
+
+
+def raw_outbox(robot: str) -> str:
+    return robot_key(robot, "raw", "outbox")
 
 
 def sensor(robot: str, name: str) -> str:

@@ -60,6 +60,8 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         robot=_STR, t=_NUM, state=_STR, event=_STR, next=_STR, policy=_INT, epoch=_INT, rseq=_INT, floor=_INT
     ),
     "raw_ack": _fields(robot=_STR, epoch=_INT, rseq=_INT, t=_NUM),
+    # the robot's outbox: reports executed in this epoch, not yet acknowledged, dropped for lack of room
+    "outbox": _fields(robot=_STR, epoch=_INT, executed=_INT, unacknowledged=_INT, dropped=_INT, t=_NUM),
     "head": _fields(robot=_STR, seq=_INT, t=_NUM, state=_STR),  # state: the DFSA state after seq
     # seqs first..last that name no event the log can give: lost before they were logged
     "gap": _fields(robot=_STR, first=_INT, last=_INT, reason=_STR, t=_NUM),

@@ -4,11 +4,13 @@ A robot never waits for its generator: it executes, and every executed event bec
 numbered `rseq` = 1, 2, 3, ... within the robot process's `epoch` (its durable start counter). The
 robot keeps each report in its `Outbox` until the generator's receipt (`raw/ack`: logged up to
 rseq) covers it, and sends again what is still unacknowledged once the generator has been silent
-for `resend_after_s`. So a generator that was down, or a router that was, gets everything when it
-comes back, as long as it fits in the outbox (`capacity` reports: at 200 events/s, the default
-holds 5 minutes). When the outbox is full its oldest reports are dropped, and every report carries
-`floor`, the oldest rseq still held: the generator then knows the reports below the floor are gone
-and declares them a gap instead of waiting for them.
+for `resend_after_s`: the oldest `batch`, and the next batch as soon as the receipt covers that one,
+so a backlog drains as fast as the generator logs it. So a generator that was down, or a router
+that was, gets everything when it comes back, as long as it fits in the outbox (`capacity`
+reports: at 200 events/s, the default holds 5 minutes). When the outbox is full its oldest reports
+are dropped, and every report carries `floor`, the oldest rseq still held: the generator then knows
+the reports below the floor are gone and declares them a gap instead of waiting for them. The robot
+says where its outbox stands (`status`, on `raw/outbox`), so an operator sees a backlog drain.
 
 The generator's side is `RawOrder`: it puts one robot's reports back in rseq order, drops what it
 logged already (resends overlap), holds a bounded number that came early, and says how many were
@@ -17,6 +19,7 @@ lost below a floor.
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -47,6 +50,7 @@ class Outbox:
         self.dropped = 0
         self.resent = 0
         self._heard_at: float | None = None  # when the generator last moved the ack, or a send began
+        self._resent_to = 0  # the last rseq of the batch sent again last, until the receipt covers it
 
     @property
     def floor(self) -> int:
@@ -73,6 +77,8 @@ class Outbox:
         while self.reports and self.reports[0]["rseq"] <= self.acked:
             self.reports.popleft()
         self._heard_at = now if self.reports else None
+        if self._resent_to and self.acked >= self._resent_to and self.reports:
+            self._heard_at = now - self.resend_after_s  # the last batch is logged: the next one at once
 
     def due(self, now: float) -> list[dict[str, Any]]:
         """Reports to send again now: the oldest `batch` unacknowledged ones, once the generator has
@@ -81,9 +87,19 @@ class Outbox:
             return []
         self._heard_at = now
         floor = self.floor
-        out = [{**r, "floor": floor} for r in list(self.reports)[: self.batch]]
+        out = [{**r, "floor": floor} for r in itertools.islice(self.reports, self.batch)]
+        self._resent_to = out[-1]["rseq"]
         self.resent += len(out)
         return out
+
+    def status(self) -> dict[str, int]:
+        """What the robot says about its outbox (on `raw/outbox`): executed, unacknowledged, dropped."""
+        return {
+            "epoch": self.epoch,
+            "executed": self.next_rseq - 1,
+            "unacknowledged": len(self.reports),
+            "dropped": self.dropped,
+        }
 
 
 @dataclass

@@ -3,8 +3,9 @@
 `System` runs a router, one event generator and one robot process for `robots` Markov robots, and
 an estimator, all on loopback. A scenario does something an operator's bad day does (kill -9,
 SIGSTOP, an outage of the router or the generator, a truncated log, a flipped checkpoint), then
-waits, on a condition, until the estimator is back in step: for every robot, its counted events
-plus the seqs its declared gaps left uncounted equal the generator's head. `Outcome` holds what a
+waits, on a condition, until the system is back in step: for every robot, its outbox drained (what
+it executed is logged), and its counted events plus the seqs its declared gaps left uncounted equal
+the generator's head. `Outcome` holds what a
 scenario measured; `books` compares the estimator's final counts with the logs entry by entry.
 
 The test suite runs shortened outages (tests/integration/test_faults.py); the benchmark runs the
@@ -87,7 +88,7 @@ class System:
         self.start_robot()
         self.bus_context = open_bus(ZenohSettings((self.endpoint,), connect_timeout_s=60))
         self.bus = self.bus_context.__enter__()
-        for what in ("estimate/mu", "estimate/status", "events/head"):
+        for what in ("estimate/mu", "estimate/status", "events/head", "raw/outbox"):
             self.bus.subscribe(f"lmid/*/{what}")
         return self
 
@@ -121,11 +122,17 @@ class System:
         return {r: (s.gaps.get("missing", 0) if s is not None else 0) for r, s in status.items()}
 
     def in_step(self, since: float = 0.0) -> bool:
-        """Every robot's counted events plus its known-missing seqs equal its generator's head, by heads
-        that came after `since` (so that none predates the fault)."""
+        """Every robot's outbox is drained (what is unacknowledged is only what is in flight), and its
+        counted events plus its known-missing seqs equal its generator's head; by heads and outbox
+        reports that came after `since`, so that none predates the fault."""
         heads, counted, missing = self.heads(), self.counted(), self.missing()
-        fresh = all(self.arrived.get(keys.event_head(r), 0.0) > since for r in self.ids)
-        return fresh and all(heads[r] > 0 and counted[r] + missing[r] == heads[r] for r in self.ids)
+        outboxes = {r: self.latest.get(keys.raw_outbox(r)) for r in self.ids}
+        fresh = all(
+            self.arrived.get(keys.event_head(r), 0.0) > since and self.arrived.get(keys.raw_outbox(r), 0.0) > since
+            for r in self.ids
+        )
+        drained = all(o is not None and o.unacknowledged <= max(10, self.rate_hz / 10) for o in outboxes.values())
+        return fresh and drained and all(heads[r] > 0 and counted[r] + missing[r] == heads[r] for r in self.ids)
 
     def wait_in_step(self, timeout_s: float, what: str) -> float:
         """Wait until the estimator is back in step; the seconds it took, from now (the fault's end)."""

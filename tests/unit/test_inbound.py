@@ -20,6 +20,7 @@ KINDS_BY_KEY = {
     "lmid/r1/events/head": "head",
     "lmid/r1/raw": "raw",
     "lmid/r1/raw/ack": "raw_ack",
+    "lmid/r1/raw/outbox": "outbox",
     "lmid/r1/estimate/pi_tilde": "pi_tilde",
     "lmid/r1/estimate/mu": "mu",
     "lmid/r1/estimate/status": "status",

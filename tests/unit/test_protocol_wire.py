@@ -24,6 +24,7 @@ EXAMPLES = {
         "floor": 2,
     },
     "raw_ack": {"robot": "r1", "epoch": 1, "rseq": 3, "t": 1.6},
+    "outbox": {"robot": "r1", "epoch": 1, "executed": 40, "unacknowledged": 3, "dropped": 0, "t": 1.7},
     "gap": {"robot": "r1", "first": 10, "last": 20, "reason": "unlogged", "t": 0.0},
     "head": {"robot": "r1", "seq": 9, "t": 2.0, "state": "q1"},
     "pi_tilde": {
