@@ -1,8 +1,6 @@
 """The `lmid` command line: outputs in their documented shape, and one-line errors with exit code 2."""
 
 import json
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -136,12 +134,7 @@ def test_bad_pi_tilde_matrix(capsys, tmp_path):
         ["plot", "convergence"],
     ],
 )
-def test_every_command_has_help(command):
-    result = subprocess.run(
-        [sys.executable, "-m", "agents.cli", *command, "--help"],
-        capture_output=True,
-        text=True,
-        check=False,
-        timeout=60,
-    )
-    assert result.returncode == 0 and "usage: lmid" in result.stdout
+def test_every_command_has_help(command, capsys):
+    with pytest.raises(SystemExit) as info:
+        main([*command, "--help"])
+    assert info.value.code == 0 and "usage: lmid" in capsys.readouterr().out

@@ -130,7 +130,7 @@ def test_file_errors(tmp_path):
         load_plant("missing.yaml")
     bad = tmp_path / "bad.yaml"
     bad.write_text("states: [unclosed")
-    with pytest.raises(PlantError, match=r"bad\.yaml: not valid YAML"):
+    with pytest.raises(PlantError, match=r"bad\.yaml:1:\d+: not valid YAML"):
         load_plant(bad)
     listing = tmp_path / "list.yaml"
     listing.write_text("- 1\n- 2\n")
