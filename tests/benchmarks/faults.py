@@ -27,7 +27,7 @@ def _row(name: str, fault_s: float, run: Callable[[System], float], robots: int 
             system.wait_in_step(300, "the estimator to count")
         catch_up = run(system)
         executed = system.stop_robot()
-        system.wait_in_step(300, "the last events to be counted")
+        system.wait_in_step(300, "the last events to be counted", outboxes=False)
         lost = system.lost(executed)
         outcome = system.books(Outcome(name))
     note = (

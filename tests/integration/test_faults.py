@@ -29,7 +29,7 @@ def test_a_late_start_ten_chunks_behind_then_kill9_then_a_flipped_checkpoint(fol
         faults.flipped_checkpoint(system)
         assert "recounting from the event logs" in system.agents.log("estimator")
         executed = system.stop_robot()
-        system.wait_in_step(120, "the last events to be counted")
+        system.wait_in_step(120, "the last events to be counted", outboxes=False)
         lost = system.lost(executed)
         outcome = system.books(Outcome("estimator faults"))
     assert outcome.counted == outcome.in_log > 20_000
@@ -47,12 +47,12 @@ def test_pauses_outages_and_kills_of_every_process_at_200_events_per_second(fold
         faults.kill9(system, "eventgen", system.start_eventgen, down_s=3.0)
         faults.kill9(system, "robot", system.start_robot, down_s=2.0)
         executed = system.stop_robot()
-        system.wait_in_step(120, "the events before the cut to be counted")
+        system.wait_in_step(120, "the events before the cut to be counted", outboxes=False)
         lost = system.lost(executed)  # before the cut, which takes executed events with it on purpose
         system.start_robot()
         faults.truncated_log(system, "r2", records=40)
         system.stop_robot()
-        system.wait_in_step(120, "the last events to be counted")
+        system.wait_in_step(120, "the last events to be counted", outboxes=False)
         outcome = system.books(Outcome("process faults"))
     assert lost == 0 and outcome.double == 0
     assert outcome.in_log < outcome.counted <= outcome.in_log + 41  # the cut events stay counted, once

@@ -121,23 +121,26 @@ class System:
         status = {r: self.latest.get(keys.estimate(r, "status")) for r in self.ids}
         return {r: (s.gaps.get("missing", 0) if s is not None else 0) for r, s in status.items()}
 
-    def in_step(self, since: float = 0.0) -> bool:
+    def in_step(self, since: float = 0.0, outboxes: bool = True) -> bool:
         """Every robot's outbox is drained (what is unacknowledged is only what is in flight), and its
         counted events plus its known-missing seqs equal its generator's head; by heads and outbox
         reports that came after `since`, so that none predates the fault."""
         heads, counted, missing = self.heads(), self.counted(), self.missing()
-        outboxes = {r: self.latest.get(keys.raw_outbox(r)) for r in self.ids}
+        outboxes_now = {r: self.latest.get(keys.raw_outbox(r)) for r in self.ids}
         fresh = all(
-            self.arrived.get(keys.event_head(r), 0.0) > since and self.arrived.get(keys.raw_outbox(r), 0.0) > since
+            self.arrived.get(keys.event_head(r), 0.0) > since
+            and (not outboxes or self.arrived.get(keys.raw_outbox(r), 0.0) > since)
             for r in self.ids
         )
-        drained = all(o is not None and o.unacknowledged <= max(10, self.rate_hz / 10) for o in outboxes.values())
+        slack = max(10, self.rate_hz / 10)  # reports in flight
+        drained = not outboxes or all(o is not None and o.unacknowledged <= slack for o in outboxes_now.values())
         return fresh and drained and all(heads[r] > 0 and counted[r] + missing[r] == heads[r] for r in self.ids)
 
-    def wait_in_step(self, timeout_s: float, what: str) -> float:
-        """Wait until the estimator is back in step; the seconds it took, from now (the fault's end)."""
+    def wait_in_step(self, timeout_s: float, what: str, outboxes: bool = True) -> float:
+        """Wait until the system is back in step; the seconds it took, from now (the fault's end).
+        `outboxes=False` once the robots are stopped: they say nothing any more."""
         started = time.monotonic()
-        wait_until(lambda: self.in_step(started), timeout_s, what)
+        wait_until(lambda: self.in_step(started, outboxes), timeout_s, what)
         return time.monotonic() - started
 
     def wait_events(self, n: int, timeout_s: float) -> None:
