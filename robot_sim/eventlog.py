@@ -16,8 +16,8 @@ What it guarantees:
   ("corrupt"); a bad tail is cut off.
 - **A seq never names two different events.** Seqs are handed out against a reservation kept in
   `<robot>.seq` (written atomically, fsynced, with a checksum) before any of them is used, in blocks
-  of `reserve_block`. After an unclean stop the seqs between the log's last one and the reservation
-  may have been published before the log lost them (a power cut, a truncated file), so they become a
+  of about `RESERVE_S` seconds of events (at least `reserve_block`). After an unclean stop the seqs
+  between the log's last one and the reservation may have been published before the log lost them (a power cut, a truncated file), so they become a
   declared gap ("unlogged") and the sequence resumes after it. A clean `close` shrinks the
   reservation to the last seq, so a clean restart leaves no gap. A missing or damaged reservation
   file beside a non-empty log is answered with a jump of `LOST_RESERVATION_JUMP` seqs.
@@ -32,6 +32,7 @@ from __future__ import annotations
 import bisect
 import os
 import struct
+import time
 import zlib
 from array import array
 from collections.abc import Iterator
@@ -49,7 +50,9 @@ HEADER = b"LMIDLOG\x02"
 MAGIC = b"\xd5\x4c"
 FRAME = struct.Struct("<2sII")  # magic, payload length, CRC-32 of the payload
 MAX_RECORD_BYTES = 1 << 20
-RESERVE_BLOCK = 4096  # seqs reserved at a time: one small fsynced write per block
+RESERVE_BLOCK = 256  # seqs reserved at least at a time: one small fsynced write per block
+RESERVE_S = 2.0  # blocks grow to about this long at the rate events come (at most RESERVE_MAX seqs)
+RESERVE_MAX = 1 << 16
 LOST_RESERVATION_JUMP = 1_000_000
 
 
@@ -167,6 +170,8 @@ class EventLog:
         self.robot = robot
         self.fsync_interval_s = fsync_interval_s
         self.reserve_block = reserve_block
+        self._reserve_size = reserve_block
+        self._reserved_at = time.monotonic()
         self.offsets = array("q")  # offsets[k]: the record of seq k + 1 (a gap's seqs all point at it)
         self.gaps: dict[int, dict[str, Any]] = {}  # first seq → gap map, of every gap in the log
         self._gap_starts: list[int] = []
@@ -254,7 +259,7 @@ class EventLog:
     def append(self, events: list[dict[str, Any]]) -> None:
         """Write events whose seqs continue the log; `commit` before publishing them."""
         if events and events[-1]["seq"] > self._reserved:  # reserve durably before any of them is used
-            self._reserved = events[-1]["seq"] + self.reserve_block
+            self._reserved = events[-1]["seq"] + self._block()
             _write_reservation(self.path, self._reserved)
         for event in events:
             if event["seq"] != self.last_seq + 1:
@@ -262,6 +267,17 @@ class EventLog:
             self.offsets.append(self._file.tell())
             self._file.write(frame(event))
             self._took(event)
+
+    def _block(self) -> int:
+        """The next reservation's size: about RESERVE_S seconds at the rate the last one was used up, so
+        that reserving stays rare at any rate and an unclean stop leaves a gap of seconds, not more."""
+        now = time.monotonic()
+        used_s, self._reserved_at = now - self._reserved_at, now
+        if used_s < RESERVE_S / 2:
+            self._reserve_size = min(self._reserve_size * 2, RESERVE_MAX)
+        elif used_s > RESERVE_S * 4:
+            self._reserve_size = max(self._reserve_size // 2, self.reserve_block)
+        return self._reserve_size
 
     def _took(self, event: dict[str, Any]) -> None:
         self.last_event = event

@@ -49,8 +49,11 @@ def test_a_clean_restart_continues_with_no_gap(pioneer, tmp_path):
 def test_a_killed_generator_resumes_after_its_reservation(pioneer, tmp_path):
     path = tmp_path / "r1.events"
     originals = write_log(pioneer, path, 30, close=False, reserve_block=16)
+    reserved = read_reservation(path)
     log = EventLog(path, "r1")
-    assert [(g["first"], g["last"], g["reason"]) for g in log.declared] == [(31, 34, "unlogged")]  # 18 + 16
+    assert reserved > 30 and [(g["first"], g["last"], g["reason"]) for g in log.declared] == [
+        (31, reserved, "unlogged")
+    ]
     check_sound(log, originals)
     log.close()
 
