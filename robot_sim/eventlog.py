@@ -17,10 +17,11 @@ What it guarantees:
 - **A seq never names two different events.** Seqs are handed out against a reservation kept in
   `<robot>.seq` (written atomically, fsynced, with a checksum) before any of them is used, in blocks
   of about `RESERVE_S` seconds of events (at least `reserve_block`). After an unclean stop the seqs
-  between the log's last one and the reservation may have been published before the log lost them (a power cut, a truncated file), so they become a
-  declared gap ("unlogged") and the sequence resumes after it. A clean `close` shrinks the
-  reservation to the last seq, so a clean restart leaves no gap. A missing or damaged reservation
-  file beside a non-empty log is answered with a jump of `LOST_RESERVATION_JUMP` seqs.
+  between the log's last one and the reservation may have been published before the log lost them (a
+  power cut, a truncated file), so they become a declared gap ("unlogged") and the sequence resumes
+  after it. A clean `close` shrinks the reservation to the last seq, so a clean restart leaves no
+  gap. A missing or damaged reservation file beside a non-empty log is answered with a jump of
+  `LOST_RESERVATION_JUMP` seqs.
 - **One writer.** The log is locked (`<robot>.events.lock`, flock) for as long as it is open; a
   second writer gets `LogLocked`.
 
