@@ -60,6 +60,7 @@ REPLAY_OVERLAP_S = 1.0  # live events this soon after a replay may repeat what i
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
 STATUS_INTERVAL_S = 0.1
 MAX_ROUTES = 100_000  # keys whose route is remembered
+MAX_FEEDS = 16  # robots listed whose events come through feeds of their own; beyond, through callbacks
 MAX_ROBOTS = 10_000  # robots counted by one estimator
 VERIFY_IN_FLIGHT = 64  # robots being verified at once
 VERIFY_RETRY_S = 1.0  # doubling up to VERIFY_RETRY_MAX_S while a robot cannot be verified
@@ -141,9 +142,10 @@ class EstimatorAgent:
         self.now = 0.0
         self.rebuilt = rebuilt  # why the checkpoint was not used: told on each robot's diagnostics
         robots = list(config.robots) if config.robots else None
+        feeds = robots is None or len(robots) <= MAX_FEEDS  # a feed has a thread: many robots share callbacks
         for what in ("events", "events/head", "policy"):
             for key in keys.robot_pattern(robots, *what.split("/")):
-                bus.subscribe(key, history=what != "events", stream=what == "events")
+                bus.subscribe(key, history=what != "events", stream=what == "events" and feeds)
         self.tokens: set[str] = set()
         for robot in robots or sorted(self.admitted):
             self._token(robot)
