@@ -21,6 +21,9 @@ MAX_RATE_DEG_S = 1e5
 MAX_BEAMS = 10_000
 MAX_DETECTIONS = 256
 MAX_TIME_S = 1e9  # simulated seconds: thirty years
+# Odometry heading is unwrapped: it accumulates every turn the robot makes, so a long mission
+# passes ±4π. A million radians is some 160 000 turns, and sin/cos stay exact far beyond it.
+MAX_HEADING_RAD = 1e6
 
 
 def check(sensor: str, reading: dict[str, Any]) -> None:
@@ -29,7 +32,7 @@ def check(sensor: str, reading: dict[str, Any]) -> None:
     if sensor == "odometry":
         for name in ("x_m", "y_m"):
             _within(reading[name], -MAX_POSITION_M, MAX_POSITION_M, f"odometry.{name}")
-        _within(reading["heading_rad"], -4 * math.pi, 4 * math.pi, "odometry.heading_rad")
+        _within(reading["heading_rad"], -MAX_HEADING_RAD, MAX_HEADING_RAD, "odometry.heading_rad")
         _within(reading["v_mm_s"], -MAX_SPEED_MM_S, MAX_SPEED_MM_S, "odometry.v_mm_s")
         _within(reading["omega_deg_s"], -MAX_RATE_DEG_S, MAX_RATE_DEG_S, "odometry.omega_deg_s")
     elif sensor in ("sonar", "laser"):

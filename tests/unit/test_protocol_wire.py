@@ -195,6 +195,22 @@ def test_every_reading_of_the_physics_robot_is_a_valid_sensor_message():
     assert seen == set(messages.SENSORS)
 
 
+def test_the_unwrapped_heading_of_a_robot_that_keeps_turning_is_plausible():
+    """Odometry heading accumulates every turn; a long mission passes any small multiple of π."""
+    from robot_sim.cd import readings
+    from robot_sim.physics.env import Command, PhysicsRobot
+
+    robot = PhysicsRobot()
+    observation, _ = robot.reset(seed=3)
+    for _ in range(20_000):
+        if abs(observation["odometry"]["heading_rad"]) > 6 * math.pi:
+            break
+        readings.check("odometry", observation["odometry"])
+        observation, *_ = robot.step(Command(0.0, 90.0))
+    assert abs(observation["odometry"]["heading_rad"]) > 6 * math.pi
+    readings.check("odometry", observation["odometry"])
+
+
 @pytest.mark.parametrize(
     ("name", "change", "reason"),
     [
@@ -257,6 +273,7 @@ def test_event_payloads_alone_or_in_an_array_are_refused_with_their_reason(chang
     [
         ("odometry", {"x_m": 1e30}),
         ("odometry", {"t": 1e300}),
+        ("odometry", {"heading_rad": 1e15}),
         ("laser", {"ranges_m": [1.0] * 20_000}),
         ("laser", {"angle_increment_rad": 1e15}),
         ("sonar", {"ranges_m": [-1.0, 2.0]}),
