@@ -36,12 +36,9 @@ def tracking_trial(
     pilot.hear_state("q1")  # searching, for the whole trial
     world = pilot.world
     camera = Camera(config.physics.camera)
-    trackers: dict[str, dict[str, TargetTracker | ThresholdTracker]] = {
-        "particle": {
-            k: TargetTracker(TrackerConfig(), r)
-            for k, r in zip(TRACKED, np.random.default_rng(tracker_seed).spawn(len(TRACKED)), strict=True)
-        },
-        **{f"threshold-{n}": {k: ThresholdTracker(n) for k in TRACKED} for n in confirm_frames},
+    trackers: dict[str, TargetTracker | ThresholdTracker] = {
+        "particle": TargetTracker(TrackerConfig(), TRACKED, np.random.default_rng(tracker_seed)),
+        **{f"threshold-{n}": ThresholdTracker(TRACKED, n) for n in confirm_frames},
     }
     flags: dict[str, dict[str, list[bool]]] = {m: {k: [] for k in TRACKED} for m in trackers}
     in_view: dict[str, list[bool]] = {k: [] for k in TRACKED}
@@ -52,16 +49,21 @@ def tracking_trial(
         frame = pilot.sensed.get("camera")
         if frame is not None:
             times.append(frame["t"])
-            seen = [(lm[0], camera.in_view(world, lm)) for lm in world.landmarks()]
+            seen = camera.sightings(world)
             motion = relative_motion(pose, world.pose)
             pose = world.pose
+            detections: dict[str, list[tuple[float, float]]] = {kind: [] for kind in TRACKED}
+            for d in frame["detections"]:
+                if d["kind"] in detections:
+                    detections[d["kind"]].append((d["bearing_rad"], d["range_m"]))
             for kind in TRACKED:
-                ranges = [v[1] for k, v in seen if k == kind and v is not None]
+                ranges = [r for k, _, r in seen if k == kind]
                 in_view[kind].append(bool(ranges))
                 near[kind].append(bool(ranges) and min(ranges) <= TRUTH_RANGE_M)
-                detections = [(d["bearing_rad"], d["range_m"]) for d in frame["detections"] if d["kind"] == kind]
-                for method, per_kind in trackers.items():
-                    flags[method][kind].append(per_kind[kind].step(motion, detections))
+            for method, tracker in trackers.items():
+                confirmed = tracker.step(motion, detections)
+                for kind in TRACKED:
+                    flags[method][kind].append(confirmed[kind])
         pilot.act(pilot.decide()[0])
     t = np.array(times)
     spells = {k: _drop_short(t, np.array(v)) for k, v in near.items()}

@@ -86,11 +86,9 @@ class CDGenerator:
         self.plant = plant
         self.config = config
         self.state = plant.initial if state is None else state
-        seeds = rng.spawn(len(TRACKED))
-        self.trackers: dict[str, TargetTracker | ThresholdTracker] = {
-            kind: TargetTracker(config.tracker, r) if config.tracking == "particle" else ThresholdTracker()
-            for kind, r in zip(TRACKED, seeds, strict=True)
-        }
+        self.tracker: TargetTracker | ThresholdTracker = (
+            TargetTracker(config.tracker, TRACKED, rng) if config.tracking == "particle" else ThresholdTracker(TRACKED)
+        )
         self.was_confirmed = dict.fromkeys(TRACKED, False)
         self.obstacle = ObstacleFilter(config.obstacle)
         self.pose: tuple[float, float, float] | None = None  # latest odometry
@@ -140,7 +138,7 @@ class CDGenerator:
             raise Rejected("no_transition", f"{state} --{event}--> is not in the plant")
         if event == "i":
             until = self.now + self.config.ignore_memory_s
-            self.ignored += [(k, *self._place(k), until) for k in TRACKED if self.trackers[k].confirmed]
+            self.ignored += [(k, *self._place(k), until) for k in TRACKED if self.tracker.confirmed[k]]
         if event == "a" and state == "q17":
             self.approach = "goal"
         out: list[tuple[int, int]] = []
@@ -153,10 +151,12 @@ class CDGenerator:
         if self.pose is not None and self.frame_pose is not None:
             motion = relative_motion(self.frame_pose, self.pose)
         self.frame_pose = self.pose
-        for kind, tracker in self.trackers.items():
-            seen = [(d["bearing_rad"], d["range_m"]) for d in detections if d["kind"] == kind]
-            self.was_confirmed[kind] = tracker.confirmed
-            tracker.step(motion, seen)
+        seen: dict[str, list[tuple[float, float]]] = {kind: [] for kind in TRACKED}
+        for d in detections:
+            if d["kind"] in seen:
+                seen[d["kind"]].append((d["bearing_rad"], d["range_m"]))
+        self.was_confirmed = dict(self.tracker.confirmed)
+        self.tracker.step(motion, seen)
         self.ignored = [entry for entry in self.ignored if entry[3] > self.now]
 
     def _gripper(self, result: str, out: list[tuple[int, int]]) -> None:
@@ -167,7 +167,7 @@ class CDGenerator:
 
     def _observe(self, out: list[tuple[int, int]]) -> None:
         state = self.state_name
-        live = {k for k, t in self.trackers.items() if t.confirmed and not self._is_ignored(k)}
+        live = {k for k, on in self.tracker.confirmed.items() if on and not self._is_ignored(k)}
         if state == "q1":
             if self.obstacle.blocked:
                 self.avoid_since = self.now
@@ -190,14 +190,13 @@ class CDGenerator:
                 self.avoid_since = self.now
                 self._fire("o", out)
         elif state == "q4":
-            tracker = self.trackers[self.approach]
-            if not tracker.confirmed:
+            if not self.tracker.confirmed[self.approach]:
                 self._fire("l", out)
             else:
                 reach = self.config.reach_goal_m if self.approach == "goal" else self.config.reach_object_m
-                if tracker.estimate()[1] <= reach:
+                if self.tracker.estimate(self.approach)[1] <= reach:
                     self._fire("c" if self.approach == "goal" else "w", out)
-        elif state == "q17" and not self.trackers["goal"].confirmed:
+        elif state == "q17" and not self.tracker.confirmed["goal"]:
             self._fire("x", out)
         elif state == "q3" and not live & {"object1", "object2"}:
             self._fire("l", out)
@@ -207,7 +206,7 @@ class CDGenerator:
 
     def _place(self, kind: str) -> tuple[float, float]:
         """Where the tracker of `kind` puts its target, in world coordinates."""
-        bearing, range_m = self.trackers[kind].estimate()
+        bearing, range_m = self.tracker.estimate(kind)
         x, y, heading = self.pose or (0.0, 0.0, 0.0)
         return x + range_m * float(np.cos(heading + bearing)), y + range_m * float(np.sin(heading + bearing))
 

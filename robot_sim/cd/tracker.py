@@ -1,7 +1,10 @@
 """A Bernoulli particle filter per kind of target, with hysteresis on its existence probability.
 
-The filter keeps r, the probability that a target of its kind is in front of the robot, and
-particles for where it is, in the robot's frame (x ahead, y to the left, metres). Each camera frame:
+`TargetTracker` runs one filter per kind, all of them stepped together on arrays that hold every
+kind's particles one after the other: the three kinds cost one set of numpy calls, not three (on a
+slow machine a numpy call costs microseconds whatever its size). Each filter keeps r, the
+probability that a target of its kind is in front of the robot, and particles for where it is, in
+the robot's frame (x ahead, y to the left, metres). Each camera frame:
 1. predict: move the particles by the robot's motion since the last frame (odometry) plus noise;
    a target survives with probability `p_survive_in_view` inside the field of view and
    `p_survive_out_of_view` outside it (what the robot no longer sees, it soon stops claiming), and
@@ -12,6 +15,8 @@ particles for where it is, in the robot's frame (x ahead, y to the left, metres)
    al., 2013): detection probability p_D(x) inside the field of view, Gaussian bearing/range noise,
    uniform false detections of intensity κ;
 3. resample (systematic, vectorised, seeded).
+Every update ends with a resample, so between frames the particles are equally weighted and need
+no weights; a birth replaces the last particles (those of the previous frame's births first).
 
 `confirmed` turns on when r rises above `r_on` and off when it falls below `r_off`: the hysteresis
 that turns a posterior into clean "find" and "lost" events.
@@ -19,8 +24,10 @@ that turns a posterior into clean "find" and "lost" events.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections import deque
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -66,110 +73,158 @@ class TrackerConfig:
         return self.false_per_frame / (math.radians(self.fov_deg) * self.max_range_m)
 
 
+Detections = Mapping[str, Sequence[tuple[float, float]]]  # per kind: (bearing rad, range m) of this frame
+Motion = tuple[float, float, float]  # (dx, dy, dθ) of the robot since the last frame, in its previous frame
+
+
 class TargetTracker:
-    """One kind of target. `update(detections, motion, rng)` once per camera frame."""
+    """One Bernoulli filter per kind in `kinds`; `step(motion, detections)` once per camera frame."""
 
-    def __init__(self, config: TrackerConfig, rng: np.random.Generator) -> None:
+    def __init__(self, config: TrackerConfig, kinds: Sequence[str], rng: np.random.Generator) -> None:
         self.config = config
+        self.kinds = tuple(kinds)
         self.rng = rng
-        self.r = 0.0
-        self.confirmed = False
-        self.xy = np.zeros((config.particles, 2))
-        self.w = np.full(config.particles, 1.0 / config.particles)
-        self.recent: deque[np.ndarray] = deque(maxlen=config.birth_frames)  # earlier detections, robot frame
+        self.r = np.zeros(len(self.kinds))
+        self.confirmed = dict.fromkeys(self.kinds, False)
+        # x ahead, y to the left (robot frame, m): `particles` columns for the first kind, then the next
+        self.xy = np.zeros((2, len(self.kinds) * config.particles))
+        # the detections of the last `birth_frames` frames, oldest first: x, y, kind index; and per frame how many
+        self.recent = np.zeros((3, 0))
+        self.recent_counts: deque[int] = deque(maxlen=config.birth_frames)
+        self._estimates: dict[str, tuple[float, float]] | None = None
 
-    def _polar(self) -> tuple[np.ndarray, np.ndarray]:
-        return np.arctan2(self.xy[:, 1], self.xy[:, 0]), np.hypot(self.xy[:, 0], self.xy[:, 1])
+    def step(self, motion: Motion, detections: Detections) -> dict[str, bool]:
+        """One camera frame: predict by `motion`, update with this frame's detections; returns `confirmed`."""
+        self.predict(motion)
+        self.update(detections)
+        points = [(r * math.cos(b), r * math.sin(b), k) for k, kind in enumerate(self.kinds)
+                  for b, r in detections.get(kind, ())]  # fmt: skip
+        self.recent_counts.append(len(points))
+        kept = self.recent[:, self.recent.shape[1] - (sum(self.recent_counts) - len(points)) :]
+        self.recent = np.hstack([kept, np.array(points).T]) if points else kept
+        return self.confirmed
 
-    def _p_detect(self, bearing: np.ndarray, rng_m: np.ndarray) -> np.ndarray:
-        cfg = self.config
-        inside = (np.abs(bearing) <= math.radians(cfg.fov_deg) / 2) & (rng_m <= cfg.max_range_m)
-        return np.where(inside, cfg.p_detect / (1.0 + (rng_m / cfg.half_range_m) ** 4), 0.0)
-
-    def _born(self, count: int) -> np.ndarray:
-        cfg = self.config
-        points = np.vstack(list(self.recent)) if self.recent else np.zeros((0, 2))
-        if len(points):
-            pick = self.rng.integers(0, len(points), count)
-            b = np.arctan2(points[pick, 1], points[pick, 0])
-            b = b + self.rng.normal(0, math.radians(cfg.bearing_noise_deg), count)
-            r = np.hypot(points[pick, 0], points[pick, 1])
-            r = r * (1 + self.rng.normal(0, cfg.range_noise_fraction, count))
-        else:
-            half = math.radians(cfg.fov_deg) / 2
-            b = self.rng.uniform(-half, half, count)
-            r = self.rng.uniform(0.2, cfg.max_range_m, count)
-        return np.column_stack([r * np.cos(b), r * np.sin(b)])
-
-    def predict(self, dx_m: float, dy_m: float, dtheta_rad: float) -> None:
+    def predict(self, motion: Motion) -> None:
         """Move the particles by the robot's motion (in its previous frame) and mix in births."""
         cfg = self.config
-        self.xy = _moved(self.xy, dx_m, dy_m, dtheta_rad) + self.rng.normal(0.0, cfg.motion_noise_m, self.xy.shape)
-        self.recent = deque((_moved(p, dx_m, dy_m, dtheta_rad) for p in self.recent), maxlen=cfg.birth_frames)
-        bearing, rng_m = self._polar()
-        inside = self._p_detect(bearing, rng_m) > 0
-        p_survive = float(np.sum(self.w * np.where(inside, cfg.p_survive_in_view, cfg.p_survive_out_of_view)))
+        self.xy = _moved(self.xy, motion) + self.rng.normal(0.0, cfg.motion_noise_m, self.xy.shape)
+        if self.recent.size:
+            self.recent = np.vstack([_moved(self.recent[:2], motion), self.recent[2:]])
+        seen = self._in_view(*_polar_sq(self.xy)).reshape(len(self.kinds), -1).sum(axis=1) / cfg.particles
+        p_survive = cfg.p_survive_out_of_view + (cfg.p_survive_in_view - cfg.p_survive_out_of_view) * seen
         alive = p_survive * self.r
         born = cfg.p_birth * (1.0 - self.r)
         self.r = alive + born
-        n_born = round(cfg.particles * born / self.r)
-        if n_born:
-            keep = systematic_resample(self.w, self.rng)[: cfg.particles - n_born]
-            self.xy = np.vstack([self.xy[keep], self._born(n_born)])
-            self.w = np.full(cfg.particles, 1.0 / cfg.particles)
+        n_born = np.rint(cfg.particles * born / self.r).astype(np.intp).tolist()
+        if any(n_born):
+            births = self._born(n_born)
+            for k, n in enumerate(n_born):  # births replace the last n particles of the kind
+                end = (k + 1) * cfg.particles
+                self.xy[:, end - n : end] = births[:, sum(n_born[:k]) : sum(n_born[: k + 1])]
 
-    def update(self, detections: list[tuple[float, float]]) -> None:
-        """Bayes' rule with this frame's (bearing rad, range m) detections of the tracker's kind."""
+    def update(self, detections: Detections) -> None:
+        """Bayes' rule with this frame's (bearing rad, range m) detections of each kind."""
         cfg = self.config
-        bearing, rng_m = self._polar()
-        p_d = self._p_detect(bearing, rng_m)
+        bearing, range_sq = _polar_sq(self.xy)
+        q = range_sq / cfg.half_range_m**2
+        p_d = np.where(self._in_view(bearing, range_sq), cfg.p_detect / (1.0 + q * q), 0.0)
+        weights = 1.0 - p_d  # p_D < 1, so every weight is positive
+        if any(detections.get(kind) for kind in self.kinds):
+            weights += p_d * self._likelihood_ratio(bearing, np.sqrt(range_sq), detections)
+        # with equal prior weights, Δ = Σ w (p_D − p_D·ratio) is 1 − the mean of the new weights
+        cumulative = np.cumsum(weights.reshape(len(self.kinds), -1), axis=1)
+        delta = 1.0 - cumulative[:, -1] / cfg.particles
+        r = (1.0 - delta) * self.r / (1.0 - delta * self.r)
+        self.r = np.minimum(np.maximum(r, 0.0), 1.0)
+        self.xy = np.take(self.xy, systematic_resample(cumulative, self.rng), axis=1)
+        for kind, r_k in zip(self.kinds, self.r.tolist(), strict=True):
+            if r_k >= cfg.r_on:
+                self.confirmed[kind] = True
+            elif r_k <= cfg.r_off:
+                self.confirmed[kind] = False
+        self._estimates = None
+
+    def estimate(self, kind: str) -> tuple[float, float]:
+        """(bearing rad, range m) of the target of `kind`: the particles' median range, mean bearing."""
+        if self._estimates is None:
+            x, y = self.xy.reshape(2, len(self.kinds), -1)
+            middle = (self.config.particles - 1) // 2  # the particles are equally weighted
+            median = np.sqrt(np.partition(x * x + y * y, middle, axis=1)[:, middle])
+            bearing = np.arctan2(y, x)
+            mean = np.arctan2(np.sin(bearing).sum(1), np.cos(bearing).sum(1))
+            self._estimates = dict(zip(self.kinds, zip(mean.tolist(), median.tolist(), strict=True), strict=True))
+        return self._estimates[kind]
+
+    def _in_view(self, bearing: np.ndarray, range_sq: np.ndarray) -> np.ndarray:
+        cfg = self.config
+        return (np.abs(bearing) <= math.radians(cfg.fov_deg) / 2) & (range_sq <= cfg.max_range_m**2)
+
+    def _likelihood_ratio(self, bearing: np.ndarray, rng_m: np.ndarray, detections: Detections) -> np.ndarray:
+        """Σ over this frame's detections of its kind of g(z | x) / κ, per particle."""
+        cfg = self.config
+        seen = [list(detections.get(kind, ())) for kind in self.kinds]
+        most = max(map(len, seen))
+        # (kinds, detections, 1) against (kinds, 1, particles); a kind with fewer detections is padded
+        # with detections at infinite range, whose likelihood is exactly 0
+        z = np.array([[*d, *[(0.0, math.inf)] * (most - len(d))] for d in seen])[..., None]
+        bearing, rng_m = bearing.reshape(len(self.kinds), 1, -1), rng_m.reshape(len(self.kinds), 1, -1)
         sigma_b = math.radians(cfg.bearing_noise_deg)
-        ratio = np.zeros_like(p_d)
-        for zb, zr in detections:
-            sigma_r = cfg.range_noise_fraction * np.maximum(rng_m, 0.1)
-            db = (zb - bearing + math.pi) % (2 * math.pi) - math.pi
-            g = np.exp(-0.5 * ((db / sigma_b) ** 2 + ((zr - rng_m) / sigma_r) ** 2)) / (2 * math.pi * sigma_b * sigma_r)
-            ratio += g / cfg.clutter_density
-        delta = float(np.sum(self.w * p_d) - np.sum(self.w * p_d * ratio))
-        self.r = min(1.0, max(0.0, (1.0 - delta) * self.r / (1.0 - delta * self.r)))
-        weights = self.w * (1.0 - p_d + p_d * ratio)
-        total = weights.sum()
-        if total > 0:
-            self.w = weights / total
-            index = systematic_resample(self.w, self.rng)
-            self.xy = self.xy[index]
-            self.w = np.full(cfg.particles, 1.0 / cfg.particles)
-        if self.r >= cfg.r_on:
-            self.confirmed = True
-        elif self.r <= cfg.r_off:
-            self.confirmed = False
+        sigma_r = cfg.range_noise_fraction * np.maximum(rng_m, 0.1)
+        db = (z[:, :, 0] - bearing + math.pi) % (2 * math.pi) - math.pi
+        g = np.exp(-0.5 * ((db / sigma_b) ** 2 + ((z[:, :, 1] - rng_m) / sigma_r) ** 2))
+        g /= 2 * math.pi * sigma_b * sigma_r * cfg.clutter_density
+        return g.sum(axis=1).ravel()
 
-    def step(self, motion: tuple[float, float, float], detections: list[tuple[float, float]]) -> bool:
-        """One camera frame: predict by `motion` (dx, dy, dθ), update; returns `confirmed`."""
-        self.predict(*motion)
-        self.update(detections)
-        self.recent.append(np.array([(r * math.cos(b), r * math.sin(b)) for b, r in detections]).reshape(-1, 2))
-        return self.confirmed
-
-    def estimate(self) -> tuple[float, float]:
-        """(bearing rad, range m) of the target: the particles' weighted median range, mean bearing."""
-        bearing, rng_m = self._polar()
-        order = np.argsort(rng_m)
-        median = rng_m[order][np.searchsorted(np.cumsum(self.w[order]), 0.5)]
-        return float(np.arctan2(np.sum(self.w * np.sin(bearing)), np.sum(self.w * np.cos(bearing)))), float(median)
+    def _born(self, n_born: list[int]) -> np.ndarray:
+        """n_born[k] new particles of kind k, one kind after the other: around the kind's recent detections,
+        or, for a kind with none, anywhere in the field of view."""
+        cfg = self.config
+        half = math.radians(cfg.fov_deg) / 2
+        total = sum(n_born)
+        b = self.rng.uniform(-half, half, total)
+        r = self.rng.uniform(0.2, cfg.max_range_m, total)
+        for k, n in enumerate(n_born if self.recent.size else ()):
+            near = self.recent[:2, self.recent[2] == k]
+            if n and near.shape[1]:  # the kind was seen lately: born around those sightings instead
+                pick = near[:, self.rng.integers(0, near.shape[1], n)]
+                start = sum(n_born[:k])
+                noise_b = self.rng.normal(0, math.radians(cfg.bearing_noise_deg), n)
+                noise_r = self.rng.normal(0, cfg.range_noise_fraction, n)
+                b[start : start + n] = np.arctan2(pick[1], pick[0]) + noise_b
+                r[start : start + n] = np.hypot(pick[0], pick[1]) * (1 + noise_r)
+        return np.array([r * np.cos(b), r * np.sin(b)])
 
 
-def _moved(xy: np.ndarray, dx_m: float, dy_m: float, dtheta_rad: float) -> np.ndarray:
-    """Points of the robot's previous frame, seen from its frame after it moved by (dx, dy, dθ)."""
+def _polar_sq(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Bearing and squared range of points (x, y) stacked on the first axis."""
+    x, y = xy
+    return np.arctan2(y, x), x * x + y * y
+
+
+def _moved(xy: np.ndarray, motion: Motion) -> np.ndarray:
+    """Points (x, y) of the robot's previous frame, stacked on the first axis, seen from its frame after `motion`."""
+    dx_m, dy_m, dtheta_rad = motion
     c, s = math.cos(dtheta_rad), math.sin(dtheta_rad)
-    shifted = xy - (dx_m, dy_m)
-    return np.column_stack([c * shifted[:, 0] + s * shifted[:, 1], -s * shifted[:, 0] + c * shifted[:, 1]])
+    return np.array([[c, s], [-s, c]]) @ (xy - np.array([[dx_m], [dy_m]]))
 
 
-def systematic_resample(weights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Systematic resampling, vectorised, from a seeded generator; safe when the cumsum ends below 1."""
-    k = len(weights)
-    positions = (rng.random() + np.arange(k)) / k
-    cumulative = np.cumsum(weights)
-    cumulative /= cumulative[-1]
-    return np.minimum(np.searchsorted(cumulative, positions, side="right"), k - 1)
+def systematic_resample(cumulative: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Systematic resampling of each row of `cumulative` (rows × n, each row's cumulative weights), vectorised,
+    from a seeded generator; safe when a row does not end at 1.
+
+    Returns indices into the flattened rows: row k picks among k·n … k·n + n − 1. The rows are
+    searched as one sorted array, row k's normalised cumulative weights and positions shifted up by k.
+    """
+    rows, n = cumulative.shape
+    shift, grid, last = _grid(rows, n)
+    positions = grid + rng.random((rows, 1)) / n
+    index = np.searchsorted((cumulative / cumulative[:, -1:] + shift).ravel(), positions.ravel(), side="right")
+    return np.minimum(index, last)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid(rows: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For `systematic_resample`: each row's shift, its evenly spaced positions (before the random offset),
+    and each flattened position's last index in its row."""
+    shift = np.arange(rows, dtype=float)[:, None]
+    return shift, np.arange(n) / n + shift, np.repeat(np.arange(1, rows + 1) * n - 1, n)

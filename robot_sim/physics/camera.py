@@ -62,29 +62,29 @@ class Camera:
         cfg = self.config
         return cfg.p_detect * lighting / (1.0 + (range_m / cfg.half_range_m) ** 4)
 
-    def in_view(self, world: World, kind_x_y: tuple[str, float, float]) -> tuple[float, float] | None:
-        """(bearing, range) of a landmark the camera could see now, else None."""
+    def sightings(self, world: World) -> list[tuple[str, float, float]]:
+        """(kind, bearing, range) of every landmark the camera could see now: in range, in view, not hidden."""
+        cfg = self.config
         x, y, _ = pose = world.pose
-        _, tx, ty = kind_x_y
-        r = math.hypot(tx - x, ty - y)
-        angle = bearing(pose, tx, ty)
-        if r > self.config.max_range_m or abs(angle) > self.config.half_fov_rad or not world.visible(x, y, tx, ty):
-            return None
-        return angle, r
+        out = []
+        for kind, tx, ty in world.landmarks():
+            r = math.hypot(tx - x, ty - y)
+            angle = bearing(pose, tx, ty)
+            if r <= cfg.max_range_m and abs(angle) <= cfg.half_fov_rad and world.visible(x, y, tx, ty):
+                out.append((kind, angle, r))
+        return out
 
     def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
         cfg = self.config
         light = self.lighting(world.pose[0], now, world.config.width_m)
         detections = []
-        for landmark in world.landmarks():
-            seen = self.in_view(world, landmark)
-            if seen is None or rng.random() >= self.p_detect(seen[1], light):
+        for kind, angle, r in self.sightings(world):
+            if rng.random() >= self.p_detect(r, light):
                 continue
-            bearing, r = seen
             detections.append(
                 {
-                    "kind": landmark[0],
-                    "bearing_rad": bearing + rng.normal(0.0, math.radians(cfg.bearing_noise_deg)),
+                    "kind": kind,
+                    "bearing_rad": angle + rng.normal(0.0, math.radians(cfg.bearing_noise_deg)),
                     "range_m": max(0.05, r * (1.0 + rng.normal(0.0, cfg.range_noise_fraction))),
                 }
             )

@@ -37,7 +37,7 @@ class Laser:
     def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
         cfg = self.config
         x, y, heading = world.pose
-        true = np.array([world.ray(x, y, heading + a, cfg.max_range_m) for a in self.angles_rad])
+        true = world.ranges(x, y, heading + self.angles_rad, cfg.max_range_m)
         ranges = np.clip(true + rng.normal(0.0, cfg.noise_m, true.size), cfg.min_range_m, cfg.max_range_m)
         return {
             "t": now,

@@ -1,4 +1,4 @@
-"""A ring of 16 sonars, as on the Pioneer 2 AT: each a cone built from a fan of pymunk ray casts.
+"""A ring of 16 sonars, as on the Pioneer 2 AT: each a cone built from a fan of ray casts.
 
 A sonar reports the nearest echo inside its cone, with range noise, and now and then a specular miss
 (the max range) — the flicker that makes raw thresholding of obstacles noisy.
@@ -41,14 +41,13 @@ class SonarRing:
         self.config = config
         spread = np.linspace(-0.5, 0.5, config.rays_per_cone) * math.radians(config.cone_deg)
         self.angles_rad = np.radians(PIONEER_ANGLES_DEG)
-        self.offsets = [(a, a + spread) for a in self.angles_rad]
+        self.fans = (self.angles_rad[:, None] + spread).ravel()  # every ray of every cone, cone by cone
 
     def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
         cfg = self.config
         x, y, heading = world.pose
-        true = np.array(
-            [min(world.ray(x, y, heading + ray, cfg.max_range_m) for ray in fan) for _, fan in self.offsets]
-        )
+        rays = world.ranges(x, y, heading + self.fans, cfg.max_range_m)
+        true = rays.reshape(len(self.angles_rad), -1).min(axis=1)  # the nearest echo in each cone
         ranges = true + rng.normal(0.0, cfg.noise_m, true.size)
         ranges[rng.random(true.size) < cfg.miss_probability] = cfg.max_range_m
         return {

@@ -40,6 +40,7 @@ A = np.array(
 B = np.array([[0.3081, 0.0037], [-0.0032, 0.6524], [0.4281, -0.2781], [0.1809, -0.4719]])
 C = np.array([[0.4808, 0.2368, 0.5129, 0.2716], [0.0138, 0.4664, 0.0547, -0.2910]])
 LIMITS = np.array([V_MAX_MM_S, OMEGA_MAX_DEG_S])
+NOISE_SCALE = np.abs(B) @ LIMITS  # friction noise on each state, per unit of `friction_noise`
 
 
 @dataclass(frozen=True)
@@ -66,12 +67,13 @@ class VelocityModel:
 
     def step(self, v_mm_s: float, omega_deg_s: float) -> tuple[float, float]:
         """Advance one `DT_S`; returns the actual (v mm/s, ω deg/s) after the step."""
-        u = np.clip([v_mm_s, omega_deg_s], -LIMITS, LIMITS)
-        noise = (
-            self.rng.normal(0.0, self.config.friction_noise, 4) * (np.abs(B) @ LIMITS)
-            if self.config.friction_noise
-            else 0.0
-        )
-        self.x = A @ self.x + B @ u + noise
-        v, omega = np.clip(C @ self.x, -LIMITS, LIMITS)
-        return float(v), float(omega)
+        u = np.array([_clip(v_mm_s, V_MAX_MM_S), _clip(omega_deg_s, OMEGA_MAX_DEG_S)])
+        self.x = A @ self.x + B @ u
+        if self.config.friction_noise:
+            self.x += self.rng.normal(0.0, self.config.friction_noise, 4) * NOISE_SCALE
+        v, omega = (C @ self.x).tolist()
+        return _clip(v, V_MAX_MM_S), _clip(omega, OMEGA_MAX_DEG_S)
+
+
+def _clip(value: float, limit: float) -> float:
+    return min(max(value, -limit), limit)

@@ -4,6 +4,9 @@ Lengths are metres, angles radians, in a frame with x to the right and y up. Wal
 static pymunk shapes that stop the robot and reflect the sonar and laser; objects, the goal and home
 are what the camera recognises, and nothing collides with them (the robot drives up to an object to
 grab it). A delivered object reappears at a fresh free spot, so the mission repeats.
+The sonar's and the laser's rays are cast on arrays of the same shapes (`raycast.StaticGeometry`):
+pymunk would spend more on a hundred Python calls a step than numpy takes for all the rays. The
+camera's few sight lines, one per landmark in view, stay with pymunk, which is quicker for a handful.
 """
 
 from __future__ import annotations
@@ -15,6 +18,7 @@ import numpy as np
 import pymunk
 
 from protocol.errors import InputError
+from robot_sim.physics.raycast import StaticGeometry
 
 ROBOT_RADIUS_M = 0.25
 OBJECT_KINDS = ("object1", "object2")  # the seed's pink (χ 0.3) and green (χ 0.1) objects
@@ -77,6 +81,7 @@ class World:
     rng: np.random.Generator
     space: pymunk.Space = field(init=False)
     body: pymunk.Body = field(init=False)
+    geometry: StaticGeometry = field(init=False)
     targets: list[Target] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -95,6 +100,7 @@ class World:
         hull.filter = pymunk.ShapeFilter(categories=ROBOT, mask=SOLID)
         hull.friction = 0.0
         self.space.add(*shapes, self.body, hull)
+        self.geometry = StaticGeometry.of_shapes(shapes)
         self.place_robot(*cfg.home, -math.pi / 4)
         self.targets = [Target(k, *self.free_spot()) for k in OBJECT_KINDS for _ in range(cfg.objects_per_kind)]
 
@@ -120,11 +126,9 @@ class World:
             self.space.step(dt_s / SUBSTEPS)
 
     # -- geometry the sensors use -------------------------------------------------------------------
-    def ray(self, x: float, y: float, angle_rad: float, max_range_m: float) -> float:
-        """Distance along a ray to the first wall or obstacle, or `max_range_m`."""
-        end = (x + max_range_m * math.cos(angle_rad), y + max_range_m * math.sin(angle_rad))
-        hit = self.space.segment_query_first((x, y), end, 0.0, SOLID_ONLY)
-        return max_range_m if hit is None else hit.alpha * max_range_m
+    def ranges(self, x: float, y: float, angles_rad: np.ndarray, max_range_m: float) -> np.ndarray:
+        """Distance along each ray from (x, y) at `angles_rad` to the first wall or obstacle, or `max_range_m`."""
+        return self.geometry.ranges(x, y, angles_rad, max_range_m)
 
     def visible(self, x: float, y: float, tx: float, ty: float) -> bool:
         """No wall or obstacle between (x, y) and (tx, ty)."""

@@ -16,6 +16,7 @@ from robot_sim.mission import Mission
 from robot_sim.physics import velocity_model as vm
 from robot_sim.physics.env import Command, PhysicsConfig, PhysicsRobot
 from robot_sim.physics.velocity_model import VelocityModel, VelocityModelConfig
+from robot_sim.physics.world import World, WorldConfig
 from robot_sim.pilot import MissionConfig
 from robot_sim.tracking_trial import summary, tracking_trial
 
@@ -71,6 +72,41 @@ def test_walls_stop_the_robot_and_the_sonar_sees_them():
     assert obs["laser"]["ranges_m"][90] == pytest.approx(x, abs=0.05)
 
 
+def test_vectorised_ray_casts_match_pymunks_segment_queries():
+    """Rays from everywhere, inside the arena and out (even inside walls and boxes), at every angle and at the
+    arena's corners, whose walls end in round caps: the same distance as pymunk's, to rounding."""
+    from robot_sim.physics.world import SOLID_ONLY
+
+    world = World(WorldConfig(), np.random.default_rng(0))
+    rng = np.random.default_rng(1)
+    corners = [(0, 0), (10, 0), (10, 8), (0, 8)]
+    worst, hits = 0.0, 0
+    for k in range(400):
+        x, y = (rng.uniform(-0.5, 10.5), rng.uniform(-0.5, 8.5)) if k % 4 else (rng.uniform(0, 10), rng.uniform(0, 8))
+        angles = np.r_[rng.uniform(-math.pi, math.pi, 40), [math.atan2(cy - y, cx - x) for cx, cy in corners]]
+        angles = np.r_[angles, 0.0, math.pi / 2, math.pi, -math.pi / 2]  # rays along x and y
+        max_range = float(rng.uniform(0.5, 12.0))
+        ours = world.ranges(x, y, angles, max_range)
+        for angle, distance in zip(angles.tolist(), ours.tolist(), strict=True):
+            end = (x + max_range * math.cos(angle), y + max_range * math.sin(angle))
+            hit = world.space.segment_query_first((x, y), end, 0.0, SOLID_ONLY)
+            hits += hit is not None
+            worst = max(worst, abs(distance - (max_range if hit is None else hit.alpha * max_range)))
+    assert worst < 1e-9 and hits > 10_000  # most rays meet something: the comparison is not of empty space
+
+
+def test_ray_casts_refuse_shapes_they_cannot_cast_against():
+    import pymunk
+
+    from robot_sim.physics.raycast import StaticGeometry
+
+    static = pymunk.Body(body_type=pymunk.Body.STATIC)
+    with pytest.raises(InputError, match="axis-aligned"):
+        StaticGeometry.of_shapes([pymunk.Poly(static, [(0, 0), (1, 0), (0.5, 1)])])
+    with pytest.raises(InputError, match="axis-aligned"):
+        StaticGeometry.of_shapes([pymunk.Segment(static, (0, 0), (1, 1), 0.1)])
+
+
 def test_bad_physics_config_is_refused():
     from robot_sim.physics.sonar import SonarConfig
 
@@ -84,15 +120,30 @@ def test_bad_physics_config_is_refused():
 
 def test_the_particle_filter_confirms_a_steady_target_and_ignores_lone_false_detections():
     rng = np.random.default_rng(3)
-    tracker = TargetTracker(TrackerConfig(), rng)
-    lone = [tracker.step((0, 0, 0), [(0.1, 2.0)] if k == 5 else []) for k in range(30)]
+    tracker = TargetTracker(TrackerConfig(), ("goal",), rng)
+    lone = [tracker.step((0, 0, 0), {"goal": [(0.1, 2.0)] if k == 5 else []})["goal"] for k in range(30)]
     assert not any(lone)
     steady = [
-        tracker.step((0, 0, 0), [(0.1 + rng.normal(0, 0.03), 2.0)] if rng.random() < 0.7 else []) for _ in range(30)
+        tracker.step((0, 0, 0), {"goal": [(0.1 + rng.normal(0, 0.03), 2.0)] if rng.random() < 0.7 else []})["goal"]
+        for _ in range(30)
     ]
     assert steady[-1] and sum(a != b for a, b in itertools.pairwise(steady)) <= 1
-    bearing, range_m = tracker.estimate()
+    bearing, range_m = tracker.estimate("goal")
     assert bearing == pytest.approx(0.1, abs=0.05) and range_m == pytest.approx(2.0, rel=0.1)
+
+
+def test_the_kinds_filtered_together_do_not_mix():
+    """One kind sees a steady target, one a lone false detection, one nothing: each filter answers for its own."""
+    rng = np.random.default_rng(4)
+    tracker = TargetTracker(TrackerConfig(), ("object1", "object2", "goal"), rng)
+    for k in range(30):
+        seen = {"object1": [(-0.2 + rng.normal(0, 0.03), 3.0)] if rng.random() < 0.7 else []}
+        confirmed = dict(tracker.step((0.0, 0.0, 0.0), {**seen, "object2": [(0.2, 1.5)] if k == 5 else []}))
+        assert not confirmed["object2"] and not confirmed["goal"]
+    assert confirmed["object1"]
+    bearing, range_m = tracker.estimate("object1")
+    assert bearing == pytest.approx(-0.2, abs=0.05) and range_m == pytest.approx(3.0, rel=0.1)
+    assert tracker.r[2] < 0.1
 
 
 def test_scoring_counts_flicker_and_delay():
@@ -170,19 +221,27 @@ def test_same_seed_same_mission(pioneer):
 
 
 def test_systematic_resampling_is_proportional_and_stays_in_range():
+    """Each row is resampled on its own, its picks indices into the flattened rows, within its own row."""
     rng = np.random.default_rng(0)
-    weights = np.array([0.5, 0.25, 0.125, 0.125 - 1e-12])  # sums a hair below 1
-    picks = np.concatenate([systematic_resample(weights, rng) for _ in range(2000)])
-    assert picks.max() < 4 and picks.min() >= 0
-    np.testing.assert_allclose(np.bincount(picks, minlength=4) / len(picks), weights, atol=0.01)
+    weights = np.array(
+        [[0.5, 0.25, 0.125, 0.125 - 1e-12], [0.0, 0.0, 0.0, 3.0], [1e-9, 2.0, 2.0, 1e-9]]  # a row sums below 1
+    )
+    picks = np.array([systematic_resample(np.cumsum(weights, axis=1), rng) for _ in range(2000)])
+    rows = picks.reshape(2000, 3, 4) // 4
+    assert np.all(rows == np.arange(3)[:, None])
+    for row, expected in enumerate(weights):
+        frequency = np.bincount(picks[:, row * 4 : row * 4 + 4].ravel() - row * 4, minlength=4) / (2000 * 4)
+        np.testing.assert_allclose(frequency, expected / expected.sum(), atol=0.01)
 
 
 def test_threshold_tracker_needs_its_frames_in_a_row():
-    tracker = ThresholdTracker(confirm_frames=2)
-    flags = [tracker.step((0, 0, 0), d) for d in ([(0, 1)], [], [(0, 1)], [(0, 1)], [], [(0, 1)], [], [])]
-    assert flags == [False, False, False, True, True, True, True, False]
+    tracker = ThresholdTracker(("goal", "home"), confirm_frames=2)
+    frames = ([(0, 1)], [], [(0, 1)], [(0, 1)], [], [(0, 1)], [], [])
+    flags = [dict(tracker.step((0, 0, 0), {"goal": d, "home": [(0, 1)]})) for d in frames]
+    assert [f["goal"] for f in flags] == [False, False, False, True, True, True, True, False]
+    assert [f["home"] for f in flags] == [False, *[True] * 7]
     with pytest.raises(InputError):
-        ThresholdTracker(0)
+        ThresholdTracker(("goal",), 0)
 
 
 def test_pi_tilde_from_the_physics_robot_converges_to_one_plant(pioneer, long_mission):
