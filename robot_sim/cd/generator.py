@@ -23,6 +23,7 @@ is never produced: the simulated gripper does not slip.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -167,12 +168,13 @@ class CDGenerator:
 
     def _observe(self, out: list[tuple[int, int]]) -> None:
         state = self.state_name
-        live = {k for k, on in self.tracker.confirmed.items() if on and not self._is_ignored(k)}
         if state == "q1":
             if self.obstacle.blocked:
                 self.avoid_since = self.now
                 self._fire("o", out)
-            elif self.holding and "goal" in live:
+                return
+            live = self._live()
+            if self.holding and "goal" in live:
                 self.approach = "goal"
                 self._fire("T", out)
             elif self.holding and live & {"object1", "object2"}:
@@ -198,17 +200,21 @@ class CDGenerator:
                     self._fire("c" if self.approach == "goal" else "w", out)
         elif state == "q17" and not self.tracker.confirmed["goal"]:
             self._fire("x", out)
-        elif state == "q3" and not live & {"object1", "object2"}:
+        elif state == "q3" and not self._live() & {"object1", "object2"}:
             self._fire("l", out)
-        elif state == "q16" and "object2" in live and not self.was_confirmed["object2"]:
+        elif state == "q16" and not self.was_confirmed["object2"] and "object2" in self._live():
             self.was_confirmed["object2"] = True  # one X per new sighting
             self._fire("X", out)
+
+    def _live(self) -> set[str]:
+        """The kinds confirmed now whose target the robot has not chosen to ignore."""
+        return {k for k, on in self.tracker.confirmed.items() if on and not self._is_ignored(k)}
 
     def _place(self, kind: str) -> tuple[float, float]:
         """Where the tracker of `kind` puts its target, in world coordinates."""
         bearing, range_m = self.tracker.estimate(kind)
         x, y, heading = self.pose or (0.0, 0.0, 0.0)
-        return x + range_m * float(np.cos(heading + bearing)), y + range_m * float(np.sin(heading + bearing))
+        return x + range_m * math.cos(heading + bearing), y + range_m * math.sin(heading + bearing)
 
     def _is_ignored(self, kind: str) -> bool:
         if not self.ignored:
@@ -245,6 +251,6 @@ def relative_motion(before: Pose, after: Pose) -> Pose:
     """The motion from pose `before` to pose `after`, in the frame of `before`: (dx, dy, dθ)."""
     x0, y0, h0 = before
     x1, y1, h1 = after
-    c, s = np.cos(h0), np.sin(h0)
+    c, s = math.cos(h0), math.sin(h0)
     dx, dy = x1 - x0, y1 - y0
-    return float(c * dx + s * dy), float(-s * dx + c * dy), float((h1 - h0 + np.pi) % (2 * np.pi) - np.pi)
+    return c * dx + s * dy, -s * dx + c * dy, (h1 - h0 + math.pi) % (2 * math.pi) - math.pi

@@ -57,6 +57,8 @@ class TrackerConfig:
     def __post_init__(self) -> None:
         if not 0 < self.r_off < self.r_on < 1:
             raise InputError(f"tracker needs 0 < r_off < r_on < 1, got {self.r_off}, {self.r_on}")
+        if not 0 < self.fov_deg <= 180:
+            raise InputError(f"tracker fov_deg must lie in (0, 180], got {self.fov_deg}")
         if not 1 <= self.birth_frames <= 50:
             raise InputError(f"tracker birth_frames must lie in [1, 50], got {self.birth_frames}")
         if not 16 <= self.particles <= 100_000:
@@ -84,12 +86,14 @@ class TargetTracker:
         self.config = config
         self.kinds = tuple(kinds)
         self.rng = rng
-        self.r = np.zeros(len(self.kinds))
+        self.r = [0.0] * len(self.kinds)
         self.confirmed = dict.fromkeys(self.kinds, False)
         # x ahead, y to the left (robot frame, m): `particles` columns for the first kind, then the next
         self.xy = np.zeros((2, len(self.kinds) * config.particles))
-        # the detections of the last `birth_frames` frames, oldest first: x, y, kind index; and per frame how many
-        self.recent = np.zeros((3, 0))
+        # the detections of the last `birth_frames` frames, oldest first: x, y (robot frame) and the kind's
+        # index; and how many each of those frames had
+        self.recent_xy = np.zeros((2, 0))
+        self.recent_kind = np.zeros(0, dtype=np.intp)
         self.recent_counts: deque[int] = deque(maxlen=config.birth_frames)
         self._estimates: dict[str, tuple[float, float]] | None = None
 
@@ -100,22 +104,29 @@ class TargetTracker:
         points = [(r * math.cos(b), r * math.sin(b), k) for k, kind in enumerate(self.kinds)
                   for b, r in detections.get(kind, ())]  # fmt: skip
         self.recent_counts.append(len(points))
-        kept = self.recent[:, self.recent.shape[1] - (sum(self.recent_counts) - len(points)) :]
-        self.recent = np.hstack([kept, np.array(points).T]) if points else kept
+        first = len(self.recent_kind) - (sum(self.recent_counts) - len(points))  # the oldest frame still recent
+        self.recent_xy, self.recent_kind = self.recent_xy[:, first:], self.recent_kind[first:]
+        if points:
+            x, y, kind = zip(*points, strict=True)
+            self.recent_xy = np.hstack([self.recent_xy, [x, y]])
+            self.recent_kind = np.r_[self.recent_kind, kind]
         return self.confirmed
 
     def predict(self, motion: Motion) -> None:
         """Move the particles by the robot's motion (in its previous frame) and mix in births."""
         cfg = self.config
         self.xy = _moved(self.xy, motion) + self.rng.normal(0.0, cfg.motion_noise_m, self.xy.shape)
-        if self.recent.size:
-            self.recent = np.vstack([_moved(self.recent[:2], motion), self.recent[2:]])
-        seen = self._in_view(*_polar_sq(self.xy)).reshape(len(self.kinds), -1).sum(axis=1) / cfg.particles
-        p_survive = cfg.p_survive_out_of_view + (cfg.p_survive_in_view - cfg.p_survive_out_of_view) * seen
-        alive = p_survive * self.r
-        born = cfg.p_birth * (1.0 - self.r)
-        self.r = alive + born
-        n_born = np.rint(cfg.particles * born / self.r).astype(np.intp).tolist()
+        if self.recent_kind.size:
+            self.recent_xy = _moved(self.recent_xy, motion)
+        in_view = self._in_view(self.xy, _range_sq(self.xy)).reshape(len(self.kinds), -1).sum(axis=1).tolist()
+        n_born = []
+        for k, (r, seen) in enumerate(zip(self.r, in_view, strict=True)):
+            p_survive = cfg.p_survive_out_of_view + (cfg.p_survive_in_view - cfg.p_survive_out_of_view) * (
+                seen / cfg.particles
+            )
+            born = cfg.p_birth * (1.0 - r)
+            self.r[k] = p_survive * r + born
+            n_born.append(round(cfg.particles * born / self.r[k]))
         if any(n_born):
             births = self._born(n_born)
             for k, n in enumerate(n_born):  # births replace the last n particles of the kind
@@ -125,23 +136,22 @@ class TargetTracker:
     def update(self, detections: Detections) -> None:
         """Bayes' rule with this frame's (bearing rad, range m) detections of each kind."""
         cfg = self.config
-        bearing, range_sq = _polar_sq(self.xy)
+        range_sq = _range_sq(self.xy)
         q = range_sq / cfg.half_range_m**2
-        p_d = np.where(self._in_view(bearing, range_sq), cfg.p_detect / (1.0 + q * q), 0.0)
+        p_d = np.where(self._in_view(self.xy, range_sq), cfg.p_detect / (1.0 + q * q), 0.0)
         weights = 1.0 - p_d  # p_D < 1, so every weight is positive
         if any(detections.get(kind) for kind in self.kinds):
-            weights += p_d * self._likelihood_ratio(bearing, np.sqrt(range_sq), detections)
-        # with equal prior weights, Δ = Σ w (p_D − p_D·ratio) is 1 − the mean of the new weights
+            weights += p_d * self._likelihood_ratio(np.sqrt(range_sq), detections)
         cumulative = np.cumsum(weights.reshape(len(self.kinds), -1), axis=1)
-        delta = 1.0 - cumulative[:, -1] / cfg.particles
-        r = (1.0 - delta) * self.r / (1.0 - delta * self.r)
-        self.r = np.minimum(np.maximum(r, 0.0), 1.0)
-        self.xy = np.take(self.xy, systematic_resample(cumulative, self.rng), axis=1)
-        for kind, r_k in zip(self.kinds, self.r.tolist(), strict=True):
-            if r_k >= cfg.r_on:
+        for k, (kind, total) in enumerate(zip(self.kinds, cumulative[:, -1].tolist(), strict=True)):
+            # with equal prior weights, Δ = Σ w (p_D − p_D·ratio) is 1 − the mean of the new weights
+            delta, r = 1.0 - total / cfg.particles, self.r[k]
+            self.r[k] = r = min(max((1.0 - delta) * r / (1.0 - delta * r), 0.0), 1.0)
+            if r >= cfg.r_on:
                 self.confirmed[kind] = True
-            elif r_k <= cfg.r_off:
+            elif r <= cfg.r_off:
                 self.confirmed[kind] = False
+        self.xy = np.take(self.xy, systematic_resample(cumulative, self.rng), axis=1)
         self._estimates = None
 
     def estimate(self, kind: str) -> tuple[float, float]:
@@ -155,11 +165,13 @@ class TargetTracker:
             self._estimates = dict(zip(self.kinds, zip(mean.tolist(), median.tolist(), strict=True), strict=True))
         return self._estimates[kind]
 
-    def _in_view(self, bearing: np.ndarray, range_sq: np.ndarray) -> np.ndarray:
+    def _in_view(self, xy: np.ndarray, range_sq: np.ndarray) -> np.ndarray:
+        """Which particles lie in the field of view: |bearing| ≤ half the view ⇔ x·sin(half) ≥ |y|·cos(half)."""
         cfg = self.config
-        return (np.abs(bearing) <= math.radians(cfg.fov_deg) / 2) & (range_sq <= cfg.max_range_m**2)
+        half = math.radians(cfg.fov_deg) / 2
+        return (xy[0] * math.sin(half) >= np.abs(xy[1]) * math.cos(half)) & (range_sq <= cfg.max_range_m**2)
 
-    def _likelihood_ratio(self, bearing: np.ndarray, rng_m: np.ndarray, detections: Detections) -> np.ndarray:
+    def _likelihood_ratio(self, rng_m: np.ndarray, detections: Detections) -> np.ndarray:
         """Σ over this frame's detections of its kind of g(z | x) / κ, per particle."""
         cfg = self.config
         seen = [list(detections.get(kind, ())) for kind in self.kinds]
@@ -167,7 +179,8 @@ class TargetTracker:
         # (kinds, detections, 1) against (kinds, 1, particles); a kind with fewer detections is padded
         # with detections at infinite range, whose likelihood is exactly 0
         z = np.array([[*d, *[(0.0, math.inf)] * (most - len(d))] for d in seen])[..., None]
-        bearing, rng_m = bearing.reshape(len(self.kinds), 1, -1), rng_m.reshape(len(self.kinds), 1, -1)
+        bearing = np.arctan2(self.xy[1], self.xy[0]).reshape(len(self.kinds), 1, -1)
+        rng_m = rng_m.reshape(len(self.kinds), 1, -1)
         sigma_b = math.radians(cfg.bearing_noise_deg)
         sigma_r = cfg.range_noise_fraction * np.maximum(rng_m, 0.1)
         db = (z[:, :, 0] - bearing + math.pi) % (2 * math.pi) - math.pi
@@ -183,22 +196,22 @@ class TargetTracker:
         total = sum(n_born)
         b = self.rng.uniform(-half, half, total)
         r = self.rng.uniform(0.2, cfg.max_range_m, total)
-        for k, n in enumerate(n_born if self.recent.size else ()):
-            near = self.recent[:2, self.recent[2] == k]
-            if n and near.shape[1]:  # the kind was seen lately: born around those sightings instead
-                pick = near[:, self.rng.integers(0, near.shape[1], n)]
-                start = sum(n_born[:k])
-                noise_b = self.rng.normal(0, math.radians(cfg.bearing_noise_deg), n)
-                noise_r = self.rng.normal(0, cfg.range_noise_fraction, n)
-                b[start : start + n] = np.arctan2(pick[1], pick[0]) + noise_b
-                r[start : start + n] = np.hypot(pick[0], pick[1]) * (1 + noise_r)
+        for k in sorted(set(self.recent_kind.tolist())):  # kinds seen lately: born around those sightings instead
+            n, start = n_born[k], sum(n_born[:k])
+            if not n:
+                continue
+            near = self.recent_xy[:, self.recent_kind == k]
+            pick = near[:, self.rng.integers(0, near.shape[1], n)]
+            noise_b = self.rng.normal(0, math.radians(cfg.bearing_noise_deg), n)
+            noise_r = self.rng.normal(0, cfg.range_noise_fraction, n)
+            b[start : start + n] = np.arctan2(pick[1], pick[0]) + noise_b
+            r[start : start + n] = np.hypot(pick[0], pick[1]) * (1 + noise_r)
         return np.array([r * np.cos(b), r * np.sin(b)])
 
 
-def _polar_sq(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bearing and squared range of points (x, y) stacked on the first axis."""
-    x, y = xy
-    return np.arctan2(y, x), x * x + y * y
+def _range_sq(xy: np.ndarray) -> np.ndarray:
+    """Squared range of points (x, y) stacked on the first axis."""
+    return xy[0] * xy[0] + xy[1] * xy[1]
 
 
 def _moved(xy: np.ndarray, motion: Motion) -> np.ndarray:

@@ -38,7 +38,8 @@ class Laser:
         cfg = self.config
         x, y, heading = world.pose
         true = world.ranges(x, y, heading + self.angles_rad, cfg.max_range_m)
-        ranges = np.clip(true + rng.normal(0.0, cfg.noise_m, true.size), cfg.min_range_m, cfg.max_range_m)
+        noisy = true + rng.normal(0.0, cfg.noise_m, true.size)
+        ranges = np.minimum(np.maximum(noisy, cfg.min_range_m), cfg.max_range_m)
         return {
             "t": now,
             "angle_min_rad": float(self.angles_rad[0]),

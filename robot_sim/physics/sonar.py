@@ -53,5 +53,5 @@ class SonarRing:
         return {
             "t": now,
             "angles_rad": self.angles_rad.tolist(),
-            "ranges_m": np.clip(ranges, cfg.min_range_m, cfg.max_range_m).tolist(),
+            "ranges_m": np.minimum(np.maximum(ranges, cfg.min_range_m), cfg.max_range_m).tolist(),
         }

@@ -82,6 +82,7 @@ class World:
     space: pymunk.Space = field(init=False)
     body: pymunk.Body = field(init=False)
     geometry: StaticGeometry = field(init=False)
+    pose: tuple[float, float, float] = field(init=False)  # (x, y, heading) of the body, kept as it moves
     targets: list[Target] = field(init=False)
 
     def __post_init__(self) -> None:
@@ -111,11 +112,12 @@ class World:
         self.body.velocity = (0, 0)
         self.body.angular_velocity = 0
         self.space.reindex_shapes_for_body(self.body)
+        self._read_pose()
 
-    @property
-    def pose(self) -> tuple[float, float, float]:
+    def _read_pose(self) -> None:
+        """Copy the body's pose out of pymunk once per move: every sensor reads it, and each read is a C call."""
         x, y = self.body.position
-        return float(x), float(y), float(self.body.angle)
+        self.pose = float(x), float(y), float(self.body.angle)
 
     def drive(self, v_m_s: float, omega_rad_s: float, dt_s: float) -> None:
         """Hold the body's velocity at (v, ω) for `dt_s`; walls and obstacles stop it."""
@@ -124,6 +126,7 @@ class World:
             self.body.velocity = (v_m_s * math.cos(heading), v_m_s * math.sin(heading))
             self.body.angular_velocity = omega_rad_s
             self.space.step(dt_s / SUBSTEPS)
+        self._read_pose()
 
     # -- geometry the sensors use -------------------------------------------------------------------
     def ranges(self, x: float, y: float, angles_rad: np.ndarray, max_range_m: float) -> np.ndarray:
