@@ -1,8 +1,10 @@
 """The particle filter against thresholding, on the same frames with the same camera noise.
 
 The physics robot drives a seeded random search (the behaviour of DFSA state q1, with its obstacle
-reflex) for `duration_s`; every camera frame goes to a particle-filter tracker and to threshold
-trackers per kind, and the simulator's ground truth is recorded: is a target of the kind in view
+reflex) for `duration_s`, with the two sensors the trial needs on: the sonar ring (for the reflex)
+and the camera (the laser and gripper would cost time and change nothing here). Every camera frame
+goes to a particle-filter tracker and to threshold trackers, and the simulator's ground truth is
+recorded: is a target of the kind in view
 (unhidden, in the camera's range), and is one near (within `TRUTH_RANGE_M`)? Spells of "near"
 shorter than `MIN_SPELL_S` are dropped (no tracker should be asked to report a glimpse).
 `robot_sim.cd.scoring` then counts each tracker's spurious find/lost events, the spells it found,
@@ -19,9 +21,11 @@ from robot_sim.cd.scoring import Score, score
 from robot_sim.cd.threshold import ThresholdTracker
 from robot_sim.cd.tracker import TargetTracker, TrackerConfig
 from robot_sim.physics.camera import Camera
+from robot_sim.physics.env import PhysicsConfig
 from robot_sim.physics.velocity_model import DT_S
 from robot_sim.pilot import MissionConfig, PhysicsPilot
 
+SENSORS = ("sonar", "camera")
 TRUTH_RANGE_M = 3.5
 MIN_SPELL_S = 1.0
 
@@ -30,7 +34,7 @@ def tracking_trial(
     plant: Plant, seed: int, duration_s: float, confirm_frames: tuple[int, ...] = (1,)
 ) -> dict[str, dict[str, Score]]:
     """{"particle": {kind: Score}, "threshold-k": {kind: Score} for each k} over `duration_s`."""
-    config = MissionConfig()
+    config = MissionConfig(physics=PhysicsConfig(sensors=SENSORS))
     pilot_seed, tracker_seed = np.random.SeedSequence(seed).spawn(2)
     pilot = PhysicsPilot(plant, config, pilot_seed)
     pilot.hear_state("q1")  # searching, for the whole trial

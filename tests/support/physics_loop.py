@@ -1,12 +1,14 @@
 """The physics robot's whole loop offline: mission, estimator and supervisor, as the agents run it.
 
-`run_physics` runs one mission of the physics robot. With `supervised`, an estimator (censored by
-the policy in force, as the live estimator is) identifies Π̃ from the mission's own events, and the
-confidence-aware supervisor re-synthesises every `every` events once `min_events` are in, swapping
-the policy the robot obeys. The plant is the shipped Pioneer DFSA with χ(q16) set to `chi_q16`: a
-mission designer who values ignoring an object below −0.108 makes the optimal policy forbid it, so
-the supervisor has something to decide. Mission performance is measured two ways: the χ collected
-per event (the mean χ of the states the events enter) and objects delivered per simulated minute.
+`run_physics` runs one mission of the physics robot. With `supervised`, a `LiveSupervisor` drives it:
+an estimator (censored by the policy in force, as the live estimator is) identifies Π̃ from the
+mission's own events, and the confidence-aware supervisor re-synthesises every `every` events once
+`min_events` are in, swapping the policy the robot obeys. A `LiveSupervisor` can also take over a
+mission that has run unsupervised: it counts the events already in the record first. The plant is
+the shipped Pioneer DFSA with χ(q16) set to `chi_q16`: a mission designer who values ignoring an
+object below −0.108 makes the optimal policy forbid it, so the supervisor has something to decide.
+Mission performance is measured two ways: the χ collected per event (the mean χ of the states the
+events enter) and objects delivered per simulated minute.
 """
 
 from __future__ import annotations
@@ -45,6 +47,44 @@ def pioneer_with_chi_q16(chi_q16: float) -> Plant:
     return plant_from_mapping(data)
 
 
+class LiveSupervisor:
+    """A mission's `policy_for`: estimator and confident supervisor, fed the record's new events at every call."""
+
+    def __init__(self, plant: Plant, seed: int, min_events: int, every: int = 25, draws: int = 64) -> None:
+        self.plant = plant
+        self.min_events, self.every, self.draws = min_events, every, draws
+        self.estimator = make_mode("cumulative", plant)
+        self.posterior_rng = np.random.default_rng(seed + 2)
+        self.disabled = np.zeros(plant.delta.shape, dtype=bool)
+        self.in_force: frozenset[tuple[str, str]] = frozenset()
+        self.seen = 0
+        self.changes: list[int] = []  # how many events the record held at each change of policy
+        self.violations = 0  # events the robot executed that the policy in force disabled
+
+    def __call__(self, record: MissionRecord) -> frozenset[tuple[str, str]]:
+        plant = self.plant
+        for _, s, e, _ in record.events[self.seen :]:
+            self.violations += (s, e) in self.in_force
+            i = plant.state_index[s]
+            self.estimator.observe(i, plant.event_index[e], ~self.disabled[i])
+        self.seen = n = len(record.events)
+        if n >= self.min_events and n % self.every == 0:
+            proposal, _ = confident_policy(
+                plant,
+                self.estimator.pi_tilde(),
+                self.estimator.sample_pi_tilde(self.posterior_rng, self.draws),
+                self.disabled,
+            )
+            if not np.array_equal(proposal, self.disabled):
+                self.changes.append(n)
+                self.disabled = proposal
+                rows, cols = np.nonzero(proposal)
+                self.in_force = frozenset(
+                    (plant.state_names[r], plant.event_names[c]) for r, c in zip(rows, cols, strict=True)
+                )
+        return self.in_force
+
+
 def run_physics(
     seed: int,
     duration_s: float,
@@ -57,32 +97,8 @@ def run_physics(
 ) -> PhysicsResult:
     plant = pioneer_with_chi_q16(chi_q16)
     mission = Mission(plant, MissionConfig(physics=PhysicsConfig(sensors=sensors)), seed)
-    estimator = make_mode("cumulative", plant)
-    posterior_rng = np.random.default_rng(seed + 2)
-    disabled = np.zeros(plant.delta.shape, dtype=bool)
-    state: dict = {"seen": 0, "changes": 0, "in_force": frozenset(), "violations": 0}
-
-    def supervise(record: MissionRecord) -> frozenset[tuple[str, str]]:
-        nonlocal disabled
-        for _, s, e, _ in record.events[state["seen"] :]:
-            state["violations"] += (s, e) in state["in_force"]
-            i = plant.state_index[s]
-            estimator.observe(i, plant.event_index[e], ~disabled[i])
-        state["seen"] = n = len(record.events)
-        if n >= min_events and n % every == 0:
-            proposal, _ = confident_policy(
-                plant, estimator.pi_tilde(), estimator.sample_pi_tilde(posterior_rng, draws), disabled
-            )
-            if not np.array_equal(proposal, disabled):
-                state["changes"] += 1
-                disabled = proposal
-                rows, cols = np.nonzero(disabled)
-                state["in_force"] = frozenset(
-                    (plant.state_names[r], plant.event_names[c]) for r, c in zip(rows, cols, strict=True)
-                )
-        return state["in_force"]
-
-    record = mission.run(duration_s, policy_for=supervise if supervised else None)
+    supervisor = LiveSupervisor(plant, seed, min_events, every, draws)
+    record = mission.run(duration_s, policy_for=supervisor if supervised else None)
     chi = np.array([plant.chi[plant.state_index[n]] for _, _, _, n in record.events])
     counts = np.zeros(plant.delta.shape, dtype=np.int64)
     counts_at = {}
@@ -96,8 +112,8 @@ def run_physics(
         len(record.delivered),
         float(chi.mean()) if chi.size else 0.0,
         len(record.delivered) / (record.sim_s / 60.0),
-        state["in_force"],
-        state["changes"],
-        state["violations"],
+        supervisor.in_force,
+        len(supervisor.changes),
+        supervisor.violations,
         counts_at,
     )

@@ -393,7 +393,9 @@ def test_the_physics_robot_and_its_cd_generator_talk_through_the_bus(pioneer, tm
         RobotAgent(RobotConfig(("r1",), sim="physics", speed=200.0), network.bus(), pioneer),
     ]
     now = 1000.0
-    for _ in range(3000):  # 3 s of wall clock, 600 s simulated
+    # 1.25 s of wall clock, 250 s simulated: enough with margin, since s, o and A have all come by 50 s
+    # and 81 events by 250 s (28 by 50 s), where the test asks for more than 30
+    for _ in range(1250):
         now += 0.001
         for agent in agents:
             while (sample := agent.bus.poll(0)) is not None:

@@ -1,5 +1,6 @@
 """The physics robot: velocity model, world and sensors, behaviour, C/D generator, whole missions."""
 
+import copy
 import itertools
 import math
 
@@ -12,13 +13,14 @@ from robot_sim.cd.scoring import score
 from robot_sim.cd.threshold import ThresholdTracker
 from robot_sim.cd.tracker import TargetTracker, TrackerConfig, systematic_resample
 from robot_sim.eventgen import Rejected
-from robot_sim.mission import Mission
+from robot_sim.mission import Mission, MissionRecord
 from robot_sim.physics import velocity_model as vm
 from robot_sim.physics.env import Command, PhysicsConfig, PhysicsRobot
 from robot_sim.physics.velocity_model import VelocityModel, VelocityModelConfig
 from robot_sim.physics.world import World, WorldConfig
 from robot_sim.pilot import MissionConfig
 from robot_sim.tracking_trial import summary, tracking_trial
+from tests.support.physics_loop import LiveSupervisor, pioneer_with_chi_q16
 
 PRINTED_A = [0.8579, 0.0958, 0.3488, 0.0118, 0.0012, 0.6882, 0.1532, 0.0540,
              0.1415, 0.3104, 0.6644, 0.5791, 0.0893, 0.2350, 0.3603, 0.6374]  # fmt: skip
@@ -161,8 +163,12 @@ def test_scoring_counts_flicker_and_delay():
 
 
 def test_the_particle_filter_cuts_spurious_events_fivefold_at_no_greater_delay(pioneer):
-    """The matched baseline waits for 2 frames in a row, so that its delay is no shorter than the filter's."""
-    result = summary(tracking_trial(pioneer, seed=1, duration_s=600, confirm_frames=(1, 2)))
+    """The matched baseline waits for 2 frames in a row, so that its delay is no shorter than the filter's.
+
+    450 s of search: seeds 1–3 then give 15–23 spells and 129–193 spurious events of the matched baseline,
+    at least 1.5 and 6 times what is asked, and the filter 1–3 spurious events.
+    """
+    result = summary(tracking_trial(pioneer, seed=1, duration_s=450, confirm_frames=(1, 2)))
     pf, matched, raw = result["particle"], result["threshold-2"], result["threshold-1"]
     assert matched["spurious"] >= 20 and raw["spurious"] > matched["spurious"]  # the noise is there to cut
     assert pf["spells"] >= 10 and pf["found"] >= 0.9 * pf["spells"]  # the filter still finds what it should
@@ -191,33 +197,112 @@ def test_a_plant_without_the_missions_transitions_is_refused(pioneer):
         CDGenerator(plant_from_mapping(mapping), CDConfig(), np.random.default_rng(0))
 
 
+# -- whole missions ------------------------------------------------------------------------------------
+# Two unsupervised missions of 1800 simulated s (seeds 34 and 31) serve every claim about whole missions;
+# then the robot of seed 34 goes on under the live supervisor, which serves the claims about policies.
+LONG_S = 1800.0
+SUPERVISED_S = 900.0
+NEVER_IGNORE = frozenset({("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")})  # optimal with χ(q16) = −0.2
+DECISION_STATES = ("q2", "q3", "q14", "q17")  # where the robot chooses to approach or ignore
+MIN_DECISIONS = 45  # under the policy: the earlier tests had 45 (supervised, 2400 s) and 37 (fixed, 900 s)
+
+
 @pytest.fixture(scope="module")
-def long_mission(pioneer):
-    mission = Mission(pioneer, MissionConfig(), seed=12)
-    return mission.run(1800.0)
+def long_run(pioneer) -> Mission:
+    """Seed 34 for `LONG_S`; the supervision fixture drives the same robot on."""
+    mission = Mission(pioneer, MissionConfig(), seed=34)
+    mission.run(LONG_S)
+    return mission
 
 
-def test_missions_complete_and_their_events_are_dfsa_paths(pioneer, long_mission):
-    record = long_mission
-    assert len(record.delivered) >= 5  # mission cycles: explore, approach, grab, find the goal, drop
-    assert record.events[0][1] == pioneer.state_names[pioneer.initial]
-    for (_, s, e, n), (_, s2, _, _) in itertools.pairwise(record.events):
-        assert pioneer.state_names[pioneer.delta[pioneer.state_index[s], pioneer.event_index[e]]] == n
-        assert s2 == n  # each event starts where the last one ended
-    assert record.rejected == 0
+@pytest.fixture(scope="module")
+def long_mission(long_run) -> MissionRecord:
+    """The long run's record at `LONG_S`, copied before anything drives the robot on."""
+    return copy.deepcopy(long_run.record)
 
 
-def test_a_disabled_command_is_never_executed(pioneer):
-    disabled = frozenset({("q14", "i"), ("q2", "i"), ("q17", "i")})
-    record = Mission(pioneer, MissionConfig(), seed=11).run(900.0, policy_for=lambda _: disabled)
-    executed = {(s, e) for _, s, e, _ in record.events}
-    assert not executed & disabled and ("q14", "a") in executed
+@pytest.fixture(scope="module")
+def other_mission(pioneer) -> MissionRecord:
+    return Mission(pioneer, MissionConfig(), seed=31).run(LONG_S)
 
 
-def test_same_seed_same_mission(pioneer):
-    a = Mission(pioneer, MissionConfig(), seed=5).run(120.0)
-    b = Mission(pioneer, MissionConfig(), seed=5).run(120.0)
-    assert a.events == b.events and a.path == b.path
+@pytest.fixture(scope="module")
+def supervised(long_run, long_mission) -> tuple[LiveSupervisor, list[tuple[float, str, str, str]]]:
+    """The supervisor and the events after its first change of policy.
+
+    The long run's robot goes on for `SUPERVISED_S` under the live supervisor, on the plant with
+    χ(q16) = −0.2. Its estimator first counts the mission's own events of the first `LONG_S` (about
+    520, censored by no policy; it waits, as before, for 300 before it decides), so it decides in the
+    first minutes of supervision (at event 525, 33 s in), and the rest shows the robot obeying: 56
+    decisions in the four states and 10 deliveries. The earlier version of this test ran 2400 s from
+    scratch, most of it before the supervisor had decided anything.
+    """
+    supervisor = LiveSupervisor(pioneer_with_chi_q16(-0.2), seed=34, min_events=300)
+    record = long_run.run(SUPERVISED_S, policy_for=supervisor)
+    return supervisor, record.events[supervisor.changes[0] :] if supervisor.changes else []
+
+
+def test_missions_complete_and_their_events_are_dfsa_paths(pioneer, long_mission, other_mission):
+    for record in (long_mission, other_mission):
+        assert len(record.delivered) >= 5  # mission cycles: explore, approach, grab, find the goal, drop
+        assert record.events[0][1] == pioneer.state_names[pioneer.initial]
+        for (_, s, e, n), (_, s2, _, _) in itertools.pairwise(record.events):
+            assert pioneer.state_names[pioneer.delta[pioneer.state_index[s], pioneer.event_index[e]]] == n
+            assert s2 == n  # each event starts where the last one ended
+        assert record.rejected == 0
+
+
+def test_the_supervisor_swaps_the_policy_live_and_the_robot_obeys_it(long_mission, supervised):
+    supervisor, after = supervised
+    assert supervisor.changes and supervisor.changes[0] > len(long_mission.events)  # decided live, while supervising
+    assert supervisor.in_force == NEVER_IGNORE  # χ(q16) = −0.2: never ignore, and forbid nothing else
+    assert supervisor.violations == 0
+    decisions = [e for _, s, e, _ in after if s in DECISION_STATES]
+    assert len(decisions) >= MIN_DECISIONS and "i" not in decisions  # obeyed at every chance it had
+    assert sum(e == "p" for _, _, e, _ in after) >= 1  # and it still delivers under the policy
+
+
+def test_a_disabled_command_is_never_executed(supervised):
+    """After the swap, i is disabled in q2, q3, q14 and q17: at none of the robot's decisions there is it
+    executed, and in q14 the robot approaches instead. The earlier version ran a fixed policy (i off in q2,
+    q14, q17) for 900 s of another seed, with 37 such decisions; this run has at least `MIN_DECISIONS`."""
+    _, after = supervised
+    executed = {(s, e) for _, s, e, _ in after}
+    assert not executed & NEVER_IGNORE and ("q14", "a") in executed
+    assert sum(s in DECISION_STATES for _, s, _, _ in after) >= MIN_DECISIONS
+
+
+def test_the_behaviour_never_commands_what_the_policy_disables(pioneer):
+    """At each decision state, under every policy of its commands: a disabled command is never chosen and each
+    enabled one is; with all of them disabled the robot chooses nothing and searches on rather than stand still."""
+    from robot_sim.physics.behaviour import Behaviour, BehaviourConfig
+
+    world = WorldConfig()
+    sensed = {"odometry": {"x_m": 5.0, "y_m": 4.0, "heading_rad": 0.0}}
+    for state, commands in {"q2": "ai", "q3": "i", "q14": "ai", "q17": "ai", "q7": "hs"}.items():
+        for k in range(len(commands) + 1):
+            for off in itertools.combinations(commands, k):
+                behaviour = Behaviour(pioneer, BehaviourConfig(), np.random.default_rng(k), world.home, world.goal)
+                chosen, moving = set(), set()
+                for trial in range(200):
+                    behaviour.observe_state("q1", 10.0 * trial)
+                    behaviour.observe_state(state, 10.0 * trial)
+                    command, event = behaviour.step(10.0 * trial, sensed, lambda s, e, off=off: e not in off)
+                    chosen.add(event)
+                    moving.add(command.v_mm_s > 0)
+                assert chosen == (set(commands) - set(off) or {""}), (state, off)
+                if k == len(commands):
+                    assert behaviour.blocked and moving == {True}, (state, off)
+
+
+def test_same_seed_same_mission(pioneer, long_mission):
+    """A fresh mission of seed 34, run in two halves, repeats the first 120 s of the long run exactly."""
+    mission = Mission(pioneer, MissionConfig(), seed=34)
+    mission.run(60.0)
+    again = mission.run(60.0)
+    assert len(again.path) == 1200 and again.path == long_mission.path[:1200]
+    assert len(again.events) >= 20 and again.events == long_mission.events[: len(again.events)]
+    assert long_mission.events[len(again.events)][0] >= again.sim_s - 1e-9  # the long run's next event came later
 
 
 def test_systematic_resampling_is_proportional_and_stays_in_range():
@@ -244,15 +329,16 @@ def test_threshold_tracker_needs_its_frames_in_a_row():
         ThresholdTracker(("goal",), 0)
 
 
-def test_pi_tilde_from_the_physics_robot_converges_to_one_plant(pioneer, long_mission):
-    """Two independent missions identify the same Π̃: every well-visited row passes a homogeneity test."""
+def test_pi_tilde_from_the_physics_robot_converges_to_one_plant(pioneer, long_mission, other_mission):
+    """Two independent missions identify the same Π̃: every well-visited row passes a homogeneity test.
+
+    Seeds 34 and 31 visit five rows at least 30 times each (q1, q3, q4, q9, q16), the least p-value 0.44."""
     from scipy.stats import chi2_contingency
 
     from estimator.frequency import FrequencyEstimator
 
-    other = Mission(pioneer, MissionConfig(), seed=13).run(1800.0)
     counts = []
-    for record in (long_mission, other):
+    for record in (long_mission, other_mission):
         estimator = FrequencyEstimator(pioneer)
         for _, s, e, _ in record.events:
             estimator.update(pioneer.state_index[s], pioneer.event_index[e])
@@ -268,17 +354,10 @@ def test_pi_tilde_from_the_physics_robot_converges_to_one_plant(pioneer, long_mi
     assert tested >= 4
 
 
-def test_the_supervisor_swaps_the_policy_live_and_the_robot_obeys_it():
-    from tests.support.physics_loop import run_physics
-
-    result = run_physics(seed=31, duration_s=2400.0, supervised=True, min_events=300)
-    assert result.disabled >= {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}  # χ(q16) = −0.2: never ignore
-    assert result.policy_changes >= 1 and result.delivered >= 1 and result.violations == 0
-
-
 def test_the_cd_generator_runs_on_thresholding_by_name(pioneer):
+    """120 s: over seeds 3–8 every event asked for had come by 26 s (by 12 s for seed 3)."""
     config = MissionConfig(cd=CDConfig(tracking="threshold"))
-    record = Mission(pioneer, config, seed=3).run(300.0)
+    record = Mission(pioneer, config, seed=3).run(120.0)
     names = {e for _, _, e, _ in record.events}
     assert {"s", "o", "A"} <= names and names & {"W", "X", "C", "T"}
     with pytest.raises(InputError, match="choose one of"):
