@@ -121,18 +121,42 @@ def test_up_runs_everything_and_leaves_no_process_behind(tmp_path):
 
 
 def test_up_runs_the_physics_robot_end_to_end(tmp_path, pioneer):
+    """`lmid up --sim physics` until the estimator has counted 25 of the robot's events, then Ctrl-C.
+
+    It used to run a fixed 10 s of wall clock. How much of that six Python processes spend starting
+    on two cores depends on what else runs (with two busy processes beside them, most of it), so the
+    test now waits for what it asserts, for at most a minute; at 50× the robot makes about 12 events
+    per wall second once running. It stops `up` at 25 counted and asks `up` for at least 20, which
+    leaves `up`'s own view (a subscriber like the test) a few events behind the test's.
+    """
+    import signal
+
     from robot_sim.eventlog import scan
 
     endpoint = free_endpoint()
     state = tmp_path / "s"
-    argv = (*LMID, "up", "--sim", "physics", "--robots", "1", "--speed", "50", "--duration-s", "10")
+    argv = (*LMID, "up", "--sim", "physics", "--robots", "1", "--speed", "50", "--duration-s", "90")
     up = subprocess.Popen(
         (*argv, "--listen", endpoint, "--state-dir", str(state)),
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
     )
-    output, _ = up.communicate(timeout=90)
+    try:
+        with open_bus(ZenohSettings((endpoint,))) as bus:
+            bus.subscribe(keys.estimate("r1", "mu"))
+            client = Client(bus)
+
+            def counted_by_the_estimator() -> int:
+                mu = client.value(keys.estimate("r1", "mu"), "mu")
+                return 0 if mu is None else int(mu["n_events"])
+
+            wait_until(lambda: counted_by_the_estimator() >= 25, 60, "the estimator to count 25 events")
+        up.send_signal(signal.SIGINT)
+        output, _ = up.communicate(timeout=60)
+    finally:
+        if up.poll() is None:
+            up.kill()
     assert up.returncode == 0, output
     counted = int(output.split(" events counted")[0].rsplit(" ", 1)[-1])
     events = [record for _, _, record in scan(state / "events" / "r1.events")]

@@ -85,6 +85,12 @@ class LiveSupervisor:
         return self.in_force
 
 
+def unsupervised_record(seed: int, duration_s: float) -> MissionRecord:
+    """An unsupervised mission of the shipped Pioneer plant: a pure function of its seed, so it can run anywhere,
+    in another process too."""
+    return Mission(load_plant("pioneer-2at"), MissionConfig(), seed).run(duration_s)
+
+
 def run_physics(
     seed: int,
     duration_s: float,

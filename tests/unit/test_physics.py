@@ -3,6 +3,7 @@
 import copy
 import itertools
 import math
+import multiprocessing
 
 import numpy as np
 import pytest
@@ -20,7 +21,7 @@ from robot_sim.physics.velocity_model import VelocityModel, VelocityModelConfig
 from robot_sim.physics.world import World, WorldConfig
 from robot_sim.pilot import MissionConfig
 from robot_sim.tracking_trial import summary, tracking_trial
-from tests.support.physics_loop import LiveSupervisor, pioneer_with_chi_q16
+from tests.support.physics_loop import LiveSupervisor, pioneer_with_chi_q16, unsupervised_record
 
 PRINTED_A = [0.8579, 0.0958, 0.3488, 0.0118, 0.0012, 0.6882, 0.1532, 0.0540,
              0.1415, 0.3104, 0.6644, 0.5791, 0.0893, 0.2350, 0.3603, 0.6374]  # fmt: skip
@@ -162,20 +163,6 @@ def test_scoring_counts_flicker_and_delay():
     assert (missed.found, missed.spurious) == (0, 0) and np.isnan(missed.mean_delay_s)
 
 
-def test_the_particle_filter_cuts_spurious_events_fivefold_at_no_greater_delay(pioneer):
-    """The matched baseline waits for 2 frames in a row, so that its delay is no shorter than the filter's.
-
-    450 s of search: seeds 1–3 then give 15–23 spells and 129–193 spurious events of the matched baseline,
-    at least 1.5 and 6 times what is asked, and the filter 1–3 spurious events.
-    """
-    result = summary(tracking_trial(pioneer, seed=1, duration_s=450, confirm_frames=(1, 2)))
-    pf, matched, raw = result["particle"], result["threshold-2"], result["threshold-1"]
-    assert matched["spurious"] >= 20 and raw["spurious"] > matched["spurious"]  # the noise is there to cut
-    assert pf["spells"] >= 10 and pf["found"] >= 0.9 * pf["spells"]  # the filter still finds what it should
-    assert pf["mean_delay_s"] <= matched["mean_delay_s"]
-    assert matched["spurious"] >= 5 * pf["spurious"]
-
-
 def test_commands_decided_in_a_state_the_generator_left_are_refused(pioneer):
     cd = CDGenerator(pioneer, CDConfig(), np.random.default_rng(0))
     assert cd.state_name == "q0"
@@ -200,16 +187,46 @@ def test_a_plant_without_the_missions_transitions_is_refused(pioneer):
 # -- whole missions ------------------------------------------------------------------------------------
 # Two unsupervised missions of 1800 simulated s (seeds 34 and 31) serve every claim about whole missions;
 # then the robot of seed 34 goes on under the live supervisor, which serves the claims about policies.
+# Seed 31 and the tracking trial run in a second process meanwhile: pytest keeps to one core and the
+# machine has two; each is a pure function of its seed, so where it runs changes nothing.
 LONG_S = 1800.0
 SUPERVISED_S = 900.0
 NEVER_IGNORE = frozenset({("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")})  # optimal with χ(q16) = −0.2
 DECISION_STATES = ("q2", "q3", "q14", "q17")  # where the robot chooses to approach or ignore
 MIN_DECISIONS = 45  # under the policy: the earlier tests had 45 (supervised, 2400 s) and 37 (fixed, 900 s)
+MISSION_TIMEOUT = pytest.mark.timeout(300)  # for tests that wait on missions of up to 2700 simulated s
 
 
 @pytest.fixture(scope="module")
-def long_run(pioneer) -> Mission:
-    """Seed 34 for `LONG_S`; the supervision fixture drives the same robot on."""
+def second_core():
+    """A worker process; stopped, whatever it is doing, when the module's tests are done."""
+    pool = multiprocessing.get_context("spawn").Pool(1)
+    yield pool
+    pool.terminate()
+    pool.join()
+
+
+@pytest.fixture(scope="module")
+def other_pending(second_core):
+    """Seed 31 for `LONG_S`, queued in the worker."""
+    return second_core.apply_async(unsupervised_record, (31, LONG_S))
+
+
+@pytest.fixture(scope="module")
+def tracking_pending(second_core, pioneer):
+    """The tracking trial of seed 1 for 450 s, queued in the worker."""
+    return second_core.apply_async(tracking_trial, (pioneer, 1, 450.0, (1, 2)))
+
+
+@pytest.fixture(scope="module")
+def other_mission(other_pending) -> MissionRecord:
+    return other_pending.get()
+
+
+@pytest.fixture(scope="module")
+def long_run(pioneer, other_pending, tracking_pending) -> Mission:
+    """Seed 34 for `LONG_S`, here while the worker runs seed 31 and the tracking trial; the supervision fixture
+    drives it on."""
     mission = Mission(pioneer, MissionConfig(), seed=34)
     mission.run(LONG_S)
     return mission
@@ -219,11 +236,6 @@ def long_run(pioneer) -> Mission:
 def long_mission(long_run) -> MissionRecord:
     """The long run's record at `LONG_S`, copied before anything drives the robot on."""
     return copy.deepcopy(long_run.record)
-
-
-@pytest.fixture(scope="module")
-def other_mission(pioneer) -> MissionRecord:
-    return Mission(pioneer, MissionConfig(), seed=31).run(LONG_S)
 
 
 @pytest.fixture(scope="module")
@@ -242,16 +254,7 @@ def supervised(long_run, long_mission) -> tuple[LiveSupervisor, list[tuple[float
     return supervisor, record.events[supervisor.changes[0] :] if supervisor.changes else []
 
 
-def test_missions_complete_and_their_events_are_dfsa_paths(pioneer, long_mission, other_mission):
-    for record in (long_mission, other_mission):
-        assert len(record.delivered) >= 5  # mission cycles: explore, approach, grab, find the goal, drop
-        assert record.events[0][1] == pioneer.state_names[pioneer.initial]
-        for (_, s, e, n), (_, s2, _, _) in itertools.pairwise(record.events):
-            assert pioneer.state_names[pioneer.delta[pioneer.state_index[s], pioneer.event_index[e]]] == n
-            assert s2 == n  # each event starts where the last one ended
-        assert record.rejected == 0
-
-
+@MISSION_TIMEOUT
 def test_the_supervisor_swaps_the_policy_live_and_the_robot_obeys_it(long_mission, supervised):
     supervisor, after = supervised
     assert supervisor.changes and supervisor.changes[0] > len(long_mission.events)  # decided live, while supervising
@@ -262,6 +265,7 @@ def test_the_supervisor_swaps_the_policy_live_and_the_robot_obeys_it(long_missio
     assert sum(e == "p" for _, _, e, _ in after) >= 1  # and it still delivers under the policy
 
 
+@MISSION_TIMEOUT
 def test_a_disabled_command_is_never_executed(supervised):
     """After the swap, i is disabled in q2, q3, q14 and q17: at none of the robot's decisions there is it
     executed, and in q14 the robot approaches instead. The earlier version ran a fixed policy (i off in q2,
@@ -270,6 +274,69 @@ def test_a_disabled_command_is_never_executed(supervised):
     executed = {(s, e) for _, s, e, _ in after}
     assert not executed & NEVER_IGNORE and ("q14", "a") in executed
     assert sum(s in DECISION_STATES for _, s, _, _ in after) >= MIN_DECISIONS
+
+
+@MISSION_TIMEOUT
+def test_same_seed_same_mission(pioneer, long_mission):
+    """A fresh mission of seed 34, run in two halves, repeats the first 120 s of the long run exactly."""
+    mission = Mission(pioneer, MissionConfig(), seed=34)
+    mission.run(60.0)
+    again = mission.run(60.0)
+    assert len(again.path) == 1200 and again.path == long_mission.path[:1200]
+    assert len(again.events) >= 20 and again.events == long_mission.events[: len(again.events)]
+    assert long_mission.events[len(again.events)][0] >= again.sim_s - 1e-9  # the long run's next event came later
+
+
+@MISSION_TIMEOUT
+def test_missions_complete_and_their_events_are_dfsa_paths(pioneer, long_mission, other_mission):
+    for record in (long_mission, other_mission):
+        assert len(record.delivered) >= 5  # mission cycles: explore, approach, grab, find the goal, drop
+        assert record.events[0][1] == pioneer.state_names[pioneer.initial]
+        for (_, s, e, n), (_, s2, _, _) in itertools.pairwise(record.events):
+            assert pioneer.state_names[pioneer.delta[pioneer.state_index[s], pioneer.event_index[e]]] == n
+            assert s2 == n  # each event starts where the last one ended
+        assert record.rejected == 0
+
+
+@MISSION_TIMEOUT
+def test_pi_tilde_from_the_physics_robot_converges_to_one_plant(pioneer, long_mission, other_mission):
+    """Two independent missions identify the same Π̃: every well-visited row passes a homogeneity test.
+
+    Seeds 34 and 31 visit five rows at least 30 times each (q1, q3, q4, q9, q16), the least p-value 0.44."""
+    from scipy.stats import chi2_contingency
+
+    from estimator.frequency import FrequencyEstimator
+
+    counts = []
+    for record in (long_mission, other_mission):
+        estimator = FrequencyEstimator(pioneer)
+        for _, s, e, _ in record.events:
+            estimator.update(pioneer.state_index[s], pioneer.event_index[e])
+        counts.append(estimator.counts)
+    tested = 0
+    for i in range(pioneer.n_states):
+        table = np.array([counts[0][i], counts[1][i]])
+        table = table[:, table.sum(axis=0) > 0]
+        if table.shape[1] < 2 or table.sum(axis=1).min() < 30:
+            continue
+        tested += 1
+        assert chi2_contingency(table).pvalue > 0.001 / pioneer.n_states, pioneer.state_names[i]
+    assert tested >= 4
+
+
+@MISSION_TIMEOUT
+def test_the_particle_filter_cuts_spurious_events_fivefold_at_no_greater_delay(tracking_pending):
+    """The matched baseline waits for 2 frames in a row, so that its delay is no shorter than the filter's.
+
+    450 s of search: seeds 1–3 then give 15–23 spells and 129–193 spurious events of the matched baseline,
+    at least 1.5 and 6 times what is asked, and the filter 1–3 spurious events.
+    """
+    result = summary(tracking_pending.get())
+    pf, matched, raw = result["particle"], result["threshold-2"], result["threshold-1"]
+    assert matched["spurious"] >= 20 and raw["spurious"] > matched["spurious"]  # the noise is there to cut
+    assert pf["spells"] >= 10 and pf["found"] >= 0.9 * pf["spells"]  # the filter still finds what it should
+    assert pf["mean_delay_s"] <= matched["mean_delay_s"]
+    assert matched["spurious"] >= 5 * pf["spurious"]
 
 
 def test_the_behaviour_never_commands_what_the_policy_disables(pioneer):
@@ -295,16 +362,6 @@ def test_the_behaviour_never_commands_what_the_policy_disables(pioneer):
                     assert behaviour.blocked and moving == {True}, (state, off)
 
 
-def test_same_seed_same_mission(pioneer, long_mission):
-    """A fresh mission of seed 34, run in two halves, repeats the first 120 s of the long run exactly."""
-    mission = Mission(pioneer, MissionConfig(), seed=34)
-    mission.run(60.0)
-    again = mission.run(60.0)
-    assert len(again.path) == 1200 and again.path == long_mission.path[:1200]
-    assert len(again.events) >= 20 and again.events == long_mission.events[: len(again.events)]
-    assert long_mission.events[len(again.events)][0] >= again.sim_s - 1e-9  # the long run's next event came later
-
-
 def test_systematic_resampling_is_proportional_and_stays_in_range():
     """Each row is resampled on its own, its picks indices into the flattened rows, within its own row."""
     rng = np.random.default_rng(0)
@@ -327,31 +384,6 @@ def test_threshold_tracker_needs_its_frames_in_a_row():
     assert [f["home"] for f in flags] == [False, *[True] * 7]
     with pytest.raises(InputError):
         ThresholdTracker(("goal",), 0)
-
-
-def test_pi_tilde_from_the_physics_robot_converges_to_one_plant(pioneer, long_mission, other_mission):
-    """Two independent missions identify the same Π̃: every well-visited row passes a homogeneity test.
-
-    Seeds 34 and 31 visit five rows at least 30 times each (q1, q3, q4, q9, q16), the least p-value 0.44."""
-    from scipy.stats import chi2_contingency
-
-    from estimator.frequency import FrequencyEstimator
-
-    counts = []
-    for record in (long_mission, other_mission):
-        estimator = FrequencyEstimator(pioneer)
-        for _, s, e, _ in record.events:
-            estimator.update(pioneer.state_index[s], pioneer.event_index[e])
-        counts.append(estimator.counts)
-    tested = 0
-    for i in range(pioneer.n_states):
-        table = np.array([counts[0][i], counts[1][i]])
-        table = table[:, table.sum(axis=0) > 0]
-        if table.shape[1] < 2 or table.sum(axis=1).min() < 30:
-            continue
-        tested += 1
-        assert chi2_contingency(table).pvalue > 0.001 / pioneer.n_states, pioneer.state_names[i]
-    assert tested >= 4
 
 
 def test_the_cd_generator_runs_on_thresholding_by_name(pioneer):
