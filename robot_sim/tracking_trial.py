@@ -1,8 +1,10 @@
 """The particle filter against thresholding, on the same frames with the same camera noise.
 
 The physics robot drives a seeded random search (the behaviour of DFSA state q1, with its obstacle
-reflex) for `duration_s`; every camera frame goes to a particle-filter tracker and to threshold
-trackers per kind, and the simulator's ground truth is recorded: is a target of the kind in view
+reflex) for `duration_s`, with the two sensors the trial needs on: the sonar ring (for the reflex)
+and the camera (the laser and gripper would cost time and change nothing here). Every camera frame
+goes to a particle-filter tracker and to threshold trackers, and the simulator's ground truth is
+recorded: is a target of the kind in view
 (unhidden, in the camera's range), and is one near (within `TRUTH_RANGE_M`)? Spells of "near"
 shorter than `MIN_SPELL_S` are dropped (no tracker should be asked to report a glimpse).
 `robot_sim.cd.scoring` then counts each tracker's spurious find/lost events, the spells it found,
@@ -19,9 +21,11 @@ from robot_sim.cd.scoring import Score, score
 from robot_sim.cd.threshold import ThresholdTracker
 from robot_sim.cd.tracker import TargetTracker, TrackerConfig
 from robot_sim.physics.camera import Camera
+from robot_sim.physics.env import PhysicsConfig
 from robot_sim.physics.velocity_model import DT_S
 from robot_sim.pilot import MissionConfig, PhysicsPilot
 
+SENSORS = ("sonar", "camera")
 TRUTH_RANGE_M = 3.5
 MIN_SPELL_S = 1.0
 
@@ -30,18 +34,15 @@ def tracking_trial(
     plant: Plant, seed: int, duration_s: float, confirm_frames: tuple[int, ...] = (1,)
 ) -> dict[str, dict[str, Score]]:
     """{"particle": {kind: Score}, "threshold-k": {kind: Score} for each k} over `duration_s`."""
-    config = MissionConfig()
+    config = MissionConfig(physics=PhysicsConfig(sensors=SENSORS))
     pilot_seed, tracker_seed = np.random.SeedSequence(seed).spawn(2)
     pilot = PhysicsPilot(plant, config, pilot_seed)
     pilot.hear_state("q1")  # searching, for the whole trial
     world = pilot.world
     camera = Camera(config.physics.camera)
-    trackers: dict[str, dict[str, TargetTracker | ThresholdTracker]] = {
-        "particle": {
-            k: TargetTracker(TrackerConfig(), r)
-            for k, r in zip(TRACKED, np.random.default_rng(tracker_seed).spawn(len(TRACKED)), strict=True)
-        },
-        **{f"threshold-{n}": {k: ThresholdTracker(n) for k in TRACKED} for n in confirm_frames},
+    trackers: dict[str, TargetTracker | ThresholdTracker] = {
+        "particle": TargetTracker(TrackerConfig(), TRACKED, np.random.default_rng(tracker_seed)),
+        **{f"threshold-{n}": ThresholdTracker(TRACKED, n) for n in confirm_frames},
     }
     flags: dict[str, dict[str, list[bool]]] = {m: {k: [] for k in TRACKED} for m in trackers}
     in_view: dict[str, list[bool]] = {k: [] for k in TRACKED}
@@ -52,16 +53,21 @@ def tracking_trial(
         frame = pilot.sensed.get("camera")
         if frame is not None:
             times.append(frame["t"])
-            seen = [(lm[0], camera.in_view(world, lm)) for lm in world.landmarks()]
+            seen = camera.sightings(world)
             motion = relative_motion(pose, world.pose)
             pose = world.pose
+            detections: dict[str, list[tuple[float, float]]] = {kind: [] for kind in TRACKED}
+            for d in frame["detections"]:
+                if d["kind"] in detections:
+                    detections[d["kind"]].append((d["bearing_rad"], d["range_m"]))
             for kind in TRACKED:
-                ranges = [v[1] for k, v in seen if k == kind and v is not None]
+                ranges = [r for k, _, r in seen if k == kind]
                 in_view[kind].append(bool(ranges))
                 near[kind].append(bool(ranges) and min(ranges) <= TRUTH_RANGE_M)
-                detections = [(d["bearing_rad"], d["range_m"]) for d in frame["detections"] if d["kind"] == kind]
-                for method, per_kind in trackers.items():
-                    flags[method][kind].append(per_kind[kind].step(motion, detections))
+            for method, tracker in trackers.items():
+                confirmed = tracker.step(motion, detections)
+                for kind in TRACKED:
+                    flags[method][kind].append(confirmed[kind])
         pilot.act(pilot.decide()[0])
     t = np.array(times)
     spells = {k: _drop_short(t, np.array(v)) for k, v in near.items()}

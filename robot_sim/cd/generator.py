@@ -23,6 +23,7 @@ is never produced: the simulated gripper does not slip.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -86,11 +87,9 @@ class CDGenerator:
         self.plant = plant
         self.config = config
         self.state = plant.initial if state is None else state
-        seeds = rng.spawn(len(TRACKED))
-        self.trackers: dict[str, TargetTracker | ThresholdTracker] = {
-            kind: TargetTracker(config.tracker, r) if config.tracking == "particle" else ThresholdTracker()
-            for kind, r in zip(TRACKED, seeds, strict=True)
-        }
+        self.tracker: TargetTracker | ThresholdTracker = (
+            TargetTracker(config.tracker, TRACKED, rng) if config.tracking == "particle" else ThresholdTracker(TRACKED)
+        )
         self.was_confirmed = dict.fromkeys(TRACKED, False)
         self.obstacle = ObstacleFilter(config.obstacle)
         self.pose: tuple[float, float, float] | None = None  # latest odometry
@@ -144,7 +143,7 @@ class CDGenerator:
             raise Rejected("no_transition", f"{state} --{event}--> is not in the plant")
         if event == "i":
             until = self.now + self.config.ignore_memory_s
-            self.ignored += [(k, *self._place(k), until) for k in TRACKED if self.trackers[k].confirmed]
+            self.ignored += [(k, *self._place(k), until) for k in TRACKED if self.tracker.confirmed[k]]
         if event == "a" and state == "q17":
             self.approach = "goal"
         out: list[tuple[int, int]] = []
@@ -157,10 +156,12 @@ class CDGenerator:
         if self.pose is not None and self.frame_pose is not None:
             motion = relative_motion(self.frame_pose, self.pose)
         self.frame_pose = self.pose
-        for kind, tracker in self.trackers.items():
-            seen = [(d["bearing_rad"], d["range_m"]) for d in detections if d["kind"] == kind]
-            self.was_confirmed[kind] = tracker.confirmed
-            tracker.step(motion, seen)
+        seen: dict[str, list[tuple[float, float]]] = {kind: [] for kind in TRACKED}
+        for d in detections:
+            if d["kind"] in seen:
+                seen[d["kind"]].append((d["bearing_rad"], d["range_m"]))
+        self.was_confirmed = dict(self.tracker.confirmed)
+        self.tracker.step(motion, seen)
         self.ignored = [entry for entry in self.ignored if entry[3] > self.now]
 
     def _gripper(self, result: str, out: list[tuple[int, int]]) -> None:
@@ -171,12 +172,13 @@ class CDGenerator:
 
     def _observe(self, out: list[tuple[int, int]]) -> None:
         state = self.state_name
-        live = {k for k, t in self.trackers.items() if t.confirmed and not self._is_ignored(k)}
         if state == "q1":
             if self.obstacle.blocked:
                 self.avoid_since = self.now
                 self._fire("o", out)
-            elif self.holding and "goal" in live:
+                return
+            live = self._live()
+            if self.holding and "goal" in live:
                 self.approach = "goal"
                 self._fire("T", out)
             elif self.holding and live & {"object1", "object2"}:
@@ -194,26 +196,29 @@ class CDGenerator:
                 self.avoid_since = self.now
                 self._fire("o", out)
         elif state == "q4":
-            tracker = self.trackers[self.approach]
-            if not tracker.confirmed:
+            if not self.tracker.confirmed[self.approach]:
                 self._fire("l", out)
             else:
                 reach = self.config.reach_goal_m if self.approach == "goal" else self.config.reach_object_m
-                if tracker.estimate()[1] <= reach:
+                if self.tracker.estimate(self.approach)[1] <= reach:
                     self._fire("c" if self.approach == "goal" else "w", out)
-        elif state == "q17" and not self.trackers["goal"].confirmed:
+        elif state == "q17" and not self.tracker.confirmed["goal"]:
             self._fire("x", out)
-        elif state == "q3" and not live & {"object1", "object2"}:
+        elif state == "q3" and not self._live() & {"object1", "object2"}:
             self._fire("l", out)
-        elif state == "q16" and "object2" in live and not self.was_confirmed["object2"]:
+        elif state == "q16" and not self.was_confirmed["object2"] and "object2" in self._live():
             self.was_confirmed["object2"] = True  # one X per new sighting
             self._fire("X", out)
 
+    def _live(self) -> set[str]:
+        """The kinds confirmed now whose target the robot has not chosen to ignore."""
+        return {k for k, on in self.tracker.confirmed.items() if on and not self._is_ignored(k)}
+
     def _place(self, kind: str) -> tuple[float, float]:
         """Where the tracker of `kind` puts its target, in world coordinates."""
-        bearing, range_m = self.trackers[kind].estimate()
+        bearing, range_m = self.tracker.estimate(kind)
         x, y, heading = self.pose or (0.0, 0.0, 0.0)
-        return x + range_m * float(np.cos(heading + bearing)), y + range_m * float(np.sin(heading + bearing))
+        return x + range_m * math.cos(heading + bearing), y + range_m * math.sin(heading + bearing)
 
     def _is_ignored(self, kind: str) -> bool:
         if not self.ignored:
@@ -250,6 +255,6 @@ def relative_motion(before: Pose, after: Pose) -> Pose:
     """The motion from pose `before` to pose `after`, in the frame of `before`: (dx, dy, dθ)."""
     x0, y0, h0 = before
     x1, y1, h1 = after
-    c, s = np.cos(h0), np.sin(h0)
+    c, s = math.cos(h0), math.sin(h0)
     dx, dy = x1 - x0, y1 - y0
-    return float(c * dx + s * dy), float(-s * dx + c * dy), float((h1 - h0 + np.pi) % (2 * np.pi) - np.pi)
+    return c * dx + s * dy, -s * dx + c * dy, (h1 - h0 + math.pi) % (2 * math.pi) - math.pi

@@ -37,8 +37,9 @@ class Laser:
     def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
         cfg = self.config
         x, y, heading = world.pose
-        true = np.array([world.ray(x, y, heading + a, cfg.max_range_m) for a in self.angles_rad])
-        ranges = np.clip(true + rng.normal(0.0, cfg.noise_m, true.size), cfg.min_range_m, cfg.max_range_m)
+        true = world.ranges(x, y, heading + self.angles_rad, cfg.max_range_m)
+        noisy = true + rng.normal(0.0, cfg.noise_m, true.size)
+        ranges = np.minimum(np.maximum(noisy, cfg.min_range_m), cfg.max_range_m)
         return {
             "t": now,
             "angle_min_rad": float(self.angles_rad[0]),
