@@ -240,4 +240,7 @@ def _grid(rows: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For `systematic_resample`: each row's shift, its evenly spaced positions (before the random offset),
     and each flattened position's last index in its row."""
     shift = np.arange(rows, dtype=float)[:, None]
-    return shift, np.arange(n) / n + shift, np.repeat(np.arange(1, rows + 1) * n - 1, n)
+    grid = (shift, np.arange(n) / n + shift, np.repeat(np.arange(1, rows + 1) * n - 1, n))
+    for array in grid:
+        array.flags.writeable = False  # shared by every call
+    return grid

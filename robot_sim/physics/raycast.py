@@ -1,8 +1,8 @@
 """Ray casts against the world's static shapes, many rays at once, as numpy does them.
 
-The sonar and the laser cast about 100 rays a step, and the camera one per landmark. pymunk's
+The sonar ring casts 80 rays a step and the laser 181 every other step. pymunk's
 `segment_query_first` costs 8–20 µs a call on a slow machine, almost all of it Python around the
-C call, so `StaticGeometry` casts them all in a few array operations instead. It reads the shapes
+C call, so `StaticGeometry` casts a whole scan in a few array operations instead. It reads the shapes
 from the pymunk space (pymunk stays the one place the geometry is defined) and answers what
 `space.segment_query_first(a, b, 0, filter)` answers for them, up to rounding
 (`tests/unit/test_physics.py` checks it against pymunk):
