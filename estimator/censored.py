@@ -11,9 +11,17 @@ reached by the minorise–maximise iteration (Hunter 2004, Ann. Statist. 32)
     p_e ← W_e / Σ_k N_k [e ∈ S_k] / Σ_{f∈S_k} p_f,    W_e = Σ_k n_ke,  N_k = Σ_e n_ke,
 
 which raises the likelihood at every step. A row seen under one enabled set only is the plain
-frequency n/N, so the paper's estimator is the special case with no supervision. An event that
-was disabled in every group with data cannot be identified: it keeps probability 0 and is
-reported in `unidentified`.
+frequency n/N, so the paper's estimator is the special case with no supervision.
+
+What the data identify (`identify_row`): join two events when some group with data had both
+enabled. Within a connected part of that graph the ratios are identified, since each group's
+likelihood involves one part only; the split of the row's mass between parts is not, and the
+likelihood is flat along it. So:
+- an event never enabled in a group with data ("disabled_throughout") is a part of its own;
+- if the graph has more than one part, every event of the row is unidentified in absolute terms
+  ("disconnected"), however sure its ratio to the others of its part.
+`identify_row` then fills what the data leave open with the prior: each part gets its share of
+the prior's mass, and within a part the MLE's ratios apply. A connected row is the MLE itself.
 """
 
 from __future__ import annotations
@@ -22,6 +30,7 @@ import numpy as np
 
 MAX_ITERATIONS = 500
 TOLERANCE = 1e-12
+DISABLED_THROUGHOUT, DISCONNECTED = "disabled_throughout", "disconnected"
 
 
 def open_loop_row(enabled: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -49,3 +58,41 @@ def open_loop_row(enabled: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, 
             break
         p = new
     return p, np.logical_not(seen_enabled)
+
+
+def parts(enabled: np.ndarray, counts: np.ndarray, defined: np.ndarray) -> np.ndarray:
+    """Per event, the label of its part of the enabled-set graph (−1 if undefined). Labels are the
+    smallest event index of the part; an event never enabled in a group with data is alone."""
+    enabled = np.asarray(enabled, dtype=bool) & np.asarray(defined, dtype=bool)
+    label = np.where(defined, np.arange(len(defined)), -1)
+    for group in enabled[np.asarray(counts).sum(axis=1) > 0]:
+        joined = np.flatnonzero(group)
+        if len(joined) < 2:
+            continue
+        merged = np.isin(label, label[joined])
+        label[merged] = label[merged].min()
+    return label
+
+
+def identify_row(
+    enabled: np.ndarray, counts: np.ndarray, defined: np.ndarray, prior: np.ndarray
+) -> tuple[np.ndarray, list[str]]:
+    """(p, reason per event) of one row: the MLE where the data identify it, the prior's split between
+    the graph's parts where they do not (see the module's docstring); reason "" when identified."""
+    p, never = open_loop_row(enabled, counts)
+    label = parts(enabled, counts, defined)
+    kinds = np.unique(label[label >= 0])
+    if len(kinds) <= 1:
+        return p, [""] * len(p)
+    prior = np.where(defined, np.asarray(prior, dtype=float), 0.0)
+    prior_total = prior.sum()
+    out = np.zeros(len(p))
+    for part in kinds:
+        members = label == part
+        share = prior[members].sum() / prior_total if prior_total > 0 else members.sum() / defined.sum()
+        within = p[members].sum()
+        out[members] = share * (p[members] / within if within > 0 else 1.0 / members.sum())
+    reasons = [
+        DISABLED_THROUGHOUT if never[j] and defined[j] else DISCONNECTED if defined[j] else "" for j in range(len(p))
+    ]
+    return out, reasons

@@ -251,8 +251,9 @@ class ParticleSmoother(Mode):
         self.y1[:, state] = lam[:, None] * (self.y1[:, state] + self.y0[:, state])
         self.y0[:, state] *= lam[:, None]
         self.y0[:, state, event] += 1.0
-        if self.detector.observe(state, event) is not None:  # levels restart; a line through a ramp stays
-            self.alpha[:, state] = self.prior[state] + self.detector.window_counts(state)
+        alarm = self.detector.observe(state, event)
+        if alarm is not None:  # levels restart; a line through a ramp stays
+            self.alpha[:, state] = self.prior[state] + np.array(alarm.window, dtype=float)
             self.log_weights[:, state] = 0.0
             self.restarts += 1
 

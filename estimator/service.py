@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from estimator.censored import open_loop_row
+from estimator.censored import identify_row
 from estimator.drift import Alarm, DriftDetector
 from estimator.measure import measure_of
 from estimator.modes import PRIOR, Mode, make_mode
@@ -294,35 +294,51 @@ class EstimatorCore:
 
     def pi_tilde(self, robots: list[str]) -> np.ndarray:
         """The open-loop π̃̂ from these robots' events (pooled, and cumulative, when several)."""
-        mode = self.robots[robots[0]].mode if len(robots) == 1 else None
-        if mode is not None:
-            track = self.robots[robots[0]]
-            pi_tilde = mode.pi_tilde()
-            unvisited = track.counts.sum(axis=1) == 0
-            pi_tilde[unvisited] = self.prior[unvisited]
-            return pi_tilde
+        return self._estimate(robots)[0]
+
+    def _estimate(self, robots: list[str]) -> tuple[np.ndarray, dict[tuple[int, int], str], np.ndarray]:
+        """(π̃̂, the elements the data do not identify with their reason, each row's uncensored counts).
+
+        Identifiability comes from the enabled sets the rows were seen under (`estimator.censored`):
+        what the data leave open is filled with the prior, the plant's nominal π̃, as a row never
+        visited is, and flagged; the tracking modes keep their own estimate but get the same flags."""
         groups = self._groups(robots)
         plant = self.plant
         total = sum((c for _, c in groups), np.zeros(plant.delta.shape, dtype=np.int64))
         visits = total.sum(axis=1)
         p = np.divide(total, visits[:, None], out=np.zeros(total.shape), where=visits[:, None] > 0)
         censored = np.zeros(plant.n_states, dtype=bool)
+        uncensored = np.zeros(plant.delta.shape, dtype=np.int64)
         for mask, counts in groups:
-            censored |= (mask & plant.defined).any(axis=1) & (counts.sum(axis=1) > 0)
+            rows = (mask & plant.defined).any(axis=1)
+            censored |= rows & (counts.sum(axis=1) > 0)
+            uncensored += np.where(rows[:, None], 0, counts)
+        unidentified: dict[tuple[int, int], str] = {}
+        prior = self.prior
         for i in np.flatnonzero(censored):
             enabled = np.array([plant.defined[i] & ~mask[i] for mask, _ in groups])
-            p[i] = open_loop_row(enabled, np.array([counts[i] for _, counts in groups]))[0]
-        pi_tilde = p * (1.0 - plant.theta)[:, None]
-        unvisited = visits == 0
-        pi_tilde[unvisited] = self.prior[unvisited]
-        return pi_tilde
+            row_counts = np.array([counts[i] for _, counts in groups])
+            p[i], reasons = identify_row(enabled, row_counts, plant.defined[i], prior[i])
+            unidentified.update({(int(i), j): reason for j, reason in enumerate(reasons) if reason})
+        mode = self.robots[robots[0]].mode if len(robots) == 1 else None
+        if mode is None:
+            pi_tilde, unvisited = p * (1.0 - plant.theta)[:, None], visits == 0
+        else:
+            pi_tilde, unvisited = mode.pi_tilde(), self.robots[robots[0]].counts.sum(axis=1) == 0
+        pi_tilde[unvisited] = prior[unvisited]
+        return pi_tilde, unidentified, uncensored
 
-    def concentration(self, robots: list[str], counts: np.ndarray) -> np.ndarray:
-        """Per row, the Σα of the posterior summary (see `estimator.uncertainty`)."""
+    def concentration(self, robots: list[str], counts: np.ndarray, uncensored: np.ndarray | None = None) -> np.ndarray:
+        """Per row, the Σα of the posterior summary (see `estimator.uncertainty`). In the cumulative
+        mode it rests on the row's uncensored visits, when it has any: a censored visit says nothing
+        of the disabled events, so counting it would make the intervals too sure."""
         mode = self.robots[robots[0]].mode if len(robots) == 1 else None
         if mode is not None:
             return mode.concentration()
-        return counts.sum(axis=1) + PRIOR * self.plant.defined.sum(axis=1)
+        visits = counts.sum(axis=1).astype(float)
+        if uncensored is not None:
+            visits = np.where(uncensored.sum(axis=1) > 0, uncensored.sum(axis=1), visits)
+        return visits + PRIOR * self.plant.defined.sum(axis=1)
 
     @property
     def prior(self) -> np.ndarray:
@@ -344,7 +360,7 @@ class EstimatorCore:
         it, then Π̃, then (if `status`) the stopping rules and intervals, which cost the most. A caller
         that publishes each as it comes puts μ on the wire before the status is computed."""
         robots = [robot] if robot in self.robots else [r for r, t in self.robots.items() if not t.mismatch]
-        pi_tilde = self.pi_tilde(robots)
+        pi_tilde, unidentified, uncensored = self._estimate(robots)
         counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
         n_events = int(counts.sum())
         mu = measure_of(self.plant, pi_tilde)
@@ -365,7 +381,7 @@ class EstimatorCore:
                 "n_events": n_events,
             },
         )
-        concentration = self.concentration(robots, counts)
+        concentration = self.concentration(robots, counts, uncensored)
         yield (
             "pi_tilde",
             {
@@ -378,6 +394,7 @@ class EstimatorCore:
                 "n_events": n_events,
                 "concentration": concentration.tolist(),
                 "mode": self.mode if robot in self.robots else "cumulative",
+                **self._evidence(robot, uncensored),
             },
         )
         if status:
@@ -390,15 +407,37 @@ class EstimatorCore:
                     "gaussian": report.get("gaussian", {}),
                     "perron_frobenius": report.get("perron_frobenius", {}),
                     "prior_rows": [self.plant.state_names[i] for i in np.flatnonzero(counts.sum(axis=1) == 0)],
-                    "intervals": self._intervals(robot, now, pi_tilde, concentration, disabled),
+                    "unidentified": [
+                        [self.plant.state_names[i], self.plant.event_names[j], reason]
+                        for (i, j), reason in sorted(unidentified.items())
+                    ],
+                    "intervals": self._intervals(robot, now, pi_tilde, concentration, disabled, counts, unidentified),
                 },
             )
 
+    def _evidence(self, robot: str, uncensored: np.ndarray) -> dict[str, Any]:
+        """What the anytime-valid supervisor rests on: per row, the counts of its uncensored visits since
+        its last drift alarm, and that segment's number (`estimator.drift`). A robot's estimate only."""
+        if robot not in self.robots:
+            return {}
+        drift = self.robots[robot].drift
+        return {"evidence": drift.evidence(uncensored).tolist(), "segments": list(drift.segments)}
+
     def _intervals(
-        self, name: str, now: float, pi_tilde: np.ndarray, concentration: np.ndarray, disabled: np.ndarray | None
+        self,
+        name: str,
+        now: float,
+        pi_tilde: np.ndarray,
+        concentration: np.ndarray,
+        disabled: np.ndarray | None,
+        counts: np.ndarray,
+        unidentified: dict[tuple[int, int], str],
     ) -> dict[str, Any]:
-        """Intervals on π̃ (cheap, always fresh) and on μ (64 solves, refreshed every INTERVAL_REFRESH_S)."""
-        lo, hi = pi_tilde_intervals(self.plant, pi_tilde, concentration, INTERVAL_LEVEL)
+        """Intervals on π̃ (cheap, always fresh) and on μ (64 solves, refreshed every INTERVAL_REFRESH_S).
+        An element the data do not identify gets its whole feasible range, [0, 1 − θ]."""
+        lo, hi = pi_tilde_intervals(self.plant, pi_tilde, concentration, INTERVAL_LEVEL, observed=counts > 0)
+        for i, j in unidentified:
+            lo[i, j], hi[i, j] = 0.0, 1.0 - self.plant.theta[i]
         cached = self.interval_cache.get(name)
         if cached is None or now - cached[0] >= INTERVAL_REFRESH_S:
             draws = dirichlet_draws(self.plant, pi_tilde, concentration, self.rng, INTERVAL_DRAWS)

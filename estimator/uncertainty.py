@@ -1,8 +1,14 @@
 """Uncertainty on Π̃ and μ from a posterior summarised per row as a Dirichlet (mean p̂_i, total Σα_i).
 
-Every estimator mode reduces to that summary: the cumulative one exactly (Σα = N_i + α₀·m_i), the
-forgetting and particle modes by matching the variance (`Mode.concentration`). From it:
-- per-element intervals on π̃, from the Beta marginals;
+Every estimator mode reduces to that summary: Σα is the row's effective number of visits plus the
+prior's α₀·m_i, so that the Beta marginal's spread is the estimate's sampling spread (the cumulative
+mode's is N_i, the forgetting and particle modes' the effective sample size of their weighted
+averages, `Mode.concentration`). From it:
+- per-element intervals on π̃: the Jeffreys interval of the element, the quantiles of
+  Beta(x + ½, N − x + ½) with N the effective visits and x = p̂·N its effective count, whose
+  coverage is close to its level for every p (Brown, Cai & DasGupta 2001); with Brown et al.'s
+  correction at the edges, an event never observed has lower end 0 (so a transition of π̃ = 0 is
+  covered) and an event observed at every visit upper end 1;
 - intervals on μ, from μ of `draws` Dirichlet draws of Π̃ (seeded);
 - the draws themselves, which the confidence-aware supervisor uses.
 """
@@ -13,6 +19,7 @@ import numpy as np
 from scipy.special import betaincinv  # Beta quantiles: the ufunc, without scipy.stats' overhead
 
 from estimator.measure import measures
+from estimator.modes import PRIOR
 from protocol.plant import Plant
 
 
@@ -35,16 +42,22 @@ def dirichlet_draws(
 
 
 def pi_tilde_intervals(
-    plant: Plant, mean_pi_tilde: np.ndarray, concentration: np.ndarray, level: float
+    plant: Plant, mean_pi_tilde: np.ndarray, concentration: np.ndarray, level: float, observed: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-element Jeffreys intervals on π̃ from the row summaries; `observed` (n×m) marks the events
+    seen at least once (default: every one with p̂ > 0)."""
     scale = (1.0 - plant.theta)[:, None]
     rows, cols = np.nonzero(plant.defined)  # only defined elements: the inverse Beta is the costly part
     p = np.clip(mean_pi_tilde[rows, cols] / scale[rows, 0], 0.0, 1.0)
-    c = np.maximum(concentration[rows], 1e-3)
-    a, b = np.maximum(p * c, 1e-9), np.maximum((1 - p) * c, 1e-9)
+    visits = np.maximum(concentration[rows] - PRIOR * plant.defined.sum(axis=1)[rows], 0.0)
+    x = p * visits
+    a, b = x + PRIOR, visits - x + PRIOR
+    seen = (p > 0) if observed is None else np.asarray(observed)[rows, cols]
+    known = plant.defined.sum(axis=1)[rows] == 1  # a row's only event: π̃ = 1 − θ exactly
+    seen, p = seen | known, np.where(known, 1.0, p)
     lo, hi = np.zeros(plant.delta.shape), np.zeros(plant.delta.shape)
-    lo[rows, cols] = betaincinv(a, b, (1 - level) / 2) * scale[rows, 0]
-    hi[rows, cols] = betaincinv(a, b, (1 + level) / 2) * scale[rows, 0]
+    lo[rows, cols] = np.where(known, 1.0, np.where(seen, betaincinv(a, b, (1 - level) / 2), 0.0)) * scale[rows, 0]
+    hi[rows, cols] = np.where(p < 1.0, betaincinv(a, b, (1 + level) / 2), 1.0) * scale[rows, 0]
     return lo, hi
 
 

@@ -1,52 +1,66 @@
 """The supervisor as a service: from each robot's Π̃ estimate to a versioned policy.
 
-`on_estimate` synthesises the optimal policy for the estimate and returns a new policy message
-only when the disabled set changes; versions rise by one per robot from 1 (0 means "no policy").
+`on_estimate` decides the policy for each new estimate and returns a new policy message only when
+the disabled set changes; versions rise by one per robot from 1 (0 means "no policy").
 
 Identify first, then supervise: until an estimate rests on `min_events` events (by default the
-paper's N_stop = Integer(n/η) of stopping rule 2), the policy disables nothing. Acting on a handful
-of events is worse than it looks: an event disabled on noise is never observed again at that
-state, so the estimate that disabled it can never correct itself.
+paper's N_stop = Integer(n/η) of stopping rule 2), the policy disables nothing.
 
-It does not flap: with `confidence` c > 0 and an estimate that carries its posterior concentration,
-a decision changes only when the posterior is sure of it (`supervisor.confident`): P(μ_j < 0) ≥ c
-to disable an event into q_j, P(μ_j ≥ 0) ≥ c to enable it again. `confidence=0` is the plain
-Fu–Ray–Lagoa optimum of the point estimate.
+The rule, named in every policy message (`rule`, `confidence`, `unidentified`):
+- "anytime" (`confidence` c > 0, and an estimate that carries its evidence): the anytime-valid
+  rule of `supervisor.anytime`. With probability at least c, no decision of the whole run is
+  wrong, however often estimates arrive. An element the data cannot identify counts with its
+  whole range ("worst_case"), so it never causes a disable, nor keeps one.
+- "point_estimate" (`confidence=0`, or an estimate without evidence, as from a publisher other
+  than lmid's estimator): the plain Fu–Ray–Lagoa optimum of the point estimate, which fills an
+  unidentified split with the plant's nominal π̃ ("nominal_prior"). It carries no guarantee.
+With an `ExploreConfig`, the anytime rule also probes its disabled states now and then
+(`supervisor.explore`); the events a probe enables again are listed in `exploring`.
 A restarted supervisor continues from the latest version it is told of (`resume`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from estimator.anytime import check_evidence
 from estimator.stopping import StoppingConfig, perron_frobenius_n_stop
-from estimator.uncertainty import dirichlet_draws
 from protocol.errors import InputError
 from protocol.plant import Plant
-from supervisor.confident import confident_policy
+from supervisor.anytime import decide
+from supervisor.explore import ExploreConfig, Explorer
 from supervisor.optimal import synthesize
-
-POSTERIOR_DRAWS = 64
 
 
 @dataclass
 class RobotPolicy:
     version: int = 0
-    disabled: frozenset[tuple[str, str]] = frozenset()
+    disabled: frozenset[tuple[str, str]] = frozenset()  # as published
+    decided: np.ndarray | None = None  # the rule's disabled mask, before any probe
+    segments: np.ndarray | None = None  # the evidence's segment numbers at the last decision
+    explorer: Explorer | None = field(default=None, repr=False)
 
 
 class SupervisorCore:
-    """Optimal policies for the robots of one plant."""
+    """Policies for the robots of one plant."""
 
-    def __init__(self, plant: Plant, min_events: int | None = None, confidence: float = 0.95, seed: int = 0) -> None:
+    def __init__(
+        self,
+        plant: Plant,
+        min_events: int | None = None,
+        confidence: float = 0.99,
+        seed: int = 0,
+        explore: ExploreConfig | None = None,
+    ) -> None:
         if not 0.0 <= confidence < 1.0:
             raise InputError(f"confidence must lie in [0, 1), got {confidence}")
         self.plant = plant
         self.confidence = confidence
-        self.rng = np.random.default_rng(seed)
+        self.explore = explore
+        self.seed = seed
         self.min_events = (
             perron_frobenius_n_stop(plant.n_states, StoppingConfig()) if min_events is None else min_events
         )
@@ -60,38 +74,69 @@ class SupervisorCore:
     def on_estimate(self, estimate: dict[str, Any], now: float) -> dict[str, Any] | None:
         """A pi_tilde estimate message → a new policy message, or None if the policy stands."""
         pi_tilde = self._pi_tilde(estimate)
-        if estimate["n_events"] < self.min_events:
-            disabled: frozenset[tuple[str, str]] = frozenset()
-        else:
-            disabled = self._decide(estimate, pi_tilde, self.robots.get(estimate["robot"], RobotPolicy()).disabled)
         robot = estimate["robot"]
         current = self.robots.setdefault(robot, RobotPolicy())
+        evidence = self._evidence(estimate)
+        rule = "anytime" if evidence is not None else "point_estimate"
+        none = np.zeros(self.plant.delta.shape, dtype=bool)
+        if estimate["n_events"] < self.min_events:
+            decided = none
+        elif evidence is None:
+            decided = synthesize(self.plant, pi_tilde).disabled
+        else:
+            decided = self._anytime(current, *evidence)
+        current.decided = decided
+        probing = none if evidence is None else self._probe(robot, current, estimate["n_events"], decided, evidence[0])
+        disabled = self._pairs(decided & ~probing)
         if disabled == current.disabled and current.version > 0:
             return None
-        self.robots[robot] = RobotPolicy(current.version + 1, disabled)
+        current.version, current.disabled = current.version + 1, disabled
         return {
             "robot": robot,
-            "version": current.version + 1,
+            "version": current.version,
             "t": now,
             "disabled": [list(pair) for pair in sorted(disabled)],
             "based_on": int(estimate["n_events"]),
+            "rule": rule,
+            "confidence": self.confidence if rule == "anytime" else 0.0,
+            "unidentified": "worst_case" if rule == "anytime" else "nominal_prior",
+            "exploring": [list(pair) for pair in sorted(self._pairs(probing))],
         }
 
-    def _decide(
-        self, estimate: dict[str, Any], pi_tilde: np.ndarray, current: frozenset[tuple[str, str]]
-    ) -> frozenset[tuple[str, str]]:
-        concentration = estimate.get("concentration")
-        if not self.confidence or not isinstance(concentration, list) or len(concentration) != self.plant.n_states:
-            return frozenset(synthesize(self.plant, pi_tilde).disabled_pairs(self.plant))
-        previous = np.zeros(self.plant.delta.shape, dtype=bool)
-        for state, event in current:
-            previous[self.plant.state_index[state], self.plant.event_index[event]] = True
-        draws = dirichlet_draws(self.plant, pi_tilde, np.array(concentration, dtype=float), self.rng, POSTERIOR_DRAWS)
-        disabled, _ = confident_policy(self.plant, pi_tilde, draws, previous, self.confidence)
-        rows, cols = np.nonzero(disabled)
+    def _evidence(self, estimate: dict[str, Any]) -> tuple[np.ndarray, np.ndarray] | None:
+        """The estimate's evidence and segments, checked, if the anytime rule applies to it."""
+        if not self.confidence or "evidence" not in estimate or "segments" not in estimate:
+            return None
+        return check_evidence(self.plant, estimate["evidence"], estimate["segments"])
+
+    def _anytime(self, current: RobotPolicy, counts: np.ndarray, segments: np.ndarray) -> np.ndarray:
+        previous = current.decided if current.decided is not None else self._mask(current.disabled)
+        decided = decide(self.plant, counts, segments, previous, current.segments, 1.0 - self.confidence)
+        current.segments = segments
+        return decided
+
+    def _probe(
+        self, robot: str, current: RobotPolicy, n_events: int, decided: np.ndarray, evidence: np.ndarray
+    ) -> np.ndarray:
+        """The events an exploration probe enables now (none without `explore`)."""
+        if self.explore is None:
+            return np.zeros(self.plant.delta.shape, dtype=bool)
+        if current.explorer is None:
+            seed = np.random.SeedSequence([self.seed, *robot.encode()])
+            current.explorer = Explorer(self.plant, self.explore, np.random.default_rng(seed))
+        return current.explorer.step(n_events, decided, evidence)
+
+    def _pairs(self, mask: np.ndarray) -> frozenset[tuple[str, str]]:
+        rows, cols = np.nonzero(mask)
         return frozenset(
             (self.plant.state_names[i], self.plant.event_names[j]) for i, j in zip(rows, cols, strict=True)
         )
+
+    def _mask(self, pairs: frozenset[tuple[str, str]]) -> np.ndarray:
+        mask = np.zeros(self.plant.delta.shape, dtype=bool)
+        for state, event in pairs:
+            mask[self.plant.state_index[state], self.plant.event_index[event]] = True
+        return mask
 
     def _pi_tilde(self, estimate: dict[str, Any]) -> np.ndarray:
         plant = self.plant

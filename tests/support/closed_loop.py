@@ -1,70 +1,162 @@
-"""The whole loop offline, for tests and benchmarks: a drifting Markov robot, an estimator mode, and the
-supervisor re-synthesising every few events with hysteresis. No zenoh: the same cores the agents run."""
+"""The whole loop offline, many seeds in lockstep: Markov robots, the drift detectors that hold the
+estimator's evidence, and a supervisor deciding every `every` events. No zenoh and no agent stack:
+the same cores the agents run, fed as the estimator feeds them (only uncensored visits reach the
+detector, as in `EstimatorCore`), so that a run of 100 seeds × 40 000 events takes seconds.
+
+A `Strategy` is the supervisor under test: `Anytime` is lmid's (`supervisor.anytime.decide`,
+batched over the seeds, with the explorer of `supervisor.explore` when asked), `Oracle` the true
+optimum of the plant at each step. Each seed's record (`Run`) lists every change of the policy in
+force, the χ collected per step (the χ of the states entered), the detector's tests and alarms,
+and the probes made.
+"""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
-from estimator.modes import make_mode
-from protocol.plant_io import load_plant
+from estimator.drift import DriftDetector
+from protocol.plant import Plant
 from robot_sim.markov import MarkovRobot
 from robot_sim.scenario import Scenario
-from supervisor.confident import confident_policy
+from supervisor.anytime import decide
+from supervisor.explore import ExploreConfig, Explorer
 from supervisor.optimal import synthesize
 
-INTO_Q16 = {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}
+
+@dataclass
+class Run:
+    """One seed's closed loop."""
+
+    changes: list[tuple[int, frozenset[tuple[str, str]]]] = field(default_factory=list)  # (event, set from then)
+    chi: list[float] = field(default_factory=list)  # χ collected in each step of `every` events
+    tests: int = 0
+    alarms: int = 0
+    probes: int = 0
+
+    def in_force(self, k: int) -> frozenset[tuple[str, str]]:
+        """The disabled set in force at event k."""
+        current: frozenset[tuple[str, str]] = frozenset()
+        for at, pairs in self.changes:
+            if at > k:
+                break
+            current = pairs
+        return current
+
+    def first(self, wanted: set[tuple[str, str]], since: int = 0, present: bool = True) -> int | None:
+        """The first event ≥ `since` from which every pair of `wanted` is disabled (or, with
+        `present=False`, none of them is)."""
+        for at, pairs in [(since, self.in_force(since)), *[c for c in self.changes if c[0] > since]]:
+            if (wanted <= pairs) if present else not (wanted & pairs):
+                return at
+        return None
 
 
-@dataclass(frozen=True)
-class LoopResult:
-    true_change: int | None  # first event at which the true optimum disables the i's into q16
-    swap: int | None  # first event after it at which the policy does
-    policy_changes: int
+class Strategy(Protocol):
+    def observe(self, seed: int, states: np.ndarray, events: np.ndarray, published: np.ndarray) -> None:
+        """The events of one seed's step, with the disabled mask they happened under."""
+
+    def decide(
+        self, k: int, detectors: list[DriftDetector], uncensored: np.ndarray, published: np.ndarray
+    ) -> np.ndarray:
+        """The disabled masks (seeds × n × m) to publish after event k; `uncensored`: each seed's
+        counts of its uncensored visits (seeds × n × m), as the estimator keeps them."""
 
 
-def q16_ramp(plant, start: int, end: int) -> Scenario:
-    return Scenario.from_mapping(
-        plant,
-        {
-            "changes": [
-                {"from": "q16", "event": "X", "kind": "ramp", "start": start, "end": end, "to": 0.70, "compensate": "s"}
-            ]
-        },
-    )
+class Anytime:
+    """lmid's supervisor: the anytime-valid rule on the detectors' evidence, with optional probes."""
+
+    def __init__(
+        self, plant: Plant, seeds: int, confidence: float = 0.99, explore: ExploreConfig | None = None
+    ) -> None:
+        self.plant, self.alpha = plant, 1.0 - confidence
+        self.decided = np.zeros((seeds, *plant.delta.shape), dtype=bool)
+        self.segments: np.ndarray | None = None
+        self.explorers = (
+            [Explorer(plant, explore, np.random.default_rng([7, s])) for s in range(seeds)] if explore else []
+        )
+
+    def observe(self, seed: int, states: np.ndarray, events: np.ndarray, published: np.ndarray) -> None:
+        pass  # the evidence is all it needs
+
+    def decide(
+        self, k: int, detectors: list[DriftDetector], uncensored: np.ndarray, published: np.ndarray
+    ) -> np.ndarray:
+        evidence = np.stack([d.evidence(u) for d, u in zip(detectors, uncensored, strict=True)])
+        segments = np.array([d.segments for d in detectors], dtype=float)
+        self.decided = decide(self.plant, evidence, segments, self.decided, self.segments, self.alpha)
+        self.segments = segments
+        if not self.explorers:
+            return self.decided
+        out = self.decided.copy()
+        for s, explorer in enumerate(self.explorers):
+            out[s] &= ~explorer.step(k, self.decided[s], evidence[s])
+        return out
+
+    @property
+    def probes(self) -> list[int]:
+        return [e.probes for e in self.explorers] or [0] * len(self.decided)
 
 
-def run_q16_drift(
-    mode: str, seed: int, events: int = 30_000, every: int = 50, draws: int = 64, min_events: int = 1700
-) -> LoopResult:
-    plant = load_plant("pioneer-2at")
-    scenario = q16_ramp(plant, events // 5, 4 * events // 5)
-    robot = MarkovRobot(plant, scenario.pi_tilde(0), np.random.default_rng(seed), restart_when_blocked=True)
-    estimator = make_mode(mode, plant)
-    posterior_rng = np.random.default_rng(seed + 2)
-    disabled = np.zeros(plant.delta.shape, dtype=bool)
-    true_change = swap = None
-    changes = 0
+class Oracle:
+    """The Fu–Ray–Lagoa optimum of the true plant at each step."""
+
+    def __init__(self, plant: Plant, scenario: Scenario) -> None:
+        self.plant, self.scenario = plant, scenario
+
+    def observe(self, seed: int, states: np.ndarray, events: np.ndarray, published: np.ndarray) -> None:
+        pass  # it knows the truth
+
+    def decide(
+        self, k: int, detectors: list[DriftDetector], uncensored: np.ndarray, published: np.ndarray
+    ) -> np.ndarray:
+        return np.broadcast_to(synthesize(self.plant, self.scenario.pi_tilde(k)).disabled, published.shape)
+
+
+def closed_loop(
+    plant: Plant,
+    scenario: Scenario,
+    strategy: Strategy,
+    seeds: range,
+    events: int,
+    every: int = 50,
+    min_events: int = 1700,
+) -> list[Run]:
+    """Every seed's `Run` of `events` events under `strategy`, which decides once `min_events` are in."""
+    robots = [
+        MarkovRobot(plant, scenario.pi_tilde(0), np.random.default_rng(s), restart_when_blocked=True) for s in seeds
+    ]
+    detectors = [DriftDetector(plant) for _ in seeds]
+    runs = [Run() for _ in seeds]
+    published = np.zeros((len(robots), *plant.delta.shape), dtype=bool)
+    uncensored = np.zeros((len(robots), *plant.delta.shape), dtype=np.int64)
+    n, m = plant.delta.shape
+    entered_chi = plant.chi[np.where(plant.defined, plant.delta, 0)]
+    truth = scenario.pi_tilde(0)
     for k in range(0, events, every):
-        truth = scenario.pi_tilde(k)
-        robot.set_pi_tilde(truth)
-        enabled = ~disabled
-        states, evs = robot.run(every)
-        for s, e in zip(states.tolist(), evs.tolist(), strict=True):
-            estimator.observe(s, e, enabled[s])
-        if true_change is None and set(synthesize(plant, truth).disabled_pairs(plant)) >= INTO_Q16:
-            true_change = k
+        now = scenario.pi_tilde(k)
+        changed, truth = not np.array_equal(now, truth), now
+        for s, (robot, detector, run) in enumerate(zip(robots, detectors, runs, strict=True)):
+            if changed:
+                robot.set_pi_tilde(truth)
+            states, evs = robot.run(every)
+            strategy.observe(s, states, evs, published[s])
+            free = ~published[s].any(axis=1)[states]
+            run.alarms += len(detector.observe_many(states[free], evs[free]))
+            uncensored[s] += np.bincount(states[free] * m + evs[free], minlength=n * m).reshape(n, m)
+            run.chi.append(float(entered_chi[states, evs].sum()))
         if k + every < min_events:
             continue
-        proposal, _ = confident_policy(
-            plant, estimator.pi_tilde(), estimator.sample_pi_tilde(posterior_rng, draws), disabled
-        )
-        if not np.array_equal(proposal, disabled):
-            changes += 1
-            disabled = proposal
-            robot.set_enabled(~disabled)
-        in_force = {(plant.state_names[i], plant.event_names[j]) for i, j in np.argwhere(disabled)}
-        if true_change is not None and swap is None and in_force >= INTO_Q16:
-            swap = k + every
-    return LoopResult(true_change, swap, changes)
+        new = strategy.decide(k + every, detectors, uncensored, published)
+        for s in np.flatnonzero((new != published).any(axis=(1, 2))):
+            robots[s].set_enabled(~new[s])
+            rows, cols = np.nonzero(new[s])
+            pairs = frozenset((plant.state_names[i], plant.event_names[j]) for i, j in zip(rows, cols, strict=True))
+            runs[s].changes.append((k + every, pairs))
+        published = np.array(new, dtype=bool)
+    probes = strategy.probes if isinstance(strategy, Anytime) else [0] * len(runs)
+    for run, detector, n in zip(runs, detectors, probes, strict=True):
+        run.tests, run.probes = detector.tests, n
+    return runs

@@ -10,7 +10,6 @@ from protocol.errors import InputError
 from robot_sim import MarkovRobot
 from robot_sim.scenario import Scenario
 from supervisor.confident import confident_policy
-from tests.support.closed_loop import run_q16_drift
 
 
 def events(plant, n, seed, pi=None):
@@ -223,11 +222,3 @@ def test_the_confident_rule_waits_near_the_boundary_and_acts_when_sure(pioneer):
     many = np.full(pioneer.n_states, 5000.0)
     sure, p_negative = confident_policy(pioneer, far, dirichlet_draws(pioneer, far, many, rng, 64), none)
     assert sure.sum() == 4 and p_negative[pioneer.state_index["q16"]] > 0.95
-
-
-@pytest.mark.parametrize("seed", [2, 3])
-def test_the_q16_drift_swaps_before_the_ramp_ends_without_flapping(seed):
-    result = run_q16_drift("pf", seed)
-    assert result.true_change is not None and result.swap is not None
-    assert result.true_change <= result.swap <= 24_000  # the ramp ends at event 24 000
-    assert result.policy_changes <= 2

@@ -1,0 +1,122 @@
+"""Exploration: re-enable a disabled event now and then, so that a state the policy froze is seen again.
+
+Once the supervisor disables every event into q_j, q_j may never be visited again (the Pioneer's q16
+is entered only through `i`), so its estimate freezes, and a plant that drifts back would never
+be seen to. An explorer spends a bounded share of the run on **probes**: for `probe_events`
+events it enables again the controllable events into one disabled state, so that the robot
+visits it and the estimator, and its drift detector, see how that row behaves now. What the
+probe shows enters the evidence like any other visit; the decision itself stays with the
+anytime-valid rule (`supervisor.anytime`), which drops the disable once a drift alarm has renewed
+the row and the fresh evidence no longer makes the disable sure.
+
+Which state, and when:
+- the **budget**: a probe starts only if the events spent probing, this one included, stay
+  within `budget` of all the events seen; and at most one probe opportunity comes every
+  `probe_events` events;
+- the **choice**: at an opportunity, the probability that each disable is wrong, P(μ*_j ≥ 0),
+  is estimated from `draws` draws of the posterior the decisions rest on: per row, the Jeffreys
+  Dirichlet of the estimator's evidence (its uncensored visits since the row's last drift alarm),
+  with the counts of a row last seen `age` events ago weighed down by exp(−age / memory_events)
+  (stabilised forgetting in time, where the forgetting mode forgets per visit). The disabled
+  state most likely wrong is probed with that probability; so a fresh, sure disable is almost
+  never probed, and a stale one more and more often.
+Seeded: the draws and the coin come from the `Generator` it is given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from estimator.modes import PRIOR
+from estimator.uncertainty import dirichlet_draws
+from protocol.errors import InputError
+from protocol.plant import Plant
+from supervisor.optimal import TIE_TOL
+from supervisor.robust import box_of
+
+
+@dataclass(frozen=True)
+class ExploreConfig:
+    """How much of a run may go to probes, how long each lasts, and how fast a frozen row relaxes."""
+
+    budget: float = 0.05
+    probe_events: int = 1000
+    memory_events: int = 5000
+    draws: int = 64
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.budget < 1.0:
+            raise InputError(f"explore budget must lie in (0, 1), got {self.budget}")
+        for name in ("probe_events", "memory_events", "draws"):
+            if getattr(self, name) < 1:
+                raise InputError(f"explore {name} must be at least 1, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class Probe:
+    target: int  # the state probed
+    until: int  # the event count at which it ends
+    pairs: np.ndarray  # n×m: the disabled events it enables again
+
+
+class Explorer:
+    """One robot's probes: `step` is called with every estimate and returns the events to enable now."""
+
+    def __init__(self, plant: Plant, config: ExploreConfig, rng: np.random.Generator) -> None:
+        self.plant, self.config, self.rng = plant, config, rng
+        self.targets = np.where(plant.defined, plant.delta, 0)
+        self.spent = 0  # events spent probing
+        self.probe: Probe | None = None
+        self.next_opportunity = 0
+        self.last_seen = np.zeros(plant.n_states, dtype=np.int64)  # event count of each row's last uncensored visit
+        self.seen_visits = np.zeros(plant.n_states)
+        self.last_events = 0
+        self.probes = 0
+
+    def step(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> np.ndarray:
+        """The n×m events to enable for a probe now (all False: none), from the decided policy and the
+        estimator's evidence (n×m counts)."""
+        evidence = np.asarray(evidence, dtype=float)
+        visits = evidence.sum(axis=1)
+        self.last_seen[visits != self.seen_visits], self.seen_visits = n_events, visits
+        if self.probe is not None:
+            self.spent += max(n_events - self.last_events, 0)
+        self.last_events = n_events
+        probe = self.probe
+        if probe is not None and (n_events >= probe.until or not (disabled & probe.pairs).any()):
+            self.probe = probe = None
+        if probe is None and disabled.any() and self._opportunity(n_events):
+            probe = self.probe = self._choose(n_events, disabled, evidence)
+        return np.zeros(disabled.shape, dtype=bool) if probe is None else disabled & probe.pairs
+
+    def _opportunity(self, n_events: int) -> bool:
+        """Whether the budget allows a probe now (and one opportunity per probe length has not been used)."""
+        if n_events < self.next_opportunity or self.spent + self.config.probe_events > self.config.budget * n_events:
+            return False
+        self.next_opportunity = n_events + self.config.probe_events
+        return True
+
+    def _choose(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> Probe | None:
+        """The disabled state most likely wrong, probed with the probability that it is."""
+        wrong = self.wrong(n_events, disabled, evidence)
+        target = int(np.argmax(wrong))
+        if self.rng.random() >= wrong[target]:
+            return None
+        self.probes += 1
+        pairs = disabled & (self.targets == target) & self.plant.defined
+        return Probe(target, n_events + self.config.probe_events, pairs)
+
+    def wrong(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> np.ndarray:
+        """Per state, the posterior probability that μ*_j ≥ 0 although events into it are disabled (0 elsewhere)."""
+        held = np.zeros(self.plant.n_states, dtype=bool)
+        held[self.targets[disabled & self.plant.defined]] = True
+        keep = np.exp(-(n_events - self.last_seen) / self.config.memory_events)
+        alpha = keep[:, None] * evidence + PRIOR * self.plant.defined
+        total = alpha.sum(axis=1)
+        mean = alpha / np.maximum(total, 1e-300)[:, None] * (1.0 - self.plant.theta)[:, None]
+        draws = dirichlet_draws(self.plant, mean, total, self.rng, self.config.draws)
+        box = box_of(self.plant)
+        mus = box.optimal(box.compact(draws))
+        return np.where(held, (mus >= -TIE_TOL).mean(axis=0), 0.0)
