@@ -210,25 +210,40 @@ def _print_identify(report: dict[str, Any]) -> None:
     rules = Table(
         title=f"rule 1 (ε={gaussian['epsilon']}, λ={gaussian['lambda']}): {gaussian['n_required']} visits per state"
     )
-    for column in ("state", "visits", "plug-in bound (eq. 22)", "met at event"):
+    for column in ("state", "visits", "plug-in bound (eq. 22)", "met at event", "per row: visits", "per row: met at"):
         rules.add_column(column, justify="left" if column == "state" else "right")
-    for row in gaussian["per_state"]:
+    for row, whole in zip(gaussian["per_state"], gaussian["row"]["per_state"], strict=True):
+        missing = "not yet" if row["visits"] else "never visited"
         rules.add_row(
             row["state"],
             str(row["visits"]),
             _or_dash(row["plugin_bound"]),
-            _or_dash(row["met_at"], "not yet" if row["visits"] else "never visited"),
+            _or_dash(row["met_at"], missing),
+            str(whole["required"]),
+            _or_dash(whole["met_at"], missing),
         )
     console.print(rules)
     console.print(
         f"max |error| over visited states: {report['max_abs_error']:.4f}; never visited: "
         f"{', '.join(report['never_visited']) or 'none'}"
     )
-    console.print(
-        f"rule 1 met for every visited state at event {_or_dash(gaussian['met_at'], 'not yet')}; "
-        f"rule 2 (η={pf['eta']}, N_stop={pf['n_stop']}) met at event "
-        f"{_or_dash(pf['met_at'], 'not yet')}, residual {pf['residual']:.2e}"
-    )
+    row = gaussian["row"]
+    console.print(f"rule 1 per element ({gaussian['n_required']} visits per state): {_rule_1(gaussian)}")
+    console.print(f"rule 1 per row (every element of the row within ε at once): {_rule_1(row)}")
+    if gaussian["transient"]:
+        console.print(
+            f"transient states, visited but not recurring, left out of rule 1: {', '.join(gaussian['transient'])}"
+        )
+    pf_met = f"met at event {pf['met_at']}" if pf["met_at"] is not None else "not met"
+    console.print(f"rule 2 (η={pf['eta']}, N_stop={pf['n_stop']}): {pf_met}, residual {pf['residual']:.2e}")
+
+
+def _rule_1(section: dict[str, Any]) -> str:
+    """How far rule 1 is, over the recurrent states: met at an event, or which states are still short."""
+    if section["met_at"] is not None:
+        return f"met for every recurrent state at event {section['met_at']}"
+    waiting = section["waiting"]
+    return f"not met; {len(waiting)} recurrent states still short: {', '.join(waiting)}" if waiting else "not met"
 
 
 def _or_dash(value: Any, missing: str = "—") -> str:

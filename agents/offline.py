@@ -106,7 +106,7 @@ def _identify_dict(
 ) -> dict[str, Any]:
     estimate = estimator.pi_tilde()
     errors = np.abs(estimate - truth)[estimator.visited]
-    stopping = stopping_report(monitor, estimate)
+    stopping = stopping_report(monitor, estimate, estimator.counts)
     return {
         "plant": plant.name,
         "seed": seed,

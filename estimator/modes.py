@@ -30,18 +30,28 @@ of the next event (for log scores and particle weights), and credible intervals.
   fixed forgetting rate on a ramp. With the switching discount the weights never degenerate, so
   there is nothing to resample, and the exact filter over the set beats a sampled one.
 
-`update` takes events in order. `concentration` summarises each row's posterior as one Dirichlet,
-from which `estimator.uncertainty` derives intervals.
+`update` takes events in order (the particle smoother steps every row at once, its t-th visit in
+the batch at step t, since its rows are independent). `concentration` summarises each row as one
+Dirichlet for `estimator.uncertainty`: the effective number of visits behind the point estimate
+plus the prior's ½ per event. A weighted average Σ_t a_t y_t of independent draws has the sampling
+variance of an unweighted one of (Σ a_t)² / Σ a_t² draws (Kish's effective sample size), which for
+the forgetting mode is (1 + λ)/(1 − λ) visits at steady state, about twice the Dirichlet's Σα of
+1/(1 − λ): the posterior's own spread made its 90 % intervals cover 98 %. The particle smoother's
+estimate is a weighted mixture of such averages; its variance is Σ_kl w_k w_l Σ_t a_kt a_lt, kept
+by recursions per pair of particles (a trend particle counted as the discounted average it
+reads on a still row).
 
 Under supervision an observation only says which enabled event happened. `observe(..., enabled=row)`
-then updates the enabled events' proportions and leaves the split between enabled and disabled
-mass as it was (a moment-preserving approximation of the censored posterior; the agent's estimator
-uses the exact censored maximum likelihood of `estimator.censored` for the cumulative mode).
+then updates the enabled events' proportions and leaves the rest as it was: the split between
+enabled and disabled mass, and the split among the disabled events themselves (the agent's
+estimator uses the exact censored maximum likelihood of `estimator.censored` for the cumulative
+mode).
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 
 import numpy as np
 
@@ -96,22 +106,9 @@ class Mode(ABC):
     def pi_tilde(self) -> np.ndarray:
         return self.p_hat() * (1.0 - self.plant.theta)[:, None]
 
-    def _moments(self) -> tuple[np.ndarray, np.ndarray]:
-        weights, alpha = self.alphas()
-        totals = alpha.sum(axis=2, keepdims=True)
-        means = alpha / np.maximum(totals, 1e-300)
-        second = alpha * (alpha + 1) / np.maximum(totals * (totals + 1), 1e-300)
-        mean = np.einsum("kn,knm->nm", weights, means)
-        return mean, np.maximum(np.einsum("kn,knm->nm", weights, second) - mean**2, 0.0)
-
+    @abstractmethod
     def concentration(self) -> np.ndarray:
-        """Per row, the Σα of the Dirichlet that matches the posterior's variance (the data it rests on)."""
-        mean, var = self._moments()
-        ratio = np.where(var > 0, mean * (1 - mean) / np.maximum(var, 1e-300) - 1.0, np.nan)
-        ratio = np.where(self.plant.defined & (mean > 0), ratio, np.nan)
-        empty = np.isnan(ratio).all(axis=1)  # rows without data: the prior's own concentration
-        ratio[empty, 0] = PRIOR * np.maximum(self.plant.defined[empty].sum(axis=1), 1)
-        return np.nanmedian(ratio, axis=1)
+        """Per row, the effective number of visits behind `p_hat` plus the prior's ½ per event."""
 
     def sample_pi_tilde(self, rng: np.random.Generator, draws: int) -> np.ndarray:
         """draws×n×m samples of π̃ from the posterior (for intervals on μ)."""
@@ -158,6 +155,9 @@ class Cumulative(Mode):
     def alphas(self) -> tuple[np.ndarray, np.ndarray]:
         return np.ones((1, self.plant.n_states)), (self.counts + self.prior)[None]
 
+    def concentration(self) -> np.ndarray:
+        return self.counts.sum(axis=1) + self.prior.sum(axis=1)
+
 
 class Forgetting(Mode):
     name = "forgetting"
@@ -168,18 +168,36 @@ class Forgetting(Mode):
             raise InputError(f"forgetting_rate must lie in (0, 1], got {forgetting_rate}")
         self.rate = forgetting_rate
         self.alpha = self.prior.copy()
+        self.reach = np.zeros(plant.n_states)  # per row, Σ λ^age over its visits
+        self.overlap = np.zeros(plant.n_states)  # and Σ λ^(2·age)
 
     def predictive(self, state: int) -> np.ndarray:
         return self.alpha[state] / self.alpha[state].sum()
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
-        forget_and_add(self.alpha[state], event, self.rate, self.prior[state], self.plant.defined[state], enabled)
+        self._step(state, event, enabled)
+
+    def update(self, states: np.ndarray, events: np.ndarray) -> None:
+        for rows, evs in steps(states, events):
+            self._step(rows, evs, None)
+
+    def _step(self, rows: int | np.ndarray, events: int | np.ndarray, enabled: np.ndarray | None) -> None:
+        """One visit to each of `rows` (distinct states), or to the one state `rows`."""
+        forget_and_add(self.alpha, rows, events, self.rate, self.prior, self.plant.defined, enabled)
+        self.reach[rows] = self.rate * self.reach[rows] + 1.0
+        self.overlap[rows] = self.rate**2 * self.overlap[rows] + 1.0
 
     def p_hat(self) -> np.ndarray:
         return self.alpha / np.maximum(self.alpha.sum(axis=1, keepdims=True), 1e-300)
 
     def alphas(self) -> tuple[np.ndarray, np.ndarray]:
         return np.ones((1, self.plant.n_states)), self.alpha[None]
+
+    def concentration(self) -> np.ndarray:
+        """(α₀ + Σλ^age)² / Σλ^(2·age), the Kish effective visits of the shrunk weighted average, plus α₀."""
+        prior = self.prior.sum(axis=1)
+        effective = np.divide((prior + self.reach) ** 2, self.overlap, out=np.zeros(len(prior)), where=self.overlap > 0)
+        return effective + prior
 
 
 class ParticleSmoother(Mode):
@@ -190,17 +208,20 @@ class ParticleSmoother(Mode):
         n, m = plant.delta.shape
         self.level_rates = np.array(LEVEL_RATES)
         self.trend_rates = np.array(TREND_RATES)
+        self.rates = np.concatenate([self.level_rates, self.trend_rates])
         self.alpha = np.tile(self.prior[None], (len(LEVEL_RATES), 1, 1))  # level particles: Dirichlet α
         self.moments = np.zeros((len(TREND_RATES), n, 3))  # trend particles: Σw, Σw·age, Σw·age²
         self.y0 = np.zeros((len(TREND_RATES), n, m))  # Σw·y
         self.y1 = np.zeros((len(TREND_RATES), n, m))  # Σw·age·y
-        self.log_weights = np.zeros((len(LEVEL_RATES) + len(TREND_RATES), n))
+        self.log_weights = np.zeros((len(self.rates), n))
+        self.reach = np.zeros((n, len(self.rates)))  # per row and particle, Σ_t c_t: its weights on the visits
+        self.overlap = np.zeros((n, len(self.rates), len(self.rates)))  # per row and pair, Σ_t c_kt c_lt
         self.detector = DriftDetector(plant)
         self.restarts = 0
         self._every: tuple[np.ndarray, np.ndarray] | None = None
 
-    def _particle_rows(self, states: int | slice) -> np.ndarray:
-        """Each particle's predictive row for a state (k × m), or for all (k × n × m); floored over defined events."""
+    def _particle_rows(self, states: np.ndarray | slice) -> np.ndarray:
+        """Each particle's predictive rows for some states (k × r × m), floored over defined events."""
         defined = self.plant.defined[states]
         a = self.alpha[:, states]
         level = a / np.maximum(a.sum(axis=-1, keepdims=True), 1e-300)
@@ -224,38 +245,66 @@ class ParticleSmoother(Mode):
         events = np.maximum(defined.sum(axis=-1, keepdims=True), 1)
         return (1.0 - FLOOR) * rows + FLOOR * defined / events
 
-    def _weights(self, states: int | slice) -> np.ndarray:
+    def _weights(self, states: np.ndarray | slice) -> np.ndarray:
         log_w = self.log_weights[:, states]
         w = np.exp(log_w - log_w.max(axis=0))
         return w / w.sum(axis=0)
 
     def predictive(self, state: int) -> np.ndarray:
-        return self._weights(state) @ self._particle_rows(state)
+        rows = np.array([state])
+        return (self._weights(rows)[..., None] * self._particle_rows(rows)).sum(axis=0)[0]
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
+        self._step(np.array([state]), np.array([event]), None if enabled is None else enabled[None])
+
+    def update(self, states: np.ndarray, events: np.ndarray) -> None:
+        for rows, evs in steps(states, events):
+            self._step(rows, evs, None)
+
+    def _step(self, rows: np.ndarray, events: np.ndarray, enabled: np.ndarray | None) -> None:
+        """One visit to each of `rows` (distinct states, so every row's update is independent)."""
         self._every = None
-        defined = self.plant.defined[state]
+        defined = self.plant.defined[rows]
         allowed = defined if enabled is None else defined & enabled
-        censored = bool((defined & ~allowed).any())
-        rows = self._particle_rows(state)
-        likelihood = rows[:, event] / (rows * allowed).sum(axis=1)
-        log_w = SWITCH * self.log_weights[:, state] + np.log(likelihood)
-        self.log_weights[:, state] = log_w - log_w.max()
-        level = self.alpha[:, state]  # a view: updated in place
-        forget_and_add(level, event, self.level_rates[:, None], self.prior[state], defined, allowed)
-        if censored:  # the lines wait for visits that say how all the mass splits
+        free = ~(defined & ~allowed).any(axis=1)  # rows seen with nothing disabled
+        particle_rows = self._particle_rows(rows)
+        along = np.arange(len(rows))
+        likelihood = particle_rows[:, along, events] / (particle_rows * allowed).sum(axis=-1)
+        log_w = SWITCH * self.log_weights[:, rows] + np.log(likelihood)
+        self.log_weights[:, rows] = log_w - log_w.max(axis=0)
+        forget_and_add(self.alpha, rows, events, self.level_rates, self.prior, self.plant.defined, enabled)
+        takes = np.ones((len(rows), len(self.rates)), dtype=bool)  # which particles take the visit
+        takes[:, len(LEVEL_RATES) :] = free[:, None]  # the lines wait for visits that say how all the mass splits
+        factor = np.where(takes, self.rates, 1.0)
+        self.reach[rows] = factor * self.reach[rows] + takes
+        both = takes[:, :, None] & takes[:, None, :]
+        self.overlap[rows] = factor[:, :, None] * factor[:, None, :] * self.overlap[rows] + both
+        rows, events = rows[free], events[free]
+        if not len(rows):
             return
-        lam = self.trend_rates
-        s0, s1, s2 = self.moments[:, state].T.copy()
-        self.moments[:, state] = np.stack([lam * s0 + 1.0, lam * (s1 + s0), lam * (s2 + 2.0 * s1 + s0)], axis=1)
-        self.y1[:, state] = lam[:, None] * (self.y1[:, state] + self.y0[:, state])
-        self.y0[:, state] *= lam[:, None]
-        self.y0[:, state, event] += 1.0
-        alarm = self.detector.observe(state, event)
-        if alarm is not None:  # levels restart; a line through a ramp stays
-            self.alpha[:, state] = self.prior[state] + np.array(alarm.window, dtype=float)
-            self.log_weights[:, state] = 0.0
-            self.restarts += 1
+        lam = self.trend_rates[:, None]
+        s0, s1, s2 = (self.moments[:, rows, j] for j in range(3))
+        self.moments[:, rows] = np.stack([lam * s0 + 1.0, lam * (s1 + s0), lam * (s2 + 2.0 * s1 + s0)], axis=-1)
+        self.y1[:, rows] = lam[..., None] * (self.y1[:, rows] + self.y0[:, rows])
+        self.y0[:, rows] = lam[..., None] * self.y0[:, rows]
+        self.y0[:, rows, events] += 1.0
+        for state, event in zip(rows.tolist(), events.tolist(), strict=True):
+            alarm = self.detector.observe(state, event)
+            if alarm is not None:  # levels restart; a line through a ramp stays
+                self._restart(state, np.array(alarm.window, dtype=float))
+
+    def _restart(self, state: int, window: np.ndarray) -> None:
+        """The row's level particles start again from the prior plus the alarm's window, all weights equal."""
+        levels = len(LEVEL_RATES)
+        self.alpha[:, state] = self.prior[state] + window
+        self.log_weights[:, state] = 0.0
+        visits = window.sum()
+        self.reach[state, :levels] = visits
+        self.overlap[state, :levels, :levels] = visits
+        lines = (1.0 - self.trend_rates**visits) / (1.0 - self.trend_rates)  # Σ of a line's weights on the window
+        self.overlap[state, :levels, levels:] = lines[None]
+        self.overlap[state, levels:, :levels] = lines[:, None]
+        self.restarts += 1
 
     def _every_row(self) -> tuple[np.ndarray, np.ndarray]:
         """Weights (k × n) and rows (k × n × m) of every state; kept until the next visit, since a
@@ -275,37 +324,74 @@ class ParticleSmoother(Mode):
         return weights, np.concatenate([self.alpha, rows[len(LEVEL_RATES) :] * trend_total])
 
     def concentration(self) -> np.ndarray:
-        """The particles' Σα, weighted: moment-matching the whole mixture would inflate its tails."""
-        weights, alpha = self.alphas()
-        return np.einsum("kn,kn->n", weights, alpha.sum(axis=2))
+        """The effective visits of the mixture, plus α₀. Its variance is, by the law of total variance,
+        the particles' sampling variance with the weights held fixed, p(1 − p) Σ_kl w_k w_l Σ_t a_kt a_lt
+        (a_kt = c_kt / (α₀ + Σ_t c_kt), particle k's normalised weight on visit t), plus the spread of
+        the particles' rows about the mixture, Σ_k w_k (p_k − p)², which the data-driven weights turn
+        into error (without it the 90 % intervals covered 88 %)."""
+        weights, rows = self._every_row()
+        prior = self.prior.sum(axis=1)
+        scaled = weights.T / (self.reach + prior[:, None])  # n × k: w_k / (α₀ + Σ_t c_kt)
+        within = np.einsum("nk,nl,nkl->n", scaled, scaled, self.overlap)
+        mean = np.einsum("kn,knm->nm", weights, rows)
+        spread = np.einsum("kn,knm->n", weights, (rows - mean[None]) ** 2)
+        binomial = (mean * (1.0 - mean) * self.plant.defined).sum(axis=1)
+        share = within + np.divide(spread, binomial, out=np.zeros(len(prior)), where=binomial > 0)
+        return np.divide(1.0, share, out=np.zeros(len(prior)), where=within > 0) + prior
+
+
+def steps(states: np.ndarray, events: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
+    """A batch of visits as steps of distinct states: step t holds every state's t-th visit in the batch
+    (with its event), so rows that are independent can be updated together, each in its own order."""
+    states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+    order = np.argsort(states, kind="stable")
+    ordered = states[order]
+    starts = np.searchsorted(ordered, ordered, side="left")
+    rank = np.empty(len(states), dtype=np.int64)
+    rank[order] = np.arange(len(states)) - starts
+    by_rank = np.argsort(rank, kind="stable")
+    bounds = np.searchsorted(rank[by_rank], np.arange(rank.max(initial=-1) + 2))
+    for t in range(len(bounds) - 1):
+        pick = by_rank[bounds[t] : bounds[t + 1]]
+        yield states[pick], events[pick]
 
 
 def forget_and_add(
     alpha: np.ndarray,
-    event: int,
+    rows: int | np.ndarray,
+    events: int | np.ndarray,
     rate: float | np.ndarray,
     prior: np.ndarray,
     defined: np.ndarray,
     enabled: np.ndarray | None,
 ) -> None:
-    """One visit, in place: stabilised forgetting α ← λα + (1 − λ)α₀, then α_event += 1.
+    """One visit to each of `rows` (distinct, or one state) with its event, in place: stabilised
+    forgetting α ← λα + (1 − λ)α₀, then α_event += 1.
 
-    `alpha` is one row (m) or a stack of rows (k × m) with a rate each (k × 1). Under a policy (some
-    defined events disabled) the visit says nothing about how the mass splits between enabled and
-    disabled events, so both steps keep that split as it was.
+    `alpha` is n × m, or a stack of them (k × n × m) with a rate each (k values). Under a policy
+    (`enabled`, one line per row) a visit says nothing about the events it disabled, so for those
+    rows the update leaves the split between enabled and disabled mass as it was, and the split
+    among the disabled events too (forgetting would otherwise pull them towards the prior's even
+    split, and keep only their total).
     """
-    censored = enabled is not None and bool((defined & ~enabled).any())
-    if censored and enabled is not None:
-        allowed, blocked = defined & enabled, defined & ~enabled
-        share = alpha[..., allowed].sum(axis=-1) / np.maximum(alpha[..., defined].sum(axis=-1), 1e-300)
-    alpha *= rate
-    alpha += (1.0 - rate) * prior
-    alpha[..., event] += 1.0
-    if censored:
-        total = alpha[..., defined].sum(axis=-1)
-        for mask, part in ((allowed, share), (blocked, 1.0 - share)):
-            scale = part * total / np.maximum(alpha[..., mask].sum(axis=-1), 1e-300)
-            alpha[..., mask] *= np.asarray(scale)[..., None]
+    lam = np.asarray(rate, dtype=float).reshape(-1, 1, 1) if np.ndim(rate) else float(rate)
+    a = alpha[..., rows, :]
+    defined = defined[rows]
+    seen = (..., events) if np.ndim(rows) == 0 else (..., np.arange(len(rows)), events)
+    if enabled is None or not (defined & ~enabled).any():
+        a = lam * a + (1.0 - lam) * prior[rows]
+        a[seen] += 1.0
+        alpha[..., rows, :] = a
+        return
+    allowed, blocked = defined & enabled, defined & ~enabled
+    share = (a * allowed).sum(axis=-1) / np.maximum((a * defined).sum(axis=-1), 1e-300)
+    within = a * blocked / np.maximum((a * blocked).sum(axis=-1, keepdims=True), 1e-300)
+    a = lam * a + (1.0 - lam) * prior[rows]
+    a[seen] += 1.0
+    total = (a * defined).sum(axis=-1)
+    enabled_part = a * (share * total / np.maximum((a * allowed).sum(axis=-1), 1e-300))[..., None]
+    a = np.where(allowed, enabled_part, np.where(blocked, within * ((1.0 - share) * total)[..., None], a))
+    alpha[..., rows, :] = a
 
 
 MODES = ("cumulative", "forgetting", "pf")

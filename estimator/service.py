@@ -398,7 +398,7 @@ class EstimatorCore:
             },
         )
         if status:
-            report = stopping_report(self.robots[robot].monitor, pi_tilde) if robot in self.robots else {}
+            report = stopping_report(self.robots[robot].monitor, pi_tilde, counts) if robot in self.robots else {}
             yield (
                 "status",
                 {

@@ -8,6 +8,17 @@ see shared/notes/statistics.md). Per state q_i, counted in visits N_i:
   guarantee whatever π̃ is, so a state "meets" rule 1 at the event that brings it N_b visits.
 A state never visited has no estimate: it is reported as such, never as met.
 
+The paper's bound is per element: each π̃_ij is within ε with probability 1 − λ, but all the
+elements of a row at once are not (a row of 5 events: 93.5 % at λ = 0.05). Rule 1 **per row**
+asks that every element of the row be within ε at once, with probability 1 − λ: Bonferroni over
+the row's m events, z_m = Φ⁻¹(1 − λ/(2m)), N_row = ⌈z_m² / (4ε²)⌉ (a row of one or two events needs
+no more than N_b: its two errors are the same). It is met at the event that brings the row N_row
+visits.
+
+"Met overall" is over the states that recur: those in a closed class of the graph of the
+transitions observed (from each, every observed path can come back). A transient state, such as
+the Pioneer's q0, visited once per mission, would keep the rule unmet for ever; it is listed apart.
+
 Rule 2, Perron–Frobenius (eqs. 24–26). With p_i(k) = N_i/Σ_j N_j and P(k) the empirical
 stochastic matrix, the residual is r(k) = ‖p(k)(I − P(k))‖₁. The threshold is η/n, and since
 r(k) ≤ 1/k is expected, N_stop = Integer(n/η) events is the rule's lower bound. We report the
@@ -24,6 +35,8 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 from scipy.special import ndtri
 
 from protocol.errors import InputError
@@ -55,6 +68,26 @@ def conservative_bound(config: StoppingConfig) -> int:
     return math.ceil(config.z**2 / (4.0 * config.epsilon**2) - 1e-9)
 
 
+def row_bounds(plant: Plant, config: StoppingConfig) -> np.ndarray:
+    """Rule 1 per row: the visits per state that bring all its m elements within ε at once (Bonferroni
+    over the m events, z = Φ⁻¹(1 − λ/(2m)); one or two events: N_b)."""
+    events = plant.defined.sum(axis=1)
+    shares = np.where(events > 2, events, 1)
+    z = ndtri(1.0 - config.lam / (2.0 * shares))
+    return np.ceil(z**2 / (4.0 * config.epsilon**2) - 1e-9).astype(np.int64)
+
+
+def recurrent_states(plant: Plant, counts: np.ndarray) -> np.ndarray:
+    """The states in a closed class of the graph of observed transitions (counts n×m > 0)."""
+    rows, cols = np.nonzero(plant.defined & (np.asarray(counts) > 0))
+    graph = sp.csr_matrix((np.ones(len(rows)), (rows, plant.delta[rows, cols])), shape=(plant.n_states,) * 2)
+    _, label = connected_components(graph, directed=True, connection="strong")
+    leaves = label[rows] != label[plant.delta[rows, cols]]  # a transition out of its class
+    open_classes = np.unique(label[rows[leaves]])
+    visited = np.asarray(counts).sum(axis=1) > 0
+    return visited & ~np.isin(label, open_classes)
+
+
 def plugin_bounds(pi_tilde: np.ndarray, config: StoppingConfig) -> np.ndarray:
     """Eq. 22 per state, with π̃ given (the estimate, or the truth): the max over its events."""
     variance = (pi_tilde * (1.0 - pi_tilde)).max(axis=1) if pi_tilde.shape[1] else np.zeros(len(pi_tilde))
@@ -76,9 +109,11 @@ class StoppingMonitor:
         self.plant = plant
         self.config = config
         self.n_required = conservative_bound(config)
+        self.row_required = row_bounds(plant, config)
         self.n_stop = perron_frobenius_n_stop(plant.n_states, config)
         self.visits = np.zeros(plant.n_states, dtype=np.int64)
         self.gaussian_met_at = np.zeros(plant.n_states, dtype=np.int64)  # 0: not yet
+        self.row_met_at = np.zeros(plant.n_states, dtype=np.int64)
         self.imbalance = np.zeros(plant.n_states, dtype=np.int64)  # departures − arrivals
         self.n_events = 0
         self.pf_met_at = 0
@@ -96,13 +131,16 @@ class StoppingMonitor:
     def _gaussian(self, states: np.ndarray) -> None:
         before = self.visits.copy()
         self.visits += np.bincount(states, minlength=self.plant.n_states)
-        crossing = ((before < self.n_required) & (self.visits >= self.n_required)).nonzero()[0]
-        if len(crossing) == 0:
-            return
         order = np.argsort(states, kind="stable")
-        starts = np.searchsorted(states[order], crossing)
-        nth = starts + (self.n_required - before[crossing]) - 1
-        self.gaussian_met_at[crossing] = self.n_events + order[nth] + 1
+        for required, met_at in (
+            (np.full(len(before), self.n_required), self.gaussian_met_at),
+            (self.row_required, self.row_met_at),
+        ):
+            crossing = ((before < required) & (self.visits >= required)).nonzero()[0]
+            if len(crossing):
+                starts = np.searchsorted(states[order], crossing)
+                nth = starts + (required[crossing] - before[crossing]) - 1
+                met_at[crossing] = self.n_events + order[nth] + 1
 
     def _perron_frobenius(self, states: np.ndarray, targets: np.ndarray) -> None:
         """Each event moves the imbalance of its state (+1, a departure) and of its target (−1, an
@@ -138,26 +176,38 @@ class StoppingMonitor:
         return {
             "visits": self.visits.tolist(),
             "gaussian_met_at": self.gaussian_met_at.tolist(),
+            "row_met_at": self.row_met_at.tolist(),
             "imbalance": self.imbalance.tolist(),
             "n_events": self.n_events,
             "pf_met_at": self.pf_met_at,
         }
 
     def restore(self, state: dict[str, Any]) -> None:
-        for name in ("visits", "gaussian_met_at", "imbalance"):
-            value = np.array(state[name], dtype=np.int64)
+        """From `state()`. A checkpoint from before rule 1 per row lacks its events: a row that had its
+        visits then is marked met at the checkpoint's last event, the latest it can have been."""
+        n_events = int(state["n_events"])
+        visits = np.array(state["visits"], dtype=np.int64)
+        late = np.where(visits >= self.row_required, n_events, 0)
+        for name in ("visits", "gaussian_met_at", "row_met_at", "imbalance"):
+            value = np.array(state.get(name, late), dtype=np.int64)
             if value.shape != (self.plant.n_states,):
                 raise InputError(f"checkpoint: {name} has shape {value.shape}, plant needs ({self.plant.n_states},)")
             setattr(self, name, value)
-        self.n_events = int(state["n_events"])
+        self.n_events = n_events
         self.pf_met_at = int(state["pf_met_at"])
 
 
-def stopping_report(monitor: StoppingMonitor, pi_tilde_hat: np.ndarray) -> dict[str, Any]:
-    """Both rules, per state and overall, as `lmid identify --json` and the status key publish them."""
+def stopping_report(
+    monitor: StoppingMonitor, pi_tilde_hat: np.ndarray, counts: np.ndarray | None = None
+) -> dict[str, Any]:
+    """Both rules, per state and overall, as `lmid identify --json` and the status key publish them.
+    `counts` (n×m) gives the observed transitions that decide which states recur (by default, those
+    of π̃̂ > 0)."""
     plant, config = monitor.plant, monitor.config
     visited = monitor.visits > 0
     plugin = plugin_bounds(pi_tilde_hat, config)
+    seen = pi_tilde_hat * visited[:, None] if counts is None else counts
+    recurrent = recurrent_states(plant, seen)
     per_state = [
         {
             "state": name,
@@ -167,15 +217,26 @@ def stopping_report(monitor: StoppingMonitor, pi_tilde_hat: np.ndarray) -> dict[
         }
         for i, name in enumerate(plant.state_names)
     ]
-    met = monitor.gaussian_met_at[visited]
+    rows = [
+        {
+            "state": name,
+            "events": int(plant.defined[i].sum()),
+            "required": int(monitor.row_required[i]),
+            "met_at": int(monitor.row_met_at[i]) or None,
+        }
+        for i, name in enumerate(plant.state_names)
+    ]
+    names = np.array(plant.state_names)
     return {
         "gaussian": {
             "epsilon": config.epsilon,
             "lambda": config.lam,
             "n_required": monitor.n_required,
             "per_state": per_state,
-            "met_at": int(met.max()) if met.size and (met > 0).all() else None,
-            "never_visited": [n for n, v in zip(plant.state_names, visited, strict=True) if not v],
+            **_overall(monitor.gaussian_met_at, recurrent, names),
+            "transient": names[visited & ~recurrent].tolist(),
+            "never_visited": names[~visited].tolist(),
+            "row": {"per_state": rows, **_overall(monitor.row_met_at, recurrent, names)},
         },
         "perron_frobenius": {
             "eta": config.eta,
@@ -184,3 +245,10 @@ def stopping_report(monitor: StoppingMonitor, pi_tilde_hat: np.ndarray) -> dict[
             "residual": monitor.pf_residual,
         },
     }
+
+
+def _overall(met_at: np.ndarray, recurrent: np.ndarray, names: np.ndarray) -> dict[str, Any]:
+    """Met overall (the latest event of the recurrent states', once all are met), and those still short."""
+    waiting = recurrent & (met_at == 0)
+    done = recurrent.any() and not waiting.any()
+    return {"met_at": int(met_at[recurrent].max()) if done else None, "waiting": names[waiting].tolist()}

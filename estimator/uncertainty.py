@@ -45,19 +45,23 @@ def pi_tilde_intervals(
     plant: Plant, mean_pi_tilde: np.ndarray, concentration: np.ndarray, level: float, observed: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per-element Jeffreys intervals on π̃ from the row summaries; `observed` (n×m) marks the events
-    seen at least once (default: every one with p̂ > 0)."""
+    seen at least once (default: every one with p̂ > 0). An event never seen has lower end 0, an
+    event that is the only one seen in its row upper end 1 − θ, and a row's only event is exact."""
     scale = (1.0 - plant.theta)[:, None]
     rows, cols = np.nonzero(plant.defined)  # only defined elements: the inverse Beta is the costly part
     p = np.clip(mean_pi_tilde[rows, cols] / scale[rows, 0], 0.0, 1.0)
     visits = np.maximum(concentration[rows] - PRIOR * plant.defined.sum(axis=1)[rows], 0.0)
     x = p * visits
     a, b = x + PRIOR, visits - x + PRIOR
-    seen = (p > 0) if observed is None else np.asarray(observed)[rows, cols]
-    known = plant.defined.sum(axis=1)[rows] == 1  # a row's only event: π̃ = 1 − θ exactly
-    seen, p = seen | known, np.where(known, 1.0, p)
+    seen = np.where(plant.defined, mean_pi_tilde > 0, False) if observed is None else np.asarray(observed, dtype=bool)
+    seen = seen & plant.defined
+    alone = seen[rows, cols] & (seen.sum(axis=1)[rows] == 1)  # the only event seen at its state
+    only = plant.defined.sum(axis=1)[rows] == 1
+    lower = np.where(seen[rows, cols], betaincinv(a, b, (1 - level) / 2), 0.0)
+    upper = np.where(alone, 1.0, betaincinv(a, b, (1 + level) / 2))
     lo, hi = np.zeros(plant.delta.shape), np.zeros(plant.delta.shape)
-    lo[rows, cols] = np.where(known, 1.0, np.where(seen, betaincinv(a, b, (1 - level) / 2), 0.0)) * scale[rows, 0]
-    hi[rows, cols] = np.where(p < 1.0, betaincinv(a, b, (1 + level) / 2), 1.0) * scale[rows, 0]
+    lo[rows, cols] = np.where(only, 1.0, lower) * scale[rows, 0]
+    hi[rows, cols] = np.where(only, 1.0, upper) * scale[rows, 0]
     return lo, hi
 
 
