@@ -1,18 +1,24 @@
-"""Drift detection per state: an exact two-sample test of the last `window` visits against the visits before them.
+"""Drift detection per state: exact two-sample tests of the row's recent visits against the visits before them.
 
-For each state we keep the counts of its last `window` visits (the window) and of every visit before
-them since the row's last alarm (the reference). Every `check_every` visits the two are compared, one
-event at a time: given how often event e occurred in both together (C_e), the number in the window
-is hypergeometric under "no drift", since then every split of the pooled visits into a window and a
-reference is equally likely. Its two-sided exact p-value is compared with `alpha / k` (Bonferroni
-over the k events the row has seen; a row of two events has one comparison, its two counts being
-complementary). So the false-alarm probability of every test is at most `alpha`, whatever the sizes
-of the window and the reference: nothing treats the estimated reference row as exact, as the χ² test
-of the window against the reference's frequencies did (it fired 3.4 times too often, 16 times with a
-reference of 300–599 visits). The exact tails are computed only for tests whose normal approximation
-comes near a rejection: |z| within `SCREEN_MARGIN` of the normal quantile of the threshold (on 20 000
-random tables, no exact p-value below 10⁻² came with a z that low). The screen can only drop alarms,
-never add one, so the bound holds whatever it does.
+For each state we keep its visits since its last alarm (its segment), in chunks of `check_every`.
+Every `check_every` visits, a ladder of windows, the last 300, 600 and 1200 visits (`window` ·
+2^k for `scales` rungs), is compared with the segment's visits before each window (its
+reference), one event at a time: given how often event e occurred in both together (C_e), the
+number in the window is hypergeometric under "no drift", since then every split of the pooled
+visits into a window and a reference is equally likely. Its two-sided exact p-value is compared
+with alpha / (scales · k) (Bonferroni over the windows and over the k events the row has seen; a
+row of two events makes one comparison per window, its two counts being complementary). So the
+false-alarm probability of every test, the whole ladder, is at most `alpha`, whatever the sizes
+of the windows and references: nothing treats the estimated reference row as exact, as the χ²
+test of one window against the reference's frequencies did (it fired 3.4 times too often, 16
+times with a reference of 300–599 visits). The short window sees a large change soon; the long
+ones a small persistent one (a window of 300 could tell 0.63 from 0.74 only half the time). A
+window is tested once its reference is as large as itself.
+
+The exact tails are computed only for tests whose normal approximation comes near a rejection:
+|z| within `SCREEN_MARGIN` of the normal quantile of the threshold (on 20 000 random tables, no
+exact p-value below a threshold of 10⁻⁵ to 0.017 came with a z that low). The screen can only drop alarms, never add one,
+so the bound holds whatever it does.
 
 After an alarm the row starts again from nothing: the window that fired is neither the new
 reference (it was selected for being extreme, and would make the next test too eager) nor part of
@@ -52,36 +58,39 @@ class Alarm:
 
 
 class DriftDetector:
-    """The window moves in chunks of `check_every` visits, the spacing of the tests: a visit only
-    joins its state's open chunk, and a full chunk enters the window, pushing the oldest one into
-    the reference. At every test this is exactly the last `window` visits, and `observe_many`, the
-    estimator's hot path, does Python work per state and per chunk, not per event (the counts are
-    plain Python lists: a numpy element update costs more than the arithmetic it does)."""
+    """A segment moves in chunks of `check_every` visits, the spacing of the tests: a visit only joins
+    its state's open chunk, and a full chunk enters every window, leaving the windows it is now too
+    old for. At every test each window is exactly the last `window`·2^k visits, and `observe_many`,
+    the estimator's hot path, does Python work per state and per chunk, not per event (the counts
+    are plain Python lists: a numpy element update costs more than the arithmetic it does)."""
 
-    def __init__(self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = 25) -> None:
+    def __init__(
+        self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = 25, scales: int = 3
+    ) -> None:
         if window <= 0 or check_every <= 0 or window % check_every:
             raise InputError(f"drift window {window} must be a positive multiple of check_every {check_every}")
-        if not 0.0 < alpha <= 1e-2:
-            raise InputError(f"drift alpha must lie in (0, 0.01], got {alpha}")
+        if not 0.0 < alpha <= 0.05 or scales < 1:
+            raise InputError(f"drift alpha must lie in (0, 0.05] and scales be at least 1, got {alpha}, {scales}")
         self.plant, self.window, self.alpha, self.check_every = plant, window, alpha, check_every
+        self.sizes = [window << k for k in range(scales)]  # the ladder of windows, in visits
         n, m = plant.delta.shape
         self.open_chunks: list[list[int]] = [[] for _ in range(n)]  # each state's visits since its last test
-        self.chunks = [deque[list[int]]() for _ in range(n)]  # per-event counts of the window's chunks
-        self.window_rows = [[0] * m for _ in range(n)]
-        self.reference_rows = [[0] * m for _ in range(n)]
-        self.reference_totals = [0] * n
+        self.chunks = [deque[list[int]]() for _ in range(n)]  # per-event counts of the longest window's chunks
+        self.windows = [[[0] * m for _ in self.sizes] for _ in range(n)]  # per state, per rung
+        self.totals = [[0] * m for _ in range(n)]  # per state, its segment's counts in closed chunks
+        self.visits = [0] * n  # per state, its segment's visits in closed chunks
         self.segments = [1] * n
         self.restarted: set[int] = set()  # rows whose segment began since the last `evidence` call
         self.segment_start = np.zeros((n, m), dtype=np.int64)  # their counts where the segment began
         self.support = [np.flatnonzero(row).tolist() for row in plant.defined]
         most = max(map(len, self.support), default=0)
-        self.screens = {k: _screen(alpha, k) for k in range(2, most + 1)}  # per number k of events seen
+        self.screens = {k: _screen(alpha / scales, k) for k in range(2, most + 1)}  # per number k of events seen
         self.seen = 0
-        self.tests = 0  # tests made, over every state: the false-alarm rate's denominator
+        self.tests = 0  # tests made (a ladder at a time), over every state: the false-alarm rate's denominator
 
     def window_counts(self, state: int) -> np.ndarray:
         """The counts of the state's last `window` visits up to its latest test, per event."""
-        return np.array(self.window_rows[state], dtype=float)
+        return np.array(self.windows[state][0], dtype=float)
 
     def evidence(self, counts: np.ndarray) -> np.ndarray:
         """The counts of each row's current segment (n×m), from its uncensored counts so far (n×m)."""
@@ -131,51 +140,69 @@ class DriftDetector:
         return alarms
 
     def _close_chunk(self, state: int, chunk: list[int], seen: int) -> Alarm | None:
-        """Slide the state's window by one chunk, then test it (`seen`: events observed so far)."""
+        """Add one chunk to the state's segment and windows, then test them (`seen`: events observed so far)."""
         support = self.support[state]
         counts = [chunk.count(j) for j in support]  # per defined event: only those can occur
-        window, chunks = self.window_rows[state], self.chunks[state]
+        chunks, total = self.chunks[state], self.totals[state]
         chunks.append(counts)
         for j, c in zip(support, counts, strict=True):
-            window[j] += c
-        if len(chunks) * self.check_every > self.window:
-            reference = self.reference_rows[state]
-            for j, c in zip(support, chunks.popleft(), strict=True):
-                window[j] -= c
-                reference[j] += c
-            self.reference_totals[state] += self.check_every
-        if len(chunks) * self.check_every < self.window or self.reference_totals[state] < self.window:
+            total[j] += c
+        for size, window in zip(self.sizes, self.windows[state], strict=True):
+            for j, c in zip(support, counts, strict=True):
+                window[j] += c
+            span = size // self.check_every
+            if len(chunks) > span:  # the chunk that has just become too old for this window
+                for j, c in zip(support, chunks[-span - 1], strict=True):
+                    window[j] -= c
+        if len(chunks) > self.sizes[-1] // self.check_every:
+            chunks.popleft()
+        self.visits[state] += self.check_every
+        if self.visits[state] < 2 * self.window:
             return None
         self.tests += 1
-        p_value, threshold = self._test(state)
+        p_value, threshold, rung = self._test(state)
         if p_value > threshold:
             return None
-        fired = tuple(window)
-        self.window_rows[state] = [0] * self.plant.n_events  # start again from nothing
-        self.reference_rows[state] = [0] * self.plant.n_events
-        self.reference_totals[state] = 0
-        chunks.clear()
-        self.segments[state] += 1
-        self.restarted.add(state)
+        fired = tuple(self.windows[state][rung])
+        self._start_again(state)
         return Alarm(state, seen, p_value, threshold, fired)
 
-    def _test(self, state: int) -> tuple[float, float]:
-        """(the smallest two-sided exact p-value over the row's events, the Bonferroni threshold); plain
-        floats for the screen, which most tests stop at (a row has a few events)."""
-        window, reference = self.window_rows[state], self.reference_rows[state]
-        pairs = [(window[j], window[j] + reference[j]) for j in self.support[state] if window[j] + reference[j]]
-        k = len(pairs)
+    def _start_again(self, state: int) -> None:
+        """A new segment: nothing kept of the old one."""
+        m = self.plant.n_events
+        self.windows[state] = [[0] * m for _ in self.sizes]
+        self.totals[state] = [0] * m
+        self.visits[state] = 0
+        self.chunks[state].clear()
+        self.segments[state] += 1
+        self.restarted.add(state)
+
+    def _test(self, state: int) -> tuple[float, float, int]:
+        """(the smallest two-sided exact p-value over the ladder's windows and the row's events, the
+        Bonferroni threshold, the rung where it is). Plain floats for the screen, which most tests
+        stop at (a row has a few events)."""
+        total, support = self.totals[state], self.support[state]
+        seen = [j for j in support if total[j]]
+        k = len(seen)
         if k < 2:
-            return 1.0, 0.0
+            return 1.0, 0.0, 0
         threshold, screen = self.screens[k]
-        drawn, total = float(self.window), float(self.window + self.reference_totals[state])
-        spread = drawn * (total - drawn) / (total - 1.0)
-        if all(
-            abs(w - drawn * c / total) < screen * math.sqrt(spread * c / total * (1.0 - c / total)) for w, c in pairs
-        ):
-            return 1.0, threshold
-        observed, successes = (np.array(column, dtype=float) for column in zip(*pairs, strict=True))
-        return float(hypergeometric_two_sided(observed, successes, drawn, total).min()), threshold
+        pooled = float(self.visits[state])
+        best, rung = 1.0, 0
+        for index, (size, window) in enumerate(zip(self.sizes, self.windows[state], strict=True)):
+            drawn = float(size)
+            if pooled < 2.0 * drawn:  # a window is tested once its reference is as large as itself
+                break
+            spread = drawn * (pooled - drawn) / (pooled - 1.0)
+            shares = [(window[j], total[j] / pooled) for j in seen]
+            if all(abs(w - drawn * c) < screen * math.sqrt(spread * c * (1.0 - c)) for w, c in shares):
+                continue
+            observed = np.array([window[j] for j in seen], dtype=float)
+            successes = np.array([total[j] for j in seen], dtype=float)
+            p_value = float(hypergeometric_two_sided(observed, successes, drawn, pooled).min())
+            if p_value < best:
+                best, rung = p_value, index
+        return best, threshold, rung
 
 
 def _screen(alpha: float, k: int) -> tuple[float, float]:

@@ -201,18 +201,30 @@ class Forgetting(Mode):
 
 
 class ParticleSmoother(Mode):
+    """The particles' arrays hold each row's defined events only, in `width` slots (its events in
+    order, then padding that stays 0), so a row's work is over its few events, not all m."""
+
     name = "pf"
 
     def __init__(self, plant: Plant) -> None:
         super().__init__(plant)
-        n, m = plant.delta.shape
+        n = plant.n_states
+        self.width = max(int(plant.defined.sum(axis=1).max(initial=0)), 1)
+        self.slots = np.zeros((n, self.width), dtype=np.int64)  # slot → event index, per row
+        self.used = np.zeros((n, self.width), dtype=bool)
+        self.slot_of = np.full(plant.delta.shape, -1, dtype=np.int64)  # event index → slot, per row
+        for i in range(n):
+            events = np.flatnonzero(plant.defined[i])
+            self.slots[i, : len(events)], self.used[i, : len(events)] = events, True
+            self.slot_of[i, events] = np.arange(len(events))
+        self.slot_prior = np.where(self.used, np.take_along_axis(self.prior, self.slots, axis=1), 0.0)
         self.level_rates = np.array(LEVEL_RATES)
         self.trend_rates = np.array(TREND_RATES)
         self.rates = np.concatenate([self.level_rates, self.trend_rates])
-        self.alpha = np.tile(self.prior[None], (len(LEVEL_RATES), 1, 1))  # level particles: Dirichlet α
+        self.alpha = np.tile(self.slot_prior[None], (len(LEVEL_RATES), 1, 1))  # level particles: Dirichlet α
         self.moments = np.zeros((len(TREND_RATES), n, 3))  # trend particles: Σw, Σw·age, Σw·age²
-        self.y0 = np.zeros((len(TREND_RATES), n, m))  # Σw·y
-        self.y1 = np.zeros((len(TREND_RATES), n, m))  # Σw·age·y
+        self.y0 = np.zeros((len(TREND_RATES), n, self.width))  # Σw·y
+        self.y1 = np.zeros((len(TREND_RATES), n, self.width))  # Σw·age·y
         self.log_weights = np.zeros((len(self.rates), n))
         self.reach = np.zeros((n, len(self.rates)))  # per row and particle, Σ_t c_t: its weights on the visits
         self.overlap = np.zeros((n, len(self.rates), len(self.rates)))  # per row and pair, Σ_t c_kt c_lt
@@ -221,8 +233,8 @@ class ParticleSmoother(Mode):
         self._every: tuple[np.ndarray, np.ndarray] | None = None
 
     def _particle_rows(self, states: np.ndarray | slice) -> np.ndarray:
-        """Each particle's predictive rows for some states (k × r × m), floored over defined events."""
-        defined = self.plant.defined[states]
+        """Each particle's predictive rows for some states (k × r × width), floored over defined events."""
+        defined = self.used[states]
         a = self.alpha[:, states]
         level = a / np.maximum(a.sum(axis=-1, keepdims=True), 1e-300)
         s0, s1, s2 = (self.moments[:, states, j][..., None] for j in range(3))
@@ -234,7 +246,7 @@ class ParticleSmoother(Mode):
         slope = (s0 * y1 - s1 * y0) / det  # its change per visit into the past
         line = np.clip(now - slope, 0.0, None) * defined  # one visit ahead
         line /= np.maximum(line.sum(axis=-1, keepdims=True), 1e-300)
-        smoothed = y0 + self.prior[states]
+        smoothed = y0 + self.slot_prior[states]
         mean = smoothed / np.maximum(smoothed.sum(axis=-1, keepdims=True), 1e-300)  # the discounted level
         # positive-part James-Stein: keep the slope in proportion to how far it stands above its noise
         noise = (mean * (1.0 - mean) * defined).sum(axis=-1, keepdims=True) * s0 / det  # Σ var(slope), about
@@ -245,6 +257,13 @@ class ParticleSmoother(Mode):
         events = np.maximum(defined.sum(axis=-1, keepdims=True), 1)
         return (1.0 - FLOOR) * rows + FLOOR * defined / events
 
+    def _full(self, slotted: np.ndarray) -> np.ndarray:
+        """(..., n, width) → (..., n, m): slots back to their events, 0 off δ."""
+        rows, slots = np.nonzero(self.used)
+        full = np.zeros((*slotted.shape[:-1], self.plant.n_events))
+        full[..., rows, self.slots[rows, slots]] = slotted[..., rows, slots]
+        return full
+
     def _weights(self, states: np.ndarray | slice) -> np.ndarray:
         log_w = self.log_weights[:, states]
         w = np.exp(log_w - log_w.max(axis=0))
@@ -252,7 +271,10 @@ class ParticleSmoother(Mode):
 
     def predictive(self, state: int) -> np.ndarray:
         rows = np.array([state])
-        return (self._weights(rows)[..., None] * self._particle_rows(rows)).sum(axis=0)[0]
+        slotted = (self._weights(rows)[..., None] * self._particle_rows(rows)).sum(axis=0)[0]
+        full = np.zeros(self.plant.n_events)
+        full[self.slots[state][self.used[state]]] = slotted[self.used[state]]
+        return full
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
         self._step(np.array([state]), np.array([event]), None if enabled is None else enabled[None])
@@ -264,22 +286,25 @@ class ParticleSmoother(Mode):
     def _step(self, rows: np.ndarray, events: np.ndarray, enabled: np.ndarray | None) -> None:
         """One visit to each of `rows` (distinct states, so every row's update is independent)."""
         self._every = None
-        defined = self.plant.defined[rows]
-        allowed = defined if enabled is None else defined & enabled
+        defined = self.used[rows]
+        slot = self.slot_of[rows, events]
+        allowed = defined if enabled is None else defined & np.take_along_axis(enabled, self.slots[rows], axis=1)
         free = ~(defined & ~allowed).any(axis=1)  # rows seen with nothing disabled
         particle_rows = self._particle_rows(rows)
         along = np.arange(len(rows))
-        likelihood = particle_rows[:, along, events] / (particle_rows * allowed).sum(axis=-1)
+        likelihood = particle_rows[:, along, slot] / (particle_rows * allowed).sum(axis=-1)
         log_w = SWITCH * self.log_weights[:, rows] + np.log(likelihood)
         self.log_weights[:, rows] = log_w - log_w.max(axis=0)
-        forget_and_add(self.alpha, rows, events, self.level_rates, self.prior, self.plant.defined, enabled)
+        forget_and_add(
+            self.alpha, rows, slot, self.level_rates, self.slot_prior, self.used, None if enabled is None else allowed
+        )
         takes = np.ones((len(rows), len(self.rates)), dtype=bool)  # which particles take the visit
         takes[:, len(LEVEL_RATES) :] = free[:, None]  # the lines wait for visits that say how all the mass splits
         factor = np.where(takes, self.rates, 1.0)
         self.reach[rows] = factor * self.reach[rows] + takes
         both = takes[:, :, None] & takes[:, None, :]
         self.overlap[rows] = factor[:, :, None] * factor[:, None, :] * self.overlap[rows] + both
-        rows, events = rows[free], events[free]
+        rows, events, slot = rows[free], events[free], slot[free]
         if not len(rows):
             return
         lam = self.trend_rates[:, None]
@@ -287,7 +312,7 @@ class ParticleSmoother(Mode):
         self.moments[:, rows] = np.stack([lam * s0 + 1.0, lam * (s1 + s0), lam * (s2 + 2.0 * s1 + s0)], axis=-1)
         self.y1[:, rows] = lam[..., None] * (self.y1[:, rows] + self.y0[:, rows])
         self.y0[:, rows] = lam[..., None] * self.y0[:, rows]
-        self.y0[:, rows, events] += 1.0
+        self.y0[:, rows, slot] += 1.0
         for state, event in zip(rows.tolist(), events.tolist(), strict=True):
             alarm = self.detector.observe(state, event)
             if alarm is not None:  # levels restart; a line through a ramp stays
@@ -296,7 +321,7 @@ class ParticleSmoother(Mode):
     def _restart(self, state: int, window: np.ndarray) -> None:
         """The row's level particles start again from the prior plus the alarm's window, all weights equal."""
         levels = len(LEVEL_RATES)
-        self.alpha[:, state] = self.prior[state] + window
+        self.alpha[:, state] = self.slot_prior[state] + np.where(self.used[state], window[self.slots[state]], 0.0)
         self.log_weights[:, state] = 0.0
         visits = window.sum()
         self.reach[state, :levels] = visits
@@ -307,21 +332,21 @@ class ParticleSmoother(Mode):
         self.restarts += 1
 
     def _every_row(self) -> tuple[np.ndarray, np.ndarray]:
-        """Weights (k × n) and rows (k × n × m) of every state; kept until the next visit, since a
-        publication asks for them twice (the estimate, then its concentration)."""
+        """Weights (k × n) and slotted rows (k × n × width) of every state; kept until the next visit,
+        since a publication asks for them twice (the estimate, then its concentration)."""
         if self._every is None:
             self._every = self._weights(slice(None)), self._particle_rows(slice(None))
         return self._every
 
     def p_hat(self) -> np.ndarray:
-        return np.einsum("kn,knm->nm", *self._every_row())
+        return self._full(np.einsum("kn,knm->nm", *self._every_row()))
 
     def alphas(self) -> tuple[np.ndarray, np.ndarray]:
         """Level particles as they are; a trend particle as a Dirichlet on its line with Σα = Σw / 4 (a
         line's end point rests on about a quarter of the data its weights span)."""
         weights, rows = self._every_row()
         trend_total = np.maximum(self.moments[:, :, 0] / 4.0, self.prior.sum(axis=1))[..., None]
-        return weights, np.concatenate([self.alpha, rows[len(LEVEL_RATES) :] * trend_total])
+        return weights, self._full(np.concatenate([self.alpha, rows[len(LEVEL_RATES) :] * trend_total]))
 
     def concentration(self) -> np.ndarray:
         """The effective visits of the mixture, plus α₀. Its variance is, by the law of total variance,
@@ -335,7 +360,7 @@ class ParticleSmoother(Mode):
         within = np.einsum("nk,nl,nkl->n", scaled, scaled, self.overlap)
         mean = np.einsum("kn,knm->nm", weights, rows)
         spread = np.einsum("kn,knm->n", weights, (rows - mean[None]) ** 2)
-        binomial = (mean * (1.0 - mean) * self.plant.defined).sum(axis=1)
+        binomial = (mean * (1.0 - mean) * self.used).sum(axis=1)
         share = within + np.divide(spread, binomial, out=np.zeros(len(prior)), where=binomial > 0)
         return np.divide(1.0, share, out=np.zeros(len(prior)), where=within > 0) + prior
 

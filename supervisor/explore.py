@@ -14,12 +14,13 @@ Which state, and when:
   within `budget` of all the events seen; and at most one probe opportunity comes every
   `probe_events` events;
 - the **choice**: at an opportunity, the probability that each disable is wrong, P(μ*_j ≥ 0),
-  is estimated from `draws` draws of the posterior the decisions rest on: per row, the Jeffreys
-  Dirichlet of the estimator's evidence (its uncensored visits since the row's last drift alarm),
-  with the counts of a row last seen `age` events ago weighed down by exp(−age / memory_events)
-  (stabilised forgetting in time, where the forgetting mode forgets per visit). The disabled
-  state most likely wrong is probed with that probability; so a fresh, sure disable is almost
-  never probed, and a stale one more and more often.
+  is estimated from `draws` draws of a posterior that forgets in time: per row, the Jeffreys
+  Dirichlet of the estimator's evidence (its uncensored visits), every count weighed down by
+  exp(−age / memory_events), its age in events (stabilised forgetting in time, where the
+  forgetting mode forgets per visit). A row the policy froze thus drifts back to the prior, and
+  the visits a probe brings count in full. The disabled state most likely wrong is probed with
+  that probability: a fresh, sure disable is almost never probed, a stale one more and more often,
+  and one whose probe disagreed with it again soon.
 Seeded: the draws and the coin come from the `Generator` it is given.
 """
 
@@ -70,25 +71,28 @@ class Explorer:
         self.spent = 0  # events spent probing
         self.probe: Probe | None = None
         self.next_opportunity = 0
-        self.last_seen = np.zeros(plant.n_states, dtype=np.int64)  # event count of each row's last uncensored visit
-        self.seen_visits = np.zeros(plant.n_states)
+        self.memory = np.zeros(plant.delta.shape)  # the evidence, forgotten in time
+        self.evidence = np.zeros(plant.delta.shape)  # as last seen
         self.last_events = 0
         self.probes = 0
 
     def step(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> np.ndarray:
         """The n×m events to enable for a probe now (all False: none), from the decided policy and the
-        estimator's evidence (n×m counts)."""
+        estimator's evidence (n×m counts of uncensored visits; a row whose counts fall began a segment)."""
         evidence = np.asarray(evidence, dtype=float)
-        visits = evidence.sum(axis=1)
-        self.last_seen[visits != self.seen_visits], self.seen_visits = n_events, visits
+        restarted = (evidence < self.evidence).any(axis=1, keepdims=True)
+        fresh = np.where(restarted, evidence, evidence - self.evidence)
+        elapsed = max(n_events - self.last_events, 0)
+        self.memory = self.memory * np.exp(-elapsed / self.config.memory_events) + fresh
+        self.evidence = evidence
         if self.probe is not None:
-            self.spent += max(n_events - self.last_events, 0)
+            self.spent += elapsed
         self.last_events = n_events
         probe = self.probe
         if probe is not None and (n_events >= probe.until or not (disabled & probe.pairs).any()):
             self.probe = probe = None
         if probe is None and disabled.any() and self._opportunity(n_events):
-            probe = self.probe = self._choose(n_events, disabled, evidence)
+            probe = self.probe = self._choose(n_events, disabled)
         return np.zeros(disabled.shape, dtype=bool) if probe is None else disabled & probe.pairs
 
     def _opportunity(self, n_events: int) -> bool:
@@ -98,9 +102,9 @@ class Explorer:
         self.next_opportunity = n_events + self.config.probe_events
         return True
 
-    def _choose(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> Probe | None:
+    def _choose(self, n_events: int, disabled: np.ndarray) -> Probe | None:
         """The disabled state most likely wrong, probed with the probability that it is."""
-        wrong = self.wrong(n_events, disabled, evidence)
+        wrong = self.wrong(disabled)
         target = int(np.argmax(wrong))
         if self.rng.random() >= wrong[target]:
             return None
@@ -108,12 +112,11 @@ class Explorer:
         pairs = disabled & (self.targets == target) & self.plant.defined
         return Probe(target, n_events + self.config.probe_events, pairs)
 
-    def wrong(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> np.ndarray:
+    def wrong(self, disabled: np.ndarray) -> np.ndarray:
         """Per state, the posterior probability that μ*_j ≥ 0 although events into it are disabled (0 elsewhere)."""
         held = np.zeros(self.plant.n_states, dtype=bool)
         held[self.targets[disabled & self.plant.defined]] = True
-        keep = np.exp(-(n_events - self.last_seen) / self.config.memory_events)
-        alpha = keep[:, None] * evidence + PRIOR * self.plant.defined
+        alpha = self.memory + PRIOR * self.plant.defined
         total = alpha.sum(axis=1)
         mean = alpha / np.maximum(total, 1e-300)[:, None] * (1.0 - self.plant.theta)[:, None]
         draws = dirichlet_draws(self.plant, mean, total, self.rng, self.config.draws)

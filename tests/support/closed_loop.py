@@ -31,24 +31,28 @@ class Run:
     """One seed's closed loop."""
 
     changes: list[tuple[int, frozenset[tuple[str, str]]]] = field(default_factory=list)  # (event, set from then)
+    decided: list[tuple[int, frozenset[tuple[str, str]]]] = field(default_factory=list)  # the rule's, before probes
     chi: list[float] = field(default_factory=list)  # χ collected in each step of `every` events
     tests: int = 0
     alarms: int = 0
     probes: int = 0
 
-    def in_force(self, k: int) -> frozenset[tuple[str, str]]:
-        """The disabled set in force at event k."""
+    def in_force(self, k: int, decided: bool = False) -> frozenset[tuple[str, str]]:
+        """The disabled set in force at event k (the rule's decision, with `decided`)."""
         current: frozenset[tuple[str, str]] = frozenset()
-        for at, pairs in self.changes:
+        for at, pairs in self.decided if decided else self.changes:
             if at > k:
                 break
             current = pairs
         return current
 
-    def first(self, wanted: set[tuple[str, str]], since: int = 0, present: bool = True) -> int | None:
+    def first(
+        self, wanted: set[tuple[str, str]], since: int = 0, present: bool = True, decided: bool = False
+    ) -> int | None:
         """The first event ≥ `since` from which every pair of `wanted` is disabled (or, with
-        `present=False`, none of them is)."""
-        for at, pairs in [(since, self.in_force(since)), *[c for c in self.changes if c[0] > since]]:
+        `present=False`, none of them is), in force or (`decided`) as the rule decided it."""
+        changes = self.decided if decided else self.changes
+        for at, pairs in [(since, self.in_force(since, decided)), *[c for c in changes if c[0] > since]]:
             if (wanted <= pairs) if present else not (wanted & pairs):
                 return at
         return None
@@ -150,13 +154,20 @@ def closed_loop(
         if k + every < min_events:
             continue
         new = strategy.decide(k + every, detectors, uncensored, published)
+        decided = getattr(strategy, "decided", new)
         for s in np.flatnonzero((new != published).any(axis=(1, 2))):
             robots[s].set_enabled(~new[s])
-            rows, cols = np.nonzero(new[s])
-            pairs = frozenset((plant.state_names[i], plant.event_names[j]) for i, j in zip(rows, cols, strict=True))
-            runs[s].changes.append((k + every, pairs))
+            runs[s].changes.append((k + every, _pairs(plant, new[s])))
+        for s, run in enumerate(runs):
+            if run.in_force(k + every, decided=True) != (pairs := _pairs(plant, decided[s])):
+                run.decided.append((k + every, pairs))
         published = np.array(new, dtype=bool)
     probes = strategy.probes if isinstance(strategy, Anytime) else [0] * len(runs)
     for run, detector, n in zip(runs, detectors, probes, strict=True):
         run.tests, run.probes = detector.tests, n
     return runs
+
+
+def _pairs(plant: Plant, mask: np.ndarray) -> frozenset[tuple[str, str]]:
+    rows, cols = np.nonzero(mask)
+    return frozenset((plant.state_names[i], plant.event_names[j]) for i, j in zip(rows, cols, strict=True))

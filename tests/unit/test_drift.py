@@ -222,3 +222,67 @@ def test_the_confident_rule_waits_near_the_boundary_and_acts_when_sure(pioneer):
     many = np.full(pioneer.n_states, 5000.0)
     sure, p_negative = confident_policy(pioneer, far, dirichlet_draws(pioneer, far, many, rng, 64), none)
     assert sure.sum() == 4 and p_negative[pioneer.state_index["q16"]] > 0.95
+
+
+def split_plant():
+    """One state with four events: a, b enabled throughout; c and d controllable, disabled later."""
+    from protocol import Event, Plant, State
+
+    return Plant.build(
+        "split",
+        [State("x", 0.1)],
+        [Event("a", False), Event("b", False), Event("c", True), Event("d", True)],
+        "x",
+        [("x", "a", "x", 0.2), ("x", "b", "x", 0.35), ("x", "c", "x", 0.1), ("x", "d", "x", 0.3)],
+        theta=0.05,
+    )
+
+
+@pytest.mark.parametrize(("name", "visits", "tolerance"), [("forgetting", 20_000, 1e-9), ("pf", 3000, 0.02)])
+def test_forgetting_under_censoring_keeps_the_split_among_the_disabled_events(name, visits, tolerance):
+    """c and d are disabled after 3000 open-loop visits; censored visits say nothing about c:d, so their
+    ratio must stay what the open-loop visits said (in the forgetting mode it relaxed from 2.0 to 1.01,
+    the prior's, after 20 000). The pf keeps it in every level particle; its mixture moves a little,
+    as the enabled events reweigh the particles."""
+    plant = split_plant()
+    mode = make_mode(name, plant)
+    rng = np.random.default_rng(41)
+    p = plant.nominal_pi_tilde()[0] / 0.95
+    for e in rng.choice(4, size=3000, p=p).tolist():
+        mode.observe(0, e)
+    c, d = plant.event_index["c"], plant.event_index["d"]
+    before = mode.p_hat()[0, d] / mode.p_hat()[0, c]
+    enabled = np.array([True, True, False, False])
+    for e in rng.choice(2, size=visits, p=p[:2] / p[:2].sum()).tolist():
+        mode.observe(0, e, enabled)
+    after = mode.p_hat()[0]
+    assert after[d] / after[c] == pytest.approx(before, rel=tolerance)
+    assert after[c] + after[d] == pytest.approx(0.4 / 0.95, abs=0.08)  # and their share of the row, roughly
+
+
+class Recorded(DriftDetector):
+    """The detector, recording every test: (its segment's visits, whether it fired)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.record = []
+
+    def _test(self, state):
+        p_value, threshold, rung = super()._test(state)
+        self.record.append((self.visits[state], p_value <= threshold))
+        return p_value, threshold, rung
+
+
+def test_the_detector_is_calibrated_right_after_start_and_after_every_rearm(pioneer):
+    """At α = 0.05 and a window of 100 visits, so that re-arms are many: on a stationary plant the
+    first test of each segment (a fresh reference as small as the window, against a fresh window)
+    and every test on a small reference fire at most α of the time, as all tests do."""
+    alpha = 0.05
+    detector = Recorded(pioneer, window=100, alpha=alpha)
+    states, evs = events(pioneer, 1_000_000, seed=43)
+    detector.observe_many(states, evs)
+    record = np.array(detector.record)
+    first, small = record[:, 0] == 200, record[:, 0] < 400
+    assert first.sum() >= 300 and len(record) > 30_000
+    for tests in (first, small, np.ones(len(record), dtype=bool)):
+        assert record[tests, 1].mean() <= alpha

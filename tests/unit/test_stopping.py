@@ -10,6 +10,8 @@ from estimator.stopping import (
     conservative_bound,
     perron_frobenius_n_stop,
     plugin_bounds,
+    row_bounds,
+    stopping_report,
 )
 from protocol import Event, Plant, State
 from protocol.errors import InputError
@@ -115,3 +117,59 @@ def test_coverage_check_can_fail_with_too_few_visits():
     config = StoppingConfig(epsilon=0.05, lam=0.05)
     quarter = int(plugin_bounds(coverage_plant().nominal_pi_tilde(), config)[0]) // 4
     assert coverage(quarter, SEEDS)[0] < 0.95 - MONTE_CARLO_SLACK
+
+
+def row_coverage(plant, state, visits, config, seeds=5000):
+    """Fraction of `seeds` rows of `visits` draws of the state's nominal row whose every element is within ε at once."""
+    truth = plant.nominal_pi_tilde()[state]
+    defined = plant.defined[state]
+    p = truth[defined] / truth[defined].sum()
+    draws = np.random.default_rng(61).multinomial(visits, p, size=seeds)  # a state's visits are independent draws
+    estimate = draws / visits * (1 - plant.theta[state])
+    return (np.abs(estimate - truth[defined]) < config.epsilon).all(axis=1).mean()
+
+
+def test_rule_1_per_row_holds_for_every_element_at_once(pioneer):
+    """q1 has five events. At the per-element bound (385 visits) all five are within ε at once only
+    93.5 % of the time, less than 1 − λ; at the per-row bound they are, over 5000 seeds."""
+    config = StoppingConfig(epsilon=0.05, lam=0.05)
+    q1 = pioneer.state_index["q1"]
+    rows = row_bounds(pioneer, config)
+    assert rows[q1] > conservative_bound(config) == rows[pioneer.state_index["q16"]]  # two events: no more needed
+    slack = 3 * np.sqrt(0.05 * 0.95 / 5000)
+    assert row_coverage(pioneer, q1, rows[q1], config) >= 0.95 - slack
+    assert row_coverage(pioneer, q1, conservative_bound(config), config) < 0.95 - slack
+
+
+def test_overall_rule_1_is_over_the_recurrent_states_and_lists_the_transient_apart(pioneer, rng):
+    config = StoppingConfig()
+    states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), rng).run(60_000)
+    monitor = StoppingMonitor(pioneer, config)
+    monitor.observe(states, events)
+    counts = np.zeros(pioneer.delta.shape, dtype=np.int64)
+    np.add.at(counts, (states, events), 1)
+    report = stopping_report(monitor, counts / np.maximum(counts.sum(axis=1, keepdims=True), 1) * 0.95, counts)
+    gaussian = report["gaussian"]
+    assert gaussian["transient"] == ["q0"] and gaussian["never_visited"] == ["q13"]
+    recurrent = [s for s in pioneer.state_names if s not in ("q0", "q13")]
+    met = [row["met_at"] for row in gaussian["per_state"] if row["state"] in recurrent]
+    if all(met):
+        assert gaussian["met_at"] == max(met) and gaussian["waiting"] == []
+    else:
+        assert gaussian["met_at"] is None and gaussian["waiting"]
+    row_met = [row["met_at"] for row in gaussian["row"]["per_state"] if row["state"] in recurrent]
+    assert gaussian["row"]["met_at"] == (max(row_met) if all(row_met) else None)
+    assert gaussian["row"]["met_at"] is None or gaussian["row"]["met_at"] >= (gaussian["met_at"] or 0)
+
+
+def test_a_checkpoint_without_row_progress_restores_conservatively(pioneer, rng):
+    config = StoppingConfig()
+    states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), rng).run(20_000)
+    monitor = StoppingMonitor(pioneer, config)
+    monitor.observe(states, events)
+    old = {k: v for k, v in monitor.state().items() if k != "row_met_at"}
+    again = StoppingMonitor(pioneer, config)
+    again.restore(old)
+    reached = monitor.visits >= monitor.row_required
+    assert (again.row_met_at[reached] == 20_000).all() and (again.row_met_at[~reached] == 0).all()
+    assert (monitor.row_met_at[reached] <= 20_000).all()

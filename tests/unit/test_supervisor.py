@@ -93,3 +93,79 @@ def test_large_sparse_plant_terminates_with_a_fixed_point(rng):
     expected = plant.defined & plant.controllable[None, :] & (policy.mu[targets] < -1e-8)
     np.testing.assert_array_equal(policy.disabled, expected)
     assert (policy.mu >= policy.mu_open - 1e-9).all()
+
+
+# --- the supervisor as a service: its rules, named in every policy message ---------------------------
+
+
+def columns_of(states, events, policy=0, start=1):
+    from protocol.event_columns import EventColumns
+
+    n = len(states)
+    return EventColumns(np.arange(start, start + n), np.asarray(states), np.asarray(events), np.full(n, policy))
+
+
+def drifted_plant_events(plant, n, self_loop=0.70, seed=5):
+    from robot_sim import MarkovRobot
+
+    pi = plant.nominal_pi_tilde().copy()
+    q16 = plant.state_index["q16"]
+    pi[q16, plant.event_index["X"]], pi[q16, plant.event_index["s"]] = self_loop, 0.95 - self_loop
+    return MarkovRobot(plant, pi, np.random.default_rng(seed)).run(n)
+
+
+def test_the_anytime_rule_acts_on_evidence_and_says_so(pioneer):
+    from estimator.service import EstimatorCore
+    from supervisor.service import SupervisorCore
+
+    estimator, supervisor = EstimatorCore(pioneer), SupervisorCore(pioneer)
+    states, events = drifted_plant_events(pioneer, 150_000)
+    estimator.ingest_columns("r1", columns_of(states[:5000], events[:5000]))
+    early = supervisor.on_estimate(estimator.messages("r1", 1, 0.0)["pi_tilde"], 0.0)
+    assert early["disabled"] == [] and early["rule"] == "anytime" and early["confidence"] == 0.99
+    assert early["unidentified"] == "worst_case" and early["exploring"] == []
+    estimate = estimator.messages("r1", 2, 1.0)["pi_tilde"]
+    assert synthesize(pioneer, np.array(estimate["pi_tilde"])).disabled.any()  # the point estimate would act
+    estimator.ingest_columns("r1", columns_of(states[5000:], events[5000:], start=5001))
+    late = supervisor.on_estimate(estimator.messages("r1", 3, 2.0)["pi_tilde"], 2.0)
+    assert sorted(map(tuple, late["disabled"])) == [("q14", "i"), ("q17", "i"), ("q2", "i"), ("q3", "i")]
+    assert late["version"] == 2 and late["rule"] == "anytime"
+
+
+def test_an_estimate_without_evidence_is_acted_on_as_a_point_estimate_and_says_so(pioneer):
+    from supervisor.service import SupervisorCore
+
+    estimate = {
+        "robot": "r1",
+        "seq": 1,
+        "t": 0.0,
+        "theta": [0.05] * 17,
+        "states": list(pioneer.state_names),
+        "events": list(pioneer.event_names),
+        "pi_tilde": pioneer.nominal_pi_tilde().tolist(),
+        "counts": [[0] * 22] * 17,
+        "n_events": 5000,
+    }
+    policy = SupervisorCore(pioneer).on_estimate(estimate, 0.0)
+    assert (
+        policy["rule"] == "point_estimate" and policy["unidentified"] == "nominal_prior" and policy["confidence"] == 0
+    )
+
+
+def test_bad_evidence_is_refused_with_a_reason(pioneer):
+    from protocol.errors import InputError
+    from supervisor.service import SupervisorCore
+
+    estimate = {
+        "robot": "r1",
+        "seq": 1,
+        "t": 0.0,
+        "states": list(pioneer.state_names),
+        "events": list(pioneer.event_names),
+        "pi_tilde": pioneer.nominal_pi_tilde().tolist(),
+        "n_events": 5000,
+        "evidence": [[1] * 22] * 17,  # counts off the plant's transitions
+        "segments": [1] * 17,
+    }
+    with pytest.raises(InputError, match="bad_field"):
+        SupervisorCore(pioneer).on_estimate(estimate, 0.0)
