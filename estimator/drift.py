@@ -17,8 +17,8 @@ window is tested once its reference is as large as itself.
 
 The exact tails are computed only for tests whose normal approximation comes near a rejection:
 |z| within `SCREEN_MARGIN` of the normal quantile of the threshold (on 20 000 random tables, no
-exact p-value below a threshold of 10⁻⁵ to 0.017 came with a z that low). The screen can only drop alarms, never add one,
-so the bound holds whatever it does.
+exact p-value below a threshold of 10⁻⁵ to 0.017 came with a z that low). The screen can only
+drop alarms, never add one, so the bound holds whatever it does.
 
 After an alarm the row starts again from nothing: the window that fired is neither the new
 reference (it was selected for being extreme, and would make the next test too eager) nor part of
