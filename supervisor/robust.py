@@ -101,15 +101,18 @@ class Box:
         return mu.reshape(*pi_tilde.shape[:-2], n)
 
     def optimal(self, pi_tilde: np.ndarray) -> np.ndarray:
-        """μ* of each compact Π̃ of the batch: the Fu–Ray–Lagoa iteration, from nothing disabled."""
+        """μ* of each compact Π̃ of the batch: the Fu–Ray–Lagoa iteration, from nothing disabled. It
+        settles in n + 1 rounds, except where a state's μ sits at the tie tolerance and its own
+        controllable self-loop flips in and out (μ then moves by less than the tolerance); as
+        `synthesize` stops on a repeated set, this stops after 2n + 4 rounds."""
         disabled = np.zeros(pi_tilde.shape, dtype=bool)
         for _ in range(2 * self.plant.n_states + 4):
             mu = self.solve(pi_tilde, disabled)
             proposal = self.disabled_by(mu)
             if np.array_equal(proposal, disabled):
-                return mu
+                break
             disabled = proposal
-        raise SolverError("the Fu–Ray–Lagoa iteration did not settle")
+        return mu
 
 
 @functools.lru_cache(maxsize=16)

@@ -6,18 +6,21 @@ detector, as in `EstimatorCore`), so that a run of 100 seeds × 40 000 events ta
 A `Strategy` is the supervisor under test: `Anytime` is lmid's (`supervisor.anytime.decide`,
 batched over the seeds, with the explorer of `supervisor.explore` when asked), `Oracle` the true
 optimum of the plant at each step. Each seed's record (`Run`) lists every change of the policy in
-force, the χ collected per step (the χ of the states entered), the detector's tests and alarms,
-and the probes made.
+force, the χ collected per step (the χ of the states entered), the language measure of the policy
+in force on the true plant (μ of the initial state, what the Fu–Ray–Lagoa optimum maximises), the
+detector's tests and alarms, and the probes made.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
 
 from estimator.drift import DriftDetector
+from estimator.measure import measures
 from protocol.plant import Plant
 from robot_sim.markov import MarkovRobot
 from robot_sim.scenario import Scenario
@@ -33,6 +36,7 @@ class Run:
     changes: list[tuple[int, frozenset[tuple[str, str]]]] = field(default_factory=list)  # (event, set from then)
     decided: list[tuple[int, frozenset[tuple[str, str]]]] = field(default_factory=list)  # the rule's, before probes
     chi: list[float] = field(default_factory=list)  # χ collected in each step of `every` events
+    measure: list[float] = field(default_factory=list)  # μ of the initial state under the policy in force, per step
     tests: int = 0
     alarms: int = 0
     probes: int = 0
@@ -70,17 +74,24 @@ class Strategy(Protocol):
 
 
 class Anytime:
-    """lmid's supervisor: the anytime-valid rule on the detectors' evidence, with optional probes."""
+    """lmid's supervisor: the anytime-valid rule on the detectors' evidence, with probes for the seeds
+    given an `ExploreConfig` (one for all, or one or None per seed)."""
 
     def __init__(
-        self, plant: Plant, seeds: int, confidence: float = 0.99, explore: ExploreConfig | None = None
+        self,
+        plant: Plant,
+        seeds: int,
+        confidence: float = 0.99,
+        explore: ExploreConfig | list[ExploreConfig | None] | None = None,
     ) -> None:
         self.plant, self.alpha = plant, 1.0 - confidence
         self.decided = np.zeros((seeds, *plant.delta.shape), dtype=bool)
         self.segments: np.ndarray | None = None
-        self.explorers = (
-            [Explorer(plant, explore, np.random.default_rng([7, s])) for s in range(seeds)] if explore else []
-        )
+        configs = explore if isinstance(explore, list) else [explore] * seeds
+        self.explorers = [
+            None if config is None else Explorer(plant, config, np.random.default_rng([7, s]))
+            for s, config in enumerate(configs)
+        ]
 
     def observe(self, seed: int, states: np.ndarray, events: np.ndarray, published: np.ndarray) -> None:
         pass  # the evidence is all it needs
@@ -92,16 +103,15 @@ class Anytime:
         segments = np.array([d.segments for d in detectors], dtype=float)
         self.decided = decide(self.plant, evidence, segments, self.decided, self.segments, self.alpha)
         self.segments = segments
-        if not self.explorers:
-            return self.decided
         out = self.decided.copy()
         for s, explorer in enumerate(self.explorers):
-            out[s] &= ~explorer.step(k, self.decided[s], evidence[s])
+            if explorer is not None:
+                out[s] &= ~explorer.step(k, self.decided[s], evidence[s])
         return out
 
     @property
     def probes(self) -> list[int]:
-        return [e.probes for e in self.explorers] or [0] * len(self.decided)
+        return [0 if e is None else e.probes for e in self.explorers]
 
 
 class Oracle:
@@ -123,7 +133,7 @@ def closed_loop(
     plant: Plant,
     scenario: Scenario,
     strategy: Strategy,
-    seeds: range,
+    seeds: Sequence[int],
     events: int,
     every: int = 50,
     min_events: int = 1700,
@@ -142,6 +152,9 @@ def closed_loop(
     for k in range(0, events, every):
         now = scenario.pi_tilde(k)
         changed, truth = not np.array_equal(now, truth), now
+        draws = np.where(published, 0.0, truth)  # the policy's measure: its disabled events' mass is lost
+        for run, value in zip(runs, measures(plant, draws)[:, plant.initial], strict=True):
+            run.measure.append(float(value))
         for s, (robot, detector, run) in enumerate(zip(robots, detectors, runs, strict=True)):
             if changed:
                 robot.set_pi_tilde(truth)
