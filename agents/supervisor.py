@@ -18,6 +18,7 @@ from protocol import keys, messages
 from protocol.errors import InputError
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
+from supervisor.explore import ExploreConfig
 from supervisor.service import SupervisorCore
 
 
@@ -26,8 +27,9 @@ class SupervisorConfig:
     robots: tuple[str, ...] | None
     plant: str = "pioneer-2at"
     min_events: int | None = None
-    confidence: float = 0.95
+    confidence: float = 0.99
     duration_s: float | None = None
+    explore: ExploreConfig | None = None
 
     def __post_init__(self) -> None:
         for robot in self.robots or ():
@@ -41,7 +43,7 @@ class SupervisorConfig:
 class SupervisorAgent:
     def __init__(self, config: SupervisorConfig, bus: Bus, plant: Plant) -> None:
         self.bus = bus
-        self.core = SupervisorCore(plant, config.min_events, config.confidence)
+        self.core = SupervisorCore(plant, config.min_events, config.confidence, explore=config.explore)
         self.diagnostics = Diagnostics(bus, "supervisor")
         self.latest_seen: dict[str, int] = {}
         self.pending: dict[str, dict] = {}
@@ -108,8 +110,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--confidence",
         type=float,
-        default=0.95,
-        help="change a decision only when the posterior is this sure of it (0: act on the point estimate)",
+        default=0.99,
+        help="the probability that no decision of the whole run is wrong, however often it is checked "
+        "(0: act on the point estimate, with no guarantee)",
+    )
+    parser.add_argument(
+        "--explore",
+        action="store_true",
+        help="now and then re-enable a disabled event, so that a state the policy froze is seen again (off by default)",
+    )
+    parser.add_argument(
+        "--explore-budget",
+        type=float,
+        default=ExploreConfig.budget,
+        help="with --explore: the largest share of events spent with a disabled event enabled again",
     )
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
@@ -118,8 +132,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    explore = ExploreConfig(budget=args.explore_budget) if args.explore else None
     config = SupervisorConfig(
-        parse_selection(args.robots), args.plant, args.min_events, args.confidence, args.duration_s
+        parse_selection(args.robots), args.plant, args.min_events, args.confidence, args.duration_s, explore
     )
     plant = load_plant(config.plant)
     return run_agent(args, config.duration_s, lambda bus: SupervisorAgent(config, bus, plant), "lmid supervisor: ready")

@@ -1,4 +1,8 @@
-"""A supervisor that does not flap: change a decision only when the estimate is sure of it.
+"""The per-look supervisor of before: change a decision only when the estimate is sure of it, at this look.
+
+It bounds each look's error, not the run's: re-tested every few events, it disables on noise
+(`python -m tests.benchmarks --only decisions` counts how often). The service runs
+`supervisor.anytime` instead; this rule stays for the physics loop and as the benchmarks' baseline.
 
 `synthesize` on the posterior-mean Π̃ proposes a policy. Every decision that differs from the one in
 force is then checked against the posterior: with μ computed under the proposal for each draw of

@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import distributed, numerics, physics, tracking
+from tests.benchmarks import decisions, distributed, numerics, physics, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -20,7 +20,13 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "policy-swap": distributed.policy_swap_rows,
     "fleet": distributed.fleet_rows,
     "tracking": tracking.tracking_rows,
-    "swap-events": tracking.swap_rows,
+    "swap-events": decisions.swap_rows,
+    "decisions": decisions.false_disable_rows,
+    "drift-alarms": decisions.drift_alarm_rows,
+    "intervals": decisions.interval_rows,
+    "rowwise": decisions.rowwise_rows,
+    "explore": decisions.explore_rows,
+    "censored-split": decisions.censored_split_rows,
     "physics-speed": physics.speed_rows,
     "physics-tracking": physics.tracking_rows,
     "physics-mission": physics.mission_rows,

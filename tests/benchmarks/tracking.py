@@ -23,7 +23,6 @@ from protocol.plant_io import load_plant
 from robot_sim.markov import MarkovRobot
 from robot_sim.scenario import Scenario
 from tests.benchmarks.harness import Measured, Row
-from tests.support.closed_loop import run_q16_drift
 
 EVENTS = 40_000
 SEEDS = (1, 2, 3)
@@ -148,32 +147,6 @@ def tracking_rows() -> list[Row]:
                 Measured(stationary[label][4], "s"),
                 "cumulative, per event",
                 Measured(stationary["cumulative"][4], "s"),
-            )
-        )
-    return rows
-
-
-def swap_rows(seeds: tuple[int, ...] = SEEDS) -> list[Row]:
-    """The q16 ramp in closed loop: events from the true optimum change to the policy swap, per mode."""
-    rows = []
-    delays: dict[str, list[int]] = {}
-    flaps: dict[str, int] = {}
-    for mode in ("pf", "forgetting", "cumulative"):
-        results = [run_q16_drift(mode, seed) for seed in seeds]
-        delays[mode] = [
-            r.swap - r.true_change if r.swap is not None and r.true_change is not None else 10**9 for r in results
-        ]
-        flaps[mode] = max(r.policy_changes for r in results)
-    for mode in ("pf", "forgetting"):
-        worst = max(delays[mode])
-        rows.append(
-            Row(
-                f"q16 ramp, {mode}: events from the optimum's change to the swap (worst of {len(seeds)})",
-                Measured(float(worst), " ev", f"all {delays[mode]}, at most {flaps[mode]} policy changes"),
-                "cumulative, same seeds",
-                Measured(float(max(delays["cumulative"])), " ev", f"all {delays['cumulative']}"),
-                "bounded: before the ramp ends (13 150 events)",
-                worst <= 13_150 and flaps[mode] <= 2,
             )
         )
     return rows

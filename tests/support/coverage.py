@@ -12,11 +12,12 @@ apart: an interval that contains its edge, as it must, covers them every time.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
-from estimator.modes import make_mode
+from estimator.modes import Mode, make_mode
 from estimator.uncertainty import pi_tilde_intervals
 from protocol.errors import PlantWarning
 from protocol.plant import Plant, State
@@ -72,8 +73,23 @@ def _renamed(state: State, copy: int) -> State:
     return State(f"{copy}/{state.name}", state.chi, state.description)
 
 
-def coverage(plant: Plant, mode: str, seeds: range, checkpoints: list[int], min_visits: int = 30) -> Coverage:
-    """Coverage of `mode`'s intervals over `seeds` × `checkpoints` (event counts)."""
+Summary = Callable[[Plant, Mode, np.ndarray], tuple[np.ndarray, np.ndarray]]  # (plant, mode, counts) → (lo, hi)
+
+
+def service_intervals(plant: Plant, mode: Mode, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The intervals the estimator publishes for a mode's estimate."""
+    return pi_tilde_intervals(plant, mode.pi_tilde(), mode.concentration(), LEVEL, observed=counts > 0)
+
+
+def coverage(
+    plant: Plant,
+    mode: str,
+    seeds: range,
+    checkpoints: list[int],
+    min_visits: int = 30,
+    summary: Summary = service_intervals,
+) -> Coverage:
+    """Coverage of `mode`'s intervals (by `summary`) over `seeds` × `checkpoints` (event counts)."""
     copies = replicated(plant, len(seeds))
     n = plant.n_states
     paths = [
@@ -90,7 +106,7 @@ def coverage(plant: Plant, mode: str, seeds: range, checkpoints: list[int], min_
         estimator.update(states, events)
         np.add.at(counts, (states, events), 1)
         done = checkpoint
-        lo, hi = pi_tilde_intervals(copies, estimator.pi_tilde(), estimator.concentration(), LEVEL, observed=counts > 0)
+        lo, hi = summary(copies, estimator, counts)
         inside = (lo <= truth + 1e-12) & (truth <= hi + 1e-12)
         counted = (
             copies.defined & (counts.sum(axis=1) >= min_visits)[:, None] & (copies.defined.sum(axis=1) >= 2)[:, None]

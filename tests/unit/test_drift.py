@@ -10,6 +10,7 @@ from protocol.errors import InputError
 from robot_sim import MarkovRobot
 from robot_sim.scenario import Scenario
 from supervisor.confident import confident_policy
+from tests.support.plants import split_plant
 
 
 def events(plant, n, seed, pi=None):
@@ -222,20 +223,6 @@ def test_the_confident_rule_waits_near_the_boundary_and_acts_when_sure(pioneer):
     many = np.full(pioneer.n_states, 5000.0)
     sure, p_negative = confident_policy(pioneer, far, dirichlet_draws(pioneer, far, many, rng, 64), none)
     assert sure.sum() == 4 and p_negative[pioneer.state_index["q16"]] > 0.95
-
-
-def split_plant():
-    """One state with four events: a, b enabled throughout; c and d controllable, disabled later."""
-    from protocol import Event, Plant, State
-
-    return Plant.build(
-        "split",
-        [State("x", 0.1)],
-        [Event("a", False), Event("b", False), Event("c", True), Event("d", True)],
-        "x",
-        [("x", "a", "x", 0.2), ("x", "b", "x", 0.35), ("x", "c", "x", 0.1), ("x", "d", "x", 0.3)],
-        theta=0.05,
-    )
 
 
 @pytest.mark.parametrize(("name", "visits", "tolerance"), [("forgetting", 20_000, 1e-9), ("pf", 3000, 0.02)])

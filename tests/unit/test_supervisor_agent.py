@@ -1,0 +1,36 @@
+"""The supervisor agent's new options reach its core: `--confidence` (whole run), `--explore`."""
+
+import numpy as np
+import pytest
+
+from agents.bus import Sample
+from agents.supervisor import SupervisorAgent, SupervisorConfig, build_parser
+from estimator.service import EstimatorCore
+from protocol import messages
+from protocol.errors import InputError
+from protocol.event_columns import EventColumns
+from robot_sim import MarkovRobot
+from supervisor.explore import ExploreConfig
+from tests.support.fakebus import FakeNetwork
+
+
+def test_the_flags_default_to_a_whole_run_confidence_and_no_exploration():
+    args = build_parser().parse_args([])
+    assert args.confidence == 0.99 and not args.explore and args.explore_budget == ExploreConfig().budget
+    with pytest.raises(InputError, match="budget must lie"):
+        ExploreConfig(budget=1.5)
+
+
+def test_the_agent_publishes_the_rule_it_used_and_what_it_explores(pioneer):
+    network = FakeNetwork()
+    agent = SupervisorAgent(SupervisorConfig(None, min_events=0, explore=ExploreConfig()), network.bus(), pioneer)
+    assert agent.core.explore == ExploreConfig()
+    states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), np.random.default_rng(4)).run(2000)
+    estimator = EstimatorCore(pioneer)
+    estimator.ingest_columns("r1", EventColumns(np.arange(1, 2001), states, events, np.zeros(2000, dtype=np.int64)))
+    estimate = estimator.messages("r1", 1, 0.0)["pi_tilde"]
+    agent.handle(Sample("lmid/r1/estimate/pi_tilde", messages.encode("pi_tilde", estimate)), 0.0)
+    agent.tick(0.0)
+    published = [s for s in network.published if s.key == "lmid/r1/policy"]
+    policy = messages.decode("policy", published[-1].payload)
+    assert policy["rule"] == "anytime" and policy["confidence"] == 0.99 and policy["exploring"] == []
