@@ -402,7 +402,7 @@ def forget_and_add(
     lam = np.asarray(rate, dtype=float).reshape(-1, 1, 1) if np.ndim(rate) else float(rate)
     a = alpha[..., rows, :]
     defined = defined[rows]
-    seen = (..., events) if np.ndim(rows) == 0 else (..., np.arange(len(rows)), events)
+    seen = (..., events) if np.ndim(rows) == 0 else (..., np.arange(np.size(rows)), events)
     if enabled is None or not (defined & ~enabled).any():
         a = lam * a + (1.0 - lam) * prior[rows]
         a[seen] += 1.0

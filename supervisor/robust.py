@@ -90,9 +90,10 @@ class Box:
         """μ = (I − Π)⁻¹χ for each compact Π̃ of the batch under its disabled set."""
         n = self.plant.n_states
         kept = np.where(disabled, 0.0, pi_tilde).reshape(-1, self.cells.size)
-        flat = np.zeros((kept.shape[0], n * n))
-        np.add.at(flat, (slice(None), self.cells), kept)  # events into the same target add
-        system = np.eye(n) - flat.reshape(-1, n, n)
+        batch = kept.shape[0]
+        cells = (np.arange(batch)[:, None] * (n * n) + self.cells[None, :]).ravel()
+        flat = np.bincount(cells, weights=kept.ravel(), minlength=batch * n * n)  # events into one target add
+        system = np.eye(n) - flat.reshape(batch, n, n)
         chi = np.broadcast_to(self.plant.chi, (kept.shape[0], n))[..., None]
         try:
             mu = np.linalg.solve(system, chi)[..., 0]
