@@ -168,9 +168,9 @@ def closed_loop(
             continue
         new = strategy.decide(k + every, detectors, uncensored, published)
         decided = getattr(strategy, "decided", new)
-        for changed in np.flatnonzero((new != published).any(axis=(1, 2))).tolist():
-            robots[changed].set_enabled(~new[changed])
-            runs[changed].changes.append((k + every, _pairs(plant, new[changed])))
+        for seed in np.flatnonzero((new != published).any(axis=(1, 2))).tolist():
+            robots[seed].set_enabled(~new[seed])
+            runs[seed].changes.append((k + every, _pairs(plant, new[seed])))
         for s, run in enumerate(runs):
             if run.in_force(k + every, decided=True) != (pairs := _pairs(plant, decided[s])):
                 run.decided.append((k + every, pairs))
