@@ -221,6 +221,7 @@ class ParticleSmoother(Mode):
         self.level_rates = np.array(LEVEL_RATES)
         self.trend_rates = np.array(TREND_RATES)
         self.rates = np.concatenate([self.level_rates, self.trend_rates])
+        self.decay = np.outer(self.rates, self.rates)
         self.alpha = np.tile(self.slot_prior[None], (len(LEVEL_RATES), 1, 1))  # level particles: Dirichlet α
         self.moments = np.zeros((len(TREND_RATES), n, 3))  # trend particles: Σw, Σw·age, Σw·age²
         self.y0 = np.zeros((len(TREND_RATES), n, self.width))  # Σw·y
@@ -298,12 +299,7 @@ class ParticleSmoother(Mode):
         forget_and_add(
             self.alpha, rows, slot, self.level_rates, self.slot_prior, self.used, None if enabled is None else allowed
         )
-        takes = np.ones((len(rows), len(self.rates)), dtype=bool)  # which particles take the visit
-        takes[:, len(LEVEL_RATES) :] = free[:, None]  # the lines wait for visits that say how all the mass splits
-        factor = np.where(takes, self.rates, 1.0)
-        self.reach[rows] = factor * self.reach[rows] + takes
-        both = takes[:, :, None] & takes[:, None, :]
-        self.overlap[rows] = factor[:, :, None] * factor[:, None, :] * self.overlap[rows] + both
+        self._age(rows, free)
         rows, events, slot = rows[free], events[free], slot[free]
         if not len(rows):
             return
@@ -317,6 +313,20 @@ class ParticleSmoother(Mode):
             alarm = self.detector.observe(state, event)
             if alarm is not None:  # levels restart; a line through a ramp stays
                 self._restart(state, np.array(alarm.window, dtype=float))
+
+    def _age(self, rows: np.ndarray, free: np.ndarray) -> None:
+        """One visit in the weights' sums: every particle's weights age by its rate and the visit enters
+        with weight 1; the lines skip censored visits (`free` False), and their weights do not age."""
+        if free.all():  # the common case: every particle takes the visit
+            self.reach[rows] = self.reach[rows] * self.rates + 1.0
+            self.overlap[rows] = self.overlap[rows] * self.decay + 1.0
+            return
+        takes = np.ones((len(rows), len(self.rates)), dtype=bool)
+        takes[:, len(LEVEL_RATES) :] = free[:, None]
+        factor = np.where(takes, self.rates, 1.0)
+        self.reach[rows] = factor * self.reach[rows] + takes
+        both = takes[:, :, None] & takes[:, None, :]
+        self.overlap[rows] = factor[:, :, None] * factor[:, None, :] * self.overlap[rows] + both
 
     def _restart(self, state: int, window: np.ndarray) -> None:
         """The row's level particles start again from the prior plus the alarm's window, all weights equal."""
