@@ -18,6 +18,7 @@ from protocol import inbound, keys, messages
 from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
+from supervisor.explore import ExploreConfig
 from supervisor.service import SupervisorCore
 
 MAX_ROBOTS = 10_000  # robots one supervisor serves
@@ -29,8 +30,9 @@ class SupervisorConfig:
     robots: tuple[str, ...] | None
     plant: str = "pioneer-2at"
     min_events: int | None = None
-    confidence: float = 0.95
+    confidence: float = 0.99
     duration_s: float | None = None
+    explore: ExploreConfig | None = None
 
     def __post_init__(self) -> None:
         for robot in self.robots or ():
@@ -44,7 +46,7 @@ class SupervisorConfig:
 class SupervisorAgent:
     def __init__(self, config: SupervisorConfig, bus: Bus, plant: Plant) -> None:
         self.bus = bus
-        self.core = SupervisorCore(plant, config.min_events, config.confidence)
+        self.core = SupervisorCore(plant, config.min_events, config.confidence, explore=config.explore)
         self.diagnostics = Diagnostics(bus, "supervisor")
         self.latest_seen: dict[str, int] = {}
         self.pending: dict[str, inbound.PiTildeEstimate] = {}
@@ -93,7 +95,7 @@ class SupervisorAgent:
     def tick(self, now: float) -> float:
         for robot, estimate in self.pending.items():
             try:
-                policy = self.core.on_estimate(_as_fields(estimate), now)
+                policy = self.core.on_estimate(estimate, now)
             except Rejected as exc:
                 self.diagnostics.rejected(robot, exc, now)
                 continue
@@ -104,18 +106,6 @@ class SupervisorAgent:
 
     def close(self, now: float) -> None:
         self.diagnostics.flush(now + 1.0)
-
-
-def _as_fields(estimate: inbound.PiTildeEstimate) -> dict:
-    """The estimate as the core reads it."""
-    return {
-        "robot": estimate.target.label,
-        "n_events": estimate.n_events,
-        "states": list(estimate.states),
-        "events": list(estimate.events),
-        "pi_tilde": estimate.pi_tilde,
-        "concentration": estimate.concentration.tolist(),
-    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -130,8 +120,20 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--confidence",
         type=float,
-        default=0.95,
-        help="change a decision only when the posterior is this sure of it (0: act on the point estimate)",
+        default=0.99,
+        help="the probability that no decision of the whole run is wrong, however often it is checked "
+        "(0: act on the point estimate, with no guarantee)",
+    )
+    parser.add_argument(
+        "--explore",
+        action="store_true",
+        help="now and then re-enable a disabled event, so that a state the policy froze is seen again (off by default)",
+    )
+    parser.add_argument(
+        "--explore-budget",
+        type=float,
+        default=ExploreConfig.budget,
+        help="with --explore: the largest share of events spent with a disabled event enabled again",
     )
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
     add_zenoh_flags(parser)
@@ -140,8 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    explore = ExploreConfig(budget=args.explore_budget) if args.explore else None
     config = SupervisorConfig(
-        parse_selection(args.robots), args.plant, args.min_events, args.confidence, args.duration_s
+        parse_selection(args.robots), args.plant, args.min_events, args.confidence, args.duration_s, explore
     )
     plant = load_plant(config.plant)
     return run_agent(args, config.duration_s, lambda bus: SupervisorAgent(config, bus, plant), "lmid supervisor: ready")

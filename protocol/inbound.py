@@ -133,6 +133,8 @@ class PiTildeEstimate:
     concentration: np.ndarray
     mode: str
     groups: tuple[tuple[Pairs, np.ndarray], ...] = ()  # the counts by the disabled set they were seen under
+    evidence: np.ndarray | None = None  # a robot's: each row's uncensored counts since its last drift alarm
+    segments: np.ndarray | None = None  # a robot's: each row's segment number, from 1
 
 
 @dataclass(frozen=True, slots=True)
@@ -397,21 +399,20 @@ def _names(value: list[Any], what: str) -> tuple[str, ...]:
     return tuple(value)
 
 
-def _vector(value: list[Any], size: int, what: str) -> np.ndarray:
-    try:
-        array = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise Rejected(Reason.BAD_FIELD, f"{what} is not a list of numbers") from None
-    if array.shape != (size,):
-        raise Rejected(Reason.BAD_FIELD, f"{what} has shape {array.shape}, expected ({size},)")
-    return array
+def _vector(value: list[Any], size: int, what: str, dtype: type = float) -> np.ndarray:
+    return _array(value, (size,), what, dtype)
 
 
 def _matrix(value: list[Any], shape: tuple[int, int], what: str, dtype: type = float) -> np.ndarray:
+    return _array(value, shape, what, dtype)
+
+
+def _array(value: list[Any], shape: tuple[int, ...], what: str, dtype: type) -> np.ndarray:
+    """`value` as a float array of `shape`, or (dtype int) an int64 array of whole numbers >= 0."""
     try:
         array = np.array(value, dtype=float)
     except (TypeError, ValueError, OverflowError):
-        raise Rejected(Reason.BAD_FIELD, f"{what} is not a numeric matrix") from None
+        raise Rejected(Reason.BAD_FIELD, f"{what} is not numeric") from None
     if array.shape != shape:
         raise Rejected(Reason.BAD_FIELD, f"{what} has shape {array.shape}, expected {shape}")
     if dtype is int:
@@ -453,6 +454,8 @@ def _estimate(target: Target, what: str, payload: bytes) -> Estimate:
         concentration=_vector(m["concentration"], shape[0], "pi_tilde.concentration"),
         mode=m["mode"],
         groups=_groups(m.get("groups", []), shape),
+        evidence=_matrix(m["evidence"], shape, "pi_tilde.evidence", int) if "evidence" in m else None,
+        segments=_vector(m["segments"], shape[0], "pi_tilde.segments", int) if "segments" in m else None,
     )
 
 

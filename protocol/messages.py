@@ -76,6 +76,10 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         concentration=_LIST,
         mode=_STR,
         groups=Field(_LIST, optional=True),  # [[disabled pairs, counts n×m], ...]: the counts by censoring
+        # a robot's estimate: each row's uncensored counts since its last drift alarm (n×m), and the
+        # number of the segment each row is in (n); what the anytime-valid supervisor rests on
+        evidence=Field(_LIST, optional=True),
+        segments=Field(_LIST, optional=True),
     ),
     "mu": _fields(**_ESTIMATE_HEAD, states=_LIST, mu=_LIST, mu_supervised=_LIST, policy=_INT, n_events=_INT),
     "status": _fields(
@@ -86,8 +90,19 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         prior_rows=_LIST,
         intervals=_MAP,
         gaps=_MAP,
+        unidentified=Field(_LIST, optional=True),  # [[state, event, reason], ...] the data leave open
     ),
-    "policy": _fields(robot=_STR, version=_INT, t=_NUM, disabled=_LIST, based_on=_INT),
+    "policy": _fields(
+        robot=_STR,
+        version=_INT,
+        t=_NUM,
+        disabled=_LIST,
+        based_on=_INT,
+        rule=Field(_STR, optional=True),  # "anytime" or "point_estimate"
+        confidence=Field(_NUM, optional=True),  # the whole run's, under the anytime rule
+        unidentified=Field(_STR, optional=True),  # how elements the data leave open were taken
+        exploring=Field(_LIST, optional=True),  # disabled pairs a probe enables for now
+    ),
     "policy_active": _fields(robot=_STR, version=_INT, t=_NUM, disabled=_LIST),
     "diagnostics": _fields(robot=_STR, agent=_STR, t=_NUM, counts=_MAP, reason=_STR, detail=_STR),
     "plant": _fields(robot=_STR, plant=_MAP),

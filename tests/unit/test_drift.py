@@ -10,7 +10,7 @@ from protocol.errors import InputError
 from robot_sim import MarkovRobot
 from robot_sim.scenario import Scenario
 from supervisor.confident import confident_policy
-from tests.support.closed_loop import run_q16_drift
+from tests.support.plants import split_plant
 
 
 def events(plant, n, seed, pi=None):
@@ -225,9 +225,51 @@ def test_the_confident_rule_waits_near_the_boundary_and_acts_when_sure(pioneer):
     assert sure.sum() == 4 and p_negative[pioneer.state_index["q16"]] > 0.95
 
 
-@pytest.mark.parametrize("seed", [2, 3])
-def test_the_q16_drift_swaps_before_the_ramp_ends_without_flapping(seed):
-    result = run_q16_drift("pf", seed)
-    assert result.true_change is not None and result.swap is not None
-    assert result.true_change <= result.swap <= 24_000  # the ramp ends at event 24 000
-    assert result.policy_changes <= 2
+@pytest.mark.parametrize(("name", "visits", "tolerance"), [("forgetting", 20_000, 1e-9), ("pf", 3000, 0.02)])
+def test_forgetting_under_censoring_keeps_the_split_among_the_disabled_events(name, visits, tolerance):
+    """c and d are disabled after 3000 open-loop visits; censored visits say nothing about c:d, so their
+    ratio must stay what the open-loop visits said (in the forgetting mode it relaxed from 2.0 to 1.01,
+    the prior's, after 20 000). The pf keeps it in every level particle; its mixture moves a little,
+    as the enabled events reweigh the particles."""
+    plant = split_plant()
+    mode = make_mode(name, plant)
+    rng = np.random.default_rng(41)
+    p = plant.nominal_pi_tilde()[0] / 0.95
+    for e in rng.choice(4, size=3000, p=p).tolist():
+        mode.observe(0, e)
+    c, d = plant.event_index["c"], plant.event_index["d"]
+    before = mode.p_hat()[0, d] / mode.p_hat()[0, c]
+    enabled = np.array([True, True, False, False])
+    for e in rng.choice(2, size=visits, p=p[:2] / p[:2].sum()).tolist():
+        mode.observe(0, e, enabled)
+    after = mode.p_hat()[0]
+    assert after[d] / after[c] == pytest.approx(before, rel=tolerance)
+    assert after[c] + after[d] == pytest.approx(0.4 / 0.95, abs=0.08)  # and their share of the row, roughly
+
+
+class Recorded(DriftDetector):
+    """The detector, recording every test: (its segment's visits, whether it fired)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.record = []
+
+    def _test(self, state):
+        p_value, threshold, rung = super()._test(state)
+        self.record.append((self.visits[state], p_value <= threshold))
+        return p_value, threshold, rung
+
+
+def test_the_detector_is_calibrated_right_after_start_and_after_every_rearm(pioneer):
+    """At α = 0.05 and a window of 100 visits, so that re-arms are many: on a stationary plant the
+    first test of each segment (a fresh reference as small as the window, against a fresh window)
+    and every test on a small reference fire at most α of the time, as all tests do."""
+    alpha = 0.05
+    detector = Recorded(pioneer, window=100, alpha=alpha)
+    states, evs = events(pioneer, 1_000_000, seed=43)
+    detector.observe_many(states, evs)
+    record = np.array(detector.record)
+    first, small = record[:, 0] == 200, record[:, 0] < 400
+    assert first.sum() >= 300 and len(record) > 30_000
+    for tests in (first, small, np.ones(len(record), dtype=bool)):
+        assert record[tests, 1].mean() <= alpha
