@@ -33,6 +33,9 @@ AGENTS = {
     "eventgen": ("agents.eventgen", "the continuous-to-discrete event generator and durable event log"),
     "estimator": ("agents.estimator", "identify Π̃ and μ per robot and publish the estimates"),
     "supervisor": ("agents.supervisor", "synthesise and publish the optimal policy per robot"),
+    "deploy": ("agents.deploy", "a fleet's certificates, zenoh configs and systemd units; check explains it"),
+    "launch": ("agents.launch", "start one host's processes of a fleet, with their configs, until stopped"),
+    "pool": ("agents.pool", "the fleet estimate per plant, summed from the shards' per-robot counts"),
     "watch": ("agents.watch", "live terminal view of estimates and policies"),
     "plot": ("agents.plot", "PNG pictures: a physics run's world and path, Π̃ convergence from an event log"),
 }
