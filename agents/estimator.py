@@ -2,7 +2,7 @@
 
 It subscribes to the events of `--robots` (a list, or '*' for every robot), counts each event
 exactly once (`estimator.service`), and publishes, at most every `--publish-interval-s` per robot,
-`lmid/<robot>/estimate/{pi_tilde,mu,status}`, plus the pooled `lmid/fleet/estimate/<plant>/...`.
+`lmid/<robot>/estimate/{pi_tilde,mu,status}` (the pooled `lmid/fleet/...` comes from `lmid pool`).
 μ, which the supervisor waits on, goes out at once; Π̃ and the status follow at the next tick, at
 most 1 ms later and before any new event is counted, so that on a busy machine the CPU first goes
 to delivering μ.
@@ -46,7 +46,7 @@ from protocol import inbound, keys, messages
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError, Reason, Rejected
 from protocol.event_columns import EventDecoder
-from protocol.keys import Fleet, Robot, Route, Target
+from protocol.keys import Robot, Route, Target
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_fingerprint
 
@@ -63,7 +63,6 @@ VERIFY_IN_FLIGHT = 64  # robots being verified at once
 VERIFY_RETRY_S = 1.0  # doubling up to VERIFY_RETRY_MAX_S while a robot cannot be verified
 VERIFY_RETRY_MAX_S = 30.0
 REST_DELAY_S = 0.001  # μ leaves first; the rest of an estimate waits this long, the CPU left to deliver μ
-FLEET_INTERVAL_S = 1.0  # the pooled estimate is a summary: once a second keeps it off the hot path
 
 
 @dataclass(frozen=True)
@@ -131,10 +130,7 @@ class EstimatorAgent:
         self.publish_seq: dict[Target, int] = {}
         self.status_at: dict[Target, float] = {}
         self.status_stale: set[Target] = set()
-        self.fleet = Fleet(plant.name)
         self.next_checkpoint = 0.0
-        self.next_fleet = 0.0
-        self.fleet_changed = False
         self.now = 0.0
         self.rebuilt = rebuilt  # why the checkpoint was not used: told on each robot's diagnostics
         robots = list(config.robots) if config.robots else None
@@ -214,8 +210,6 @@ class EstimatorAgent:
                 f"over its last visits, at event {alarm.event_index}"
             )
             self.diagnostics.report(robot, Reason.DRIFT, detail, now)
-        if result.accepted or result.gaps:
-            self.fleet_changed = True
         if result.behind:
             self.wanted.add(robot)
 
@@ -373,10 +367,6 @@ class EstimatorAgent:
                 else:
                     self.status_stale.add(target)
             wait = min(wait, max(0.0, (due if track.changed else status_due) - now))
-        if self.fleet_changed and now >= self.next_fleet and self.core.robots:
-            self._publish(self.fleet, now)
-            self.fleet_changed = False
-            self.next_fleet = now + FLEET_INTERVAL_S
         if now >= self.next_checkpoint:
             self.writer.submit(self.core.state())
             self.next_checkpoint = now + self.config.checkpoint_interval_s

@@ -105,6 +105,7 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
     )  # fmt: skip
     specs.append(ProcessSpec("estimator", (*lmid, *estimator, *connect)))
     specs.append(ProcessSpec("supervisor", (*lmid, "supervisor", "--robots", ",".join(ids), *plant, *connect)))
+    specs.append(ProcessSpec("pool", (*lmid, "pool", "--robots", ",".join(ids), *plant, *connect)))
     return specs
 
 

@@ -7,6 +7,7 @@ import pytest
 from agents.bus import Sample
 from agents.estimator import EstimatorAgent, EstimatorConfig
 from agents.eventgen import EventGenAgent, EventGenConfig
+from agents.pool import PoolAgent, PoolConfig
 from agents.robot import RobotAgent, RobotConfig
 from agents.supervisor import SupervisorAgent, SupervisorConfig
 from protocol import keys, messages, plant_from_mapping, plant_to_mapping
@@ -29,6 +30,7 @@ class System:
         self.supervisor = self._add(
             SupervisorAgent(SupervisorConfig(None, min_events=min_events), self.network.bus(), plant)
         )
+        self.pool = self._add(PoolAgent(PoolConfig(None), self.network.bus(), plant))
 
     def _add(self, agent):
         self.agents = [*getattr(self, "agents", []), agent]
@@ -85,7 +87,7 @@ def test_the_pipeline_counts_every_generated_event_once(pioneer, tmp_path):
         assert mu["n_events"] == system.logged(robot) and len(mu["mu"]) == 17 and mu["plant"] == "pioneer-2at"
         assert system.latest(keys.policy_active(robot), "policy_active")["version"] >= 1
     fleet = system.latest(keys.fleet_estimate("pioneer-2at", "pi_tilde"), "pi_tilde")
-    assert fleet["n_events"] <= system.logged("r1") + system.logged("r2")
+    assert 0 < fleet["n_events"] <= system.logged("r1") + system.logged("r2")
 
 
 def test_a_disabled_event_is_never_executed_and_events_carry_the_policy(pioneer, tmp_path):
