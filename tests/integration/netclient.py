@@ -1,0 +1,117 @@
+"""Test-side zenoh clients that run inside a test host's network namespace (`ip netns exec ...`).
+
+    python -m tests.integration.netclient probe CONFIG
+        an honest observer: subscribes to lmid/**, and answers "state" on stdin with one JSON line on
+        stdout (latest estimates, heads, acknowledged policies, and the rogue payloads it received);
+    python -m tests.integration.netclient attack PLAN.json
+        a rogue client: tries every attempt of the plan, then prints what happened as one JSON line.
+
+A payload a rogue sends carries `"rogue": TAG`, so the probe counts exactly the rogue's samples
+that got through, per key. The probe is a session of its own: a publisher's session would deliver
+to itself without the router, and so prove nothing about the router's access control.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import zenoh
+
+from agents.runtime import ZenohSettings, client_config
+from protocol import messages
+
+
+def probe(config: Path) -> None:
+    lock = threading.Lock()
+    state: dict[str, Any] = {"mu": {}, "pi_tilde": {}, "gaps": {}, "head": {}, "active": {}, "fleet": {}, "rogue": {}}
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        key, payload = str(sample.key_expr), sample.payload.to_bytes()
+        parts = key.split("/")
+        with lock:
+            if b"rogue" in payload:
+                tag = _tag(payload)
+                if tag is not None:
+                    counted = state["rogue"].setdefault(tag, {})
+                    counted[key] = counted.get(key, 0) + 1
+            if parts[1] == "fleet" and parts[-1] == "pi_tilde":
+                m = messages.decode("pi_tilde", payload)
+                state["fleet"][parts[3]] = {"n_events": m["n_events"], "counts": m["counts"]}
+            elif parts[2:] == ["estimate", "mu"]:
+                state["mu"][parts[1]] = messages.decode("mu", payload)["n_events"]
+            elif parts[2:] == ["estimate", "pi_tilde"]:
+                m = messages.decode("pi_tilde", payload)
+                state["pi_tilde"][parts[1]] = {"n_events": m["n_events"], "counts": m["counts"]}
+            elif parts[2:] == ["estimate", "status"]:
+                state["gaps"][parts[1]] = messages.decode("status", payload)["gaps"]["missing"]
+            elif parts[2:] == ["events", "head"]:
+                m = messages.decode("head", payload)
+                state["head"][parts[1]] = [m["seq"], m["t"]]
+            elif parts[2:] == ["policy", "active"]:
+                m = messages.decode("policy_active", payload)
+                state["active"][parts[1]] = [m["version"], sorted(map(tuple, m["disabled"])), time.time()]
+
+    with zenoh.open(client_config(ZenohSettings(config_file=config, connect_timeout_s=30))) as session:
+        subscriber = session.declare_subscriber("lmid/**", on_sample)
+        print(json.dumps({"ready": True}), flush=True)
+        for line in sys.stdin:
+            if line.strip() == "state":
+                with lock:
+                    text = json.dumps(state)
+                print(text, flush=True)
+        subscriber.undeclare()
+
+
+def _tag(payload: bytes) -> str | None:
+    try:
+        data = msgpack.unpackb(payload, raw=False, strict_map_key=False)
+    except (msgpack.UnpackException, ValueError, TypeError):
+        return None
+    items = data if isinstance(data, list) else [data]
+    for item in items:
+        if isinstance(item, dict) and isinstance(item.get("rogue"), str):
+            return item["rogue"]
+    return None
+
+
+def attack(plan_path: Path) -> None:
+    """Each attempt: {"name", "config", "puts": [[key, payload-map], ...], "repeat", "subscribe": key?}."""
+    plan = json.loads(plan_path.read_text())
+    results = []
+    for attempt in plan["attempts"]:
+        config = client_config(ZenohSettings(config_file=Path(attempt["config"]), connect_timeout_s=3))
+        result: dict[str, Any] = {"name": attempt["name"]}
+        try:
+            session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            result.update(connected=False, error=str(exc).splitlines()[0][:200])
+            results.append(result)
+            continue
+        with session:
+            heard: list[str] = []
+            subscriber = None
+            if attempt.get("subscribe"):
+                on_heard = lambda s, h=heard: h.append(str(s.key_expr))  # noqa: E731
+                subscriber = session.declare_subscriber(attempt["subscribe"], on_heard)
+            sent = 0
+            for _ in range(attempt.get("repeat", 1)):
+                for key, fields in attempt["puts"]:
+                    session.put(key, msgpack.packb({**fields, "rogue": attempt["tag"]}, use_bin_type=True))
+                    sent += 1
+                time.sleep(0.05)  # spreads the puts over a second or so: not a synchronisation
+            if subscriber is not None:
+                time.sleep(attempt.get("listen_s", 0.0))  # how long the rogue listens for what it may not read
+                subscriber.undeclare()
+            result.update(connected=True, sent=sent, heard=len(heard), ended_at=time.time())
+        results.append(result)
+    print(json.dumps(results), flush=True)
+
+
+if __name__ == "__main__":
+    {"probe": probe, "attack": attack}[sys.argv[1]](Path(sys.argv[2]))
