@@ -6,6 +6,9 @@
     python -m tests.integration.netclient attack PLAN.json
         a rogue client: tries every attempt of the plan, then prints what happened as one JSON line.
 
+The probe also answers "counted ROBOT N AFTER" (when that robot's mu first counted N events,
+received after the time AFTER) and "head ROBOT AFTER" (when its first head after AFTER arrived).
+
 A payload a rogue sends carries `"rogue": TAG`, so the probe counts exactly the rogue's samples
 that got through, per key. The probe is a session of its own: a publisher's session would deliver
 to itself without the router, and so prove nothing about the router's access control.
@@ -30,6 +33,8 @@ from protocol import messages
 def probe(config: Path) -> None:
     lock = threading.Lock()
     state: dict[str, Any] = {"mu": {}, "pi_tilde": {}, "gaps": {}, "head": {}, "active": {}, "fleet": {}, "rogue": {}}
+    history: dict[str, list[tuple[float, int]]] = {}  # per robot: (when received, n_events) of each new mu
+    heads: dict[str, list[float]] = {}  # per robot: when each head was received
 
     def on_sample(sample: zenoh.Sample) -> None:
         key, payload = str(sample.key_expr), sample.payload.to_bytes()
@@ -44,7 +49,10 @@ def probe(config: Path) -> None:
                 m = messages.decode("pi_tilde", payload)
                 state["fleet"][parts[3]] = {"n_events": m["n_events"], "counts": m["counts"]}
             elif parts[2:] == ["estimate", "mu"]:
-                state["mu"][parts[1]] = messages.decode("mu", payload)["n_events"]
+                n = messages.decode("mu", payload)["n_events"]
+                if n != state["mu"].get(parts[1]):
+                    history.setdefault(parts[1], []).append((time.time(), n))
+                state["mu"][parts[1]] = n
             elif parts[2:] == ["estimate", "pi_tilde"]:
                 m = messages.decode("pi_tilde", payload)
                 state["pi_tilde"][parts[1]] = {"n_events": m["n_events"], "counts": m["counts"]}
@@ -53,6 +61,7 @@ def probe(config: Path) -> None:
             elif parts[2:] == ["events", "head"]:
                 m = messages.decode("head", payload)
                 state["head"][parts[1]] = [m["seq"], m["t"]]
+                heads.setdefault(parts[1], []).append(time.time())
             elif parts[2:] == ["policy", "active"]:
                 m = messages.decode("policy_active", payload)
                 state["active"][parts[1]] = [m["version"], sorted(map(tuple, m["disabled"])), time.time()]
@@ -61,10 +70,19 @@ def probe(config: Path) -> None:
         subscriber = session.declare_subscriber("lmid/**", on_sample)
         print(json.dumps({"ready": True}), flush=True)
         for line in sys.stdin:
-            if line.strip() == "state":
-                with lock:
-                    text = json.dumps(state)
-                print(text, flush=True)
+            words = line.split()
+            with lock:
+                if words == ["state"]:
+                    answer: Any = state
+                elif words[:1] == ["counted"]:  # counted ROBOT N AFTER: when its mu first counted N, after AFTER
+                    robot, n, after = words[1], int(words[2]), float(words[3])
+                    answer = next((t for t, k in history.get(robot, []) if k >= n and t > after), None)
+                elif words[:1] == ["head"]:  # head ROBOT AFTER: when its first head after AFTER came
+                    answer = next((t for t in heads.get(words[1], []) if t > float(words[2])), None)
+                else:
+                    answer = {"error": f"unknown command {line.strip()!r}"}
+                text = json.dumps(answer)
+            print(text, flush=True)
         subscriber.undeclare()
 
 
@@ -85,7 +103,7 @@ def attack(plan_path: Path) -> None:
     plan = json.loads(plan_path.read_text())
     results = []
     for attempt in plan["attempts"]:
-        config = client_config(ZenohSettings(config_file=Path(attempt["config"]), connect_timeout_s=3))
+        config = client_config(ZenohSettings(config_file=Path(attempt["config"]), connect_timeout_s=1))
         result: dict[str, Any] = {"name": attempt["name"]}
         try:
             session = zenoh.open(config)
@@ -97,7 +115,11 @@ def attack(plan_path: Path) -> None:
             heard: list[str] = []
             subscriber = None
             if attempt.get("subscribe"):
-                on_heard = lambda s, h=heard: h.append(str(s.key_expr))  # noqa: E731
+
+                def on_heard(sample: zenoh.Sample, h: list[str] = heard) -> None:
+                    if b"rogue" not in sample.payload.to_bytes():  # its own puts come back from its session
+                        h.append(str(sample.key_expr))
+
                 subscriber = session.declare_subscriber(attempt["subscribe"], on_heard)
             sent = 0
             for _ in range(attempt.get("repeat", 1)):

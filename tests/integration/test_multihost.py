@@ -133,7 +133,10 @@ class Deployment:
         assert json.loads(self.probe.stdout.readline()).get("ready"), "the probe did not connect"
 
     def state(self) -> dict:
-        self.probe.stdin.write("state\n")
+        return self.ask("state")
+
+    def ask(self, command: str):
+        self.probe.stdin.write(command + "\n")
         self.probe.stdin.flush()
         return json.loads(self.probe.stdout.readline())
 
@@ -197,6 +200,12 @@ def log_counts(path: Path) -> tuple[np.ndarray, int, int]:
             events += 1
         gaps += record.kind == "gap"
     return counts, events, gaps
+
+
+def logged_by(path: Path, *moments: float) -> tuple[int, ...]:
+    """The last seq a log held at each moment (events carry their generator's time)."""
+    seqs = [(r.fields["t"], r.fields["seq"]) for r in scan(path) if r.kind == "event"]
+    return tuple(max((s for t, s in seqs if t <= moment), default=0) for moment in moments)
 
 
 def log_seq(path: Path) -> int:
@@ -274,18 +283,20 @@ class TestTwoHosts:
         if head >= SWAP_STEP - 500:
             pytest.fail(f"r4 is at event {head} before the cut: too close to its scenario step at {SWAP_STEP}")
         robots = ("r1", "r2", "r3", "r4")
-        before = {r: log_seq(loop.log(r)) for r in robots}
         hosts.cut()
         cut_at = time.time()
         time.sleep(CUT_S)  # the partition itself, not a synchronisation
-        healed_before = {r: log_seq(loop.log(r)) for r in robots}
         hosts.heal()
         healed_at = time.time()
-        wait_until(lambda: (s := loop.state()) and all(s["mu"].get(r, 0) >= healed_before[r] for r in robots), 90,
-                   "the estimator to count what was logged during the cut", poll_s=0.1)  # fmt: skip
-        caught_up = time.time() - healed_at
-        wait_until(lambda: swapped(loop.state(), "r4", after=healed_at), 90, "r4's swap after the heal")
-        swap_after = time.time() - healed_at
+        logged = {r: logged_by(loop.log(r), cut_at, healed_at) for r in robots}  # the last seqs at the cut and heal
+        in_step = {}
+        for robot in robots:  # when the estimator, as the probe heard it, had counted what was logged by the heal
+            when = wait_until(lambda r=robot: loop.ask(f"counted {r} {logged[r][1]} {healed_at}"), 90,
+                              f"the estimator to count what {robot} logged before the heal", poll_s=0.2)  # fmt: skip
+            in_step[robot] = when - healed_at
+        link_back = min(wait_until(lambda r=r: loop.ask(f"head {r} {healed_at}"), 30, "heads") for r in robots)
+        swap_at = wait_until(lambda: swapped(s := loop.state(), "r4", after=healed_at) and s["active"]["r4"][2], 90,
+                             "r4's swap after the heal")  # fmt: skip
         loop.pause_robots()
         try:
             state, final = settle(loop, robots)
@@ -296,10 +307,11 @@ class TestTwoHosts:
                 assert state["gaps"][robot] == 0
         finally:
             loop.resume_robots()
-        during = sum(healed_before[r] - before[r] for r in robots)
+        during = sum(heal - cut for cut, heal in logged.values())
         print(f"\npartition {CUT_S:g} s at {RATE_HZ} ev/s/robot: {during} events logged during the cut, 0 lost; "
-              f"back in step {caught_up:.2f} s after the heal; r4 swapped {swap_after:.2f} s after it; "
-              f"cut at {cut_at:.0f}")  # fmt: skip
+              f"first head across {link_back - healed_at:.2f} s after the heal; every robot back in step after "
+              f"{max(in_step.values()):.2f} s ({', '.join(f'{r} {t:.2f}' for r, t in in_step.items())}); "
+              f"r4's policy swapped {swap_at - healed_at:.2f} s after the heal")  # fmt: skip
 
     def test_a_rogue_client_is_refused_and_nothing_forbidden_is_delivered(self, loop, hosts):
         plan, attempts = self._plan(loop)
