@@ -360,9 +360,12 @@ def _check(fleet: Fleet) -> None:
                 raise FleetError(f"host {host.name}: a router cannot connect to itself")
     _check_connected(fleet)
     _unique([r.id for r in fleet.robots], "robot id")
+    known = set(shipped_plants()) | {name for name, _ in fleet.plant_files}
     for robot in fleet.robots:
         if robot.host not in names:
             raise FleetError(f"robot {robot.id}: host {robot.host!r} is not a host of the fleet")
+        if robot.plant not in known:
+            raise FleetError(f"robot {robot.id}: plant {robot.plant!r} is neither shipped nor listed under plants")
     _unique([s.name for s in fleet.estimators], "estimator shard")
     counted: dict[str, str] = {}
     for shard in fleet.estimators:
@@ -387,10 +390,6 @@ def _check(fleet: Fleet) -> None:
     for observer in fleet.observers:
         if observer.host not in names:
             raise FleetError(f"observer {observer.name}: host {observer.host!r} is not a host of the fleet")
-    known = set(shipped_plants()) | {name for name, _ in fleet.plant_files}
-    for robot in fleet.robots:
-        if robot.plant not in known:
-            raise FleetError(f"robot {robot.id}: plant {robot.plant!r} is neither shipped nor listed under plants")
 
 
 def _check_connected(fleet: Fleet) -> None:
