@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import distributed, numerics, physics, tracking
+from tests.benchmarks import distributed, numerics, physics, shard, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -19,6 +19,8 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "latency": distributed.latency_rows,
     "policy-swap": distributed.policy_swap_rows,
     "fleet": distributed.fleet_rows,
+    "tls-acl": shard.tls_acl_rows,
+    "shard": shard.shard_rows,
     "tracking": tracking.tracking_rows,
     "swap-events": tracking.swap_rows,
     "physics-speed": physics.speed_rows,

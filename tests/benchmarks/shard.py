@@ -1,0 +1,362 @@
+"""Benchmarks of a deployed estimator shard: the cost of TLS + access control, and 1000 robots on one shard.
+
+- `tls-acl`: the estimator's ingest (1 event/message, as fast as one publisher can put) and the event
+  → μ latency at 100 ev/s, each on plain TCP and on the deployment's mutual TLS + usrpwd + default-deny
+  ACL (configs from `lmid deploy render`), in the same run; the plain figure is the baseline.
+- `shard`: one estimator shard holding 1000 robots at 10 ev/s each, over TLS + ACL, fed by a load
+  generator that replays pre-made events for all 1000 ids from one process. The generator acts as the
+  robots' event generator (the identity `eventgen-1` of the benchmark's fleet): it declares their
+  liveliness tokens, answers their `plant` and `events/log` gets, and sends each robot's events on a
+  fixed schedule. The backlog is what the schedule has sent minus what the shard's μ messages say is
+  counted, sampled every 0.1 s; the latency of an event runs from its scheduled send time to the first
+  μ that counts it, so a generator that falls behind its schedule makes the figure worse, not better.
+
+    python -m tests.benchmarks.shard feed SETTINGS.json     (the load generator, run by the rows)
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from tempfile import TemporaryDirectory
+
+import msgpack
+import numpy as np
+import yaml
+import zenoh
+
+from agents.children import ProcessSpec
+from agents.deploy import make_certs, render
+from agents.runtime import ZenohSettings, client_config
+from protocol import keys, messages
+from protocol.fleet import load_fleet
+from protocol.plant_io import load_plant, plant_to_mapping
+from tests.benchmarks.distributed import _percentiles, processes
+from tests.benchmarks.harness import Measured, Row
+from tests.integration.processes import LMID, free_endpoint
+from tests.support.events import events_from
+
+PLANT = load_plant("pioneer-2at")
+INGEST_EVENTS = 50_000
+LATENCY_EVENTS = 500
+SHARD_ROBOTS = 1000
+SHARD_RATE_HZ = 10.0
+SHARD_SECONDS = 30.0
+WARM_UP_S = 3.0
+
+
+@dataclass(frozen=True)
+class Setup:
+    """How every process of one round reaches the router: plain TCP, or the rendered TLS configs."""
+
+    endpoint: str
+    deploy: Path | None = None  # None: plain TCP
+
+    def argv(self, identity: str) -> tuple[str, ...]:
+        if self.deploy is None:
+            return ("--connect", self.endpoint)
+        return ("--config", str(self.deploy / f"{identity}.json5"))
+
+    def settings(self, identity: str) -> ZenohSettings:
+        if self.deploy is None:
+            return ZenohSettings((self.endpoint,), connect_timeout_s=30)
+        return ZenohSettings(config_file=self.deploy / f"{identity}.json5", connect_timeout_s=30)
+
+    def router(self) -> ProcessSpec:
+        extra = () if self.deploy is None else ("--config", str(self.deploy / "router-bench.json5"))
+        return ProcessSpec("router", (*LMID, "router", "--listen", self.endpoint, *extra))
+
+
+@contextmanager
+def deployment(robots: list[str], secure: bool, folder: Path) -> Iterator[Setup]:
+    """A router and one estimator shard for `robots`, plain or with the rendered TLS + ACL configs."""
+    port = free_endpoint().rsplit(":", 1)[1]
+    endpoint = f"tls/127.0.0.1:{port}" if secure else f"tcp/127.0.0.1:{port}"
+    setup = Setup(endpoint)
+    if secure:
+        fleet_file = folder / "fleet.yaml"
+        fleet_file.write_text(yaml.safe_dump({
+            "fleet": "bench", "usrpwd": True,
+            "hosts": [{"name": "bench", "listen": [endpoint], "state_dir": str(folder / "state"),
+                       "robots_per_process": len(robots)}],
+            "robots": [{"id": r, "host": "bench"} for r in robots],
+            "estimators": [{"name": "bench", "host": "bench", "robots": robots}],
+            "observers": [{"name": "bench", "host": "bench"}],
+        }))  # fmt: skip
+        fleet = load_fleet(fleet_file)
+        make_certs(fleet, folder / "deploy")
+        render(fleet, folder / "deploy", folder / "deploy", folder / "deploy", "lmid")
+        setup = Setup(endpoint, folder / "deploy")
+    estimator = (*LMID, "estimator", "--robots", ",".join(robots), "--state-dir", str(folder / "estimator"),
+                 *setup.argv("estimator-bench"))  # fmt: skip
+    with processes([setup.router(), ProcessSpec("estimator", estimator)]):
+        yield setup
+
+
+# -- the load generator (its own process) ----------------------------------------------------------------
+
+
+def feed(settings_path: Path) -> None:
+    """Act as the event generator of many robots; send their pre-made events when told to go."""
+    spec = json.loads(settings_path.read_text())
+    robots, n, rate = spec["robots"], spec["events"], spec["rate_hz"]
+    rng = np.random.default_rng(spec["seed"])
+    payloads = {r: [messages.encode_many("event", [e]) for e in events_from(PLANT, r, rng, n)] for r in robots}
+    sent = dict.fromkeys(robots, 0)
+    asked: set[str] = set()
+    plant = plant_to_mapping(PLANT)
+    settings = ZenohSettings(tuple(spec["connect"]), Path(spec["config"]) if spec["config"] else None, 30)
+
+    def replay(query: zenoh.Query, robot: str) -> None:
+        asked.add(robot)
+        params = dict(p.split("=") for p in str(query.parameters).split(";") if "=" in p)
+        after = int(params.get("after", 0))
+        done = payloads[robot][after : sent[robot]]
+        for k in range(0, len(done), 2000):
+            query.reply(keys.event_log(robot), _array(done[k : k + 2000]))
+        query.drop()
+
+    with zenoh.open(client_config(settings)) as session:
+        kept = []
+        for r in robots:
+            answer, key = messages.encode("plant", {"robot": r, "plant": plant}), keys.plant(r)
+            kept.append(session.liveliness().declare_token(keys.alive(r, "eventgen")))
+            kept.append(session.declare_queryable(key, lambda q, a=answer, k=key: q.reply(k, a)))
+            kept.append(session.declare_queryable(keys.event_log(r), lambda q, r=r: replay(q, r)))
+        publishers = {
+            r: session.declare_publisher(keys.events(r), congestion_control=zenoh.CongestionControl.BLOCK)
+            for r in robots
+        }
+        heads = {r: session.declare_publisher(keys.event_head(r)) for r in robots}
+        deadline = time.monotonic() + 120
+        while len(asked) < len(robots) and time.monotonic() < deadline:  # heads until every robot is admitted
+            for r in robots:
+                if r not in asked:
+                    head = {"robot": r, "seq": 0, "t": time.time(), "state": PLANT.state_names[PLANT.initial]}
+                    heads[r].put(messages.encode("head", head))
+            time.sleep(0.3)  # a generator's head interval, shortened
+        print(json.dumps({"ready": len(asked)}), flush=True)
+        start = float(sys.stdin.readline())
+        lag = _send(publishers, payloads, sent, start, rate)
+        print(json.dumps({"done": True, "worst_lag_s": lag}), flush=True)
+        sys.stdin.readline()  # stay until told to leave: the shard may still ask for replays
+        for entity in [*kept, *publishers.values(), *heads.values()]:
+            entity.undeclare()
+
+
+def _array(payloads: list[bytes]) -> bytes:
+    """Single-event payloads (maps) as one msgpack array of maps, as the event log replies."""
+    return msgpack.packb([msgpack.unpackb(p) for p in payloads])
+
+
+def send_time(start: float, rate: float, robots: int, index: int, seq: int) -> float:
+    """When robot number `index` sends event `seq` (from 1): robots spread evenly within each period."""
+    return start + (seq - 1 + index / robots) / rate
+
+
+def _send(publishers: dict, payloads: dict, sent: dict, start: float, rate: float) -> float:
+    """Put every robot's events on schedule (rate 0: as fast as possible); the worst lag behind it."""
+    robots = list(publishers)
+    if rate <= 0:
+        for r in robots:
+            put = publishers[r].put
+            for payload in payloads[r]:
+                put(payload)
+            sent[r] = len(payloads[r])
+        return 0.0
+    order = [(send_time(start, rate, len(robots), i, k + 1), r, k) for i, r in enumerate(robots)
+             for k in range(len(payloads[r]))]  # fmt: skip
+    order.sort()
+    worst = 0.0
+    for due, robot, k in order:
+        now = time.time()
+        if now < due:
+            time.sleep(due - now)
+        else:
+            worst = max(worst, now - due)
+        publishers[robot].put(payloads[robot][k])
+        sent[robot] = k + 1
+    return worst
+
+
+# -- measuring ------------------------------------------------------------------------------------------------
+
+
+class Feeder:
+    def __init__(self, setup: Setup, robots: list[str], events: int, rate_hz: float, folder: Path) -> None:
+        spec = {
+            "robots": robots,
+            "events": events,
+            "rate_hz": rate_hz,
+            "seed": 7,
+            "connect": [setup.endpoint],
+            "config": str(setup.deploy / "eventgen-1.json5") if setup.deploy else "",
+        }
+        path = folder / f"feed-{time.monotonic_ns()}.json"
+        path.write_text(json.dumps(spec))  # fmt: skip
+        self.process = subprocess.Popen(
+            [sys.executable, "-m", "tests.benchmarks.shard", "feed", str(path)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        ready = json.loads(self.process.stdout.readline())
+        if ready.get("ready") != len(robots):
+            raise RuntimeError(f"the shard admitted {ready.get('ready')} of {len(robots)} robots")
+
+    def go(self, start: float) -> None:
+        self.process.stdin.write(f"{start}\n")
+        self.process.stdin.flush()
+
+    def done(self) -> dict:
+        return json.loads(self.process.stdout.readline())
+
+    def close(self) -> None:
+        self.process.stdin.write("\n")
+        self.process.stdin.close()
+        self.process.wait(30)
+
+
+class Counted:
+    """What the shard's μ messages say is counted per robot, and when each event first was."""
+
+    def __init__(self, session: zenoh.Session, robots: list[str]) -> None:
+        self.index = {r: i for i, r in enumerate(robots)}
+        self.counted = dict.fromkeys(robots, 0)
+        self.arrived: list[tuple[float, str, int]] = []  # (when, robot, n_events) of each μ that counted more
+        self.lock = threading.Lock()
+        self.subscriber = session.declare_subscriber("lmid/*/estimate/mu", self._on_mu)
+
+    def _on_mu(self, sample: zenoh.Sample) -> None:
+        now = time.time()
+        robot = str(sample.key_expr).split("/")[1]
+        n = msgpack.unpackb(sample.payload.to_bytes())["n_events"]
+        with self.lock:
+            if n > self.counted.get(robot, n):
+                self.arrived.append((now, robot, n))
+                self.counted[robot] = n
+
+    def total(self) -> int:
+        with self.lock:
+            return sum(self.counted.values())
+
+    def latencies(self, start: float, rate: float, skip_s: float) -> list[float]:
+        """Per event: first μ counting it minus its scheduled send time (events sent after `skip_s`)."""
+        done = dict.fromkeys(self.counted, 0)
+        out = []
+        with self.lock:
+            arrived = list(self.arrived)
+        n_robots = len(self.index)
+        for when, robot, n in arrived:
+            for seq in range(done[robot] + 1, n + 1):
+                sent = send_time(start, rate, n_robots, self.index[robot], seq)
+                if sent - start >= skip_s:
+                    out.append(when - sent)
+            done[robot] = n
+        return out
+
+
+def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder: Path) -> dict:
+    """One feeding round: ingest rate (rate 0) or latencies and backlog (scheduled)."""
+    feeder = Feeder(setup, robots, events, rate, folder)
+    total = events * len(robots)
+    try:
+        with zenoh.open(client_config(setup.settings("observer-bench"))) as session:
+            counted = Counted(session, robots)
+            time.sleep(0.5)  # not a synchronisation: lets the subscription reach the router before events flow
+            start = time.time() + 1.0
+            feeder.go(start)
+            backlog: list[tuple[float, int]] = []
+            deadline = start + (events / rate if rate else 0) + 120
+            while counted.total() < total and time.time() < deadline:
+                now = time.time()
+                if rate and now > start:
+                    scheduled = sum(min(events, max(0, int((now - start) * rate - i / len(robots)) + 1))
+                                    for i in range(len(robots)))  # fmt: skip
+                    backlog.append((now - start, scheduled - counted.total()))
+                time.sleep(0.1)
+            finished = time.time()
+            report = feeder.done()
+            counted.subscriber.undeclare()
+        return {"counted": counted.total(), "total": total, "elapsed": finished - start, "backlog": backlog,
+                "latencies": counted.latencies(start, rate, WARM_UP_S) if rate else [], **report}  # fmt: skip
+    finally:
+        feeder.close()
+
+
+def tls_acl_rows() -> list[Row]:
+    results = {}
+    for secure in (False, True):
+        with TemporaryDirectory() as folder:
+            robots = ["i1", "l1"]
+            with deployment(robots, secure, Path(folder)) as setup:
+                ingest = run_round(setup, ["i1"], INGEST_EVENTS, 0.0, Path(folder))
+                latency = run_round(setup, ["l1"], LATENCY_EVENTS, 100.0, Path(folder))
+            results[secure] = (ingest["counted"] / ingest["elapsed"], *_percentiles(latency["latencies"]), ingest)
+    (plain_rate, plain_p50, plain_p99, _), (tls_rate, tls_p50, tls_p99, tls) = results[False], results[True]
+    return [
+        Row(
+            "ingest over TLS + usrpwd + ACL, 1 event/message (ev/s)",
+            Measured(tls_rate, "ev/s", f"{tls['counted']} of {tls['total']} counted"),
+            "the same over plain TCP",
+            Measured(plain_rate, "ev/s"),
+            "cost reported",
+            None,
+            higher_is_better=True,
+        ),
+        Row(
+            "event → μ over TLS + usrpwd + ACL at 100 ev/s, p99",
+            Measured(tls_p99, "s", f"p50 {tls_p50 * 1e3:.2f} ms"),
+            "the same over plain TCP",
+            Measured(plain_p99, "s", f"p50 {plain_p50 * 1e3:.2f} ms"),
+            "cost reported",
+            None,
+        ),
+    ]
+
+
+def shard_rows() -> list[Row]:
+    """The baseline round feeds 10 other robots of the same shard first (c1..c10, also at 10 ev/s): the
+    same path with a hundredth of the load."""
+    robots = [f"b{k}" for k in range(1, SHARD_ROBOTS + 1)]
+    few = [f"c{k}" for k in range(1, 11)]
+    events = int(SHARD_SECONDS * SHARD_RATE_HZ)
+    with TemporaryDirectory() as folder, deployment(robots + few, True, Path(folder)) as setup:
+        baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
+        result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder))
+    backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
+    third = max(1, len(backlog) // 3)
+    early, late = statistics.mean(backlog[:third]), statistics.mean(backlog[-third:])
+    p50, p99 = _percentiles(result["latencies"])
+    base_p50, base_p99 = _percentiles(baseline["latencies"])
+    second = SHARD_ROBOTS * SHARD_RATE_HZ
+    note = (f"mean {early:.0f} in the first third, {late:.0f} in the last; {result['counted']} of {result['total']} "
+            f"counted; generator at most {result['worst_lag_s'] * 1e3:.0f} ms behind its schedule")  # fmt: skip
+    return [
+        Row(
+            f"one shard, {SHARD_ROBOTS} robots at {SHARD_RATE_HZ:g} ev/s, TLS + ACL: worst backlog (events)",
+            Measured(float(max(backlog)), " ev", note),
+            "one second of events",
+            Measured(second, " ev"),
+            "no growing backlog",
+            late <= max(early, second * 0.1) * 1.5 and result["counted"] == result["total"],
+        ),
+        Row(
+            f"one shard, {SHARD_ROBOTS} robots at {SHARD_RATE_HZ:g} ev/s: event → μ p99",
+            Measured(p99, "s", f"p50 {p50 * 1e3:.1f} ms, {len(result['latencies'])} events"),
+            "the same shard, 10 robots fed",
+            Measured(base_p99, "s", f"p50 {base_p50 * 1e3:.1f} ms"),
+            "p99 ≤ 50 ms",
+            p99 <= 0.050,
+        ),
+    ]
+
+
+if __name__ == "__main__":
+    {"feed": feed}[sys.argv[1]](Path(sys.argv[2]))
