@@ -45,8 +45,10 @@ from tests.integration.processes import LMID, free_endpoint
 from tests.support.events import events_from
 
 PLANT = load_plant("pioneer-2at")
-INGEST_EVENTS = 50_000
-LATENCY_EVENTS = 500
+INGEST_EVENTS = 100_000
+INGEST_ROUNDS = 3  # after one warm-up round, not counted
+LATENCY_EVENTS = 300
+LATENCY_ROUNDS = 2
 SHARD_ROBOTS = 1000
 SHARD_RATE_HZ = 10.0
 SHARD_SECONDS = 30.0
@@ -109,8 +111,9 @@ def feed(settings_path: Path) -> None:
     spec = json.loads(settings_path.read_text())
     robots, n, rate = spec["robots"], spec["events"], spec["rate_hz"]
     rng = np.random.default_rng(spec["seed"])
-    payloads = {r: [messages.encode_many("event", [e]) for e in events_from(PLANT, r, rng, n)] for r in robots}
-    sent = dict.fromkeys(robots, 0)
+    # event 1 of each robot is its admission: the shard replays it from our log once it counts the robot
+    payloads = {r: [messages.encode_many("event", [e]) for e in events_from(PLANT, r, rng, n + 1)] for r in robots}
+    sent = dict.fromkeys(robots, 1)
     asked: set[str] = set()
     plant = plant_to_mapping(PLANT)
     settings = ZenohSettings(tuple(spec["connect"]), Path(spec["config"]) if spec["config"] else None, 30)
@@ -136,11 +139,11 @@ def feed(settings_path: Path) -> None:
             for r in robots
         }
         heads = {r: session.declare_publisher(keys.event_head(r)) for r in robots}
-        deadline = time.monotonic() + 120
-        while len(asked) < len(robots) and time.monotonic() < deadline:  # heads until every robot is admitted
+        deadline = time.monotonic() + spec.get("admit_s", 120)
+        while len(asked) < len(robots) and time.monotonic() < deadline:  # heads until the shard asks our log
             for r in robots:
                 if r not in asked:
-                    head = {"robot": r, "seq": 0, "t": time.time(), "state": PLANT.state_names[PLANT.initial]}
+                    head = {"robot": r, "seq": 1, "t": time.time(), "state": PLANT.state_names[PLANT.initial]}
                     heads[r].put(messages.encode("head", head))
             time.sleep(0.3)  # a generator's head interval, shortened
         print(json.dumps({"ready": len(asked)}), flush=True)
@@ -158,22 +161,24 @@ def _array(payloads: list[bytes]) -> bytes:
 
 
 def send_time(start: float, rate: float, robots: int, index: int, seq: int) -> float:
-    """When robot number `index` sends event `seq` (from 1): robots spread evenly within each period."""
-    return start + (seq - 1 + index / robots) / rate
+    """When robot number `index` sends event `seq` (from 2; 1 was its admission): robots spread evenly
+    within each period."""
+    return start + (seq - 2 + index / robots) / rate
 
 
 def _send(publishers: dict, payloads: dict, sent: dict, start: float, rate: float) -> float:
     """Put every robot's events on schedule (rate 0: as fast as possible); the worst lag behind it."""
     robots = list(publishers)
     if rate <= 0:
+        time.sleep(max(0.0, start - time.time()))
         for r in robots:
             put = publishers[r].put
-            for payload in payloads[r]:
+            for payload in payloads[r][1:]:
                 put(payload)
             sent[r] = len(payloads[r])
         return 0.0
     order = [(send_time(start, rate, len(robots), i, k + 1), r, k) for i, r in enumerate(robots)
-             for k in range(len(payloads[r]))]  # fmt: skip
+             for k in range(1, len(payloads[r]))]  # fmt: skip
     order.sort()
     worst = 0.0
     for due, robot, k in order:
@@ -242,13 +247,24 @@ class Counted:
                 self.arrived.append((now, robot, n))
                 self.counted[robot] = n
 
+    def reached(self, total: int) -> float | None:
+        """When the μ messages first said `total` events were counted, over every robot."""
+        with self.lock:
+            arrived = list(self.arrived)
+        counted = dict.fromkeys(self.counted, 0)
+        for when, robot, n in arrived:
+            counted[robot] = n
+            if sum(counted.values()) >= total:
+                return when
+        return None
+
     def total(self) -> int:
         with self.lock:
             return sum(self.counted.values())
 
     def latencies(self, start: float, rate: float, skip_s: float) -> list[float]:
         """Per event: first μ counting it minus its scheduled send time (events sent after `skip_s`)."""
-        done = dict.fromkeys(self.counted, 0)
+        done = dict.fromkeys(self.counted, 1)  # event 1 was each robot's admission, before the clock started
         out = []
         with self.lock:
             arrived = list(self.arrived)
@@ -265,7 +281,7 @@ class Counted:
 def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder: Path) -> dict:
     """One feeding round: ingest rate (rate 0) or latencies and backlog (scheduled)."""
     feeder = Feeder(setup, robots, events, rate, folder)
-    total = events * len(robots)
+    total = (events + 1) * len(robots)
     try:
         with zenoh.open(client_config(setup.settings("observer-bench"))) as session:
             counted = Counted(session, robots)
@@ -277,35 +293,57 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
             while counted.total() < total and time.time() < deadline:
                 now = time.time()
                 if rate and now > start:
-                    scheduled = sum(min(events, max(0, int((now - start) * rate - i / len(robots)) + 1))
+                    scheduled = sum(1 + min(events, max(0, int((now - start) * rate - i / len(robots)) + 1))
                                     for i in range(len(robots)))  # fmt: skip
                     backlog.append((now - start, scheduled - counted.total()))
                 time.sleep(0.1)
             finished = time.time()
             report = feeder.done()
             counted.subscriber.undeclare()
-        return {"counted": counted.total(), "total": total, "elapsed": finished - start, "backlog": backlog,
+        reached = counted.reached(total)
+        elapsed = (reached if reached is not None else finished) - start
+        return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog,
                 "latencies": counted.latencies(start, rate, WARM_UP_S) if rate else [], **report}  # fmt: skip
     finally:
         feeder.close()
 
 
 def tls_acl_rows() -> list[Row]:
-    results = {}
-    for secure in (False, True):
-        with TemporaryDirectory() as folder:
-            robots = ["i1", "l1"]
-            with deployment(robots, secure, Path(folder)) as setup:
-                ingest = run_round(setup, ["i1"], INGEST_EVENTS, 0.0, Path(folder))
-                latency = run_round(setup, ["l1"], LATENCY_EVENTS, 100.0, Path(folder))
-            results[secure] = (ingest["counted"] / ingest["elapsed"], *_percentiles(latency["latencies"]), ingest)
-    (plain_rate, plain_p50, plain_p99, _), (tls_rate, tls_p50, tls_p99, tls) = results[False], results[True]
+    """Both deployments run side by side and their rounds alternate, plain then TLS, so that a stall of
+    the machine falls on both alike: per variant the ingest rate is the median of INGEST_ROUNDS rounds
+    (each with a robot of its own) after a warm-up round; then the latency rounds, alternating too."""
+    ingest_robots = [f"i{k}" for k in range(INGEST_ROUNDS + 1)]
+    latency_robots = [f"l{k}" for k in range(LATENCY_ROUNDS)]
+    rates: dict[bool, list[float]] = {False: [], True: []}
+    latencies: dict[bool, list[float]] = {False: [], True: []}
+    with (
+        TemporaryDirectory() as plain_dir,
+        TemporaryDirectory() as tls_dir,
+        deployment([*ingest_robots, *latency_robots], False, Path(plain_dir)) as plain_setup,
+        deployment([*ingest_robots, *latency_robots], True, Path(tls_dir)) as tls_setup,
+    ):
+        setups = {False: (plain_setup, Path(plain_dir)), True: (tls_setup, Path(tls_dir))}
+        for k, robot in enumerate(ingest_robots):
+            for secure, (setup, folder) in setups.items():
+                result = run_round(setup, [robot], INGEST_EVENTS, 0.0, folder)
+                if k:  # the first round of each is the warm-up
+                    rates[secure].append(result["counted"] / result["elapsed"])
+        for robot in latency_robots:
+            for secure, (setup, folder) in setups.items():
+                latencies[secure] += run_round(setup, [robot], LATENCY_EVENTS, 100.0, folder)["latencies"]
+    plain, tls = statistics.median(rates[False]), statistics.median(rates[True])
+    (plain_p50, plain_p99), (tls_p50, tls_p99) = _percentiles(latencies[False]), _percentiles(latencies[True])
+    plain_rates, tls_rates = rates[False], rates[True]
+
+    def spread(rates: list[float]) -> str:
+        return f"median of {len(rates)}, {min(rates) / 1e3:.0f}–{max(rates) / 1e3:.0f} k"
+
     return [
         Row(
             "ingest over TLS + usrpwd + ACL, 1 event/message (ev/s)",
-            Measured(tls_rate, "ev/s", f"{tls['counted']} of {tls['total']} counted"),
+            Measured(tls, "ev/s", spread(tls_rates)),
             "the same over plain TCP",
-            Measured(plain_rate, "ev/s"),
+            Measured(plain, "ev/s", spread(plain_rates)),
             "cost reported",
             None,
             higher_is_better=True,
