@@ -278,7 +278,7 @@ class Counted:
         return out
 
 
-def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder: Path) -> dict:
+def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder: Path, skip_s: float = 0.5) -> dict:
     """One feeding round: ingest rate (rate 0) or latencies and backlog (scheduled)."""
     feeder = Feeder(setup, robots, events, rate, folder)
     total = (events + 1) * len(robots)
@@ -303,7 +303,7 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
         reached = counted.reached(total)
         elapsed = (reached if reached is not None else finished) - start
         return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog,
-                "latencies": counted.latencies(start, rate, WARM_UP_S) if rate else [], **report}  # fmt: skip
+                "latencies": counted.latencies(start, rate, skip_s) if rate else [], **report}  # fmt: skip
     finally:
         feeder.close()
 
@@ -367,7 +367,7 @@ def shard_rows() -> list[Row]:
     events = int(SHARD_SECONDS * SHARD_RATE_HZ)
     with TemporaryDirectory() as folder, deployment(robots + few, True, Path(folder)) as setup:
         baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
-        result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder))
+        result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S)
     backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
     third = max(1, len(backlog) // 3)
     early, late = statistics.mean(backlog[:third]), statistics.mean(backlog[-third:])
