@@ -3,9 +3,9 @@
 - `tls-acl`: the estimator's ingest (1 event/message, as fast as one publisher can put) and the event
   → μ latency at 100 ev/s, each on plain TCP and on the deployment's mutual TLS + usrpwd + default-deny
   ACL (configs from `lmid deploy render`), in the same run; the plain figure is the baseline.
-- `shard`: one estimator shard holding 1000 robots at 10 ev/s each, over TLS + ACL, fed by a load
-  generator that replays pre-made events for all 1000 ids from one process. The generator acts as the
-  robots' event generator (the identity `eventgen-1` of the benchmark's fleet): it declares their
+- `shard`: one estimator shard holding 1000 robots at 10 ev/s each, fed by a load generator that
+  replays pre-made events for all 1000 ids from one process. The generator acts as the robots'
+  event generator (over TLS, the identity `eventgen-1` of the benchmark's fleet): it declares their
   liveliness tokens, answers their `plant` and `events/log` gets, and sends each robot's events on a
   fixed schedule. The backlog is what the schedule has sent minus what the shard's μ messages say is
   counted, sampled every 0.1 s; the latency of an event runs from its scheduled send time to the first
@@ -17,6 +17,7 @@
 from __future__ import annotations
 
 import json
+import os
 import statistics
 import subprocess
 import sys
@@ -24,7 +25,7 @@ import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
@@ -33,13 +34,13 @@ import numpy as np
 import yaml
 import zenoh
 
-from agents.children import ProcessSpec
+from agents.children import Children, ProcessSpec
 from agents.deploy import make_certs, render
-from agents.runtime import ZenohSettings, client_config
+from agents.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
 from protocol import keys, messages
 from protocol.fleet import load_fleet
 from protocol.plant_io import load_plant, plant_to_mapping
-from tests.benchmarks.distributed import _percentiles, processes
+from tests.benchmarks.distributed import _percentiles
 from tests.benchmarks.harness import Measured, Row
 from tests.integration.processes import LMID, free_endpoint
 from tests.support.events import events_from
@@ -61,6 +62,7 @@ class Setup:
 
     endpoint: str
     deploy: Path | None = None  # None: plain TCP
+    pids: dict[str, int] = field(default_factory=dict)  # router and estimator
 
     def argv(self, identity: str) -> tuple[str, ...]:
         if self.deploy is None:
@@ -78,8 +80,9 @@ class Setup:
 
 
 @contextmanager
-def deployment(robots: list[str], secure: bool, folder: Path) -> Iterator[Setup]:
-    """A router and one estimator shard for `robots`, plain or with the rendered TLS + ACL configs."""
+def deployment(robots: list[str], secure: bool, folder: Path, listed: bool = True) -> Iterator[Setup]:
+    """A router and one estimator shard for `robots`, plain or with the rendered TLS + ACL configs; with
+    `listed` false the shard takes every robot ('*'), as one subscription (see `shard_rows`)."""
     port = free_endpoint().rsplit(":", 1)[1]
     endpoint = f"tls/127.0.0.1:{port}" if secure else f"tcp/127.0.0.1:{port}"
     setup = Setup(endpoint)
@@ -97,10 +100,23 @@ def deployment(robots: list[str], secure: bool, folder: Path) -> Iterator[Setup]
         make_certs(fleet, folder / "deploy")
         render(fleet, folder / "deploy", folder / "deploy", folder / "deploy", "lmid")
         setup = Setup(endpoint, folder / "deploy")
-    estimator = (*LMID, "estimator", "--robots", ",".join(robots), "--state-dir", str(folder / "estimator"),
+    selection = ",".join(robots) if listed else "*"
+    estimator = (*LMID, "estimator", "--robots", selection, "--state-dir", str(folder / "estimator"),
                  *setup.argv("estimator-bench"))  # fmt: skip
-    with processes([setup.router(), ProcessSpec("estimator", estimator)]):
+    children = Children(folder)
+    try:
+        for spec in (setup.router(), ProcessSpec("estimator", estimator)):
+            children.start(spec)
+        setup.pids.update({spec.name: process.pid for spec, process in children.running})
         yield setup
+    finally:
+        children.stop()
+
+
+def cpu_s(pid: int) -> float:
+    """User + system CPU seconds a process has used so far."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 # -- the load generator (its own process) ----------------------------------------------------------------
@@ -108,6 +124,7 @@ def deployment(robots: list[str], secure: bool, folder: Path) -> Iterator[Setup]
 
 def feed(settings_path: Path) -> None:
     """Act as the event generator of many robots; send their pre-made events when told to go."""
+    follow_parent()  # a benchmark that dies takes its load generator with it
     spec = json.loads(settings_path.read_text())
     robots, n, rate = spec["robots"], spec["events"], spec["rate_hz"]
     rng = np.random.default_rng(spec["seed"])
@@ -209,7 +226,7 @@ class Feeder:
         path.write_text(json.dumps(spec))  # fmt: skip
         self.process = subprocess.Popen(
             [sys.executable, "-m", "tests.benchmarks.shard", "feed", str(path)],
-            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True,
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env={**os.environ, PARENT_ENV: str(os.getpid())},
         )  # fmt: skip
         ready = json.loads(self.process.stdout.readline())
         if ready.get("ready") != len(robots):
@@ -360,25 +377,33 @@ def tls_acl_rows() -> list[Row]:
 
 
 def shard_rows() -> list[Row]:
-    """The baseline round feeds 10 other robots of the same shard first (c1..c10, also at 10 ev/s): the
-    same path with a hundredth of the load."""
+    """One shard subscribed to every robot ('*', one subscription), over plain TCP: an estimator given an
+    explicit list subscribes once per robot, and `agents.bus` gives every such subscription a waiter
+    thread of its own (3079 threads for 1010 robots, which stalled this 2-core VM: see docs/deploy.md).
+    The baseline round feeds 10 other robots of the same shard first (c1..c10, also at 10 ev/s): the
+    same path with a hundredth of the load. CPU seconds of the estimator and the router over the
+    measured round give the capacity model its costs per event."""
     robots = [f"b{k}" for k in range(1, SHARD_ROBOTS + 1)]
     few = [f"c{k}" for k in range(1, 11)]
     events = int(SHARD_SECONDS * SHARD_RATE_HZ)
-    with TemporaryDirectory() as folder, deployment(robots + few, True, Path(folder)) as setup:
+    with TemporaryDirectory() as folder, deployment(robots + few, False, Path(folder), listed=False) as setup:
         baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
+        before = {name: cpu_s(pid) for name, pid in setup.pids.items()}
         result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S)
+        used = {name: cpu_s(pid) - before[name] for name, pid in setup.pids.items()}
     backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
     third = max(1, len(backlog) // 3)
     early, late = statistics.mean(backlog[:third]), statistics.mean(backlog[-third:])
     p50, p99 = _percentiles(result["latencies"])
     base_p50, base_p99 = _percentiles(baseline["latencies"])
     second = SHARD_ROBOTS * SHARD_RATE_HZ
+    per_event = {name: seconds / result["counted"] * 1e6 for name, seconds in used.items()}
     note = (f"mean {early:.0f} in the first third, {late:.0f} in the last; {result['counted']} of {result['total']} "
-            f"counted; generator at most {result['worst_lag_s'] * 1e3:.0f} ms behind its schedule")  # fmt: skip
+            f"counted; generator at most {result['worst_lag_s'] * 1e3:.0f} ms behind its schedule; CPU per event: "
+            f"estimator {per_event['estimator']:.0f} µs, router {per_event['router']:.0f} µs")  # fmt: skip
     return [
         Row(
-            f"one shard, {SHARD_ROBOTS} robots at {SHARD_RATE_HZ:g} ev/s, TLS + ACL: worst backlog (events)",
+            f"one shard, {SHARD_ROBOTS} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",
             Measured(float(max(backlog)), " ev", note),
             "one second of events",
             Measured(second, " ev"),
