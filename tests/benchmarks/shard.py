@@ -149,7 +149,7 @@ def feed(settings_path: Path) -> None:
         for r in robots:
             answer, key = messages.encode("plant", {"robot": r, "plant": plant}), keys.plant(r)
             kept.append(session.liveliness().declare_token(keys.alive(r, "eventgen")))
-            kept.append(session.declare_queryable(key, lambda q, a=answer, k=key: q.reply(k, a)))
+            kept.append(session.declare_queryable(key, lambda q, a=answer, k=key: _answer(q, k, a)))
             kept.append(session.declare_queryable(keys.event_log(r), lambda q, r=r: replay(q, r)))
         publishers = {
             r: session.declare_publisher(keys.events(r), congestion_control=zenoh.CongestionControl.BLOCK)
@@ -170,6 +170,12 @@ def feed(settings_path: Path) -> None:
         sys.stdin.readline()  # stay until told to leave: the shard may still ask for replays
         for entity in [*kept, *publishers.values(), *heads.values()]:
             entity.undeclare()
+
+
+def _answer(query: zenoh.Query, key: str, payload: bytes) -> None:
+    """Reply, then finish the query at once: the asker's get completes now, not at its timeout."""
+    query.reply(key, payload)
+    query.drop()
 
 
 def _array(payloads: list[bytes]) -> bytes:
