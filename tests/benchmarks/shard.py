@@ -164,7 +164,10 @@ def feed(settings_path: Path) -> None:
                     heads[r].put(messages.encode("head", head))
             time.sleep(0.3)  # a generator's head interval, shortened
         print(json.dumps({"ready": len(asked)}), flush=True)
-        start = float(sys.stdin.readline())
+        line = sys.stdin.readline()
+        if not line.strip():  # the round was called off
+            return
+        start = float(line)
         lag = _send(publishers, payloads, sent, start, rate)
         print(json.dumps({"done": True, "worst_lag_s": lag}), flush=True)
         sys.stdin.readline()  # stay until told to leave: the shard may still ask for replays
@@ -218,6 +221,10 @@ def _send(publishers: dict, payloads: dict, sent: dict, start: float, rate: floa
 # -- measuring ------------------------------------------------------------------------------------------------
 
 
+class NotAdmitted(RuntimeError):
+    """The shard did not admit every robot of a round in time."""
+
+
 class Feeder:
     def __init__(self, setup: Setup, robots: list[str], events: int, rate_hz: float, folder: Path) -> None:
         spec = {
@@ -236,7 +243,8 @@ class Feeder:
         )  # fmt: skip
         ready = json.loads(self.process.stdout.readline())
         if ready.get("ready") != len(robots):
-            raise RuntimeError(f"the shard admitted {ready.get('ready')} of {len(robots)} robots")
+            self.close()
+            raise NotAdmitted(f"not measured: the shard admitted {ready.get('ready')} of {len(robots)} robots in 120 s")
 
     def go(self, start: float) -> None:
         self.process.stdin.write(f"{start}\n")
@@ -389,27 +397,32 @@ def shard_rows() -> list[Row]:
     The baseline round feeds 10 other robots of the same shard first (c1..c10, also at 10 ev/s): the
     same path with a hundredth of the load. CPU seconds of the estimator and the router over the
     measured round give the capacity model its costs per event."""
-    robots = [f"b{k}" for k in range(1, SHARD_ROBOTS + 1)]
+    robots = [f"b{k}" for k in range(1, int(os.environ.get("LMID_SHARD_ROBOTS", SHARD_ROBOTS)) + 1)]
     few = [f"c{k}" for k in range(1, 11)]
     events = int(SHARD_SECONDS * SHARD_RATE_HZ)
     with TemporaryDirectory() as folder, deployment(robots + few, False, Path(folder), listed=False) as setup:
         baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
         before = {name: cpu_s(pid) for name, pid in setup.pids.items()}
-        result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S)
+        try:
+            result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S)
+        except NotAdmitted as exc:
+            return [Row(f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s", Measured(None, "", str(exc)),
+                        "one second of events", Measured(len(robots) * SHARD_RATE_HZ, " ev"), "no growing backlog",
+                        False)]  # fmt: skip
         used = {name: cpu_s(pid) - before[name] for name, pid in setup.pids.items()}
     backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
     third = max(1, len(backlog) // 3)
     early, late = statistics.mean(backlog[:third]), statistics.mean(backlog[-third:])
     p50, p99 = _percentiles(result["latencies"])
     base_p50, base_p99 = _percentiles(baseline["latencies"])
-    second = SHARD_ROBOTS * SHARD_RATE_HZ
+    second = len(robots) * SHARD_RATE_HZ
     per_event = {name: seconds / result["counted"] * 1e6 for name, seconds in used.items()}
     note = (f"mean {early:.0f} in the first third, {late:.0f} in the last; {result['counted']} of {result['total']} "
             f"counted; generator at most {result['worst_lag_s'] * 1e3:.0f} ms behind its schedule; CPU per event: "
             f"estimator {per_event['estimator']:.0f} µs, router {per_event['router']:.0f} µs")  # fmt: skip
     return [
         Row(
-            f"one shard, {SHARD_ROBOTS} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",
+            f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",
             Measured(float(max(backlog)), " ev", note),
             "one second of events",
             Measured(second, " ev"),
@@ -417,7 +430,7 @@ def shard_rows() -> list[Row]:
             late <= max(early, second * 0.1) * 1.5 and result["counted"] == result["total"],
         ),
         Row(
-            f"one shard, {SHARD_ROBOTS} robots at {SHARD_RATE_HZ:g} ev/s: event → μ p99",
+            f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: event → μ p99",
             Measured(p99, "s", f"p50 {p50 * 1e3:.1f} ms, {len(result['latencies'])} events"),
             "the same shard, 10 robots fed",
             Measured(base_p99, "s", f"p50 {base_p50 * 1e3:.1f} ms"),
