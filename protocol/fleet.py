@@ -250,7 +250,7 @@ def rights(process: Process) -> Rights:
 
     | role | put (and serve) | read |
     |---|---|---|
-    | robot R | raw, sensors/*, policy/active, diagnostics/robot; serves plant | lmid/R/** |
+    | robot R | raw, raw/outbox, sensors/*, policy/active, diagnostics/robot; serves plant | lmid/R/** |
     | event generator of R | events, events/head, raw/ack, diagnostics/eventgen; serves events/log, plant | lmid/R/** |
     | estimator shard | estimate/* and diagnostics/estimator of its robots | its robots' lmid/R/** |
     | pool of plant P | lmid/fleet/estimate/P/*, diagnostics/pool of its robots | its robots' estimate/* |
@@ -263,7 +263,7 @@ def rights(process: Process) -> Rights:
     r, role = process.robots, process.role
     own = _per_robot(r, "**")
     if role == "robot":
-        put = _per_robot(r, "raw", "sensors/*", "policy/active", "diagnostics/robot")
+        put = _per_robot(r, "raw", "raw/outbox", "sensors/*", "policy/active", "diagnostics/robot")
         return Rights(put, _per_robot(r, "plant"), own, _per_robot(r, "alive/robot"), _per_robot(r, "alive/*"))
     if role == "eventgen":
         put = _per_robot(r, "events", "events/head", "raw/ack", "diagnostics/eventgen")

@@ -20,17 +20,20 @@ from tests.support.fakebus import FakeNetwork
 class System:
     """Robot, event generator, estimator and supervisor for `robots`, each on its own fake bus."""
 
-    def __init__(self, plant, tmp_path, robots=("r1",), rate_hz=200.0, min_events=None):
+    def __init__(self, plant, tmp_path, robots=("r1",), rate_hz=200.0, min_events=None, named=False):
+        """`named`: estimator, supervisor and pool are given the robots, as a deployment names them,
+        rather than serving every robot ('*')."""
         self.plant, self.tmp_path, self.robots = plant, tmp_path, robots
+        self.selection = robots if named else None
         self.network = FakeNetwork()
         self.now = 1000.0
         self.eventgen = self._add(EventGenAgent(EventGenConfig(robots, tmp_path / "events"), self.network.bus(), plant))
         self.robot = self._add(RobotAgent(RobotConfig(robots, rate_hz=rate_hz), self.network.bus(), plant))
         self.estimator = self.start_estimator()
         self.supervisor = self._add(
-            SupervisorAgent(SupervisorConfig(None, min_events=min_events), self.network.bus(), plant)
+            SupervisorAgent(SupervisorConfig(self.selection, min_events=min_events), self.network.bus(), plant)
         )
-        self.pool = self._add(PoolAgent(PoolConfig(None), self.network.bus(), plant))
+        self.pool = self._add(PoolAgent(PoolConfig(self.selection), self.network.bus(), plant))
 
     def _add(self, agent):
         self.agents = [*getattr(self, "agents", []), agent]
@@ -38,7 +41,8 @@ class System:
 
     def start_estimator(self):
         bus = self.network.bus()
-        agent = EstimatorAgent(EstimatorConfig(None, self.tmp_path / "state", publish_interval_s=0.0), bus, self.plant)
+        config = EstimatorConfig(self.selection, self.tmp_path / "state", publish_interval_s=0.0)
+        agent = EstimatorAgent(config, bus, self.plant)
         return self._add(agent)
 
     def step(self, seconds, dt=0.01):
@@ -571,3 +575,45 @@ def test_a_damaged_checkpoint_is_said_moved_aside_and_recounted_from_the_log(pio
     )
     assert estimator.diagnostics.counts["r1"]["checkpoint"] == 1
     lock.close()
+
+
+def test_every_key_an_agent_touches_is_within_its_roles_rights(pioneer, tmp_path):
+    """The access table (`protocol.fleet.rights`) against what the real agents do: every put, get,
+    subscription, queryable and liveliness token of a run with an outage and a drift, for two robots."""
+    from protocol.fleet import Process, rights
+
+    system = System(pioneer, tmp_path, robots=("r1", "r2"), min_events=0, named=True)
+    touched = {id(agent.bus): {"put": set(), "read": set()} for agent in system.agents}
+    for agent in system.agents:
+        bus, seen = agent.bus, touched[id(agent.bus)]
+        bus.publish = _recording(bus.publish, seen["put"])
+        bus.get = _recording(bus.get, seen["read"])
+    system.step(2.0)
+    system.network.buses[0].connected = False  # the event generator away: replays, waits, liveliness asks
+    system.step(2.0)
+    system.network.buses[0].connected = True
+    system.step(3.0)
+    roles = {"EventGenAgent": "eventgen", "RobotAgent": "robot", "EstimatorAgent": "estimator",
+             "SupervisorAgent": "supervisor", "PoolAgent": "pool"}  # fmt: skip
+    for agent in system.agents:
+        role = roles[type(agent).__name__]
+        allowed = rights(Process(role, role, "h", ("r1", "r2"), "pioneer-2at"))
+        bus, seen = agent.bus, touched[id(agent.bus)]
+        puts = seen["put"] - set(bus.tokens)
+        assert puts, role
+        checks = [("put", k) for k in puts] + [("serve", k) for k, _ in bus.handlers]
+        checks += [("read", k.partition("?")[0]) for k in seen["read"] | set(bus.subscriptions)]
+        checks += [("tokens", k) for k in bus.tokens]
+        for what, key in checks:
+            patterns = allowed.put + allowed.serve if what == "serve" else getattr(allowed, what)
+            if what == "read" and key.endswith("/alive/*"):
+                patterns = allowed.watch
+            assert any(keys.matches(p, key) or p == key for p in patterns), f"{role} may not {what} {key}"
+
+
+def _recording(method, into):
+    def record(key, *args, **kwargs):
+        into.add(key)
+        return method(key, *args, **kwargs)
+
+    return record
