@@ -20,10 +20,10 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 from rich.table import Table
 
-from agents.offline import identify_report, load_pi_tilde, solve_report
+from agents.offline import identify_from, identify_report, load_pi_tilde, read_source, solve_report
 from agents.parsing import EXIT_USAGE, Parser
 from estimator.stopping import StoppingConfig
-from protocol.errors import LmidError
+from protocol.errors import InputError, LmidError
 from protocol.plant_io import load_plant, shipped_plants
 
 AGENTS = {
@@ -35,6 +35,9 @@ AGENTS = {
     "supervisor": ("agents.supervisor", "synthesise and publish the optimal policy per robot"),
     "watch": ("agents.watch", "live terminal view of estimates and policies"),
     "plot": ("agents.plot", "PNG pictures: a physics run's world and path, Π̃ convergence from an event log"),
+    "record": ("agents.record", "record every lmid key into one MCAP file (Foxglove and the mcap CLI read it)"),
+    "replay": ("agents.replay", "publish a recording again, standing in for its robots' event generators"),
+    "foxglove": ("agents.foxglove", "bridge the lmid keys to a Foxglove live server"),
 }
 EXIT_FAILURE = 1
 
@@ -85,12 +88,22 @@ def build_parser() -> argparse.ArgumentParser:
 
     identify = sub.add_parser(
         "identify",
-        help="simulate a plant and identify its π̃ online",
-        description="Simulate N events from the plant's nominal π̃, run the "
-        "recursive estimator and both stopping rules.",
+        help="identify π̃: of a simulated plant, or offline from a recording or an event log",
+        description="Simulate N events from the plant's nominal π̃ (PLANT --events N), or read them from a "
+        "recording or an event log (--from FILE), and run the estimator and both stopping rules.",
     )
-    identify.add_argument("plant", help=plant_help)
-    identify.add_argument("--events", type=_positive_int, required=True, metavar="N")
+    identify.add_argument("plant", nargs="?", help=plant_help + "; with --from, overrides the recording's own")
+    source = identify.add_mutually_exclusive_group(required=True)
+    source.add_argument("--events", type=_positive_int, metavar="N", help="simulate N events")
+    source.add_argument(
+        "--from",
+        dest="source",
+        type=Path,
+        metavar="FILE",
+        help="a recording (FILE.mcap, from `lmid record`) or an event log (lmid-state/events/R.events)",
+    )
+    identify.add_argument("--robot", help="with --from: the robot whose events to use (if the file holds several)")
+    identify.add_argument("--mode", default="cumulative", help="with --from: the estimator mode (default cumulative)")
     identify.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     identify.add_argument("--epsilon", type=_fraction, default=0.05, help="rule 1 error bound ε")
     identify.add_argument(
@@ -181,10 +194,20 @@ def _solve(args: argparse.Namespace) -> int:
 
 
 def _identify(args: argparse.Namespace) -> int:
-    plant = load_plant(args.plant)
     config = StoppingConfig(epsilon=args.epsilon, lam=args.lam, eta=args.eta)
-    with LazyProgress(args.events, "identifying") as progress:
-        report = identify_report(plant, args.events, args.seed, config, progress.update)
+    if args.source is not None:
+        source = read_source(args.source, args.robot)
+        plant = load_plant(args.plant) if args.plant else source.plant
+        if plant is None:
+            raise InputError(f"{args.source} does not say its plant: pass PLANT (e.g. {shipped_plants()[0]})")
+        with LazyProgress(source.events[-1]["seq"] if source.events else 1, "identifying") as progress:
+            report = identify_from(source, plant, config, args.mode, progress.update)
+    else:
+        if args.plant is None:
+            raise InputError("identify --events N needs PLANT")
+        plant = load_plant(args.plant)
+        with LazyProgress(args.events, "identifying") as progress:
+            report = identify_report(plant, args.events, args.seed, config, progress.update)
     if args.json:
         print(json.dumps(report))
         return 0
@@ -193,21 +216,25 @@ def _identify(args: argparse.Namespace) -> int:
 
 
 def _print_identify(report: dict[str, Any]) -> None:
+    """The tables of `identify`; with `--from`, "true" is the plant's nominal π̃ (if it has one)."""
     console = Console()
-    table = Table(title=f"{report['plant']}: π̃ identified from {report['n_events']} events")
-    for column in ("from", "event", "count", "π̃ true", "π̃ estimate", "|error|"):
+    origin = f" of {report['robot']} in {report['source']}" if "source" in report else ""
+    table = Table(title=f"{report['plant']}: π̃ identified from {report['n_events']} events{origin}")
+    truth_name = "π̃ nominal" if "source" in report else "π̃ true"
+    for column in ("from", "event", "count", truth_name, "π̃ estimate", "|error|"):
         table.add_column(column, justify="left" if column in ("from", "event") else "right")
     truth, hat, counts = report["pi_tilde_true"], report["pi_tilde_hat"], report["counts"]
     for i, state in enumerate(report["states"]):
         for j, event in enumerate(report["events"]):
-            if truth[i][j] > 0 or counts[i][j] > 0:
+            known = truth is not None and truth[i][j] > 0
+            if known or counts[i][j] > 0:
                 table.add_row(
                     state,
                     event,
                     str(counts[i][j]),
-                    f"{truth[i][j]:.4f}",
+                    f"{truth[i][j]:.4f}" if truth is not None else "—",
                     f"{hat[i][j]:.4f}",
-                    f"{abs(hat[i][j] - truth[i][j]):.4f}",
+                    f"{abs(hat[i][j] - truth[i][j]):.4f}" if truth is not None else "—",
                 )
     console.print(table)
     gaussian, pf = report["stopping"]["gaussian"], report["stopping"]["perron_frobenius"]
@@ -224,8 +251,9 @@ def _print_identify(report: dict[str, Any]) -> None:
             _or_dash(row["met_at"], "not yet" if row["visits"] else "never visited"),
         )
     console.print(rules)
+    error = report["max_abs_error"]
     console.print(
-        f"max |error| over visited states: {report['max_abs_error']:.4f}; never visited: "
+        f"max |error| over visited states: {'—' if error is None else f'{error:.4f}'}; never visited: "
         f"{', '.join(report['never_visited']) or 'none'}"
     )
     console.print(

@@ -1,0 +1,232 @@
+"""`lmid record FILE.mcap [--robots R1,R2|'*'] [--duration-s S]`: every lmid key into one MCAP file.
+
+It subscribes to every key of the chosen robots (`lmid/<robot>/**`) and to the fleet estimates,
+and writes each message it receives as JSON, one channel per key and one JSON Schema per message
+kind (`protocol.recording`): events, heads, raw reports and their receipts, estimates, policies,
+acknowledgements, diagnostics and sensors. Foxglove and the `mcap` CLI read the file as it is.
+On start it also asks for the latest estimate, policy, acknowledgement, head and diagnostics of
+every robot (their publishers keep them), so a recording started late still opens with them.
+
+Events are complete between a robot's first recorded seq and its last head: a seq missed live (a
+router restart, a slow link) opens a hole that the recorder fetches from the robot's durable log
+(`events/log`), and on stop it fetches what the last heads name and it has not seen. The log's
+declared gaps are recorded too. Each robot's plant model, asked for once on its `plant` queryable,
+is attached to the file.
+
+Messages an lmid agent would refuse are not recorded; they are counted by reason and named when
+the recorder stops. It stops on Ctrl-C, SIGTERM or after `--duration-s`, and then finishes the
+file (its index and summary): a recorder killed with SIGKILL leaves a file without a summary, which
+`lmid replay` refuses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from agents.bus import Bus, Sample
+from agents.parsing import Parser
+from agents.runtime import add_zenoh_flags, parse_selection, run_agent
+from protocol import inbound, keys, messages, recording
+from protocol.errors import InputError, Rejected
+from protocol.recording import RecordingWriter, SeqTracker
+
+# kinds whose publishers keep the latest message and answer gets: asked for once on start
+HISTORY = (("estimate", "*"), ("policy",), ("policy", "active"), ("events", "head"), ("diagnostics", "*"))
+PROGRESS_INTERVAL_S = 10.0
+FINAL_FETCH_TIMEOUT_S = 3.0
+LIBRARY = "lmid record"
+
+
+@dataclass(frozen=True)
+class RecordConfig:
+    file: Path
+    robots: tuple[str, ...] | None  # None: every robot
+    duration_s: float | None = None
+
+    def __post_init__(self) -> None:
+        for robot in self.robots or ():
+            keys.check_id(robot)
+        if self.robots is not None and not self.robots:
+            raise InputError("--robots names no robot (use '*' for every robot)")
+        if self.duration_s is not None and self.duration_s <= 0:
+            raise InputError(f"--duration-s must be positive, got {self.duration_s}")
+        if self.file.suffix.lower() != ".mcap":
+            raise InputError(f"{self.file}: a recording is an MCAP file: name it FILE.mcap")
+        if not self.file.parent.is_dir():
+            raise InputError(f"cannot write {self.file}: no folder {self.file.parent}")
+
+
+class Recorder:
+    """Writes what the bus delivers; fetches missed seqs from the robots' logs; attaches plants."""
+
+    def __init__(
+        self,
+        config: RecordConfig,
+        bus: Bus,
+        writer: RecordingWriter,
+        clock_ns: Callable[[], int] = time.time_ns,
+        say: Callable[[str], None] = print,
+    ) -> None:
+        self.bus = bus
+        self.writer = writer
+        self.clock_ns = clock_ns
+        self.say = say
+        self.robots = set(config.robots) if config.robots else None
+        self.seqs: dict[str, SeqTracker] = {}
+        self.heads: dict[str, int] = {}
+        self.plant_asked: set[str] = set()
+        self.fetching: set[tuple[str, int]] = set()  # (robot, after) of the log requests in flight
+        self.refused: Counter[str] = Counter()
+        self.duplicates = 0
+        self.next_progress = 0.0
+        robots = list(config.robots) if config.robots else None
+        if robots is None:
+            bus.subscribe(f"{keys.ROOT}/**", stream=True)
+        else:
+            for pattern in [f"{keys.ROOT}/{keys.FLEET}/**", *(keys.robot_key(r, "**") for r in robots)]:
+                bus.subscribe(pattern, stream=True)
+        history = [f"{keys.ROOT}/{keys.FLEET}/estimate/*/*"]
+        for chunks in HISTORY:
+            history += keys.robot_pattern(robots, *chunks)
+        for key in history:
+            for sample in bus.get(key):
+                self.handle(sample, 0.0)
+
+    def handle(self, sample: Sample, now: float) -> None:
+        key = sample.key
+        try:
+            route = keys.route(key)
+            robot = route.target.id if isinstance(route.target, keys.Robot) else None
+            if robot is not None and self.robots is not None and robot not in self.robots:
+                return
+            kind = recording.kind_of(key)
+            maps = recording.message_maps(key, sample.payload)
+        except Rejected as exc:
+            self.refused[exc.reason] += 1
+            return
+        log_time = self.clock_ns()
+        if robot is not None:
+            self._ask_plant(robot)
+        if kind == "event" and robot is not None:
+            maps = self._new_events(robot, maps)
+        elif kind == "head" and robot is not None:
+            self.heads[robot] = max(self.heads.get(robot, 0), maps[0]["seq"])
+        for fields in maps:
+            self.writer.write(key, kind, fields, log_time)
+
+    def _new_events(self, robot: str, maps: list[dict]) -> list[dict]:
+        """The events not recorded yet; a seq jump opens a hole, fetched from the robot's log."""
+        tracker = self.seqs.setdefault(robot, SeqTracker())
+        holes = len(tracker.holes)
+        new = [m for m in maps if tracker.take(m["seq"])]
+        self.duplicates += len(maps) - len(new)
+        for first, last in tracker.holes[holes:]:
+            self._fetch(robot, first - 1, last - first + 1)
+        return new
+
+    def _fetch(self, robot: str, after: int, limit: int) -> None:
+        if (robot, after) in self.fetching:
+            return
+        self.fetching.add((robot, after))
+        selector = f"{keys.event_log(robot)}?after={after};limit={limit}"
+        self.bus.request(selector, lambda replies: self._fetched(robot, after, replies), timeout_s=5.0)
+
+    def _fetched(self, robot: str, after: int, replies: list[Sample]) -> None:
+        self.fetching.discard((robot, after))
+        self._take_log(robot, replies)
+
+    def _take_log(self, robot: str, replies: list[Sample]) -> None:
+        """Record the events of a log reply that are still missing, and its declared gaps."""
+        tracker, log_time = self.seqs.setdefault(robot, SeqTracker()), self.clock_ns()
+        for sample in replies:
+            try:
+                item = inbound.log_item(robot, sample.payload)
+            except Rejected as exc:
+                self.refused[exc.reason] += 1
+                continue
+            if isinstance(item, inbound.EventMaps):
+                for event in item.events:
+                    if tracker.take(event["seq"]):
+                        self.writer.log_item(robot, dict(event), log_time)
+            elif isinstance(item, inbound.Gap):
+                tracker.settle(item.first, item.last)
+                self.writer.log_item(robot, messages.unpack(sample.payload), log_time)
+
+    def _ask_plant(self, robot: str) -> None:
+        if robot in self.plant_asked:
+            return
+        self.plant_asked.add(robot)
+        self.bus.request(keys.plant(robot), lambda replies: self._plant(robot, replies))
+
+    def _plant(self, robot: str, replies: list[Sample]) -> None:
+        for sample in replies:
+            try:
+                reply = inbound.read(sample.key, sample.payload)
+            except Rejected as exc:
+                self.refused[exc.reason] += 1
+                continue
+            if isinstance(reply, inbound.PlantReply) and robot not in self.writer.plants:
+                self.writer.attach_plant(robot, reply.plant, self.clock_ns())
+
+    def tick(self, now: float) -> float:
+        if now >= self.next_progress:
+            if self.next_progress:
+                self.say(f"lmid record: {self.summary()}")
+            self.next_progress = now + PROGRESS_INTERVAL_S
+        return max(0.0, self.next_progress - now)
+
+    def finish(self) -> None:
+        """Fetch, synchronously, the seqs the last heads name that are not recorded, and every hole."""
+        for robot, tracker in self.seqs.items():
+            wanted = [(first - 1, last - first + 1) for first, last in tracker.holes]
+            head = self.heads.get(robot, 0)
+            if head >= tracker.next_seq > 0:
+                wanted.append((tracker.next_seq - 1, head - tracker.next_seq + 1))
+            for after, limit in wanted:
+                selector = f"{keys.event_log(robot)}?after={after};limit={limit}"
+                self._take_log(robot, self.bus.get(selector, timeout_s=FINAL_FETCH_TIMEOUT_S))
+
+    def summary(self) -> str:
+        counts = self.writer.counts
+        missing = sum(t.missing for t in self.seqs.values())
+        refused = ", ".join(f"{reason} {n}" for reason, n in self.refused.most_common()) or "none"
+        return (
+            f"{sum(counts.values())} messages ({counts.get('event', 0)} events of {len(self.seqs)} robots), "
+            f"{len(self.writer.plants)} plants; seqs still missing {missing}; refused: {refused}"
+        )
+
+    def close(self, now: float) -> None:
+        self.finish()
+        self.say(f"lmid record: {self.writer.path}: {self.summary()}")
+        self.writer.close()
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid record", description=__doc__.split("\n\n")[0])
+    parser.add_argument("file", type=Path, help="the MCAP file to write (FILE.mcap)")
+    parser.add_argument("--robots", default="*", help="robot ids separated by commas, or '*' for all (default)")
+    parser.add_argument("--duration-s", type=float, help="stop after this many seconds (default: on Ctrl-C)")
+    add_zenoh_flags(parser)
+    return parser
+
+
+def config_from(args: argparse.Namespace) -> RecordConfig:
+    return RecordConfig(args.file, parse_selection(args.robots), args.duration_s)
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    config = config_from(args)
+    writer = RecordingWriter(config.file, LIBRARY)
+    say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731 - one line is clearer
+    try:
+        make = lambda bus: Recorder(config, bus, writer, say=say)  # noqa: E731
+        return run_agent(args, config.duration_s, make, f"lmid record: recording to {config.file}")
+    finally:
+        writer.close()

@@ -1,0 +1,265 @@
+"""`lmid replay FILE.mcap [--speed X] [--robots ...] [--kinds ...] [--linger-s S]`: publishes a recording again.
+
+Messages go out on their keys in the order and at the pace they were recorded, `--speed` times
+faster (`--speed inf`: as fast as the bus takes them). `--kinds` chooses what is published; the
+default, `events,events/head,policy,policy/active,sensors`, is what the robots, their event
+generators and the supervisor said, so that a fresh `lmid estimator` (and `lmid foxglove`, or
+`lmid watch`) can be rerun on it. Add `estimates` to replay the recorded estimates too (for a
+viewer, with no estimator running); leave out `policy` to rerun `lmid supervisor` instead of the
+recorded one. The other kinds are `diagnostics` and `raw`.
+
+While it replays events, `replay` stands in for each robot's event generator, so an estimator
+admits and counts the robot exactly as it would live: it holds the generator's liveliness token,
+answers `lmid/<robot>/plant` with the plant attached to the recording, and answers
+`lmid/<robot>/events/log` from the recording, up to the last seq replayed. Seqs the recording does
+not hold are declared lost there (reason "not_recorded"), never invented.
+
+After the last message it keeps answering for `--linger-s` seconds (default 5), then exits.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from agents.bus import Bus, Sample
+from agents.parsing import Parser
+from agents.runtime import StopFlag, add_zenoh_flags, open_bus, parse_selection, run_loop, zenoh_settings
+from protocol import inbound, keys, messages
+from protocol.errors import InputError, Rejected
+from protocol.plant_io import plant_to_mapping
+from protocol.recording import GAP_KIND, Entry, LogView, Recording
+
+KINDS: dict[str, tuple[str, ...]] = {
+    "events": ("event",),
+    "events/head": ("head",),
+    "policy": ("policy",),
+    "policy/active": ("policy_active",),
+    "sensors": messages.SENSORS,
+    "estimates": ("pi_tilde", "mu", "status"),
+    "diagnostics": ("diagnostics",),
+    "raw": ("raw", "raw_ack"),
+}
+DEFAULT_KINDS = ("events", "events/head", "policy", "policy/active", "sensors")
+STREAMS = {"event", "raw", *messages.SENSORS}  # published plainly; every other kind is kept and answers gets
+MAX_PER_TICK = 4000  # messages published between two looks at the queries waiting
+MAX_EVENTS_PER_PAYLOAD = 2000  # as the event generator's log replies
+LOG_REPLY_CHUNK = 2000
+
+
+@dataclass(frozen=True)
+class ReplayConfig:
+    file: Path
+    robots: tuple[str, ...] | None = None
+    kinds: tuple[str, ...] = DEFAULT_KINDS
+    speed: float = 1.0
+    linger_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        for robot in self.robots or ():
+            keys.check_id(robot)
+        unknown = sorted(set(self.kinds) - set(KINDS))
+        if unknown or not self.kinds:
+            raise InputError(f"--kinds: unknown {unknown}; choose among {', '.join(KINDS)}")
+        if not self.speed > 0:
+            raise InputError(f"--speed must be positive (inf: as fast as possible), got {self.speed}")
+        if not 0 <= self.linger_s <= 3600:
+            raise InputError(f"--linger-s must lie in [0, 3600], got {self.linger_s}")
+
+    @property
+    def message_kinds(self) -> set[str]:
+        return {kind for name in self.kinds for kind in KINDS[name]}
+
+
+class ReplayAgent:
+    """Publishes recorded entries on schedule; serves the replayed robots' plants and logs."""
+
+    def __init__(
+        self,
+        config: ReplayConfig,
+        bus: Bus,
+        recording: Recording,
+        entries: list[Entry],
+        stop: StopFlag,
+        say: Callable[[str], None] = print,
+    ) -> None:
+        self.config, self.bus, self.stop, self.say = config, bus, stop, say
+        wanted = config.message_kinds
+        self.queue = [e for e in entries if e.kind in wanted]
+        self.views: dict[str, LogView] = {}
+        if "event" in wanted:
+            self._stand_in(recording, entries)
+        self.at = 0
+        self.started: float | None = None
+        self.finished: float | None = None
+        self.first_ns = self.queue[0].log_time_ns if self.queue else 0
+        self.published: dict[str, int] = {}
+        self.refused = 0
+
+    def _stand_in(self, recording: Recording, entries: list[Entry]) -> None:
+        """Be the event generator of every robot whose events are replayed."""
+        events: dict[str, list[dict]] = {}
+        gaps: dict[str, list[dict]] = {}
+        for entry in entries:
+            if entry.kind == "event":
+                events.setdefault(entry.robot, []).append(entry.fields)
+            elif entry.kind == GAP_KIND:
+                gaps.setdefault(entry.robot, []).append(entry.fields)
+        for robot, robot_events in events.items():
+            self.views[robot] = LogView(robot, robot_events, gaps.get(robot, []))
+        for entry in entries:  # every acknowledged policy: the log's policy records
+            if entry.kind == "policy_active" and entry.robot in self.views and entry.fields["version"] > 0:
+                self.views[entry.robot].policies[entry.fields["version"]] = entry.fields
+        for robot in sorted(self.views):
+            plant = recording.plants.get(robot)
+            if plant is None:
+                self.say(f"lmid replay: {robot} has no plant in the recording: no estimator will count it")
+                continue
+            answer = messages.encode("plant", {"robot": robot, "plant": plant_to_mapping(plant)})
+            self.bus.serve(keys.plant(robot), lambda key, _, answer=answer: [(key, answer)])
+            self.bus.serve(keys.event_log(robot), self._answer_log)
+            self.bus.token(keys.alive(robot, "eventgen"))
+
+    def handle(self, sample: Sample, now: float) -> None:
+        """Nothing is subscribed to: queries are answered by the bus."""
+
+    def tick(self, now: float) -> float:
+        if self.started is None:
+            self.started = now
+        due_ns = self.first_ns + (now - self.started) * self.config.speed * 1e9
+        sent = 0
+        while self.at < len(self.queue) and self.queue[self.at].log_time_ns <= due_ns and sent < MAX_PER_TICK:
+            sent += self._publish_next(due_ns)
+        if self.at < len(self.queue):
+            ahead_s = (self.queue[self.at].log_time_ns - due_ns) / 1e9 / self.config.speed
+            return 0.0 if sent >= MAX_PER_TICK else max(0.0, min(ahead_s, 0.1))
+        if self.finished is None:
+            self.finished = now
+            self.say(f"lmid replay: {self.summary(now - self.started)}")
+        if now >= self.finished + self.config.linger_s:
+            self.stop.event.set()
+        return 0.1
+
+    def _publish_next(self, due_ns: float) -> int:
+        """Publish the next entry, or the run of one robot's events that are due from there; how many."""
+        entry = self.queue[self.at]
+        if entry.kind != "event":
+            self.at += 1
+            self._send(entry.key, entry.kind, [entry.fields])
+            return 1
+        run = [entry.fields]
+        self.at += 1
+        while (
+            self.at < len(self.queue)
+            and len(run) < MAX_EVENTS_PER_PAYLOAD
+            and self.queue[self.at].key == entry.key
+            and self.queue[self.at].log_time_ns <= due_ns
+        ):
+            run.append(self.queue[self.at].fields)
+            self.at += 1
+        view = self.views.get(entry.robot)
+        if view is not None:
+            view.upto = max(view.upto, max(e["seq"] for e in run))
+        self._send(entry.key, "event", run)
+        return len(run)
+
+    def _send(self, key: str, kind: str, items: list[dict[str, Any]]) -> None:
+        bodies = [_body(item) for item in items]
+        try:
+            payload = messages.encode_many(kind, bodies) if kind == "event" else messages.encode(kind, bodies[0])
+        except Rejected:  # recorded under another schema version, or damaged
+            self.refused += len(items)
+            return
+        self.bus.publish(key, payload, latest=kind not in STREAMS)
+        self.published[kind] = self.published.get(kind, 0) + len(items)
+
+    def _answer_log(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
+        """A replay of the robot's log, as its event generator answers: event arrays, gap and policy maps."""
+        try:
+            query = inbound.replay_query(parameters)
+        except Rejected:
+            return []
+        replies, run = [], []
+        for kind, fields in self.views[keys.robot_of(key)].read_after(query.after, query.limit):
+            if kind == "event":
+                run.append(_body(fields))
+                if len(run) < LOG_REPLY_CHUNK:
+                    continue
+            if run:
+                replies.append((key, messages.encode_array("event", run)))
+                run = []
+            if kind == "gap":
+                replies.append((key, messages.encode("gap", _body(fields))))
+            elif kind == "policy":
+                replies.append((key, messages.encode("policy_active", _body(fields))))
+        if run:
+            replies.append((key, messages.encode_array("event", run)))
+        return replies
+
+    def summary(self, wall_s: float) -> str:
+        span_s = (self.queue[-1].log_time_ns - self.first_ns) / 1e9 if self.queue else 0.0
+        total = sum(self.published.values())
+        pace = f", {span_s / wall_s:.3g}× real time" if wall_s > 0 else ""
+        refused = f"; {self.refused} refused" if self.refused else ""
+        return (
+            f"published {total} messages ({self.published.get('event', 0)} events of {len(self.views)} robots), "
+            f"{span_s:.1f} s of recording in {wall_s:.1f} s{pace}{refused}"
+        )
+
+    def close(self, now: float) -> None:
+        if self.finished is None and self.started is not None:
+            self.say(f"lmid replay: stopped early: {self.summary(now - self.started)}")
+
+
+def _body(fields: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in fields.items() if k != "v"}
+
+
+def _speed(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number or inf, got {text!r}") from None
+    if math.isnan(value):
+        raise argparse.ArgumentTypeError("expected a number or inf, got nan")
+    return value
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid replay", description=__doc__.split("\n\n")[0])
+    parser.add_argument("file", type=Path, help="a recording made by `lmid record`")
+    parser.add_argument("--speed", type=_speed, default=1.0, help="times faster than recorded (inf: at once)")
+    parser.add_argument("--robots", default="*", help="robot ids separated by commas, or '*' for all (default)")
+    parser.add_argument(
+        "--kinds", default=",".join(DEFAULT_KINDS), help=f"what to publish, of {', '.join(KINDS)} (default %(default)s)"
+    )
+    parser.add_argument("--linger-s", type=float, default=5.0, help="keep answering queries this long after the end")
+    add_zenoh_flags(parser)
+    return parser
+
+
+def config_from(args: argparse.Namespace) -> ReplayConfig:
+    kinds = tuple(k for k in args.kinds.split(",") if k)
+    return ReplayConfig(args.file, parse_selection(args.robots), kinds, args.speed, args.linger_s)
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    config = config_from(args)
+    recording = Recording.open(config.file)
+    entries = list(recording.entries(config.robots))
+    if not any(e.kind in config.message_kinds for e in entries):
+        raise InputError(f"{config.file} holds no {','.join(config.kinds)} messages of robots {config.robots or 'any'}")
+    say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731 - one line is clearer
+    stop = StopFlag().install()
+    with open_bus(zenoh_settings(args), stop) as bus:
+        agent = ReplayAgent(config, bus, recording, entries, stop, say)
+        print(f"lmid replay: {config.file}, {len(agent.queue)} messages at {config.speed:g}×", flush=True)
+        run_loop(bus, agent, stop, clock=time.monotonic)
+    return 0
