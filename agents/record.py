@@ -40,6 +40,7 @@ from protocol.recording import RecordingWriter, SeqTracker
 HISTORY = (("estimate", "*"), ("policy",), ("policy", "active"), ("events", "head"), ("diagnostics", "*"))
 PROGRESS_INTERVAL_S = 10.0
 FINAL_FETCH_TIMEOUT_S = 3.0
+DRAIN_AT_CLOSE = 4096
 LIBRARY = "lmid record"
 
 
@@ -181,9 +182,16 @@ class Recorder:
             self.next_progress = now + PROGRESS_INTERVAL_S
         return max(0.0, self.next_progress - now)
 
-    def finish(self) -> None:
-        """Fetch, synchronously, the seqs the last heads name that are not recorded, and every hole."""
+    def finish(self, now: float) -> None:
+        """Record what has arrived and not been handled yet; then fetch, synchronously, every hole and
+        the seqs up to each robot's current head that were not seen."""
+        deadline = time.monotonic() + FINAL_FETCH_TIMEOUT_S
+        while time.monotonic() < deadline and (ready := self.bus.drain(DRAIN_AT_CLOSE)):
+            for sample in ready:
+                self.handle(sample, now)
         for robot, tracker in self.seqs.items():
+            for reply in self.bus.get(keys.event_head(robot), timeout_s=FINAL_FETCH_TIMEOUT_S):
+                self.handle(reply, now)
             wanted = [(first - 1, last - first + 1) for first, last in tracker.holes]
             head = self.heads.get(robot, 0)
             if head >= tracker.next_seq > 0:
@@ -202,7 +210,7 @@ class Recorder:
         )
 
     def close(self, now: float) -> None:
-        self.finish()
+        self.finish(now)
         self.say(f"lmid record: {self.writer.path}: {self.summary()}")
         self.writer.close()
 
