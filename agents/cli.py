@@ -13,6 +13,7 @@ import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
+from importlib.metadata import version
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 from rich.table import Table
 
-from agents.offline import identify_from, identify_report, load_pi_tilde, read_source, solve_report
+from agents import plant_cmd
+from agents.offline import identify_from, identify_report, load_pi_tilde, read_source, solve_report, spec_report
 from agents.parsing import EXIT_USAGE, Parser
 from estimator.stopping import StoppingConfig
 from protocol.errors import InputError, LmidError
@@ -67,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="lmid",
         description="On-line identification of language-measure parameters and optimal discrete-event supervision.",
     )
+    parser.add_argument("--version", action="version", version=f"lmid {version('lmid')}")
     sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
     plant_help = f"a plant file, or a shipped model's name ({', '.join(shipped_plants())})"
 
@@ -82,6 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="FILE",
         help="π̃ to use instead of the plant's nominal one: a JSON/YAML n×m matrix, "
         "or the output of `lmid identify --json`",
+    )
+    solve.add_argument(
+        "--spec",
+        type=Path,
+        metavar="SPEC.gen",
+        help="a specification (a libFAUDES .gen automaton over the plant's events): the supremal controllable "
+        "sublanguage (libFAUDES SupCon), then the μ-optimal supervisor within it, on plant × spec",
     )
     solve.add_argument("--json", action="store_true", help="print JSON instead of tables")
     solve.set_defaults(handler=_solve)
@@ -115,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     for name, (_, summary) in AGENTS.items():
         sub.add_parser(name, help=summary, add_help=False)  # parsed by the agent's own parser
+    plant_cmd.add_parser(sub, plant_help)
     plants = sub.add_parser("plants", help="list the shipped plant models")
     plants.set_defaults(handler=_plants)
     return parser
@@ -166,6 +177,13 @@ def _show_warning(message: Warning | str, category: type[Warning], *_: Any, **__
 def _solve(args: argparse.Namespace) -> int:
     plant = load_plant(args.plant)
     pi = load_pi_tilde(args.pi_tilde, plant) if args.pi_tilde else plant.nominal_pi_tilde()
+    if args.spec is not None:
+        report = spec_report(plant, pi, args.spec)
+        if args.json:
+            print(json.dumps(report))
+        else:
+            _print_spec(report)
+        return 0
     report = solve_report(plant, pi)
     if args.json:
         print(json.dumps(report))
@@ -191,6 +209,29 @@ def _solve(args: argparse.Namespace) -> int:
         f"optimal policy: {count or 'no'} controllable event(s) disabled, {report['iterations']} iteration(s)"
     )
     return 0
+
+
+def _print_spec(report: dict[str, Any]) -> None:
+    console = Console()
+    supcon, optimal, free = report["supcon"], report["optimal"], report["unconstrained"]
+    console.print(
+        f"{report['plant']} under spec {report['spec']!r}: plant × spec restricted to the supremal controllable "
+        f"sublanguage has {supcon['states']} states and {supcon['transitions']} transitions"
+    )
+    table = Table(title="μ at the initial state")
+    for column in ("supervisor", "disabled (state, spec state, event)", "μ(initial)"):
+        table.add_column(column, justify="right" if column.startswith("μ") else "left")
+    table.add_row("none (open loop, ignores the spec)", "—", f"{free['mu_open']:.6f}")
+    table.add_row("μ-optimal, no spec (Fu–Ray–Lagoa)", str(len(free["disabled"])), f"{free['mu_optimal']:.6f}")
+    table.add_row("supremal controllable (SupCon)", str(len(supcon["disabled"])), f"{supcon['mu_initial']:.6f}")
+    table.add_row(
+        "μ-optimal within it", f"{len(supcon['disabled'])} + {len(optimal['disabled'])}", f"{optimal['mu_initial']:.6f}"
+    )
+    console.print(table)
+    for name, pairs in (("SupCon disables", supcon["disabled"]), ("and the μ-optimal one also", optimal["disabled"])):
+        shown = ", ".join(f"{q}|{s}:{e}" for q, s, e in pairs[:30]) or "nothing"
+        console.print(f"{name}: {shown}{' …' if len(pairs) > 30 else ''}")
+    console.print(f"closed loop nonblocking: {'yes' if optimal['nonblocking'] else 'NO'}")
 
 
 def _identify(args: argparse.Namespace) -> int:

@@ -21,6 +21,7 @@ from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
 from protocol import messages
 from protocol.errors import InputError, Rejected
 from protocol.event_columns import EventDecoder
+from protocol.gen_format import read_gen
 from protocol.keys import Robot
 from protocol.plant import ROW_SUM_TOLERANCE, Plant
 from protocol.plant_io import read_structured_file
@@ -305,4 +306,50 @@ def _from_dict(
         "mu": mu["mu"],
         "mu_supervised": mu["mu_supervised"],
         "estimate": estimate,
+    }
+
+
+def spec_report(plant: Plant, pi_tilde: np.ndarray, spec_file: Path) -> dict[str, Any]:
+    """`lmid solve PLANT --spec SPEC.gen`: the supremal controllable sublanguage (libFAUDES SupCon) and
+    the μ-optimal supervisor within it (`supervisor.spec`), beside the unconstrained optimum."""
+    from supervisor.spec import solve_with_spec, spec_from_generator  # loads libFAUDES when solved
+
+    try:
+        text = spec_file.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"--spec: cannot read {spec_file}: {exc}") from None
+    spec = spec_from_generator(read_gen(text, str(spec_file)), plant, str(spec_file))
+    solution = solve_with_spec(plant, pi_tilde, spec)
+    free = synthesize(plant, pi_tilde)
+    product, pairs = solution.product, solution.pairs
+
+    def triples(mask: np.ndarray) -> list[list[str]]:
+        return [
+            [plant.state_names[pairs[i, 0]], spec.states[pairs[i, 1]], plant.event_names[j]]
+            for i, j in np.argwhere(mask).tolist()
+        ]
+
+    return {
+        "plant": plant.name,
+        "spec": spec.name or spec_file.stem,
+        "supcon": {
+            "states": product.n_states,
+            "transitions": int(product.defined.sum()),
+            "disabled": triples(solution.spec_disabled),
+            "mu_initial": solution.mu_supcon,
+        },
+        "optimal": {
+            "disabled": triples(solution.policy.disabled),
+            "mu_initial": solution.mu_optimal,
+            "nonblocking": solution.nonblocking,
+            "iterations": solution.policy.iterations,
+        },
+        "unconstrained": {
+            "mu_open": float(free.mu_open[plant.initial]),
+            "mu_optimal": float(free.mu[plant.initial]),
+            "disabled": [list(p) for p in free.disabled_pairs(plant)],
+        },
+        "states": list(product.state_names),
+        "mu": solution.policy.mu.tolist(),
+        "seconds": solution.seconds,
     }

@@ -1,0 +1,161 @@
+"""libFAUDES interop: lmid → .gen → libFAUDES reads it (and writes it back) → lmid, identical; the
+.gen reader on what libFAUDES writes; `lmid plant draw`; `lmid solve --spec`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import yaml
+
+from agents.cli import main
+from protocol.errors import PlantError
+from protocol.gen_format import gen_text, load_gen_plant, read_gen, sidecar, sidecar_path
+from protocol.plant_io import plant_to_mapping
+from protocol.random_plant import random_plant
+
+
+def run(capsys, *argv):
+    code = main([str(a) for a in argv])
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_pioneer_round_trip_through_libfaudes(capsys, tmp_path, pioneer):
+    import faudes  # a test dependency (slow to load: only here and in supervisor.spec)
+
+    gen = tmp_path / "pioneer.gen"
+    assert run(capsys, "plant", "export", "pioneer-2at", gen)[0] == 0
+    system = faudes.System()
+    system.Read(str(gen))
+    assert (system.Size(), system.AlphabetSize(), system.TransRelSize()) == (17, 22, int(pioneer.defined.sum()))
+    controllable = {e.name for e in pioneer.events if e.controllable}
+    assert {e for e in pioneer.event_names if system.Controllable(e)} == controllable
+    assert system.InitStatesSize() == 1 and system.MarkedStatesSize() == 17
+    rewritten = tmp_path / "by-faudes.gen"
+    system.Write(str(rewritten))  # libFAUDES's own writing of it, comments and layout its own
+    code, out, _ = run(capsys, "plant", "import", rewritten, "--chi", sidecar_path(gen))
+    assert code == 0 and yaml.safe_load(out) == plant_to_mapping(pioneer)
+
+
+@pytest.mark.filterwarnings("ignore::protocol.errors.PlantWarning")  # random plants may have unreachable states
+@pytest.mark.parametrize("seed", range(5))
+def test_random_plants_round_trip(seed, tmp_path):
+    plant = random_plant(40, np.random.default_rng(seed), n_events=6)
+    gen = tmp_path / "p.gen"
+    gen.write_text(gen_text(plant))
+    sidecar_path(gen).write_text(yaml.safe_dump(sidecar(plant)))
+    assert plant_to_mapping(load_gen_plant(gen)) == plant_to_mapping(plant)
+
+
+def test_reader_takes_what_libfaudes_writes():
+    text = """<Generator> "old style"
+    % a comment
+    <Alphabet> a +C+ b u +o+ "c" </Alphabet>
+    <States> 1 2 <Consecutive> 4 6 </Consecutive> named#9 after </States>
+    <TransRel> 1 a 2  2 b named  named u 4  4 c after </TransRel>
+    <InitStates> 1 </InitStates>
+    <MarkedStates> <Consecutive> 5 6 </Consecutive> </MarkedStates>
+    </Generator>"""
+    g = read_gen(text, "t.gen")
+    assert g.name == "old style" and g.events == ("a", "b", "u", "c") and g.controllable == {"a"}
+    assert g.states == ("1", "2", "4", "5", "6", "named", "after")  # after is #10, after named#9
+    assert g.transitions == (("1", "a", "2"), ("2", "b", "named"), ("named", "u", "4"), ("4", "c", "after"))
+    assert g.initial == ("1",) and g.marked == ("5", "6")
+
+
+@pytest.mark.parametrize(
+    ("text", "error"),
+    [
+        ("<Alphabet> a </Alphabet>", "must open with <Generator>"),
+        ('<Generator name="x"> <Alphabet> a </Alphabet> <States> q </States> <TransRel> q b q </TransRel>'
+         "</Generator>", "not in the alphabet"),
+        ('<Generator name="x"> <Alphabet> a </Alphabet> <States> q </States> <TransRel> q a r </TransRel>'
+         "</Generator>", "unknown state 'r'"),
+        ('<Generator name="x"> <Timed> </Timed> </Generator>', "unsupported section"),
+        ('<Generator name="x"> <States> q', "never closed"),
+    ],
+)  # fmt: skip
+def test_reader_names_what_it_cannot_read(text, error):
+    with pytest.raises(PlantError, match=error):
+        read_gen(text, "bad.gen")
+
+
+def test_import_validates_as_plant_files_do(capsys, tmp_path, pioneer):
+    gen = tmp_path / "p.gen"
+    gen.write_text(gen_text(pioneer).replace("<InitStates>\nq0", "<InitStates>\nq0\nq1"))
+    values = sidecar(pioneer)
+    sidecar_path(gen).write_text(yaml.safe_dump(values))
+    code, _, err = run(capsys, "plant", "import", gen)
+    assert code == 2 and "one initial state" in err and err.count("\n") == 1
+    gen.write_text(gen_text(pioneer).replace("</TransRel>", "q0 s q2\n</TransRel>"))
+    code, _, err = run(capsys, "plant", "import", gen)
+    assert code == 2 and "deterministic" in err
+    gen.write_text(gen_text(pioneer))
+    del values["chi"]["q5"]
+    sidecar_path(gen).write_text(yaml.safe_dump(values))
+    code, _, err = run(capsys, "plant", "import", gen)
+    assert code == 2 and "misses states ['q5']" in err
+    other = tmp_path / "elsewhere.gen"
+    other.write_text(gen_text(pioneer))
+    code, _, err = run(capsys, "plant", "import", other)
+    assert code == 2 and "pass --chi FILE" in err
+
+
+def test_separate_chi_and_pi_files(capsys, tmp_path, pioneer):
+    gen = tmp_path / "p.gen"
+    gen.write_text(gen_text(pioneer))
+    values = sidecar(pioneer)
+    (tmp_path / "chi.yaml").write_text(yaml.safe_dump({k: v for k, v in values.items() if k != "pi"}))
+    (tmp_path / "pi.json").write_text(json.dumps({"pi": values["pi"]}))
+    code, out, _ = run(capsys, "plant", "import", gen, "--chi", tmp_path / "chi.yaml", "--pi", tmp_path / "pi.json")
+    assert code == 0 and yaml.safe_load(out) == plant_to_mapping(pioneer)
+    code, out, _ = run(capsys, "plant", "import", gen, "--chi", tmp_path / "chi.yaml")
+    assert code == 0 and "pi" not in yaml.safe_load(out)["transitions"][0]
+
+
+def test_export_refuses_names_libfaudes_cannot_hold(tmp_path, pioneer):
+    mapping = plant_to_mapping(pioneer)
+    mapping["states"][3]["name"] = "has space"
+    for t in mapping["transitions"]:
+        t["from"], t["to"] = (x if x != "q3" else "has space" for x in (t["from"], t["to"]))
+    mapping["initial"] = "q0"
+    from protocol.plant_io import plant_from_mapping
+
+    with pytest.raises(PlantError, match="cannot be a libFAUDES symbol"):
+        gen_text(plant_from_mapping(mapping))
+
+
+def test_draw_colours_states_and_strikes_out_disabled_events(capsys, tmp_path):
+    policy = tmp_path / "policy.json"
+    policy.write_text(json.dumps({"policy": {"disabled": [["q2", "i"], ["q3", "i"]]}}))
+    svg = tmp_path / "pioneer.svg"
+    code, out, _ = run(capsys, "plant", "draw", "pioneer-2at", "--policy", policy, svg)
+    text = svg.read_text()
+    assert code == 0 and "2 events disabled" in out
+    assert text.count("line-through") == 2 and "q16" in text and "#ffffff" in text.lower()
+    png = tmp_path / "pioneer.png"
+    assert run(capsys, "plant", "draw", "pioneer-2at", "--color-by", "mu", png)[0] == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    policy.write_text(json.dumps({"disabled": [["q1", "o"]]}))  # o: an uncontrollable event
+    code, _, err = run(capsys, "plant", "draw", "pioneer-2at", "--policy", policy, svg)
+    assert code == 2 and "uncontrollable" in err
+
+
+def test_solve_with_a_spec(capsys, tmp_path):
+    spec = tmp_path / "once.gen"
+    spec.write_text(
+        '<Generator name="once"> <Alphabet> i +C+ </Alphabet> <States> before after </States>'
+        "<TransRel> before i after </TransRel> <InitStates> before </InitStates>"
+        "<MarkedStates> before after </MarkedStates> </Generator>"
+    )
+    code, out, _ = run(capsys, "solve", "pioneer-2at", "--spec", spec, "--json")
+    report = json.loads(out)
+    assert code == 0 and report["spec"] == "once"
+    assert {tuple(t) for t in report["supcon"]["disabled"]} == {(q, "after", "i") for q in ("q2", "q3", "q14", "q17")}
+    assert report["supcon"]["mu_initial"] <= report["optimal"]["mu_initial"] <= report["unconstrained"]["mu_optimal"]
+    bad = tmp_path / "bad.gen"
+    bad.write_text(spec.read_text().replace("i +C+", "zz +C+").replace("before i after", "before zz after"))
+    code, _, err = run(capsys, "solve", "pioneer-2at", "--spec", bad)
+    assert code == 2 and "not events of plant" in err
