@@ -1,0 +1,136 @@
+"""`lmid foxglove`: a WebSocket client speaking `foxglove.sdk.v1` decodes a message of every channel.
+
+The test publishes a physics robot's odometry and laser, its estimates and its policy on a real
+router; the bridge runs as its own process. Protobuf channels are decoded with the schema the server
+advertises (a FileDescriptorSet), JSON ones with json; the values must be the ones published.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import json
+import re
+import struct
+import time
+
+import numpy as np
+import pytest
+import websockets
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+
+from agents.runtime import ZenohSettings, open_bus
+from protocol import keys, messages
+from protocol.plant_io import load_plant
+from tests.integration.processes import Agents, free_endpoint, wait_until
+
+ROBOT = "f1"
+TOPICS = {f"/{ROBOT}/{name}" for name in ("pose", "path", "laser", "mu", "pi_tilde", "policy")}
+
+
+def lmid_messages(plant) -> list[tuple[str, str, dict]]:
+    n = plant.n_states
+    head = {"robot": ROBOT, "plant": plant.name, "seq": 5, "t": 1.0}
+    mu = np.linspace(-0.5, 0.5, n)
+    return [
+        (keys.sensor(ROBOT, "odometry"), "odometry",
+         {"robot": ROBOT, "t": 3.0, "x_m": 2.5, "y_m": 1.25, "heading_rad": 0.5, "v_mm_s": 100.0, "omega_deg_s": 0.0}),
+        (keys.sensor(ROBOT, "laser"), "laser",
+         {"robot": ROBOT, "t": 3.0, "angle_min_rad": -1.5, "angle_max_rad": 1.5, "angle_increment_rad": 1.0,
+          "range_min_m": 0.1, "range_max_m": 8.0, "ranges_m": [1.0, 2.5, 3.75, 8.0]}),
+        (keys.estimate(ROBOT, "mu"), "mu",
+         {**head, "states": list(plant.state_names), "mu": mu.tolist(), "mu_supervised": (mu + 0.1).tolist(),
+          "policy": 2, "n_events": 40}),
+        (keys.estimate(ROBOT, "pi_tilde"), "pi_tilde",
+         {**head, "theta": plant.theta.tolist(), "states": list(plant.state_names), "events": list(plant.event_names),
+          "pi_tilde": plant.pi_nominal.tolist(), "counts": (plant.defined * 3).tolist(), "n_events": 40,
+          "concentration": [1.0] * n, "mode": "cumulative"}),
+        (keys.policy(ROBOT), "policy",
+         {"robot": ROBOT, "version": 2, "t": 1.0, "disabled": [["q2", "i"], ["q3", "i"]], "based_on": 5}),
+    ]  # fmt: skip
+
+
+def decoder(channel: dict):
+    if channel["encoding"] == "json":
+        return lambda data: json.loads(data)
+    files = descriptor_pb2.FileDescriptorSet.FromString(base64.b64decode(channel["schema"]))
+    pool = descriptor_pool.DescriptorPool()
+    for file in files.file:
+        pool.Add(file)
+    message = message_factory.GetMessageClass(pool.FindMessageTypeByName(channel["schemaName"]))
+    return message.FromString
+
+
+async def first_of_each(port: int, publish, timeout_s: float) -> dict[str, object]:
+    """Subscribe to every channel advertised; keep publishing until one message of each topic came."""
+    decoded: dict[str, object] = {}
+    channels: dict[int, dict] = {}
+    async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:
+        assert ws.subprotocol == "foxglove.sdk.v1"
+        deadline = time.monotonic() + timeout_s
+        while not set(decoded) >= TOPICS and time.monotonic() < deadline:
+            try:
+                frame = await asyncio.wait_for(ws.recv(), 0.25)
+            except TimeoutError:
+                publish()
+                continue
+            if isinstance(frame, str):
+                op = json.loads(frame)
+                if op["op"] == "advertise":
+                    new = [c for c in op["channels"] if c["id"] not in {s["channelId"] for s in channels.values()}]
+                    subscriptions = [{"id": len(channels) + k + 1, "channelId": c["id"]} for k, c in enumerate(new)]
+                    for subscription, channel in zip(subscriptions, new, strict=True):
+                        channels[subscription["id"]] = {
+                            **channel,
+                            "channelId": channel["id"],
+                            "decode": decoder(channel),
+                        }
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": subscriptions}))
+                continue
+            opcode, subscription, _log_time = struct.unpack_from("<BIQ", frame)
+            assert opcode == 1
+            channel = channels[subscription]
+            decoded.setdefault(channel["topic"], channel["decode"](frame[13:]))
+    return decoded
+
+
+@pytest.mark.timeout(200)
+def test_a_foxglove_client_decodes_every_channel(tmp_path):
+    agents = Agents(tmp_path)
+    endpoint = free_endpoint()
+    plant = load_plant("pioneer-2at")
+    try:
+        agents.start("router", "router", "--listen", endpoint)
+        wait_until(lambda: "listening" in agents.log("router"), 60, "the router")
+        agents.start("foxglove", "foxglove", "--port", "0", "--connect", endpoint)
+        ready = wait_until(lambda: re.search(r"ws://127\.0\.0\.1:(\d+)", agents.log("foxglove")), 60, "the bridge")
+        port = int(ready.group(1))
+        with open_bus(ZenohSettings((endpoint,))) as bus:
+            sent = lmid_messages(plant)
+
+            def publish() -> None:
+                for key, kind, fields in sent:
+                    bus.publish(key, messages.encode(kind, fields))
+
+            got = asyncio.run(first_of_each(port, publish, 90.0))
+    finally:
+        codes = agents.stop_all()
+        print(agents.log("foxglove"))
+    assert codes["foxglove"] == 0
+    assert set(got) >= TOPICS, f"no message on {sorted(TOPICS - set(got))}"
+    pose, path, laser = got[f"/{ROBOT}/pose"], got[f"/{ROBOT}/path"], got[f"/{ROBOT}/laser"]
+    assert (pose.frame_id, pose.pose.position.x, pose.pose.position.y) == ("arena", 2.5, 1.25)
+    assert pose.pose.orientation.z == pytest.approx(np.sin(0.25)) and pose.pose.orientation.w == pytest.approx(
+        np.cos(0.25)
+    )
+    assert len(path.poses) >= 1 and path.poses[-1].position.x == 2.5
+    assert list(laser.ranges) == [1.0, 2.5, 3.75, 8.0] and (laser.start_angle, laser.end_angle) == (-1.5, 1.5)
+    assert laser.pose.position.x == 2.5  # placed where the robot is
+    mu = got[f"/{ROBOT}/mu"]
+    assert mu["mu"]["q0"] == -0.5 and mu["policy"] == 2 and mu["n_events"] == 40
+    pi_tilde = got[f"/{ROBOT}/pi_tilde"]
+    assert (
+        pi_tilde["pi_tilde"]["q0"]["s"] == plant.pi_nominal[0, plant.event_index["s"]]
+        and pi_tilde["counts"]["q0"]["s"] == 3
+    )
+    assert got[f"/{ROBOT}/policy"] == {"version": 2, "based_on": 5, "disabled": ["q2:i", "q3:i"], "n_disabled": 2}
