@@ -39,6 +39,7 @@ from protocol.keys import Fleet, Robot, Target
 from protocol.plant import Plant
 
 POLL_S = 0.1
+ESTIMATES = (inbound.PiTildeEstimate, inbound.MuEstimate, inbound.StatusEstimate)
 
 
 class NoAnswer(LmidError):
@@ -129,26 +130,31 @@ class Client:
     def estimates(
         self, target: str | Target, kinds: Iterable[str] = ("mu",), timeout_s: float | None = None
     ) -> Iterator[inbound.Estimate]:
-        """Each new estimate of these kinds (of "mu", "pi_tilde", "status") of a robot or a `Fleet`."""
+        """Each estimate of these kinds (of "mu", "pi_tilde", "status") of a robot or a `Fleet` published
+        from this call on."""
         target = Robot(target) if isinstance(target, str) else target
-        patterns = [keys.estimate(target, kind) for kind in kinds]
-        for value in self._follow(patterns, timeout_s):
-            if isinstance(value, inbound.PiTildeEstimate | inbound.MuEstimate | inbound.StatusEstimate):
-                yield value
+        values = self._follow([keys.estimate(target, kind) for kind in kinds], timeout_s)
+        return (
+            v for v in values if isinstance(v, inbound.PiTildeEstimate | inbound.MuEstimate | inbound.StatusEstimate)
+        )
 
     def events(self, robot: str, timeout_s: float | None = None) -> Iterator[dict[str, Any]]:
-        """Each new event of a robot, as its map ({robot, seq, t, state, event, next, policy}), in the
-        order published (the estimator's guarantees, exactly once and in seq order, are not the client's)."""
-        for value in self._follow([keys.events(robot)], timeout_s):
-            if isinstance(value, inbound.EventMaps):
-                yield from (dict(e) for e in value.events)
+        """Each event of a robot published from this call on, as its map ({robot, seq, t, state, event,
+        next, policy}), in the order published (exactly once and in seq order is the estimator's
+        guarantee, from the durable log, not the client's)."""
+        values = self._follow([keys.events(keys.check_id(robot))], timeout_s)
+        return (dict(e) for v in values if isinstance(v, inbound.EventMaps) for e in v.events)
 
     def _follow(self, patterns: list[str], timeout_s: float | None) -> Iterator[inbound.Inbound]:
+        """Subscribe now (so nothing published from here on is missed), and iterate later."""
         for pattern in patterns:
             if pattern not in self._subscribed:
                 self._subscribed.add(pattern)
                 self._waiting[pattern] = deque()
                 self.bus.subscribe(pattern)
+        return self._values(patterns, timeout_s)
+
+    def _values(self, patterns: list[str], timeout_s: float | None) -> Iterator[inbound.Inbound]:
         last = time.monotonic()
         while timeout_s is None or time.monotonic() - last < timeout_s:
             sample = self._next(patterns)

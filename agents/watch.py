@@ -1,15 +1,30 @@
 """`lmid watch`: a live terminal view of what a user subscribes to.
 
-Per robot: events counted, the states that met stopping rule 1, μ at the initial state, and the
-active policy; with `--robot R`, also that robot's Π̃ rows and μ per state. It subscribes with
-history, so it shows the latest estimates at once. `--once` prints one snapshot as soon as an
-estimate is in (or after `--timeout-s`) and exits: handy in scripts.
+One row per robot, its columns:
+- **events**: the events the estimator has counted for the robot (each seq exactly once), from its
+  latest μ estimate;
+- **rule 1 met**: the states whose visits reached stopping rule 1's conservative bound (eq. 23), out
+  of the states visited so far;
+- **μ(initial)**: the language measure of the robot's first state (the plant's initial state in
+  every shipped plant), from the latest estimate;
+- **policy (active)**: the version of the supervisor's latest policy, and in brackets the version
+  the robot acknowledged it applies (they differ while a new policy travels);
+- **disabled**: the state:event pairs that policy disables;
+- **diagnostics**: inputs refused (or alarms, such as drift) counted on the robot's diagnostics keys,
+  with the agent and reason of the newest.
+With `--robot R`, also that robot's Π̃ rows (each event's estimate and count) and μ per state, open
+loop and under the policy. It subscribes with history, so it shows the latest estimates at once.
+`--once` prints one snapshot as soon as an estimate is in (or after `--timeout-s`) and exits.
+`--json` prints, instead of tables, every message as it arrives, one JSON object per line: its key
+and kind, then its fields as they travel (the same JSON as in a recording of `lmid record`).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -20,7 +35,7 @@ from rich.table import Table
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
-from protocol import inbound, keys
+from protocol import inbound, keys, recording
 from protocol.errors import Rejected
 
 KINDS = ("estimate/pi_tilde", "estimate/mu", "estimate/status", "policy", "policy/active", "diagnostics/*")
@@ -97,9 +112,15 @@ def subscribe_all(bus: Bus, robot: str | None) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = Parser(prog="lmid watch", description=__doc__.split("\n\n")[0])
+    parser = Parser(
+        prog="lmid watch",
+        description=__doc__.split("\n\n")[0],
+        epilog=__doc__.split("\n\n", 1)[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     parser.add_argument("--robot", help="show this robot in detail (default: every robot, in one table)")
     parser.add_argument("--once", action="store_true", help="print one snapshot and exit")
+    parser.add_argument("--json", action="store_true", help="print each message as one JSON object per line")
     parser.add_argument(
         "--timeout-s", type=float, default=10.0, help="with --once: how long to wait for data, connecting included"
     )
@@ -118,6 +139,9 @@ def main(argv: list[str]) -> int:
     settings = zenoh_settings(args)
     if args.once:  # --timeout-s bounds the whole wait, connecting included
         settings = replace(settings, connect_timeout_s=min(settings.connect_timeout_s, args.timeout_s))
+    show: Callable[[Sample], None] = model.take
+    if args.json:
+        show = lambda sample: print_json(model, sample)  # noqa: E731 - one line is clearer
     with open_bus(settings, stop) as bus:
         subscribe_all(bus, args.robot)
         if args.once:
@@ -128,10 +152,18 @@ def main(argv: list[str]) -> int:
             ):
                 sample = bus.poll(0.1)
                 while sample is not None:
-                    model.take(sample)
+                    show(sample)
                     sample = bus.poll(0)
-            console.print(model.view(args.robot))
+            if not args.json:
+                console.print(model.view(args.robot))
             return 0 if model.latest else 1
+        if args.json:
+            while not stop.is_set():
+                sample = bus.poll(0.25)
+                while sample is not None:
+                    show(sample)
+                    sample = bus.poll(0)
+            return 0
         with Live(model.view(args.robot), console=console, refresh_per_second=4) as live:
             while not stop.is_set():
                 sample = bus.poll(0.25)
@@ -140,3 +172,15 @@ def main(argv: list[str]) -> int:
                     sample = bus.poll(0)
                 live.update(model.view(args.robot))
     return 0
+
+
+def print_json(model: WatchModel, sample: Sample) -> None:
+    """One line per message: {"key", "kind", then its fields}; what an agent would refuse is counted, not shown."""
+    model.take(sample)
+    try:
+        kind = recording.kind_of(sample.key)
+        maps = recording.message_maps(sample.key, sample.payload)
+    except Rejected:
+        return
+    for fields in maps:
+        print(json.dumps({"key": sample.key, "kind": kind, **fields}), flush=True)
