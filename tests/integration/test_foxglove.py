@@ -13,6 +13,7 @@ import json
 import re
 import struct
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -134,3 +135,21 @@ def test_a_foxglove_client_decodes_every_channel(tmp_path):
         and pi_tilde["counts"]["q0"]["s"] == 3
     )
     assert got[f"/{ROBOT}/policy"] == {"version": 2, "based_on": 5, "disabled": ["q2:i", "q3:i"], "n_disabled": 2}
+
+
+def test_the_shipped_layout_shows_what_the_bridge_publishes(pioneer):
+    """Every topic of deploy/foxglove-layout.json is one the bridge publishes for r1, and every plotted
+    path names a field its messages have (μ per state, π̃ per transition of the plant)."""
+    layout = json.loads((Path(__file__).resolve().parents[2] / "deploy" / "foxglove-layout.json").read_text())
+    text = json.dumps(layout)
+    published = {f"/r1/{name}" for name in ("pose", "path", "laser", "mu", "pi_tilde", "policy")}
+    assert set(re.findall(r'"(/r1/[a-z_]+)', text)) <= published
+    paths = re.findall(r'"value": "(/r1/[^"]+)"', json.dumps(layout, indent=1))
+    assert len(paths) == 9
+    for path in paths:
+        topic, *fields = path.split(".")
+        if topic == "/r1/mu":
+            assert fields[0] in ("mu", "mu_supervised") and fields[1] in pioneer.state_names
+        else:
+            assert topic == "/r1/pi_tilde" and fields[0] == "pi_tilde"
+            assert pioneer.defined[pioneer.state_index[fields[1]], pioneer.event_index[fields[2]]]
