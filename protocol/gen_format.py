@@ -38,6 +38,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from protocol.errors import PlantError
 from protocol.plant import Plant
 from protocol.plant_io import plant_from_mapping, plant_to_mapping, read_structured_file
@@ -75,11 +77,12 @@ def gen_text(plant: Plant) -> str:
     for event in plant.event_names:
         _check_symbol(event, "event")
     alphabet = [f"{e.name} +C+" if e.controllable else e.name for e in plant.events]
+    rows, cols = np.nonzero(plant.defined)
+    targets = plant.delta[rows, cols]
+    events = plant.event_names
     transitions = [
-        f"{states[i]} {plant.event_names[j]} {states[plant.delta[i, j]]}"
-        for i in range(plant.n_states)
-        for j in range(plant.n_events)
-        if plant.delta[i, j] >= 0
+        f"{states[i]} {events[j]} {states[t]}"
+        for i, j, t in zip(rows.tolist(), cols.tolist(), targets.tolist(), strict=True)
     ]
     name = plant.name.replace('"', "'")
     lines = [
@@ -161,9 +164,13 @@ def read_gen(text: str, source: str) -> Generator:
         name, at = tokens[at].strip('"'), at + 1  # the old header: <Generator> "name"
     sections: dict[str, list[str]] = {}
     while at < len(tokens) and tokens[at] != "</Generator>":
-        tag = tokens[at].strip("<>").split()[0]
+        tag = tokens[at].strip("<>/").split()[0]
         if tag not in _SECTIONS:
             raise PlantError(f"{source}: unsupported section {tokens[at]!r} (lmid reads {', '.join(_SECTIONS)})")
+        if tokens[at].endswith("/>"):  # an empty section, as libFAUDES writes it: <States/>
+            sections[tag] = []
+            at += 1
+            continue
         end = tokens.index(f"</{tag}>", at) if f"</{tag}>" in tokens[at:] else -1
         if end < 0:
             raise PlantError(f"{source}: <{tag}> is never closed")
@@ -173,9 +180,10 @@ def read_gen(text: str, source: str) -> Generator:
         raise PlantError(f"{source}: </Generator> is missing")
     events, controllable = _alphabet(sections.get("Alphabet", []), source)
     states, by_index = _states(sections.get("States", []), source)
+    lookup = {name: name for name in states if not name.isdigit()} | {str(k): n for k, n in by_index.items()}
 
     def state(token: str, where: str) -> str:
-        found = by_index.get(int(token)) if token.isdigit() else (token if token in states else None)
+        found = lookup.get(token)
         if found is None:
             raise PlantError(f"{source}: {where}: unknown state {token!r}")
         return found

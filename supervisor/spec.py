@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from protocol.errors import LmidError, SolverError
-from protocol.gen_format import Generator
+from protocol.gen_format import Generator, gen_text, read_gen
 from protocol.plant import Event, Plant, State
 from supervisor.optimal import Policy, synthesize
 
@@ -151,13 +151,12 @@ def _supcon(plant: Plant, spec: Spec) -> tuple[list, list, list]:
     initial states) of its realisation."""
     import faudes  # slow to load: only when a spec is solved
 
-    from protocol.gen_format import gen_text
-
     g, e, k = faudes.System(), faudes.System(), faudes.Generator()
     g.FromString(gen_text(plant))
     e.FromString(_lifted_text(plant, spec))
     faudes.SupCon(g, e, k)
-    states, _, transitions, initial, _ = k.ToLists()
+    realised = read_gen(k.ToString(), "libFAUDES SupCon")  # text: 10× faster than k.ToLists() at 10⁴ states
+    states, transitions, initial = list(realised.states), list(realised.transitions), list(realised.initial)
     if not initial:
         raise SpecError(
             f"spec {spec.name!r} admits no supervisor for plant {plant.name!r}: uncontrollable events lead "

@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import distributed, numerics, physics, tracking
+from tests.benchmarks import distributed, ecosystem, numerics, physics, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -24,6 +24,8 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "physics-speed": physics.speed_rows,
     "physics-tracking": physics.tracking_rows,
     "physics-mission": physics.mission_rows,
+    "recording": ecosystem.recording_rows,
+    "spec-synthesis": ecosystem.spec_rows,
 }
 
 

@@ -63,6 +63,8 @@ def test_reader_takes_what_libfaudes_writes():
     assert g.states == ("1", "2", "4", "5", "6", "named", "after")  # after is #10, after named#9
     assert g.transitions == (("1", "a", "2"), ("2", "b", "named"), ("named", "u", "4"), ("4", "c", "after"))
     assert g.initial == ("1",) and g.marked == ("5", "6")
+    empty = read_gen('<Generator name="SupCon(a,b)"> <Alphabet> a </Alphabet> <States/> <TransRel/> </Generator>', "e")
+    assert empty.states == () and empty.transitions == () and empty.initial == ()
 
 
 @pytest.mark.parametrize(
