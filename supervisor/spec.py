@@ -109,7 +109,7 @@ class SpecSolution:
     spec_disabled: np.ndarray  # product n×m: the events the plant could do that K removes
     policy: Policy  # restricted FRL on the product: policy.mu_open is μ under K alone
     nonblocking: bool  # whether a marked spec state stays reachable in the closed loop
-    seconds: dict[str, float]  # time spent: supcon (libFAUDES), product, frl
+    seconds: dict[str, float]  # time spent: supcon (libFAUDES), product, frl, nonblocking (the check)
 
     @property
     def mu_supcon(self) -> float:
@@ -140,9 +140,10 @@ def solve_with_spec(plant: Plant, pi_tilde: np.ndarray, spec: Spec) -> SpecSolut
     started = time.perf_counter()
     policy = synthesize(product, pi)
     frl_s = time.perf_counter() - started
+    started = time.perf_counter()
     enabled = (delta >= 0) & ~policy.disabled
-    nonblocking = _nonblocking(delta, enabled, np.array([s in spec.marked for _, s in pairs]))
-    seconds = {"supcon": supcon_s, "product": product_s, "frl": frl_s}
+    nonblocking = _nonblocking(delta, enabled, np.array([s in spec.marked for _, s in pairs.tolist()]))
+    seconds = {"supcon": supcon_s, "product": product_s, "frl": frl_s, "nonblocking": time.perf_counter() - started}
     return SpecSolution(product, pairs, pi, spec_disabled, policy, nonblocking, seconds)
 
 
