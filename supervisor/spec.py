@@ -150,7 +150,10 @@ def solve_with_spec(plant: Plant, pi_tilde: np.ndarray, spec: Spec) -> SpecSolut
 def _supcon(plant: Plant, spec: Spec) -> tuple[list, list, list]:
     """libFAUDES's SupCon of the plant (every state marked) and the lifted spec: (states, transitions,
     initial states) of its realisation."""
-    import faudes  # slow to load: only when a spec is solved
+    try:
+        import faudes  # slow to load: only when a spec is solved
+    except ImportError:
+        raise SpecError("solving with a spec needs libFAUDES: pip install 'lmid[faudes]'") from None
 
     g, e, k = faudes.System(), faudes.System(), faudes.Generator()
     g.FromString(gen_text(plant))
