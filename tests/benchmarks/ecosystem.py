@@ -51,23 +51,32 @@ def fleet(recording: Path | None) -> tuple[int, int]:
         specs = plan_processes(config)
         if recording is not None:
             specs.insert(1, ProcessSpec("record", (*LMID, "record", str(recording), "--connect", endpoint)))
-        with processes(specs), open_bus(ZenohSettings((endpoint,))) as bus:
-            ids = [f"r{k}" for k in range(1, ROBOTS + 1)]
-            bus.subscribe("lmid/*/estimate/mu")
-            bus.subscribe("lmid/*/events/head")
-            counted, heads, worst = dict.fromkeys(ids, 0), dict.fromkeys(ids, 0), 0
-            started = time.monotonic()
-            while time.monotonic() - started < SECONDS:
-                sample = bus.poll(0.1)
-                while sample is not None:
-                    robot = keys.robot_of(sample.key)
-                    if sample.key.endswith("/mu"):
-                        counted[robot] = max(counted[robot], messages.decode("mu", sample.payload)["n_events"])
-                    else:
-                        heads[robot] = max(heads[robot], messages.decode("head", sample.payload)["seq"])
-                    sample = bus.poll(0)
-                if time.monotonic() - started > STARTUP_S:
-                    worst = max([worst] + [heads[r] - counted[r] for r in ids])
+        with processes(specs) as logs:
+            wait_until(lambda: "listening" in _log(logs, specs[0]), 60, "the router")
+            if recording is not None:
+                wait_until(lambda: "recording to" in _log(logs, specs[1]), 60, "the recorder")
+            return _watch_fleet(endpoint)
+
+
+def _watch_fleet(endpoint: str) -> tuple[int, int]:
+    """The worst backlog after start-up, and the events counted, over SECONDS."""
+    with open_bus(ZenohSettings((endpoint,), connect_timeout_s=60)) as bus:
+        ids = [f"r{k}" for k in range(1, ROBOTS + 1)]
+        bus.subscribe("lmid/*/estimate/mu")
+        bus.subscribe("lmid/*/events/head")
+        counted, heads, worst = dict.fromkeys(ids, 0), dict.fromkeys(ids, 0), 0
+        started = time.monotonic()
+        while time.monotonic() - started < SECONDS:
+            sample = bus.poll(0.1)
+            while sample is not None:
+                robot = keys.robot_of(sample.key)
+                if sample.key.endswith("/mu"):
+                    counted[robot] = max(counted[robot], messages.decode("mu", sample.payload)["n_events"])
+                else:
+                    heads[robot] = max(heads[robot], messages.decode("head", sample.payload)["seq"])
+                sample = bus.poll(0)
+            if time.monotonic() - started > STARTUP_S:
+                worst = max([worst] + [heads[r] - counted[r] for r in ids])
     return worst, sum(counted.values())
 
 
@@ -137,7 +146,8 @@ def recording_rows() -> list[Row]:
 def replay_speed(path: Path) -> tuple[float, float, float]:
     """Events/s that `lmid replay --speed inf` publishes (as it reports), the recorded span and its wall time."""
     endpoint = free_endpoint()
-    with processes([ProcessSpec("router", (*LMID, "router", "--listen", endpoint))]):
+    with processes([ProcessSpec("router", (*LMID, "router", "--listen", endpoint))]) as logs:
+        wait_until(lambda: "listening" in (logs / "router.log").read_text(), 60, "the router")
         result = subprocess.run(
             (*LMID, "replay", str(path), "--speed", "inf", "--linger-s", "0", "--connect", endpoint),
             capture_output=True, text=True, timeout=600, check=True,
@@ -162,7 +172,7 @@ def ingest_with_recorder(path: Path, total: int, folder: Path) -> tuple[float, f
                 specs.append(
                     ProcessSpec("record", (*LMID, "record", str(folder / "again.mcap"), "--connect", endpoint))
                 )
-            with processes(specs) as logs, open_bus(ZenohSettings((endpoint,))) as bus:
+            with processes(specs) as logs, open_bus(ZenohSettings((endpoint,), connect_timeout_s=60)) as bus:
                 for spec in specs[1:]:
                     wait_until(
                         lambda s=spec: "ready" in _log(logs, s) or "recording to" in _log(logs, s), 60, spec.name
