@@ -4,6 +4,10 @@ It subscribes to every key of the chosen robots (`lmid/<robot>/**`) and to the f
 and writes each message it receives as JSON, one channel per key and one JSON Schema per message
 kind (`protocol.recording`): events, heads, raw reports and their receipts, estimates, policies,
 acknowledgements, diagnostics and sensors. Foxglove and the `mcap` CLI read the file as it is.
+Estimates are snapshots that the estimator publishes up to every 5 ms per robot, and each one costs
+milliseconds to write as JSON, so of each estimate key the recorder keeps the latest once every
+`--estimate-interval-s` (0.1 s; 0 keeps every one), and always the last; every other message is
+recorded.
 On start it also asks for the latest estimate, policy, acknowledgement, head and diagnostics of
 every robot (their publishers keep them), so a recording started late still opens with them.
 
@@ -42,6 +46,8 @@ PROGRESS_INTERVAL_S = 10.0
 FINAL_FETCH_TIMEOUT_S = 3.0
 DRAIN_AT_CLOSE = 4096
 LIBRARY = "lmid record"
+SNAPSHOTS = ("pi_tilde", "mu", "status")  # estimates: snapshots, recorded at most once an interval per key
+ESTIMATE_INTERVAL_S = 0.1
 
 
 @dataclass(frozen=True)
@@ -49,12 +55,15 @@ class RecordConfig:
     file: Path
     robots: tuple[str, ...] | None  # None: every robot
     duration_s: float | None = None
+    estimate_interval_s: float = ESTIMATE_INTERVAL_S
 
     def __post_init__(self) -> None:
         for robot in self.robots or ():
             keys.check_id(robot)
         if self.robots is not None and not self.robots:
             raise InputError("--robots names no robot (use '*' for every robot)")
+        if not 0 <= self.estimate_interval_s <= 3600:
+            raise InputError(f"--estimate-interval-s must lie in [0, 3600], got {self.estimate_interval_s}")
         if self.duration_s is not None and self.duration_s <= 0:
             raise InputError(f"--duration-s must be positive, got {self.duration_s}")
         if self.file.suffix.lower() != ".mcap":
@@ -83,6 +92,9 @@ class Recorder:
         self.heads: dict[str, int] = {}
         self.plant_asked: set[str] = set()
         self.fetching: set[tuple[str, int]] = set()  # (robot, after) of the log requests in flight
+        self.interval_s = config.estimate_interval_s
+        self.pending: dict[str, tuple[Sample, str, str | None]] = {}  # per estimate key: the latest not recorded
+        self.snapshot_at: dict[str, float] = {}  # per estimate key, when the next may be recorded
         self.refused: Counter[str] = Counter()
         self.duplicates = 0
         self.next_progress = 0.0
@@ -107,7 +119,20 @@ class Recorder:
             if robot is not None and self.robots is not None and robot not in self.robots:
                 return
             kind = recording.kind_of(key)
-            maps = recording.message_maps(key, sample.payload)
+        except Rejected as exc:
+            self.refused[exc.reason] += 1
+            return
+        if kind in SNAPSHOTS and self.interval_s > 0:
+            self.pending[key] = (sample, kind, robot)
+            if now < self.snapshot_at.get(key, 0.0):
+                return  # the latest of this interval waits for `tick`
+            del self.pending[key]
+            self.snapshot_at[key] = now + self.interval_s
+        self._record(key, kind, robot, sample.payload)
+
+    def _record(self, key: str, kind: str, robot: str | None, payload: bytes) -> None:
+        try:
+            maps = recording.message_maps(key, payload)
         except Rejected as exc:
             self.refused[exc.reason] += 1
             return
@@ -120,6 +145,20 @@ class Recorder:
             self.heads[robot] = max(self.heads.get(robot, 0), maps[0]["seq"])
         for fields in maps:
             self.writer.write(key, kind, fields, log_time)
+
+    def _flush_snapshots(self, now: float, every: bool = False) -> float:
+        """Record the latest estimate of each key whose interval has passed (`every`: all); seconds
+        until the next one is due."""
+        wait = PROGRESS_INTERVAL_S
+        for key, (sample, kind, robot) in list(self.pending.items()):
+            due = self.snapshot_at.get(key, 0.0)
+            if every or now >= due:
+                del self.pending[key]
+                self.snapshot_at[key] = now + self.interval_s
+                self._record(key, kind, robot, sample.payload)
+            else:
+                wait = min(wait, due - now)
+        return wait
 
     def _new_events(self, robot: str, maps: list[dict]) -> list[dict]:
         """The events not recorded yet; a seq jump opens a hole, fetched from the robot's log."""
@@ -176,11 +215,12 @@ class Recorder:
                 self.writer.attach_plant(robot, reply.plant, self.clock_ns())
 
     def tick(self, now: float) -> float:
+        wait = self._flush_snapshots(now)
         if now >= self.next_progress:
             if self.next_progress:
                 self.say(f"lmid record: {self.summary()}")
             self.next_progress = now + PROGRESS_INTERVAL_S
-        return max(0.0, self.next_progress - now)
+        return max(0.0, min(wait, self.next_progress - now))
 
     def finish(self, now: float) -> None:
         """Record what has arrived and not been handled yet; then fetch, synchronously, every hole and
@@ -189,6 +229,7 @@ class Recorder:
         while time.monotonic() < deadline and (ready := self.bus.drain(DRAIN_AT_CLOSE)):
             for sample in ready:
                 self.handle(sample, now)
+        self._flush_snapshots(now, every=True)  # the last estimate of every key is always recorded
         for robot, tracker in self.seqs.items():
             for reply in self.bus.get(keys.event_head(robot), timeout_s=FINAL_FETCH_TIMEOUT_S):
                 self.handle(reply, now)
@@ -220,12 +261,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("file", type=Path, help="the MCAP file to write (FILE.mcap)")
     parser.add_argument("--robots", default="*", help="robot ids separated by commas, or '*' for all (default)")
     parser.add_argument("--duration-s", type=float, help="stop after this many seconds (default: on Ctrl-C)")
+    parser.add_argument(
+        "--estimate-interval-s",
+        type=float,
+        default=ESTIMATE_INTERVAL_S,
+        help=f"record each estimate key at most this often, its latest (default {ESTIMATE_INTERVAL_S:g}; 0: all)",
+    )
     add_zenoh_flags(parser)
     return parser
 
 
 def config_from(args: argparse.Namespace) -> RecordConfig:
-    return RecordConfig(args.file, parse_selection(args.robots), args.duration_s)
+    return RecordConfig(args.file, parse_selection(args.robots), args.duration_s, args.estimate_interval_s)
 
 
 def main(argv: list[str]) -> int:
