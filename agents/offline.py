@@ -187,6 +187,8 @@ def _log_source(path: Path, robot: str | None) -> EventSource:
                 policies[int(record.fields["version"])] = [(s, e) for s, e in record.fields["disabled"]]
     except (LogError, OSError, KeyError, TypeError, ValueError) as exc:
         raise InputError(f"--from {path}: not an lmid event log or a recording (.mcap): {exc}") from None
+    if not events:
+        raise InputError(f"--from {path}: not an lmid event log or a recording (.mcap): it holds no events")
     robot = _one_robot(path, robot, sorted({str(e.get("robot")) for e in events}))
     return EventSource(path, robot, None, _in_order([e for e in events if e.get("robot") == robot]), gaps, policies)
 
