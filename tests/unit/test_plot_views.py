@@ -14,7 +14,7 @@ from robot_sim.pilot import MissionConfig
 from tests.support.events import events_from
 
 PNG = b"\x89PNG\r\n\x1a\n"
-GRAB_BY_S = 30.0  # seed 2 grabs its first object at 11 s
+GRAB_BY_S = 13.0  # seed 2 grabs its first object at 11 s
 
 
 def test_curves_start_at_the_first_visit_and_the_band_holds_the_estimate(pioneer):
@@ -37,7 +37,8 @@ def test_convergence_with_a_log_axis_draws(tmp_path, pioneer, capsys):
     log.append([{"v": messages.SCHEMA_VERSION, **e} for e in events_from(pioneer, "r1", np.random.default_rng(6), 800)])
     log.close()
     out = tmp_path / "conv.png"
-    assert main(["plot", "convergence", str(out), "--log", str(tmp_path / "r1.events"), "--log-x"]) == 0
+    argv = ["plot", "convergence", str(out), "--log", str(tmp_path / "r1.events"), "--log-x", "--elements", "q1:X"]
+    assert main(argv) == 0
     assert out.read_bytes()[:8] == PNG and "800 events" in capsys.readouterr().out
 
 

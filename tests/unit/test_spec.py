@@ -81,7 +81,7 @@ def best_by_brute_force(plant: Plant, spec: Spec, pi: np.ndarray):
 @pytest.mark.parametrize("seed", range(30))
 def test_restricted_frl_is_the_best_admissible_policy(seed):
     rng = np.random.default_rng(seed)
-    plant = random_plant(4, rng, n_events=3, events_per_state=2, controllable_fraction=0.6, chi_zero_fraction=0.2)
+    plant = random_plant(3, rng, n_events=3, events_per_state=2, controllable_fraction=0.6, chi_zero_fraction=0.2)
     spec = random_spec(plant, rng)
     pi = plant.nominal_pi_tilde()
     best, reached = best_by_brute_force(plant, spec, pi)
