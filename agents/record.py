@@ -247,7 +247,8 @@ class Recorder:
         refused = ", ".join(f"{reason} {n}" for reason, n in self.refused.most_common()) or "none"
         return (
             f"{sum(counts.values())} messages ({counts.get('event', 0)} events of {len(self.seqs)} robots), "
-            f"{len(self.writer.plants)} plants; seqs still missing {missing}; refused: {refused}"
+            f"{len(self.writer.plants)} plants; seqs still missing {missing}; repeats skipped {self.duplicates}; "
+            f"refused: {refused}"
         )
 
     def close(self, now: float) -> None:

@@ -14,6 +14,16 @@ answers `lmid/<robot>/plant` with the plant attached to the recording, and answe
 `lmid/<robot>/events/log` from the recording, up to the last seq replayed. Seqs the recording does
 not hold are declared lost there (reason "not_recorded"), never invented.
 
+What a rerun estimator reproduces: an estimate is a function of the events counted, in seq order,
+and of the disabled sets of the policies they were counted under. So every recorded estimate that
+the rerun also publishes at the same n_events is equal bit for bit in its deterministic fields (μ,
+Π̃, counts, concentration, groups, the stopping rules, prior rows, gaps, the Π̃ intervals; μ under
+the policy where both name the same active policy). Not reproducible: seq and t (the estimator's
+clock) and the μ intervals (random posterior draws, refreshed once a second); and an estimate
+published while the estimator had counted events of a policy version whose disabled set had not
+reached it yet (its groups add up to less than its counts), which depends on timing, live or
+replayed. `tests/integration/test_record_replay.py` checks exactly this.
+
 After the last message it keeps answering for `--linger-s` seconds (default 5), then exits.
 """
 
