@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import decisions, distributed, faults, numerics, physics, shard, tracking
+from tests.benchmarks import decisions, distributed, ecosystem, faults, numerics, physics, shard, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -33,6 +33,8 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "physics-tracking": physics.tracking_rows,
     "physics-mission": physics.mission_rows,
     "faults": faults.fault_rows,
+    "recording": ecosystem.recording_rows,
+    "spec-synthesis": ecosystem.spec_rows,
 }
 
 
