@@ -53,7 +53,7 @@ def add_parser(sub: Any, plant_help: str) -> None:
     imports.add_argument("--pi", type=Path, metavar="FILE", help="pi per (state, event) (default: the chi file's)")
     imports.add_argument("--output", type=Path, metavar="PLANT.yaml", help="write the plant file here (default: print)")
     imports.set_defaults(handler=import_plant)
-    draw = what.add_parser("draw", help="draw a plant's DFSA with graphviz (SVG or PNG)")
+    draw = what.add_parser("draw", help="draw a plant's DFSA with graphviz (SVG, PNG or DOT source)")
     draw.add_argument("plant", help=plant_help)
     draw.add_argument(
         "file", type=Path, help="OUT.svg, OUT.png or OUT.dot (the graph's source: no graphviz program needed)"
