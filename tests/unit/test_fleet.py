@@ -130,7 +130,8 @@ def test_the_rights_are_the_issues_table():
         supervisor = next(p for p in everyone if p.role == "supervisor")
         writers = {
             keys.raw(robot): {robot_proc}, keys.raw_outbox(robot): {robot_proc},
-            keys.sensor(robot, "odometry"): {robot_proc}, keys.policy_active(robot): {robot_proc}, keys.events(robot): {eventgen},
+            keys.sensor(robot, "odometry"): {robot_proc}, keys.policy_active(robot): {robot_proc},
+            keys.events(robot): {eventgen},
             keys.event_head(robot): {eventgen}, keys.raw_ack(robot): {eventgen}, keys.policy(robot): {supervisor},
             **{keys.estimate(robot, w): {shard} for w in keys.ESTIMATES},
         }  # fmt: skip
