@@ -62,6 +62,7 @@ STATUS_INTERVAL_S = 0.1
 MAX_ROUTES = 100_000  # keys whose route is remembered
 MAX_FEEDS = 16  # robots listed whose events come through feeds of their own; beyond, through callbacks
 MAX_ROBOTS = 10_000  # robots counted by one estimator
+MAX_REFUSED = 10_000  # robots not admitted whose next check is remembered
 VERIFY_IN_FLIGHT = 64  # robots being verified at once
 VERIFY_RETRY_S = 1.0  # doubling up to VERIFY_RETRY_MAX_S while a robot cannot be verified
 VERIFY_RETRY_MAX_S = 30.0
@@ -102,6 +103,19 @@ class Admission:
     asked_at: dict[str, float] = field(default_factory=dict)
     retry_at: dict[str, float] = field(default_factory=dict)
     backoff: dict[str, float] = field(default_factory=dict)
+
+    def refuse(self, robot: str, until: float, backoff: float | None = None) -> None:
+        """Ask about `robot` again no sooner than `until`. At most MAX_REFUSED robots are remembered
+        (a flood of made-up ids must not grow memory); the longest refused are forgotten first, and
+        a forgotten robot is simply asked again at its next event."""
+        self.retry_at.pop(robot, None)  # re-inserted at the end: the dict keeps the order of refusals
+        self.retry_at[robot] = until
+        if backoff is not None:
+            self.backoff[robot] = backoff
+        while len(self.retry_at) > MAX_REFUSED:
+            oldest = next(iter(self.retry_at))
+            del self.retry_at[oldest]
+            self.backoff.pop(oldest, None)
 
 
 class EstimatorAgent:
@@ -231,7 +245,7 @@ class EstimatorAgent:
             return
         if len(self.admitted) >= MAX_ROBOTS:
             self.diagnostics.report(robot, Reason.TOO_MANY_ROBOTS, f"this estimator counts {MAX_ROBOTS} robots", now)
-            admission.retry_at[robot] = now + VERIFY_RETRY_MAX_S
+            admission.refuse(robot, now + VERIFY_RETRY_MAX_S)
             return
         answers: dict[str, object] = {}
         admission.pending[robot] = answers
@@ -277,8 +291,7 @@ class EstimatorAgent:
         missing = "its event generator is not alive" if not answers["alive"] else "its plant queryable did not answer"
         self.diagnostics.report(robot, Reason.UNVERIFIED_ROBOT, f"not counted yet: {missing}", now)
         wait = min(self.admission.backoff.get(robot, VERIFY_RETRY_S / 2) * 2, VERIFY_RETRY_MAX_S)
-        self.admission.backoff[robot] = wait
-        self.admission.retry_at[robot] = now + wait
+        self.admission.refuse(robot, now + wait, backoff=wait)
 
     # -- replays -------------------------------------------------------------------------------
     def _replay(self, now: float) -> None:

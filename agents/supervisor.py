@@ -84,6 +84,8 @@ class SupervisorAgent:
                 raise Rejected(Reason.BAD_KEY, f"the supervisor reads robots' pi_tilde, not {sample.key[:200]!r}")
             if estimate.seq > now * 1000 + FUTURE_TOLERANCE_MS:
                 raise Rejected(Reason.BAD_FIELD, f"estimate seq {estimate.seq} is ahead of this clock")
+            if robot not in self.latest_seen and len(self.latest_seen) >= MAX_ROBOTS:
+                raise Rejected(Reason.TOO_MANY_ROBOTS, f"this supervisor serves {MAX_ROBOTS} robots")
             if estimate.seq <= self.latest_seen.get(robot, 0):
                 return  # an older estimate (history after a live one): nothing new
             self.latest_seen[robot] = estimate.seq

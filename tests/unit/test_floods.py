@@ -7,6 +7,7 @@ import numpy as np
 from agents.bus import Sample
 from agents.estimator import EstimatorAgent, EstimatorConfig
 from protocol import keys, messages
+from protocol.errors import Reason
 from tests.support.events import events_from
 from tests.unit.test_agents_fakebus import System, log_counts
 
@@ -76,3 +77,60 @@ def test_a_robot_nobody_answers_for_stalls_no_other_robot(pioneer, tmp_path):
         system.step(0.1)
     assert "mute" not in estimator.admitted
     assert estimator.core.robots["r1"].last_seq == system.logged() > 100
+
+
+def test_a_flood_of_made_up_robots_ten_times_the_bound_keeps_the_estimators_memory_bounded(
+    pioneer, tmp_path, monkeypatch
+):
+    import agents.estimator
+
+    monkeypatch.setattr(agents.estimator, "MAX_REFUSED", 40)
+    system = System(pioneer, tmp_path)
+    rng = np.random.default_rng(4)
+    for k in range(400):  # 10× the bound, a few per tick, so that every one is asked about and refused
+        fake = f"ghost{k}"
+        system.network.buses[0].publish(
+            keys.events(fake), messages.encode_many("event", events_from(pioneer, fake, rng, 5))
+        )
+        if k % 20 == 19:
+            system.step(0.1)
+    system.step(1.0)
+    admission = system.estimator.admission
+    assert len(admission.retry_at) <= 40 and len(admission.backoff) <= 40
+    assert system.estimator.diagnostics.counter.total(Reason.UNVERIFIED_ROBOT) >= 400 - 64
+    assert system.estimator.core.robots["r1"].last_seq == system.logged() > 100
+
+
+def test_estimates_of_ten_times_the_robots_a_supervisor_serves_are_refused_past_the_bound(pioneer, monkeypatch):
+    import agents.supervisor
+    from agents.supervisor import SupervisorAgent, SupervisorConfig
+    from estimator.service import EstimatorCore
+    from protocol.event_columns import EventColumns
+    from protocol.keys import Robot
+    from robot_sim import MarkovRobot
+    from tests.support.fakebus import FakeNetwork
+
+    monkeypatch.setattr(agents.supervisor, "MAX_ROBOTS", 20)
+    agent = SupervisorAgent(SupervisorConfig(None, min_events=0), FakeNetwork().bus(), pioneer)
+    core = EstimatorCore(pioneer)
+    states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), np.random.default_rng(5)).run(500)
+    core.ingest("r", EventColumns(np.arange(1, 501), states, events, np.zeros(500, dtype=np.int64)))
+    template = core.messages(Robot("r"), 1, 0.0)["pi_tilde"]
+    for k in range(200):
+        robot = f"r{k}"
+        payload = messages.encode("pi_tilde", {**template, "robot": robot})
+        agent.handle(Sample(keys.estimate(robot, "pi_tilde"), payload), 1.0)
+        agent.tick(1.0)
+    assert len(agent.latest_seen) == 20 and len(agent.core.robots) == 20 and len(agent.tokens) == 20
+    assert agent.diagnostics.counter.total(Reason.TOO_MANY_ROBOTS) == 180
+
+
+def test_diagnostics_of_ten_times_the_robots_it_keeps_are_counted_in_bounded_memory():
+    from protocol.diagnostics import OVERFLOW, DiagnosticCounter
+
+    counter = DiagnosticCounter("estimator", max_robots=1000)
+    for k in range(10_000):
+        counter.count(f"x{k}", Reason.BAD_KEY, "d" * 10_000, float(k))
+    assert len(counter.robots) == 1001 and counter.total() == 10_000
+    assert counter.robots[OVERFLOW].counts[Reason.BAD_KEY] == 9000
+    assert all(len(m["detail"]) <= 500 for m in counter.due(1e9))
