@@ -94,9 +94,17 @@ class Children:
                     problems.append(f"{spec.name} did not stop within {STOP_GRACE_S:g} s and was killed")
         return problems
 
-    def wait_listening(self, spec: ProcessSpec, endpoint: str, stop: StopFlag) -> None:
-        """Wait until the router accepts connections; `ChildFailed` if it exits first."""
-        host, port = tcp_address(endpoint)
+    def start_all(self, specs: list[ProcessSpec], router: tuple[str, int], stop: StopFlag) -> None:
+        """Start `specs` in order, waiting after the one named "router" until it listens on `router`."""
+        for spec in specs:
+            self.start(spec)
+            if spec.name == "router":
+                self.wait_listening(spec, router, stop)
+
+    def wait_listening(self, spec: ProcessSpec, address: tuple[str, int], stop: StopFlag) -> None:
+        """Wait until the router accepts connections on (host, port); `ChildFailed` if it exits first."""
+        host, port = address
+        endpoint = f"{host}:{port}"
         deadline = time.monotonic() + ROUTER_READY_S
         process = next(p for s, p in self.running if s is spec)
         while time.monotonic() < deadline:

@@ -14,7 +14,6 @@ A child that fails stops the host, named with the last line of its log. One `lau
 from __future__ import annotations
 
 import argparse
-import socket
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,6 @@ from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError
 from protocol.fleet import Fleet, load_fleet, tls_address
 
-ROUTER_READY_S = 15.0
 DEFAULT_DEPLOY_DIR = Path("lmid-deploy")
 
 
@@ -45,24 +43,6 @@ def plan(fleet: Fleet, host: str, deploy_dir: Path) -> list[ProcessSpec]:
         name = "router" if process.role == "router" else process.name
         specs.append(ProcessSpec(name, (*lmid, *process_argv(fleet, process, config.resolve()))))
     return specs
-
-
-def wait_listening(children: Children, spec: ProcessSpec, endpoint: str, stop: StopFlag) -> None:
-    """Until the router accepts TCP connections on its first endpoint; `ChildFailed` if it exits first."""
-    host, port = tls_address(endpoint)
-    process = next(p for s, p in children.running if s is spec)
-    deadline = time.monotonic() + ROUTER_READY_S
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise ChildFailed(f"the router exited with code {process.returncode}: {children.last_line(spec)}")
-        if stop.is_set():
-            raise Interrupted("stopped while the router started")
-        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
-            probe.settimeout(0.2)
-            if probe.connect_ex((host, port)) == 0:
-                return
-        stop.wait(0.05)
-    raise ChildFailed(f"the router did not listen on {endpoint} within {ROUTER_READY_S:g} s")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -108,10 +88,7 @@ def _run(fleet: Fleet, host: str, specs: list[ProcessSpec], state: Path, duratio
     failures: list[str] = []
     interrupted = False
     try:
-        for spec in specs:
-            children.start(spec)
-            if spec.name == "router":
-                wait_listening(children, spec, fleet.host(host).endpoint, stop)
+        children.start_all(specs, tls_address(fleet.host(host).endpoint), stop)
         print(f"lmid launch: host {host} of fleet {fleet.name}: {len(specs)} process(es), logs in {state / 'logs'}",
               flush=True)  # fmt: skip
         while not stop.is_set() and not (duration_s and time.monotonic() - started >= duration_s):

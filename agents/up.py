@@ -248,10 +248,7 @@ def _run(config: UpConfig, specs: list[ProcessSpec]) -> int:
     failures: list[str] = []
     interrupted = False
     try:
-        for spec in specs:
-            children.start(spec)
-            if spec.name == "router":
-                children.wait_listening(spec, config.listen, stop)
+        children.start_all(specs, tcp_address(config.listen), stop)
         console.print(f"lmid up: {config.robots} robot(s), router on {config.endpoint}, state in {config.state_dir}")
         with open_bus(ZenohSettings((config.endpoint,)), stop) as bus:
             subscribe_all(bus, None)

@@ -318,6 +318,28 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
     ]
 
 
+def watch_fleet(bus, robots: int, seconds: float, startup_s: float = 5.0) -> tuple[int, int]:
+    """Over `seconds`, robots r1..rN: the worst backlog (head − counted) after start-up, and the
+    events counted in all."""
+    ids = [f"r{k}" for k in range(1, robots + 1)]
+    bus.subscribe("lmid/*/estimate/mu")
+    bus.subscribe("lmid/*/events/head")
+    counted, heads, worst = dict.fromkeys(ids, 0), dict.fromkeys(ids, 0), 0
+    started = time.monotonic()
+    while time.monotonic() - started < seconds:
+        sample = bus.poll(0.1)
+        while sample is not None:
+            robot = keys.robot_of(sample.key)
+            if sample.key.endswith("/mu"):
+                counted[robot] = max(counted[robot], messages.decode("mu", sample.payload)["n_events"])
+            else:
+                heads[robot] = max(heads[robot], messages.decode("head", sample.payload)["seq"])
+            sample = bus.poll(0)
+        if time.monotonic() - started > startup_s:
+            worst = max([worst] + [heads[r] - counted[r] for r in ids])
+    return worst, sum(counted.values())
+
+
 def fleet_rows(robots: int = 16, rate_hz: float = 200.0, seconds: float = 20.0) -> list[Row]:
     endpoint = free_endpoint()
     with TemporaryDirectory() as state:
@@ -326,25 +348,7 @@ def fleet_rows(robots: int = 16, rate_hz: float = 200.0, seconds: float = 20.0) 
         )
         (Path(state) / "logs").mkdir()
         with processes(plan_processes(config)), open_bus(ZenohSettings((endpoint,))) as bus:
-            ids = [f"r{k}" for k in range(1, robots + 1)]
-            bus.subscribe("lmid/*/estimate/mu")
-            bus.subscribe("lmid/*/events/head")
-            counted = {r: 0 for r in ids}
-            heads = {r: 0 for r in ids}
-            worst_lag = 0
-            started = time.monotonic()
-            while time.monotonic() - started < seconds:
-                sample = bus.poll(0.1)
-                while sample is not None:
-                    robot = keys.robot_of(sample.key)
-                    if sample.key.endswith("/mu"):
-                        counted[robot] = max(counted[robot], messages.decode("mu", sample.payload)["n_events"])
-                    else:
-                        heads[robot] = max(heads[robot], messages.decode("head", sample.payload)["seq"])
-                    sample = bus.poll(0)
-                if time.monotonic() - started > 5:  # after start-up
-                    worst_lag = max([worst_lag] + [heads[r] - counted[r] for r in ids])
-            total = sum(counted.values())
+            worst_lag, total = watch_fleet(bus, robots, seconds)
     achieved = total / seconds / robots
     note = f"{achieved:.0f} ev/s/robot counted, {total} events"
     return [

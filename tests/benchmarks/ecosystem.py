@@ -32,7 +32,7 @@ from protocol.random_plant import random_plant
 from protocol.recording import Recording
 from supervisor.optimal import synthesize
 from supervisor.spec import Spec, solve_with_spec
-from tests.benchmarks.distributed import processes, router_and_estimator
+from tests.benchmarks.distributed import processes, router_and_estimator, watch_fleet
 from tests.benchmarks.harness import Measured, Row
 from tests.integration.processes import LMID, free_endpoint, wait_until
 
@@ -61,23 +61,7 @@ def fleet(recording: Path | None) -> tuple[int, int]:
 def _watch_fleet(endpoint: str) -> tuple[int, int]:
     """The worst backlog after start-up, and the events counted, over SECONDS."""
     with open_bus(ZenohSettings((endpoint,), connect_timeout_s=60)) as bus:
-        ids = [f"r{k}" for k in range(1, ROBOTS + 1)]
-        bus.subscribe("lmid/*/estimate/mu")
-        bus.subscribe("lmid/*/events/head")
-        counted, heads, worst = dict.fromkeys(ids, 0), dict.fromkeys(ids, 0), 0
-        started = time.monotonic()
-        while time.monotonic() - started < SECONDS:
-            sample = bus.poll(0.1)
-            while sample is not None:
-                robot = keys.robot_of(sample.key)
-                if sample.key.endswith("/mu"):
-                    counted[robot] = max(counted[robot], messages.decode("mu", sample.payload)["n_events"])
-                else:
-                    heads[robot] = max(heads[robot], messages.decode("head", sample.payload)["seq"])
-                sample = bus.poll(0)
-            if time.monotonic() - started > STARTUP_S:
-                worst = max([worst] + [heads[r] - counted[r] for r in ids])
-    return worst, sum(counted.values())
+        return watch_fleet(bus, ROBOTS, SECONDS, STARTUP_S)
 
 
 def recorder_backlog(path: Path) -> tuple[int, float, int]:

@@ -7,14 +7,13 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from agents.runtime import ZenohSettings, open_bus
 from estimator import checkpoint
 from protocol import keys, messages
 from protocol.plant_io import load_plant, plant_fingerprint
 from robot_sim.eventlog import scan
-from tests.integration.processes import LMID, Agents, free_endpoint, wait_until
+from tests.integration.processes import LMID, free_endpoint, wait_until
 
 
 class Client:
@@ -49,15 +48,6 @@ def log_counts(path: Path) -> np.ndarray:
 
 def log_last_seq(path: Path) -> int:
     return max((r.fields.get("seq", r.fields.get("last", 0)) for r in scan(path) if r.kind != "policy"), default=0)
-
-
-@pytest.fixture
-def agents(tmp_path):
-    running = Agents(tmp_path)
-    yield running
-    print(running.stop_all())
-    for log in sorted(tmp_path.glob("*.log")):  # shown by pytest when the test failed
-        print(f"--- {log.name}\n{log.read_text(errors='replace')[-3000:]}")
 
 
 def test_nothing_lost_through_kill9_late_start_and_router_restart(agents, tmp_path):

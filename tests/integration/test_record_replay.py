@@ -105,15 +105,6 @@ def same_estimate(kind: str, ours: dict[str, Any], recorded: list[dict[str, Any]
     return False
 
 
-@pytest.fixture
-def agents(tmp_path):
-    running = Agents(tmp_path)
-    yield running
-    print(running.stop_all())
-    for log in sorted(tmp_path.glob("*.log")):  # shown by pytest when the test failed
-        print(f"--- {log.name}\n{log.read_text(errors='replace')[-3000:]}")
-
-
 def head(client: Client) -> int:
     """The event generator's latest seq, as its heartbeat says."""
     replies = [inbound.read(s.key, s.payload) for s in client.bus.get(keys.event_head("r1"), 1.0)]
