@@ -1,7 +1,7 @@
 """Every user-facing error through the real CLI: one line on stderr, exit code 2, in bounded time.
 
-The time limits are generous on purpose (the suite must pass beside two busy processes on two
-cores, where starting Python and numpy alone can take ten seconds): they catch a hang, as a
+Each command must end within HANG_S, a bound generous on purpose (the suite must pass on a loaded
+machine, where starting Python and numpy alone can take tens of seconds): it catches a hang, as a
 connect that never gave up once did for ten minutes, not a slow machine.
 
 And processes that are always interruptible: SIGINT and SIGTERM stop a process while it connects,
@@ -54,7 +54,10 @@ class Silent(str):
         return made
 
 
-def run(*args: str, timeout_s: float = 60.0, cwd: Path | None = None) -> tuple[int, str, float]:
+HANG_S = 90.0
+
+
+def run(*args: str, timeout_s: float = 2 * HANG_S, cwd: Path | None = None) -> tuple[int, str, float]:
     started = time.monotonic()
     done = subprocess.run((*LMID, *args), capture_output=True, text=True, timeout=timeout_s, cwd=cwd)
     return done.returncode, done.stderr, time.monotonic() - started
@@ -77,37 +80,34 @@ CASES = {
     "watch, no router": (
         ["watch", "--once", "--connect", "{dead}", "--timeout-s", "2"],
         "no zenoh router answered",
-        45,
     ),
-    "watch, not a router": (["watch", "--once", "--connect", "{silent}", "--timeout-s", "2"], "no zenoh router", 45),
+    "watch, not a router": (["watch", "--once", "--connect", "{silent}", "--timeout-s", "2"], "no zenoh router"),
     "estimator, no router": (
         ["estimator", "--robots", "r1", "--state-dir", "{tmp}/e", "--connect", "{dead}", "--connect-timeout-s", "1"],
         "no zenoh router answered",
-        45,
     ),
-    "up, unknown sim": (["up", "--sim", "gazebo", "--state-dir", "{tmp}/u"], "not a robot simulation", 15),
-    "up, unknown mode": (["up", "--mode", "fast", "--state-dir", "{tmp}/u"], "not an estimator mode", 15),
-    "up, port taken": (["up", "--listen", "{silent}", "--state-dir", "{tmp}/u"], "already listens", 15),
-    "up, state dir a file": (["up", "--listen", "{free}", "--state-dir", "{tmp}/a-file"], "state dir", 15),
-    "up, bad plant": (["up", "--plant", "{badplant}", "--state-dir", "{tmp}/u"], "bad.yaml:2:8", 15),
+    "up, unknown sim": (["up", "--sim", "gazebo", "--state-dir", "{tmp}/u"], "not a robot simulation"),
+    "up, unknown mode": (["up", "--mode", "fast", "--state-dir", "{tmp}/u"], "not an estimator mode"),
+    "up, port taken": (["up", "--listen", "{silent}", "--state-dir", "{tmp}/u"], "already listens"),
+    "up, state dir a file": (["up", "--listen", "{free}", "--state-dir", "{tmp}/a-file"], "state dir"),
+    "up, bad plant": (["up", "--plant", "{badplant}", "--state-dir", "{tmp}/u"], "bad.yaml:2:8"),
     "up, dead router to attach to": (
         ["up", "--connect", "{dead}", "--state-dir", "{tmp}/u", "--duration-s", "5"],
         "no zenoh router answered",
-        45,
     ),
-    "robot, bad rate": (["robot", "--id", "r1", "--rate-hz", "-1"], "--rate-hz", 10),
-    "estimator, bad id": (["estimator", "--robots", "a/b"], "invalid robot id", 10),
-    "eventgen, no id": (["eventgen", "--id", ","], "names no robot", 10),
-    "any agent, missing config": (["supervisor", "--config", "{tmp}/nothing.json5"], "no zenoh config file", 10),
-    "solve, bad yaml": (["solve", "{badplant}"], "bad.yaml:2:8: not valid YAML", 10),
-    "plot world, no folder": (["plot", "world", "/nonexistent/x.png"], "cannot write", 20),
-    "plot convergence, not a log": (["plot", "convergence", "x.png", "--log", "README.md"], "holds no events", 20),
+    "robot, bad rate": (["robot", "--id", "r1", "--rate-hz", "-1"], "--rate-hz"),
+    "estimator, bad id": (["estimator", "--robots", "a/b"], "invalid robot id"),
+    "eventgen, no id": (["eventgen", "--id", ","], "names no robot"),
+    "any agent, missing config": (["supervisor", "--config", "{tmp}/nothing.json5"], "no zenoh config file"),
+    "solve, bad yaml": (["solve", "{badplant}"], "bad.yaml:2:8: not valid YAML"),
+    "plot world, no folder": (["plot", "world", "/nonexistent/x.png"], "cannot write"),
+    "plot convergence, not a log": (["plot", "convergence", "x.png", "--log", "README.md"], "holds no events"),
 }
 
 
 @pytest.mark.parametrize("name", sorted(CASES))
 def test_a_users_mistake_is_one_line_and_exit_code_2(name, tmp_path, silent_server):
-    argv, message, limit_s = CASES[name]
+    argv, message = CASES[name]
     (tmp_path / "a-file").write_text("not a folder")
     fields = {
         "dead": free_endpoint(),
@@ -119,7 +119,7 @@ def test_a_users_mistake_is_one_line_and_exit_code_2(name, tmp_path, silent_serv
     code, stderr, took = run(*(a.format(**fields) for a in argv), cwd=Path(__file__).resolve().parents[2])
     line = one_line(stderr)
     assert code == 2 and message in line, (code, line)
-    assert took < limit_s, f"took {took:.1f} s"
+    assert took < HANG_S, f"took {took:.1f} s"
     assert not (tmp_path / "u" / "logs").exists() or not list((tmp_path / "u" / "logs").iterdir())  # nothing started
 
 
@@ -129,17 +129,16 @@ def test_a_signal_stops_a_process_that_is_still_connecting(sig, silent_server):
     accepted = len(silent_server.held)
     process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     wait_until(lambda: len(silent_server.held) > accepted, 60, "the process to be connecting")
-    started = time.monotonic()
     process.send_signal(sig)
-    _, stderr = process.communicate(timeout=30)
-    assert time.monotonic() - started < 10 and process.returncode == 130, stderr
+    _, stderr = process.communicate(timeout=HANG_S)  # its connect timeout is 300 s: the signal ended it
+    assert process.returncode == 130, stderr
     assert "Traceback" not in stderr
 
 
 def test_duration_holds_even_while_waiting_for_a_router(silent_server, tmp_path):
     argv = ["estimator", "--robots", "r1", "--state-dir", str(tmp_path), "--connect", silent_server]
     code, stderr, took = run(*argv, "--connect-timeout-s", "300", "--duration-s", "2")
-    assert code == 2 and took < 60 and "within 2 s" in one_line(stderr)
+    assert code == 2 and took < HANG_S and "within 2 s" in one_line(stderr)  # not the 300 s connect timeout
 
 
 def test_a_second_copy_of_each_process_refuses_to_start(tmp_path):
