@@ -32,11 +32,11 @@ import numpy as np
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
-from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
+from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, LmidError, Reason, Rejected
 from protocol.plant import Plant
-from protocol.plant_io import load_plant, plant_to_mapping
+from protocol.plant_io import load_plant
 from robot_sim.cd.generator import CDConfig, CDGenerator, check_plant
 from robot_sim.eventgen import EventGenerator, published
 from robot_sim.eventlog import EventLog, LogError
@@ -110,18 +110,12 @@ class EventGenAgent:
                 state = self.generators[robot].state  # where the durable log left off
                 self.cd[robot] = CDGenerator(plant, CDConfig(), np.random.default_rng(seed), state)
                 bus.subscribe(keys.sensor(robot, "*"))
-        self.plant_answers = {
-            r: messages.encode("plant", {"robot": r, "plant": plant_to_mapping(plant)}) for r in config.robots
-        }
         for robot in config.robots:
             bus.subscribe(keys.policy_active(robot), history=True)
             bus.subscribe(keys.raw(robot))
             bus.serve(keys.event_log(robot), self._replay)
-            bus.serve(keys.plant(robot), self._answer_plant)  # the plant its events are checked against
+            serve_plant(bus, robot, plant)
             bus.token(keys.alive(robot, "eventgen"))
-
-    def _answer_plant(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
-        return [(key, self.plant_answers[keys.robot_of(key)])]
 
     def handle(self, sample: Sample, now: float) -> None:
         self.now = now

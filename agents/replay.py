@@ -40,10 +40,17 @@ from typing import Any
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
-from agents.runtime import StopFlag, add_zenoh_flags, open_bus, parse_selection, run_loop, zenoh_settings
+from agents.runtime import (
+    StopFlag,
+    add_zenoh_flags,
+    open_bus,
+    parse_selection,
+    run_loop,
+    serve_plant,
+    zenoh_settings,
+)
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Rejected
-from protocol.plant_io import plant_to_mapping
 from protocol.recording import GAP_KIND, Entry, LogView, Recording
 
 KINDS: dict[str, tuple[str, ...]] = {
@@ -131,8 +138,7 @@ class ReplayAgent:
             if plant is None:
                 self.say(f"lmid replay: {robot} has no plant in the recording: no estimator will count it")
                 continue
-            answer = messages.encode("plant", {"robot": robot, "plant": plant_to_mapping(plant)})
-            self.bus.serve(keys.plant(robot), lambda key, _, answer=answer: [(key, answer)])
+            serve_plant(self.bus, robot, plant)
             self.bus.serve(keys.event_log(robot), self._answer_log)
             self.bus.token(keys.alive(robot, "eventgen"))
 

@@ -34,11 +34,11 @@ import numpy as np
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.robot_physics import PhysicsHost
-from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent
+from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant
-from protocol.plant_io import load_plant, plant_to_mapping
+from protocol.plant_io import load_plant
 from robot_sim.cd.generator import check_plant
 from robot_sim.markov import MarkovRobot
 from robot_sim.outbox import CAPACITY as OUTBOX_EVENTS
@@ -202,20 +202,15 @@ class RobotAgent:
                     config.outbox_events,
                 )
             )
-        mapping = plant_to_mapping(plant)
-        self.plant_answers = {n: messages.encode("plant", {"robot": n, "plant": mapping}) for n in config.robots}
         self.now = 0.0
         for name in config.robots:
-            bus.serve(keys.plant(name), self._answer_plant)
+            serve_plant(bus, name, plant)
             bus.subscribe(keys.policy(name), history=True)
             bus.subscribe(keys.raw_ack(name), history=True)
             if config.sim == "physics":
                 bus.subscribe(keys.events(name))  # the DFSA state, from the C/D generator
                 bus.subscribe(keys.event_head(name), history=True)
             bus.token(keys.alive(name, "robot"))
-
-    def _answer_plant(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
-        return [(key, self.plant_answers[keys.robot_of(key)])]
 
     def handle(self, sample: Sample, now: float) -> None:
         self.now = now

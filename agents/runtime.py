@@ -40,6 +40,8 @@ from protocol import keys, messages
 from protocol.diagnostics import OVERFLOW as OVERFLOW_ROBOT
 from protocol.diagnostics import DiagnosticCounter
 from protocol.errors import InputError, LmidError, Rejected
+from protocol.plant import Plant
+from protocol.plant_io import plant_to_mapping
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 PARENT_ENV = "LMID_PARENT_PID"
@@ -283,3 +285,9 @@ def _valid(robot: str) -> bool:
     except keys.KeyExprError:
         return False
     return True
+
+
+def serve_plant(bus: Bus, robot: str, plant: Plant) -> None:
+    """Answer gets on `lmid/<robot>/plant` with `plant`: the model that robot's events are checked against."""
+    answer = messages.encode("plant", {"robot": robot, "plant": plant_to_mapping(plant)})
+    bus.serve(keys.plant(robot), lambda key, _parameters: [(key, answer)])
