@@ -5,6 +5,8 @@ fault until the estimator is back in step (every robot's counted events plus its
 equal its generator's head), beside the length of the fault itself as the baseline (the ratio says
 how many times shorter the catch-up is than the outage). The note gives the books afterwards:
 events in the logs, events counted, executed events lost, events counted twice, seqs declared lost.
+"Lost" is judged over what each cleanly stopped robot said it executed: a robot killed -9 takes its
+unreceipted reports (well under a second of events) with it, and says nothing on exit.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def _row(name: str, fault_s: float, run: Callable[[System], float], robots: int 
     note = (
         f"log {outcome.in_log}, counted {outcome.counted}, lost {lost}, double {outcome.double}, "
         f"declared {outcome.gaps}"
+        + (f", {system.unreceipted_at_kill} unreceipted when killed" if name.startswith("robot") else "")
     )
     return Row(
         f"{name} ({robots} × {RATE_HZ:g} ev/s): back in step after",
@@ -52,4 +55,5 @@ def fault_rows() -> list[Row]:
         _row("router down 30 s", 30.0, lambda s: faults.kill9(s, "router", s.start_router, down_s=30.0)),
         _row("generator kill -9, down 30 s", 30.0, lambda s: faults.kill9(s, "eventgen", s.start_eventgen, 30.0)),
         _row("estimator kill -9, down 30 s", 30.0, lambda s: faults.kill9(s, "estimator", s.start_estimator, 30.0)),
+        _row("robot kill -9, down 30 s", 30.0, lambda s: faults.kill9(s, "robot", s.start_robot, 30.0)),
     ]

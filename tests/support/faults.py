@@ -58,6 +58,7 @@ class System:
         self.bus_context = None
         self.latest: dict[str, object] = {}
         self.arrived: dict[str, float] = {}  # when each key's latest value came
+        self.unreceipted_at_kill = 0  # the outboxes' unreceipted reports at the last kill -9
 
     # -- processes -------------------------------------------------------------------------------
     def connect(self) -> tuple[str, ...]:
@@ -203,6 +204,10 @@ def late_start(system: System, events: int) -> float:
 
 
 def kill9(system: System, name: str, restart, down_s: float = 0.0) -> float:
+    system.pump()  # a robot killed takes its unreceipted reports with it: how many, by its last outbox report
+    system.unreceipted_at_kill = sum(
+        getattr(system.latest.get(keys.raw_outbox(r)), "unacknowledged", 0) for r in system.ids
+    )
     os.kill(system.pid(name), signal.SIGKILL)
     system.agents.processes.pop(name).wait(30)
     time.sleep(down_s)  # the outage itself: its length is what is being tested
