@@ -6,10 +6,21 @@ code 2, never a traceback. Output for machines is `--json`; output for people is
 
 from __future__ import annotations
 
+import signal
+import sys
+
+
+def _interrupted_while_starting(signum: int, frame: object) -> None:
+    raise SystemExit(130)  # silently: the modules below take seconds to import on a busy machine
+
+
+# Until a command is ready to handle Ctrl-C itself (an agent's StopFlag, main's KeyboardInterrupt), a
+# SIGINT exits with code 130 and no traceback.
+signal.signal(signal.SIGINT, _interrupted_while_starting)
+
 import argparse
 import importlib
 import json
-import sys
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -140,6 +151,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return _run_agent(argv[0], argv[1:])
     args = build_parser().parse_args(argv)
     handler: Callable[[argparse.Namespace], int] = args.handler
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # from here, KeyboardInterrupt below
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore" if getattr(args, "json", False) else "default")

@@ -211,7 +211,13 @@ class EventGenAgent:
             self.diagnostics.rejected(robot, exc, self.now)
             return []
         replies, run = [], []
-        for record in self.generators[robot].log.read_after(query.after, query.limit):
+        log = self.generators[robot].log
+        known = len(log.declared)
+        records = log.read_after(query.after, query.limit)
+        for gap in log.declared[known:]:  # records found damaged since the log was opened
+            detail = f"seqs {gap['first']}..{gap['last']} declared lost ({gap['reason']}: damaged on disk)"
+            self.diagnostics.report(robot, Reason.GAP, detail, self.now)
+        for record in records:
             if record.kind == "event":
                 run.append(published(record.fields))
                 if len(run) < REPLAY_CHUNK:

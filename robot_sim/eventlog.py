@@ -339,13 +339,23 @@ class EventLog:
                 continue
             offset = self.offsets[k]
             found = _read_frame(data, offset - (low or 0))
-            if found is None:  # damaged since it was opened: that seq is lost now
-                raise LogError(f"event log {self.path}: the record of seq {k + 1} is damaged")
+            if found is None:  # damaged since it was opened: that seq is lost now, as on the next open
+                self._damaged(k + 1)
+                continue
             out.append(Record("event", found[0], offset, offset + found[1] - (offset - (low or 0))))
             k += 1
         versions = {int(r.fields["policy"]) for r in out if r.kind == "event"}
         policies = [Record("policy", self.policies[v], -1, -1) for v in sorted(versions) if v in self.policies]
         return policies + out
+
+    def _damaged(self, seq: int) -> None:
+        """Seq `seq`'s record failed its CRC after the log was opened: declare it a corrupt gap, in
+        memory (the next open finds the same damage and declares the same gap)."""
+        gap = self._gap(seq, seq, "corrupt", 0.0)
+        self.gaps[seq] = gap
+        bisect.insort(self._gap_starts, seq)
+        self.offsets[seq - 1] = -1
+        self.declared.append(gap)
 
     def _gap_at(self, seq: int) -> dict[str, Any] | None:
         k = bisect.bisect_right(self._gap_starts, seq) - 1

@@ -135,6 +135,33 @@ def test_a_signal_stops_a_process_that_is_still_connecting(sig, silent_server):
     assert "Traceback" not in stderr
 
 
+SIGINT_AT_IMPORT = """
+import os, runpy, signal, sys
+
+MODULE = sys.argv[1]
+
+class SignalAt:  # a finder that sends SIGINT the moment MODULE is first imported, then steps aside
+    def find_spec(self, name, path, target=None):
+        if name == MODULE:
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), signal.SIGINT)
+
+sys.meta_path.insert(0, SignalAt())
+sys.argv = ["lmid", *sys.argv[2:]]
+runpy.run_module("agents.cli", run_name="__main__")
+"""
+
+
+@pytest.mark.parametrize("module", ["rich", "numpy", "agents.offline", "zenoh"])
+def test_a_sigint_while_the_command_still_imports_is_exit_130_and_no_traceback(module, tmp_path):
+    """Python and numpy take seconds to import on a busy machine: Ctrl-C then must not print a trace.
+    The signal comes exactly when `module` is first imported, for a command and for an agent."""
+    command = ["estimator", "--robots", "r1", "--connect", free_endpoint()] if module == "zenoh" else ["plants"]
+    argv = (LMID[0], "-c", SIGINT_AT_IMPORT, module, *command)
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=HANG_S, cwd=tmp_path)
+    assert done.returncode == 130 and "Traceback" not in done.stderr, done.stderr
+
+
 def test_duration_holds_even_while_waiting_for_a_router(silent_server, tmp_path):
     argv = ["estimator", "--robots", "r1", "--state-dir", str(tmp_path), "--connect", silent_server]
     code, stderr, took = run(*argv, "--connect-timeout-s", "300", "--duration-s", "2")

@@ -84,6 +84,30 @@ def test_every_bit_flip_is_found_never_read_as_an_event(pioneer, tmp_path, no_fs
     assert found > len(pristine) // 2  # most flips hit an event, and each of those is declared, not read
 
 
+def test_a_bit_flipped_while_the_log_is_open_becomes_a_gap_when_it_is_read(pioneer, tmp_path, no_fsync):
+    """Damage after the log was opened (a disk going bad under a running generator): every flip of
+    every byte is found when a replay reads it, declared, and never raises or is read as an event."""
+    path = tmp_path / "r1.events"
+    originals = write_log(pioneer, path, 12)
+    pristine = path.read_bytes()
+    wrong = declared = 0
+    for at in range(len(pristine)):
+        log = EventLog(path, "r1")
+        with open(path, "r+b") as f:  # flip under the open log
+            f.seek(at)
+            f.write(bytes([pristine[at] ^ (1 << (at % 8))]))
+        try:
+            check_sound(log, originals)
+            check_sound(log, originals)  # and again: the gap is remembered, not found anew
+        except AssertionError:
+            wrong += 1
+        declared += bool(log.declared)
+        log.close()
+        path.write_bytes(pristine)
+    assert wrong == 0
+    assert declared > len(pristine) // 2
+
+
 def test_every_truncation_is_found_and_its_seqs_never_reused(pioneer, tmp_path, no_fsync):
     path = tmp_path / "r1.events"
     originals = write_log(pioneer, path, 12)
