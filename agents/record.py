@@ -11,9 +11,10 @@ recorded.
 On start it also asks for the latest estimate, policy, acknowledgement, head and diagnostics of
 every robot (their publishers keep them), so a recording started late still opens with them.
 
-Events are complete between a robot's first recorded seq and its last head: a seq missed live (a
-router restart, a slow link) opens a hole that the recorder fetches from the robot's durable log
-(`events/log`), and on stop it fetches what the last heads name and it has not seen. The log's
+Events are complete from each robot's seq 1 to its last head: the history before the recorder
+started, and any seq missed live (a router restart, a slow link), are holes that the recorder
+fetches from the robot's durable log (`events/log`), a page at a time, and on stop it fetches what
+the last heads name and it has not seen. `--from-now` records events from the first one heard. The log's
 declared gaps are recorded too. Each robot's plant model, asked for once on its `plant` queryable,
 is attached to the file.
 
@@ -38,6 +39,7 @@ from agents.parsing import Parser
 from agents.runtime import add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys, messages, recording
 from protocol.errors import InputError, Rejected
+from protocol.inbound import MAX_REPLAY_LIMIT
 from protocol.recording import RecordingWriter, SeqTracker
 
 # kinds whose publishers keep the latest message and answer gets: asked for once on start
@@ -56,6 +58,8 @@ class RecordConfig:
     robots: tuple[str, ...] | None  # None: every robot
     duration_s: float | None = None
     estimate_interval_s: float = ESTIMATE_INTERVAL_S
+    from_now: bool = False  # events from the first heard, not from seq 1
+    overwrite: bool = False
 
     def __post_init__(self) -> None:
         for robot in self.robots or ():
@@ -70,6 +74,8 @@ class RecordConfig:
             raise InputError(f"{self.file}: a recording is an MCAP file: name it FILE.mcap")
         if not self.file.parent.is_dir():
             raise InputError(f"cannot write {self.file}: no folder {self.file.parent}")
+        if self.file.exists() and not self.overwrite:
+            raise InputError(f"{self.file} exists: record to another file, or pass --overwrite to replace it")
 
 
 class Recorder:
@@ -88,6 +94,7 @@ class Recorder:
         self.clock_ns = clock_ns
         self.say = say
         self.robots = set(config.robots) if config.robots else None
+        self.from_now = config.from_now
         self.seqs: dict[str, SeqTracker] = {}
         self.heads: dict[str, int] = {}
         self.plant_asked: set[str] = set()
@@ -162,28 +169,35 @@ class Recorder:
 
     def _new_events(self, robot: str, maps: list[dict]) -> list[dict]:
         """The events not recorded yet; a seq jump opens a hole, fetched from the robot's log."""
-        tracker = self.seqs.setdefault(robot, SeqTracker())
-        holes = len(tracker.holes)
+        tracker = self._tracker(robot)
         new = [m for m in maps if tracker.take(m["seq"])]
         self.duplicates += len(maps) - len(new)
-        for first, last in tracker.holes[holes:]:
-            self._fetch(robot, first - 1, last - first + 1)
+        self._fetch_holes(robot)
         return new
 
-    def _fetch(self, robot: str, after: int, limit: int) -> None:
-        if (robot, after) in self.fetching:
-            return
-        self.fetching.add((robot, after))
-        selector = f"{keys.event_log(robot)}?after={after};limit={limit}"
-        self.bus.request(selector, lambda replies: self._fetched(robot, after, replies), timeout_s=5.0)
+    def _tracker(self, robot: str) -> SeqTracker:
+        return self.seqs.setdefault(robot, SeqTracker(0 if self.from_now else 1))
+
+    def _fetch_holes(self, robot: str) -> None:
+        """Ask the robot's log for the first page of each hole not being asked for already."""
+        for first, last in self._tracker(robot).holes:
+            after = first - 1
+            if (robot, after) in self.fetching:
+                continue
+            self.fetching.add((robot, after))
+            selector = f"{keys.event_log(robot)}?after={after};limit={min(last - after, MAX_REPLAY_LIMIT)}"
+            self.bus.request(selector, lambda replies, a=after: self._fetched(robot, a, replies), timeout_s=5.0)
 
     def _fetched(self, robot: str, after: int, replies: list[Sample]) -> None:
         self.fetching.discard((robot, after))
-        self._take_log(robot, replies)
+        if self._take_log(robot, replies):
+            self._fetch_holes(robot)  # the next page of what is still missing
 
-    def _take_log(self, robot: str, replies: list[Sample]) -> None:
-        """Record the events of a log reply that are still missing, and its declared gaps."""
-        tracker, log_time = self.seqs.setdefault(robot, SeqTracker()), self.clock_ns()
+    def _take_log(self, robot: str, replies: list[Sample]) -> bool:
+        """Record the events of a log reply that are still missing, and its declared gaps; whether
+        the reply brought anything new."""
+        tracker, log_time = self._tracker(robot), self.clock_ns()
+        missing = tracker.missing
         for sample in replies:
             try:
                 item = inbound.log_item(robot, sample.payload)
@@ -197,6 +211,7 @@ class Recorder:
             elif isinstance(item, inbound.Gap):
                 tracker.settle(item.first, item.last)
                 self.writer.log_item(robot, messages.unpack(sample.payload), log_time)
+        return tracker.missing < missing
 
     def _ask_plant(self, robot: str) -> None:
         if robot in self.plant_asked:
@@ -233,13 +248,13 @@ class Recorder:
         for robot, tracker in self.seqs.items():
             for reply in self.bus.get(keys.event_head(robot), timeout_s=FINAL_FETCH_TIMEOUT_S):
                 self.handle(reply, now)
-            wanted = [(first - 1, last - first + 1) for first, last in tracker.holes]
             head = self.heads.get(robot, 0)
-            if head >= tracker.next_seq > 0:
-                wanted.append((tracker.next_seq - 1, head - tracker.next_seq + 1))
-            for after, limit in wanted:
-                selector = f"{keys.event_log(robot)}?after={after};limit={limit}"
-                self._take_log(robot, self.bus.get(selector, timeout_s=FINAL_FETCH_TIMEOUT_S))
+            tracker.expect_upto(head)  # what the head names and was not heard: one more hole
+            progress = True
+            while progress and tracker.holes:  # a page at a time, while pages bring something
+                first, last = tracker.holes[0]
+                selector = f"{keys.event_log(robot)}?after={first - 1};limit={min(last - first + 1, MAX_REPLAY_LIMIT)}"
+                progress = self._take_log(robot, self.bus.get(selector, timeout_s=FINAL_FETCH_TIMEOUT_S))
 
     def summary(self) -> str:
         counts = self.writer.counts
@@ -268,12 +283,25 @@ def build_parser() -> argparse.ArgumentParser:
         default=ESTIMATE_INTERVAL_S,
         help=f"record each estimate key at most this often, its latest (default {ESTIMATE_INTERVAL_S:g}; 0: all)",
     )
+    parser.add_argument(
+        "--from-now",
+        action="store_true",
+        help="record events from the first one heard (default: each robot's whole history, from its log)",
+    )
+    parser.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     add_zenoh_flags(parser)
     return parser
 
 
 def config_from(args: argparse.Namespace) -> RecordConfig:
-    return RecordConfig(args.file, parse_selection(args.robots), args.duration_s, args.estimate_interval_s)
+    return RecordConfig(
+        args.file,
+        parse_selection(args.robots),
+        args.duration_s,
+        args.estimate_interval_s,
+        from_now=args.from_now,
+        overwrite=args.overwrite,
+    )
 
 
 def main(argv: list[str]) -> int:

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import bisect
 import json
+import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -180,7 +181,10 @@ class Recording:
         """Read a recording's summary and plant attachments; `InputError` if it is not one."""
         recording = cls(path)
         with recording._reader() as reader:
-            summary = _summary(reader.get_summary(), path)
+            try:
+                summary = _summary(reader.get_summary(), path)
+            except (McapError, ValueError, EOFError, OSError, struct.error) as exc:
+                raise InputError(f"{path}: damaged or unfinished recording ({_what(exc)})") from None
             recording.topics = tuple(sorted(key_of(c.topic) for c in summary.channels.values()))
             for attachment in _attachments(reader, path):
                 if attachment.name.startswith(PLANT_PREFIX):
@@ -208,8 +212,8 @@ class Recording:
                     if wanted_robots is not None and keys.robot_of(key) not in wanted_robots:
                         continue
                     yield Entry(key, kind, message.log_time, json.loads(message.data))
-            except (McapError, ValueError, EOFError) as exc:
-                raise InputError(f"{self.path}: damaged recording: {exc}") from None
+            except (McapError, ValueError, EOFError, OSError, struct.error) as exc:
+                raise InputError(f"{self.path}: damaged recording ({_what(exc)})") from None
 
     def _reader(self) -> _Reader:
         return _Reader(self.path)
@@ -228,9 +232,9 @@ class _Reader:
             raise InputError(f"cannot read {self.path}: {exc.strerror or exc}") from None
         try:
             return make_reader(self._file)
-        except (McapError, ValueError, EOFError) as exc:
+        except (McapError, ValueError, EOFError, OSError, struct.error) as exc:
             self._file.close()
-            raise InputError(f"{self.path} is not an MCAP recording: {exc}") from None
+            raise InputError(f"{self.path} is not an MCAP recording ({_what(exc)})") from None
 
     def __exit__(self, *exc: object) -> None:
         self._file.close()
@@ -245,8 +249,12 @@ def _summary(summary: Any, path: Path) -> Any:
 def _attachments(reader: Any, path: Path) -> Iterator[Any]:
     try:
         yield from reader.iter_attachments()
-    except (McapError, ValueError, EOFError) as exc:
-        raise InputError(f"{path}: damaged recording: {exc}") from None
+    except (McapError, ValueError, EOFError, OSError, struct.error) as exc:
+        raise InputError(f"{path}: damaged recording ({_what(exc)})") from None
+
+
+def _what(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"[:200] if str(exc) else type(exc).__name__
 
 
 def _plant(data: bytes, source: str) -> Plant:
@@ -262,8 +270,10 @@ class SeqTracker:
     `take(seq)` says whether an event is new: the next one, one past a hole (which opens the hole),
     or one inside a known hole (which fills it). Anything else was recorded already."""
 
-    def __init__(self) -> None:
-        self.next_seq = 0  # 0: no event seen yet
+    def __init__(self, first_seq: int = 1) -> None:
+        """`first_seq`: the seq from which events are wanted (1: the robot's whole history, so seqs
+        before the first one heard are a hole too); 0: from whichever seq comes first."""
+        self.next_seq = first_seq  # 0: no event seen yet
         self.holes: list[list[int]] = []  # [first, last] ranges still missing, in order
 
     def take(self, seq: int) -> bool:
@@ -294,6 +304,12 @@ class SeqTracker:
             kept += [p for p in ([a, min(b, first - 1)], [max(a, last + 1), b]) if p[0] <= p[1]]
         self.holes = kept
         self.next_seq = max(self.next_seq, last + 1)
+
+    def expect_upto(self, head: int) -> None:
+        """Seqs up to `head` exist (a head said so): those not seen yet become a hole."""
+        if head >= self.next_seq > 0:
+            self.holes.append([self.next_seq, head])
+            self.next_seq = head + 1
 
     @property
     def missing(self) -> int:

@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from agents.record import RecordConfig, Recorder
@@ -30,7 +31,11 @@ def test_recorder_fills_holes_from_the_log_thins_estimates_and_attaches_plants(t
     writer = RecordingWriter(path, "test")
     clock = iter(range(10**6))
     recorder = Recorder(
-        RecordConfig(path, None, estimate_interval_s=1.0), recorder_bus, writer, lambda: next(clock), say=lambda _: None
+        RecordConfig(path, None, estimate_interval_s=1.0, overwrite=True),
+        recorder_bus,
+        writer,
+        lambda: next(clock),
+        say=lambda _: None,
     )
     deliver = lambda now: [recorder.handle(s, now) for s in recorder_bus.drain(1000)]  # noqa: E731
     robot_side.publish(keys.events("r1"), messages.encode_many("event", body[:10]))
@@ -61,7 +66,11 @@ def test_recorder_fills_holes_from_the_log_thins_estimates_and_attaches_plants(t
 
 
 def test_seq_tracker():
-    tracker = SeqTracker()
+    history = SeqTracker()  # from seq 1: what came before the first seq heard is a hole
+    assert history.take(5) and history.holes == [[1, 4]]
+    history.expect_upto(8)  # a head said 8: 6..8 are a hole too
+    assert history.holes == [[1, 4], [6, 8]] and history.next_seq == 9
+    tracker = SeqTracker(0)  # from the first seq heard
     assert [tracker.take(s) for s in (5, 6, 9, 7, 7, 8, 6)] == [True, True, True, True, False, True, False]
     assert tracker.holes == [] and tracker.next_seq == 10
     tracker.take(15)
@@ -88,3 +97,66 @@ def test_log_view_serves_what_was_replayed_and_declares_what_the_recording_lacks
         ("gap", 13, "not_recorded"),
     ]
     assert [f["seq"] for k, f in view.read_after(2, 3) if k == "event"] == [3, 4, 5]
+
+
+def test_a_recorder_started_late_pages_through_the_whole_history_ten_pages_deep(tmp_path, pioneer, monkeypatch):
+    import agents.record
+
+    monkeypatch.setattr(agents.record, "MAX_REPLAY_LIMIT", 3)  # 30 events of history: ten pages
+    network = FakeNetwork()
+    robot_side, recorder_bus = network.bus(), network.bus()
+    body = [{k: v for k, v in e.items() if k != "v"} for e in events_from(pioneer, "r1", np.random.default_rng(4), 40)]
+    asked = []
+
+    def log(key, p):
+        asked.append(int(p["limit"]))
+        chosen = [e for e in body if int(p["after"]) < e["seq"] <= int(p["after"]) + int(p["limit"])]
+        return [(key, messages.encode_array("event", chosen))]
+
+    robot_side.serve(keys.event_log("r1"), log)
+    path = tmp_path / "late.mcap"
+    config = RecordConfig(path, None)
+    recorder = Recorder(config, recorder_bus, RecordingWriter(path, "test"), lambda: 0, say=lambda _: None)
+    robot_side.publish(keys.events("r1"), messages.encode_many("event", body[30:]))  # heard from seq 31 on
+    for _ in range(20):
+        for sample in recorder_bus.drain(1000):
+            recorder.handle(sample, 0.0)
+    recorder.close(1.0)
+    seqs = [e.fields["seq"] for e in Recording.open(path).entries(["r1"], ["event"])]
+    assert sorted(seqs) == list(range(1, 41)) and len(seqs) == 40
+    assert max(asked) <= 3 and len(asked) >= 10
+
+
+def test_record_never_replaces_a_file_unless_told(tmp_path):
+    from protocol.errors import InputError
+
+    path = tmp_path / "keep.mcap"
+    path.write_bytes(b"a recording worth keeping")
+    with pytest.raises(InputError, match="--overwrite"):
+        RecordConfig(path, None)
+    assert path.read_bytes() == b"a recording worth keeping"
+    RecordConfig(path, None, overwrite=True)
+
+
+def test_every_truncation_of_a_recording_is_a_named_error(tmp_path, pioneer):
+    """A recorder killed mid-file, or a copy cut short: `InputError` (one line at the CLI), never
+    another exception, at every length of a real recording."""
+    from protocol.errors import InputError
+
+    path = tmp_path / "whole.mcap"
+    writer = RecordingWriter(path, "test")
+    writer.attach_plant("r1", pioneer, 0)
+    for e in events_from(pioneer, "r1", np.random.default_rng(5), 50):
+        writer.log_item("r1", {"v": 2, **e}, e["seq"])
+    writer.close()
+    whole = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    named = 0
+    for length in range(0, len(whole), max(1, len(whole) // 300)):
+        cut.write_bytes(whole[:length])
+        try:
+            recording = Recording.open(cut)
+            list(recording.entries())
+        except InputError:
+            named += 1
+    assert named >= 290  # every cut short of the whole file lacks its summary or breaks a record
