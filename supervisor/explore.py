@@ -11,7 +11,8 @@ the row and the fresh evidence no longer makes the disable sure.
 
 Which state, and when:
 - the **budget**: a probe starts only if the events spent probing, this one included, stay
-  within `budget` of all the events seen; and at most one probe opportunity comes every
+  within `budget` of the events seen since this explorer began (a restarted supervisor does not
+  spend the budget of the events before it again); and at most one probe opportunity comes every
   `probe_events` events;
 - the **choice**: at an opportunity, the probability that each disable is wrong, P(μ*_j ≥ 0),
   is estimated from `draws` draws of a posterior that forgets in time: per row, the Jeffreys
@@ -74,12 +75,15 @@ class Explorer:
         self.memory = np.zeros(plant.delta.shape)  # the evidence, forgotten in time
         self.evidence = np.zeros(plant.delta.shape)  # as last seen
         self.last_events = 0
+        self.first_events: int | None = None  # the event count when this explorer began: the budget's start
         self.probes = 0
 
     def step(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> np.ndarray:
         """The n×m events to enable for a probe now (all False: none), from the decided policy and the
         estimator's evidence (n×m counts of uncensored visits; a row whose counts fall began a segment)."""
         evidence = np.asarray(evidence, dtype=float)
+        if self.first_events is None:  # a supervisor (re)started on a long run spends from here on
+            self.first_events = self.last_events = n_events
         restarted = (evidence < self.evidence).any(axis=1, keepdims=True)
         fresh = np.where(restarted, evidence, evidence - self.evidence)
         elapsed = max(n_events - self.last_events, 0)
@@ -97,7 +101,8 @@ class Explorer:
 
     def _opportunity(self, n_events: int) -> bool:
         """Whether the budget allows a probe now (and one opportunity per probe length has not been used)."""
-        if n_events < self.next_opportunity or self.spent + self.config.probe_events > self.config.budget * n_events:
+        seen = n_events - (self.first_events or 0)
+        if n_events < self.next_opportunity or self.spent + self.config.probe_events > self.config.budget * seen:
             return False
         self.next_opportunity = n_events + self.config.probe_events
         return True

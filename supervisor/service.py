@@ -109,10 +109,14 @@ class SupervisorCore:
         """The estimate's evidence and segments, checked, if the anytime rule applies to it."""
         if not self.confidence or estimate.evidence is None or estimate.segments is None:
             return None
+        if (estimate.evidence > estimate.counts).any() or estimate.counts.sum() != estimate.n_events:
+            raise Rejected(Reason.BAD_FIELD, "evidence exceeds the counts, or the counts do not sum to n_events")
         return check_evidence(self.plant, estimate.evidence, estimate.segments)
 
     def _anytime(self, current: RobotPolicy, counts: np.ndarray, segments: np.ndarray) -> np.ndarray:
-        previous = current.decided if current.decided is not None else self._mask(current.disabled)
+        # A restarted supervisor inherits no decision (`resume` knows only what the robot runs, which
+        # another rule may have chosen): it decides again from the evidence, which keeps what it proves.
+        previous = current.decided if current.decided is not None else np.zeros(self.plant.delta.shape, dtype=bool)
         decided = decide(self.plant, counts, segments, previous, current.segments, 1.0 - self.confidence)
         current.segments = segments
         return decided
@@ -133,12 +137,6 @@ class SupervisorCore:
         return frozenset(
             (self.plant.state_names[i], self.plant.event_names[j]) for i, j in zip(rows, cols, strict=True)
         )
-
-    def _mask(self, pairs: frozenset[tuple[str, str]]) -> np.ndarray:
-        mask = np.zeros(self.plant.delta.shape, dtype=bool)
-        for state, event in pairs:
-            mask[self.plant.state_index[state], self.plant.event_index[event]] = True
-        return mask
 
     def _pi_tilde(self, estimate: PiTildeEstimate) -> np.ndarray:
         """The estimate's π̃ (shapes and finiteness `protocol.inbound` has checked), if it fits the plant."""

@@ -35,11 +35,25 @@ def test_the_explorer_spends_within_its_budget_and_probes_a_stale_disable(pionee
     q16 = pioneer.state_index["q16"]
     evidence[q16, pioneer.event_index["X"]], evidence[q16, pioneer.event_index["s"]] = 7000, 2500  # sure: bad
     probing = [explorer.step(n, disabled, evidence).any() for n in range(0, 400_000, 50)]
-    assert explorer.spent <= config.budget * 400_000
+    assert sum(probing) * 50 <= config.budget * 400_000  # events under a probe, counted from outside
     assert explorer.probes >= 3 and any(probing)  # the frozen row goes stale, and gets probed
     assert not any(probing[: 5000 // 50])  # but not while its evidence is fresh and sure
     with pytest.raises(Exception, match="budget must lie"):
         ExploreConfig(budget=0.0)
+
+
+def test_a_supervisor_restarted_on_a_long_run_spends_only_its_own_events_budget(pioneer):
+    """Restarted every 5 000 events from event 100 000 on, explorers must not each spend the budget of
+    the 100 000 events before them: over the whole run, at most `budget` of the events are probes."""
+    config = ExploreConfig(budget=0.05, probe_events=1000, memory_events=5000)
+    disabled = np.zeros(pioneer.delta.shape, dtype=bool)
+    disabled[pioneer.state_index["q2"], pioneer.event_index["i"]] = True
+    evidence = np.zeros(pioneer.delta.shape)  # nothing known: every disable is worth probing
+    probed = 0
+    for restart in range(100_000, 300_000, 5000):
+        explorer = Explorer(pioneer, config, np.random.default_rng(restart))
+        probed += 50 * sum(explorer.step(n, disabled, evidence).any() for n in range(restart, restart + 5000, 50))
+    assert probed <= config.budget * 200_000
 
 
 def recovered(run):

@@ -156,6 +156,7 @@ def test_an_estimate_without_evidence_is_acted_on_as_a_point_estimate_and_says_s
         ({"segments": [0] * 17}, "bad_field"),  # segments number from 1
         ({"evidence": [[0.5] * 22] * 17}, "bad_field"),  # not whole counts (refused on reading)
         ({"segments": [1] * 3}, "bad_field"),
+        ({"evidence": "counts × 1000"}, "bad_field"),  # more uncensored visits than visits: made up
         ({"events": ["x"] * 22}, "plant_mismatch"),
     ],
 )
@@ -168,6 +169,25 @@ def test_bad_evidence_is_refused_with_a_reason(pioneer, change, reason):
     states, events = drifted_plant_events(pioneer, 5000)
     estimator.ingest("r1", columns_of(states, events))
     message = {**estimator.messages(Robot("r1"), 1, 0.0)["pi_tilde"], **change}
+    if message["evidence"] == "counts × 1000":
+        message["evidence"] = (np.array(message["counts"]) * 1000).tolist()
     with pytest.raises(Rejected) as info:
         SupervisorCore(pioneer).on_estimate(received_estimate(message), 0.0)
     assert info.value.reason == reason
+
+
+def test_a_restarted_supervisor_inherits_no_decision_it_cannot_prove(pioneer):
+    """`resume` tells a restarted supervisor what the robot runs, perhaps a disable of another rule;
+    the anytime rule decides again from the evidence, and the stationary plant's evidence proves no
+    disable, so it enables the events again."""
+    from estimator.service import EstimatorCore
+    from robot_sim import MarkovRobot
+    from supervisor.service import SupervisorCore
+
+    estimator = EstimatorCore(pioneer)
+    states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), np.random.default_rng(8)).run(20_000)
+    estimator.ingest("r1", columns_of(states, events))
+    supervisor = SupervisorCore(pioneer, min_events=0)
+    supervisor.resume("r1", 7, [["q2", "i"], ["q3", "i"]])
+    policy = supervisor.on_estimate(received_estimate(estimator.messages(Robot("r1"), 1, 0.0)["pi_tilde"]), 0.0)
+    assert policy is not None and policy["version"] == 8 and policy["disabled"] == [] and policy["rule"] == "anytime"
