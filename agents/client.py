@@ -10,8 +10,10 @@
             print(est.n_events, est.mu[0])
 
 Every value is decoded through `protocol.inbound`, so it is typed (frozen dataclasses, numpy arrays
-for vectors and matrices) and checked exactly as lmid's own agents check it: a message they would
-refuse never reaches you (it is counted in `Client.refused`). The client is a zenoh client of a
+for vectors and matrices) and checked against the wire schemas as lmid's own agents check it: a
+message that fails them never reaches you (it is counted in `Client.refused`). Whether it fits the
+robot's plant (its states, events, transitions) is checked by the agents that use it; compare with
+`plant(robot)` where it matters to you. The client is a zenoh client of a
 router, like every lmid process (`connect` endpoints, or a zenoh JSON5 `config` file for TLS and
 credentials); it only listens and asks, never publishes.
 

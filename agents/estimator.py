@@ -346,6 +346,12 @@ class EstimatorAgent:
             self.wanted.add(robot)
             return
         wait = min(self.replay_backoff.get(robot, REPLAY_RETRY_S / 2) * 2, REPLAY_RETRY_MAX_S)
+        if wait >= REPLAY_RETRY_MAX_S and not track.sequence.held:  # pages brought nothing for ~10 s
+            head = track.sequence.forget_head()
+            detail = f"a head said seq {head}, but the log gives nothing after {track.last_seq}: not believed"
+            self.diagnostics.report(robot, Reason.BAD_FIELD, detail, now)
+            self.replay_backoff.pop(robot, None)
+            return
         self.replay_backoff[robot] = wait
         self.replay_at[robot] = now + wait
         self.wanted.add(robot)

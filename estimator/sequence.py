@@ -71,6 +71,13 @@ class Sequence:
     def note_head(self, seq: int) -> None:
         self.head_seq = max(self.head_seq, min(seq, self.last_seq + self.max_ahead))
 
+    def forget_head(self) -> int:
+        """The log gave nothing past `last_seq`, again and again: the head that said more is not
+        believed (a forged one, or a log that lost it). Back to what was counted; the next true head
+        raises it again. Returns the head forgotten."""
+        forgotten, self.head_seq = self.head_seq, self.last_seq
+        return forgotten
+
     def take(self, columns: EventColumns, trusted: bool = False) -> Taken:
         """The events of `columns` (valid events of this robot) to count now, in seq order."""
         seq = columns.seq

@@ -134,3 +134,21 @@ def test_diagnostics_of_ten_times_the_robots_it_keeps_are_counted_in_bounded_mem
     assert len(counter.robots) == 1001 and counter.total() == 10_000
     assert counter.robots[OVERFLOW].counts[Reason.BAD_KEY] == 9000
     assert all(len(m["detail"]) <= 500 for m in counter.due(1e9))
+
+
+def test_a_forged_head_far_ahead_is_forgotten_once_the_log_gives_nothing_past_it(pioneer, tmp_path):
+    """A head says 10¹² events exist; the log, asked page after page, gives nothing past what was
+    counted. The estimator stops believing it (and says so), keeps counting, and saves no such head."""
+    system = System(pioneer, tmp_path)
+    system.step(1.0)
+    forged = messages.encode("head", {"robot": "r1", "seq": 10**12, "t": 0.0, "state": "q0"})
+    system.network.buses[0].publish(keys.event_head("r1"), forged)
+    system.step(0.5)
+    sequence = system.estimator.core.robots["r1"].sequence
+    assert sequence.head_seq > sequence.last_seq + 1000  # believed at first: it could be a true outage
+    system.step(20.0)
+    assert sequence.head_seq <= system.logged() and sequence.last_seq == system.logged()
+    assert system.estimator.diagnostics.counts["r1"].get("bad_field", 0) >= 1
+    np.testing.assert_array_equal(
+        system.estimator.core.robots["r1"].counts, log_counts(pioneer, tmp_path / "events" / "r1.events")
+    )
