@@ -129,7 +129,9 @@ def test_the_drift_detector_false_alarm_rate_per_test_is_at_most_its_alpha():
 
 def test_no_swap_comes_early_on_the_q16_ramp(pioneer):
     """20 seeds of the q16 ramp (0.60 → 0.70 over events 6000–24 000): the true optimum switches at k*,
-    and no run disables the i's into q16 before k* − 500."""
+    and no run disables the i's into q16 before k* − 500. (That the rule does act once the evidence
+    allows, through the real estimator and supervisor cores, is tested in `test_supervisor.py`,
+    `test_the_anytime_rule_acts_on_evidence_and_says_so`.)"""
     ramp = Scenario.from_mapping(
         pioneer,
         {
