@@ -16,7 +16,7 @@ never waiting; a burst of events costs a few list appends per sample, against 1.
   Queries are answered inside `poll`/`drain`, by the handler `serve` registered. An exception
   raised in a callback or a waiter is queued too, and `poll`/`drain` raise it as a `BusError` in
   the main loop: nothing is printed and dropped.
-- `request` sends a get (or `alive_request` a liveliness get) without waiting: the replies are
+- `request` sends a get (or `alive_request` / `alive_keys_request` a liveliness get) without waiting: the replies are
   gathered on zenoh's thread, and the `done` callback runs with them on the main thread, inside
   `poll`/`drain`, once the get is complete. An agent never stalls on a peer that does not answer.
   Gets never consolidate replies: a queryable may answer in several replies on one key (a replay
@@ -49,6 +49,7 @@ class Sample(NamedTuple):
 Handler = Callable[[str, dict[str, str]], list[tuple[str, bytes]]]
 Done = Callable[[list["Sample"]], None]
 AliveDone = Callable[[bool], None]
+AliveKeysDone = Callable[[list[str]], None]
 
 
 class BusError(LmidError):
@@ -62,6 +63,7 @@ class Bus(Protocol):
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]: ...
     def request(self, selector: str, done: Done, timeout_s: float = 2.0) -> None: ...
     def alive_request(self, key: str, done: AliveDone, timeout_s: float = 1.0) -> None: ...
+    def alive_keys_request(self, key: str, done: AliveKeysDone, timeout_s: float = 1.0) -> None: ...
     def poll(self, timeout_s: float) -> Sample | None: ...
     def drain(self, limit: int) -> list[Sample]: ...
     def token(self, key: str) -> None: ...
@@ -218,6 +220,16 @@ class ZenohBus:
         handler = zenoh.handlers.Callback(
             lambda reply: seen.append(reply.ok is not None),
             lambda: self._deliver(_Finished(lambda _: done(any(seen)), [])),
+        )
+        self.session.liveliness().get(key, handler, timeout=timeout_s)
+
+    def alive_keys_request(self, key: str, done: AliveKeysDone, timeout_s: float = 1.0) -> None:
+        """The keys of every liveliness token matching `key` (a wildcard answers many robots in one
+        get), without waiting: `done(keys)`."""
+        found: list[str] = []
+        handler = zenoh.handlers.Callback(
+            lambda reply: found.append(str(reply.ok.key_expr)) if reply.ok is not None else None,
+            lambda: self._deliver(_Finished(lambda _: done(found), [])),
         )
         self.session.liveliness().get(key, handler, timeout=timeout_s)
 

@@ -28,18 +28,22 @@ One estimator per state dir: a second one refuses to start, in one line.
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import shutil
 import sys
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import msgpack
 
 from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import checkpoint
+from estimator.cadence import RestCadence
 from estimator.modes import MODES
 from estimator.service import EstimatorCore, Ingested
 from estimator.stopping import StoppingConfig
@@ -47,7 +51,7 @@ from protocol import inbound, keys, messages
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError, Reason, Rejected
 from protocol.event_columns import EventDecoder, compiled_available, parser_name
-from protocol.keys import Robot, Route, Target
+from protocol.keys import Robot, Route
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_fingerprint
 
@@ -58,12 +62,13 @@ REPLAYS_IN_FLIGHT = 8  # robots whose log is being asked at once
 ASK_TIMEOUT_S = 8.0  # a get or liveliness query whose answer has not come by then is asked again
 REPLAY_OVERLAP_S = 1.0  # live events this soon after a replay may repeat what it counted: no diagnostic
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
-STATUS_INTERVAL_S = 0.1
 MAX_ROUTES = 100_000  # keys whose route is remembered
 MAX_FEEDS = 16  # robots listed whose events come through feeds of their own; beyond, through callbacks
 MAX_ROBOTS = 10_000  # robots counted by one estimator
 MAX_REFUSED = 10_000  # robots not admitted whose next check is remembered
-VERIFY_IN_FLIGHT = 64  # robots being verified at once
+VERIFY_IN_FLIGHT = 1024  # robots being verified at once
+ALIVE_TIMEOUT_S = 2.0  # a liveliness get's answer, from the router
+MAX_PLANTS_KNOWN = 64  # plant answers whose fingerprint is remembered
 VERIFY_RETRY_S = 1.0  # doubling up to VERIFY_RETRY_MAX_S while a robot cannot be verified
 VERIFY_RETRY_MAX_S = 30.0
 REST_DELAY_S = 0.001  # μ leaves first; the rest of an estimate waits this long, the CPU left to deliver μ
@@ -97,12 +102,47 @@ class EstimatorConfig:
 
 @dataclass
 class Admission:
-    """Robots being checked before they are counted, and when to try again those that failed."""
+    """Robots waiting to be checked before they are counted, those being checked, and when to try again
+    those that failed. A flood of robots announcing themselves at once waits in `waiting`, in order,
+    and is asked about VERIFY_IN_FLIGHT at a time as answers come, not at each robot's next event."""
 
+    waiting: dict[str, None] = field(default_factory=dict)  # robots to ask about, first come first
     pending: dict[str, dict[str, object]] = field(default_factory=dict)  # robot → answers so far
-    asked_at: dict[str, float] = field(default_factory=dict)
+    asked_at: dict[str, float] = field(default_factory=dict)  # in the order asked
     retry_at: dict[str, float] = field(default_factory=dict)
     backoff: dict[str, float] = field(default_factory=dict)
+
+    def want(self, robot: str, now: float) -> None:
+        """Queue `robot` unless it is queued, being asked about, or refused until later. At most
+        MAX_REFUSED wait: beyond, a robot is queued at its next event."""
+        if robot in self.pending or robot in self.waiting or now < self.retry_at.get(robot, 0.0):
+            return
+        if len(self.waiting) < MAX_REFUSED:
+            self.waiting[robot] = None
+
+    def start(self, now: float) -> list[str]:
+        """The queued robots to ask about now (those asked ASK_TIMEOUT_S ago and never answered are
+        forgotten first: they may be queued again)."""
+        for stale in [r for r, at in self.asked_at.items() if now - at >= ASK_TIMEOUT_S]:
+            self.pending.pop(stale, None)
+            del self.asked_at[stale]
+        room = VERIFY_IN_FLIGHT - len(self.pending)
+        batch = list(itertools.islice(self.waiting, max(room, 0)))
+        for robot in batch:
+            del self.waiting[robot]
+            self.pending[robot] = {}
+            self.asked_at[robot] = now
+        return batch
+
+    def done(self, robot: str, admitted: bool, now: float) -> None:
+        """The answers about `robot` are in: admitted, or asked again after a doubling backoff."""
+        self.pending.pop(robot, None)
+        self.asked_at.pop(robot, None)
+        if admitted:
+            self.backoff.pop(robot, None)
+            return
+        wait = min(self.backoff.get(robot, VERIFY_RETRY_S / 2) * 2, VERIFY_RETRY_MAX_S)
+        self.refuse(robot, now + wait, backoff=wait)
 
     def refuse(self, robot: str, until: float, backoff: float | None = None) -> None:
         """Ask about `robot` again no sooner than `until`. At most MAX_REFUSED robots are remembered
@@ -116,6 +156,37 @@ class Admission:
             oldest = next(iter(self.retry_at))
             del self.retry_at[oldest]
             self.backoff.pop(oldest, None)
+
+
+class PlantAnswers:
+    """What each robot's plant answer says, remembered by the plant's content: reading a plant and
+    taking its fingerprint costs milliseconds, and a shard of 1000 robots of one plant gets the same
+    plant 1000 times. A hit still checks the answer's key, schema version and robot; the content is
+    byte for byte one already read in full (`inbound.read`), so it passes the same checks."""
+
+    def __init__(self) -> None:
+        self.known: dict[bytes, tuple[str, str]] = {}  # msgpack of the plant → (fingerprint, name)
+
+    def fingerprint(self, robot: str, sample: Sample, diagnostics: Diagnostics, now: float) -> tuple[str, str] | None:
+        """(fingerprint, name) of the plant a reply gives, or None (said on diagnostics) if it is wrong."""
+        try:
+            message = messages.unpack(sample.payload)
+            content = message.get("plant") if isinstance(message, dict) else None
+            key = msgpack.packb(content, use_bin_type=True) if isinstance(content, dict) else None
+            hit = self.known.get(key) if key is not None else None
+            same = message.get("robot") == robot and message.get("v") == messages.SCHEMA_VERSION if hit else False
+            if hit is not None and same and sample.key == keys.plant(robot):
+                return hit
+            reply = inbound.read(sample.key, sample.payload)
+        except Rejected as exc:
+            diagnostics.rejected(robot, exc, now)
+            return None
+        if not isinstance(reply, inbound.PlantReply):
+            return None
+        found = (plant_fingerprint(reply.plant), reply.plant.name)
+        if key is not None and len(self.known) < MAX_PLANTS_KNOWN:
+            self.known[key] = found
+        return found
 
 
 class EstimatorAgent:
@@ -132,22 +203,22 @@ class EstimatorAgent:
         self.checkpoint_path = checkpoint_path(config.state_dir, plant)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
         self.incoming: dict[str, list[bytes]] = {}  # per robot, event payloads waiting for tick
-        self.rest: list[tuple[Target, Iterator[tuple[str, dict]]]] = []  # estimates' messages after μ, in order
+        self.rest: list[str] = []  # robots whose Π̃ and status go out at the next tick, after their μ
+        self.cadence = RestCadence()
         self.routes: dict[str, Route] = {}
         if saved:
             self.core.restore(saved)
         self.admitted: set[str] = set(self.core.robots)
         self.admission = Admission()
+        self.plants = PlantAnswers()
         self.wanted: set[str] = set(self.admitted)  # robots whose log to ask for what came after
         self.replaying: dict[str, float] = {}  # robot → when its page was asked for
         self.replay_at: dict[str, float] = {}
         self.replay_backoff: dict[str, float] = {}
         self.replayed_at: dict[str, float] = {}
         self.head_seen: dict[str, float] = {}
-        self.published_at: dict[Target, float] = {}
-        self.publish_seq: dict[Target, int] = {}
-        self.status_at: dict[Target, float] = {}
-        self.status_stale: set[Target] = set()
+        self.published_at: dict[str, float] = {}  # per robot, when its latest μ went out
+        self.publish_seq: dict[str, int] = {}
         self.next_checkpoint = 0.0
         self.now = 0.0
         self.rebuilt = rebuilt  # why the checkpoint was not used: told on each robot's diagnostics
@@ -234,51 +305,57 @@ class EstimatorAgent:
 
     # -- admission -----------------------------------------------------------------------------
     def _admit(self, robot: str, now: float) -> None:
-        """Start checking a robot not counted yet: its generator alive, its plant ours."""
-        admission = self.admission
-        for stale in [r for r, at in admission.asked_at.items() if now - at >= ASK_TIMEOUT_S]:
-            admission.pending.pop(stale, None)  # its answers never came: it may be asked again
-            del admission.asked_at[stale]
-        if robot in admission.pending or now < admission.retry_at.get(robot, 0.0):
+        """Queue a robot not counted yet for verification (its generator alive, its plant ours)."""
+        if len(self.admitted) >= MAX_ROBOTS and robot not in self.admission.pending:
+            if now >= self.admission.retry_at.get(robot, 0.0):
+                detail = f"this estimator counts {MAX_ROBOTS} robots"
+                self.diagnostics.report(robot, Reason.TOO_MANY_ROBOTS, detail, now)
+                self.admission.refuse(robot, now + VERIFY_RETRY_MAX_S)
             return
-        if len(admission.pending) >= VERIFY_IN_FLIGHT:
-            return
-        if len(self.admitted) >= MAX_ROBOTS:
-            self.diagnostics.report(robot, Reason.TOO_MANY_ROBOTS, f"this estimator counts {MAX_ROBOTS} robots", now)
-            admission.refuse(robot, now + VERIFY_RETRY_MAX_S)
-            return
-        answers: dict[str, object] = {}
-        admission.pending[robot] = answers
-        admission.asked_at[robot] = now
+        self.admission.want(robot, now)
 
-        def alive(is_alive: bool) -> None:
-            answers["alive"] = is_alive
-            self._verdict(robot)
+    def _verify(self, now: float) -> float:
+        """Ask about the queued robots, up to VERIFY_IN_FLIGHT at once: one liveliness get for all of
+        them when this estimator takes every robot ('*': its rights cover `lmid/*/alive/*`), else one
+        per robot; and one plant get per robot. Returns the seconds until it should look again."""
+        batch = self.admission.start(now)
+        if not batch:
+            return 0.1 if not self.admission.waiting else REST_DELAY_S * 10
+        if self.config.robots is None and len(batch) > 1:
+            asked = set(batch)
 
-        def plant(replies: list[Sample]) -> None:
-            answers["plant"] = replies
-            self._verdict(robot)
+            def alive_all(found: list[str]) -> None:
+                alive = {keys.robot_of(key) for key in found}
+                for robot in asked:
+                    self._answered(robot, "alive", robot in alive)
 
-        self.bus.alive_request(keys.alive(robot, "eventgen"), alive)
-        self.bus.request(keys.plant(robot), plant, timeout_s=2.0)
+            self.bus.alive_keys_request(keys.robot_pattern(None, "alive", "eventgen")[0], alive_all, ALIVE_TIMEOUT_S)
+        else:
+            for robot in batch:
+                self.bus.alive_request(
+                    keys.alive(robot, "eventgen"), lambda ok, r=robot: self._answered(r, "alive", ok), ALIVE_TIMEOUT_S
+                )
+        for robot in batch:
+            self.bus.request(keys.plant(robot), lambda replies, r=robot: self._answered(r, "plant", replies), 2.0)
+        return 0.1
 
-    def _verdict(self, robot: str) -> None:
+    def _answered(self, robot: str, what: str, answer: object) -> None:
         answers = self.admission.pending.get(robot)
-        if answers is None or "alive" not in answers or "plant" not in answers:
-            return  # still waiting (or given up on, and asked again: the newer answers decide)
-        del self.admission.pending[robot]
-        self.admission.asked_at.pop(robot, None)
-        now, plants = self.now, []
-        for sample in answers["plant"]:  # type: ignore[attr-defined]
-            try:
-                plants.append(inbound.read(sample.key, sample.payload))
-            except Rejected as exc:
-                self.diagnostics.rejected(robot, exc, now)
-        theirs = [p.plant for p in plants if isinstance(p, inbound.PlantReply)]
+        if answers is None:
+            return  # given up on, and asked again: the newer answers decide
+        answers[what] = answer
+        if "alive" in answers and "plant" in answers:
+            self._verdict(robot, answers)
+
+    def _verdict(self, robot: str, answers: dict[str, object]) -> None:
+        now = self.now
+        replies: list[Sample] = answers["plant"]  # type: ignore[assignment]
+        theirs = [t for t in (self.plants.fingerprint(robot, s, self.diagnostics, now) for s in replies) if t]
+        self.admission.done(robot, bool(answers["alive"] and theirs), now)
         if answers["alive"] and theirs:
-            other = next((p for p in theirs if plant_fingerprint(p) != self.fingerprint), None)
+            other = next((name for fingerprint, name in theirs if fingerprint != self.fingerprint), None)
             if other is not None:
-                detail = f"robot runs plant {other.name!r}, this estimator {self.plant.name!r}; counting nothing"
+                detail = f"robot runs plant {other!r}, this estimator {self.plant.name!r}; counting nothing"
                 self.core.track(robot).mismatch = detail
                 self.diagnostics.report(robot, Reason.PLANT_MISMATCH, detail, now)
             self.admitted.add(robot)
@@ -286,12 +363,9 @@ class EstimatorAgent:
             self.wanted.add(robot)  # from its first seq: the log has everything
             if self.rebuilt:
                 self.diagnostics.report(robot, Reason.CHECKPOINT, f"recounted from the event log: {self.rebuilt}", now)
-            self.admission.backoff.pop(robot, None)
             return
         missing = "its event generator is not alive" if not answers["alive"] else "its plant queryable did not answer"
         self.diagnostics.report(robot, Reason.UNVERIFIED_ROBOT, f"not counted yet: {missing}", now)
-        wait = min(self.admission.backoff.get(robot, VERIFY_RETRY_S / 2) * 2, VERIFY_RETRY_MAX_S)
-        self.admission.refuse(robot, now + wait, backoff=wait)
 
     # -- replays -------------------------------------------------------------------------------
     def _replay(self, now: float) -> None:
@@ -363,7 +437,7 @@ class EstimatorAgent:
                     detail = "its events wait in its log until it is verified (generator alive, plant ours)"
                     self.diagnostics.report(robot, Reason.UNVERIFIED_ROBOT, detail, now)
                     self._admit(robot, now)
-        wait = 0.1
+        wait = min(0.1, self._verify(now))
         for robot, seen_at in list(self.head_seen.items()):
             if now - seen_at >= HEAD_GRACE_S:
                 del self.head_seen[robot]
@@ -375,49 +449,64 @@ class EstimatorAgent:
             self._replay(now)
             if self.wanted:
                 wait = min(wait, REPLAY_RETRY_S)
-        for robot, track in self.core.robots.items():
-            target = Robot(robot)
-            if track.mismatch or not (track.changed or target in self.status_stale):
-                continue
-            due = self.published_at.get(target, 0.0) + self.config.publish_interval_s
-            status_due = self.status_at.get(target, 0.0) + STATUS_INTERVAL_S
-            if (track.changed and now >= due) or (target in self.status_stale and now >= status_due):
-                with_status = now >= status_due
-                self._publish(target, now, with_status)
-                if track.changed:  # only news is rate-limited: a status on its timer must not hold back the next μ
-                    self.published_at[target] = now
-                track.changed = False
-                if with_status:
-                    self.status_at[target] = now
-                    self.status_stale.discard(target)
-                else:
-                    self.status_stale.add(target)
-            wait = min(wait, max(0.0, (due if track.changed else status_due) - now))
+        wait = min(wait, self._publish_news(now))
         if now >= self.next_checkpoint:
             self.writer.submit(self.core.state())
             self.next_checkpoint = now + self.config.checkpoint_interval_s
         wait = min(wait, self.diagnostics.flush(now))
         return min(wait, REST_DELAY_S) if self.rest else wait
 
-    def _publish(self, target: Target, now: float, status: bool = True) -> None:
-        """Publish μ now and the rest of the estimate (Π̃, status) at the next tick. An estimate's seq is
-        the clock in ms (or one more than the last), so it rises across restarts of the estimator."""
-        seq = max(self.publish_seq.get(target, 0) + 1, int(now * 1000))
-        self.publish_seq[target] = seq
-        stream = self.core.message_stream(target, seq, now, status)
-        kind, fields = next(stream)
-        self.bus.publish(keys.estimate(target, kind), messages.encode(kind, fields), latest=True)
-        self.rest.append((target, stream))
+    def _publish_news(self, now: float) -> float:
+        """μ of every robot with news (at most every `--publish-interval-s` per robot), computed in one
+        batch and published at once; then the robots whose Π̃ and status are due by the cadence
+        (`estimator.cadence`), for the next tick. Returns the seconds until more may be due."""
+        changed, later, ready = self.core.changed, {}, []
+        self.core.changed = {}
+        wait = 0.1
+        for robot in changed:
+            if self.core.robots[robot].mismatch:
+                continue
+            due = self.published_at.get(robot, -1e18) + self.config.publish_interval_s
+            if now >= due:
+                ready.append(robot)
+            else:
+                later[robot] = None
+                wait = min(wait, due - now)
+        self.core.changed.update(later)
+        if ready:
+            self._publish_mu(ready, now)
+        self.rest += self.cadence.due(now, skip=later)  # a robot with unpublished news waits for its μ
+        waiting = self.cadence.next_due_s()
+        return wait if waiting is None else min(wait, waiting)
+
+    def _publish_mu(self, robots: list[str], now: float) -> None:
+        """Publish these robots' μ, one batch. An estimate's seq is the clock in ms (or one more than
+        the last), so it rises across restarts of the estimator."""
+        seqs = [max(self.publish_seq.get(r, 0) + 1, int(now * 1000)) for r in robots]
+        for robot, seq, fields in zip(robots, seqs, self.core.mu_messages(robots, seqs, now), strict=True):
+            self.bus.publish(keys.estimate(Robot(robot), "mu"), messages.encode("mu", fields), latest=True)
+            self.publish_seq[robot] = seq
+            self.published_at[robot] = now
+            self.cadence.stale(robot)
 
     def _finish(self) -> None:
+        """Π̃ and the status of the robots the cadence picked, with the seq and time of their latest μ."""
         rest, self.rest = self.rest, []
-        for target, stream in rest:
+        for robot in rest:
+            target = Robot(robot)
+            stream = self.core.rest_stream(target, self.publish_seq[robot], self.published_at[robot])
             for kind, fields in stream:
                 self.bus.publish(keys.estimate(target, kind), messages.encode(kind, fields), latest=True)
 
     def close(self, now: float) -> None:
-        if self.incoming:
-            self.tick(now)
+        """Count what has come, and publish every estimate not out yet, whatever the rate limits."""
+        self.tick(now)
+        self._finish()
+        news = [r for r in self.core.changed if not self.core.robots[r].mismatch]
+        self.core.changed = {}
+        if news:
+            self._publish_mu(news, now)
+        self.rest += self.cadence.take_all()
         self._finish()
         self.diagnostics.flush(now + 1.0)
         self.writer.close(self.core.state())

@@ -30,9 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from estimator.batch import plain_pi_tilde, stacked_measures
 from estimator.censored import identify_row
 from estimator.drift import Alarm, DriftDetector
-from estimator.measure import measure_of
 from estimator.modes import PRIOR, Mode, make_mode
 from estimator.sequence import DeclaredGap, Sequence
 from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
@@ -70,7 +70,6 @@ class RobotTrack:
         self.by_version: dict[int, np.ndarray] = {}
         self.monitor = StoppingMonitor(plant, config)
         self.mismatch = ""
-        self.changed = False
 
     @property
     def last_seq(self) -> int:
@@ -96,7 +95,6 @@ class RobotTrack:
             else:
                 self.by_version[version] = flat
         self.monitor.observe(s, e)
-        self.changed = True
 
     def state(self) -> dict[str, Any]:
         return {
@@ -133,6 +131,7 @@ class EstimatorCore:
         self.policies: dict[str, dict[int, np.ndarray]] = {}
         self.active_policy: dict[str, int] = {}
         self.interval_cache: dict[Target, tuple[float, dict[str, Any]]] = {}
+        self.changed: dict[str, None] = {}  # robots whose estimate has news since the caller last took it
 
     def track(self, robot: str) -> RobotTrack:
         if robot not in self.robots:
@@ -161,7 +160,7 @@ class EstimatorCore:
         result = Ingested(gaps=taken.gaps)
         self._count(robot, taken.counted, result)
         if taken.gaps:
-            track.changed = True
+            self.changed[robot] = None
         return result
 
     def _count(self, robot: str, counted: EventColumns, result: Ingested) -> None:
@@ -170,6 +169,7 @@ class EstimatorCore:
             v = counted.policy
             versions = [int(v[0])] if (v == v[0]).all() else np.unique(v).tolist()  # mostly one
             track.count(counted, versions)
+            self.changed[robot] = None
             self._follow(robot, counted, versions, result)
             result.accepted = counted.size
         result.behind = track.sequence.behind
@@ -211,7 +211,8 @@ class EstimatorCore:
             mask[self.plant.state_index[state], self.plant.event_index[event]] = True
         self.policies.setdefault(robot, {})[version] = mask
         self.active_policy[robot] = max(version, self.active_policy.get(robot, 0))
-        self.track(robot).changed = True
+        self.track(robot)
+        self.changed[robot] = None
 
     def _groups(self, robots: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
         groups = []
@@ -310,31 +311,89 @@ class EstimatorCore:
         """The same, built lazily in the order to publish them: μ first, since the supervisor waits on
         it, then Π̃, then (if `status`) the stopping rules and intervals, which cost the most. A caller
         that publishes each as it comes puts μ on the wire before the status is computed."""
+        robots = self._members(target)
+        pi_tilde = self._estimate(robots)[0]
+        yield "mu", self._mu_fields(target, seq, now, pi_tilde[None])[0]
+        yield from self.rest_stream(target, seq, now, status)
+
+    def mu_messages(self, robots: list[str], seqs: list[int], now: float) -> list[dict[str, Any]]:
+        """The μ messages of these robots (with these seqs), computed together: π̃ of the rows never
+        censored as one stack, the others by `_estimate`, and every μ in one stacked solve
+        (`estimator.batch`). The same values as `message_stream`'s μ of each robot, bit for bit."""
+        plant = self.plant
+        pi_tildes = np.empty((len(robots), *plant.delta.shape))
+        plain = [k for k, r in enumerate(robots) if self._uncensored(r)]
+        if plain:
+            counts = np.stack([self.robots[robots[k]].counts for k in plain])
+            pi_tildes[plain] = plain_pi_tilde(plant, counts, self.prior)
+        for k in sorted(set(range(len(robots))) - set(plain)):
+            pi_tildes[k] = self._estimate([robots[k]])[0]
+        return self._mu_fields([Robot(r) for r in robots], seqs, now, pi_tildes)
+
+    def _mu_fields(
+        self, targets: list[Target] | Target, seqs: list[int] | int, now: float, pi_tildes: np.ndarray
+    ) -> list[dict[str, Any]]:
+        """The μ message of each target from its π̃ (a stack): μ and, under a policy, μ supervised."""
+        targets = targets if isinstance(targets, list) else [targets]
+        seqs = seqs if isinstance(seqs, list) else [seqs]
+        mus = stacked_measures(self.plant, pi_tildes)
+        supervised = mus.copy()
+        policed = [(k, d) for k, t in enumerate(targets) if (d := self._disabled(t)) is not None and d.any()]
+        if policed:
+            picks = [k for k, _ in policed]
+            supervised[picks] = stacked_measures(self.plant, pi_tildes[picks], ~np.stack([d for _, d in policed]))
+        states = list(self.plant.state_names)
+        out = []
+        for k, target in enumerate(targets):
+            robots = self._members(target)
+            n_events = sum(int(self.robots[r].counts.sum()) for r in robots)
+            out.append({
+                "robot": target.label, "plant": self.plant.name, "seq": seqs[k], "t": now, "states": states,
+                "mu": mus[k].tolist(), "mu_supervised": supervised[k].tolist(),
+                "policy": self.active_policy.get(target.id, 0) if isinstance(target, Robot) else 0,
+                "n_events": n_events,
+            })  # fmt: skip
+        return out
+
+    def _members(self, target: Target) -> list[str]:
+        """The robots an estimate is about: one, or the fleet's (all but those of another plant)."""
         if isinstance(target, Fleet) and target.plant != self.plant.name:
             raise ValueError(f"the fleet of {target.plant!r} is not this estimator's ({self.plant.name!r})")
-        robots = [target.id] if isinstance(target, Robot) else [r for r, t in self.robots.items() if not t.mismatch]
+        return [target.id] if isinstance(target, Robot) else [r for r, t in self.robots.items() if not t.mismatch]
+
+    def _disabled(self, target: Target) -> np.ndarray | None:
+        """The pairs the policy in force disables, for a robot; None for the fleet or no policy."""
+        if not isinstance(target, Robot):
+            return None
+        return self.policies.get(target.id, {}).get(self.active_policy.get(target.id, 0))
+
+    def _uncensored(self, robot: str) -> bool:
+        """Whether `_estimate` of this robot is the plain frequency: the cumulative mode, every counted
+        policy version known, and no row visited under a version that disabled some of its events."""
+        track = self.robots[robot]
+        if track.mode is not None:
+            return False
+        known = self.policies.get(robot, {})
+        for version, counts in track.by_version.items():
+            mask = known.get(version)
+            if mask is None:
+                if version != 0:
+                    return False  # `_groups` leaves such counts out: the slow path knows how
+                continue
+            rows = (mask & self.plant.defined).any(axis=1)
+            if (rows & (counts.sum(axis=1) > 0)).any():
+                return False
+        return True
+
+    def rest_stream(self, target: Target, seq: int, now: float, status: bool = True) -> Iterator[tuple[str, dict]]:
+        """Π̃ and (if `status`) the status of an estimate, the part after μ; lazily, in that order."""
+        robots = self._members(target)
         robot = target.id if isinstance(target, Robot) else None
         pi_tilde, unidentified, uncensored = self._estimate(robots)
         counts = sum((self.robots[r].counts for r in robots), np.zeros(self.plant.delta.shape, dtype=np.int64))
         n_events = int(counts.sum())
-        mu = measure_of(self.plant, pi_tilde)
-        version = self.active_policy.get(robot, 0)
-        disabled = self.policies.get(robot, {}).get(version)
-        mu_supervised = (
-            mu if disabled is None or not disabled.any() else measure_of(self.plant, pi_tilde, ~disabled, x0=mu)
-        )
+        disabled = self._disabled(target)
         head = {"robot": target.label, "plant": self.plant.name, "seq": seq, "t": now}
-        yield (
-            "mu",
-            {
-                **head,
-                "states": list(self.plant.state_names),
-                "mu": mu.tolist(),
-                "mu_supervised": mu_supervised.tolist(),
-                "policy": version,
-                "n_events": n_events,
-            },
-        )
         concentration = self.concentration(robots, counts, uncensored)
         yield (
             "pi_tilde",

@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 
-from agents.bus import AliveDone, Done, Handler, Sample, parse_parameters
+from agents.bus import AliveDone, AliveKeysDone, Done, Handler, Sample, parse_parameters
 from protocol.keys import matches
 
 
@@ -79,6 +79,10 @@ class FakeBus:
     def alive_request(self, key: str, done: AliveDone, timeout_s: float = 1.0) -> None:
         alive = self.alive(key)
         self.pending.append(lambda: done(alive))
+
+    def alive_keys_request(self, key: str, done: AliveKeysDone, timeout_s: float = 1.0) -> None:
+        found = [t for bus in self.network.buses if bus.connected for t in bus.tokens if matches(key, t)]
+        self.pending.append(lambda: done(found))
 
     def _run_pending(self) -> None:
         while self.pending:
