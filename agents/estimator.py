@@ -483,8 +483,11 @@ class EstimatorAgent:
         """Publish these robots' μ, one batch. An estimate's seq is the clock in ms (or one more than
         the last), so it rises across restarts of the estimator."""
         seqs = [max(self.publish_seq.get(r, 0) + 1, int(now * 1000)) for r in robots]
+        pack, version = msgpack.Packer(use_bin_type=True).pack, messages.SCHEMA_VERSION
         for robot, seq, fields in zip(robots, seqs, self.core.mu_messages(robots, seqs, now), strict=True):
-            self.bus.publish(keys.estimate(Robot(robot), "mu"), messages.encode("mu", fields), latest=True)
+            # messages.encode's bytes, without its walk over every value: the core built these fields
+            # itself and checked its μ finite as one array
+            self.bus.publish(keys.estimate(Robot(robot), "mu"), pack({"v": version, **fields}), latest=True)
             self.publish_seq[robot] = seq
             self.published_at[robot] = now
             self.cadence.stale(robot)

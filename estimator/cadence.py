@@ -7,7 +7,7 @@ it cannot follow every μ. `RestCadence` decides whose rest goes out:
 - a robot's rest goes out at most every `interval_s` (its first one at once);
 - at most `per_s` rests per second over the whole shard, with bursts of `burst`: a token bucket
   on the caller's clock, so the CPU the rests take is bounded however many robots the shard holds
-  (1000 robots at 200 per second: each robot's Π̃ every 5 s);
+  (1000 robots at 50 per second: each robot's Π̃ every 20 s);
 - robots wait in the order their rest went stale, so every one gets its turn (round robin).
 Nothing is lost by waiting: a rest, when it goes out, carries the counts of the robot's latest μ.
 """
@@ -15,8 +15,8 @@ Nothing is lost by waiting: a rest, when it goes out, carries the counts of the 
 from __future__ import annotations
 
 REST_INTERVAL_S = 1.0
-REST_PER_S = 200.0
-REST_BURST = 50
+REST_PER_S = 50.0
+REST_BURST = 20
 REST_POLL_S = 0.05  # how soon to look again while rests wait for their turn
 
 

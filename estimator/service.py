@@ -37,7 +37,7 @@ from estimator.modes import PRIOR, Mode, make_mode
 from estimator.sequence import DeclaredGap, Sequence
 from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
 from estimator.uncertainty import dirichlet_draws, mu_intervals, pi_tilde_intervals
-from protocol.errors import Reason, Rejected
+from protocol.errors import Reason, Rejected, SolverError
 from protocol.event_columns import EventColumns
 from protocol.keys import Fleet, Robot, Target
 from protocol.plant import Plant
@@ -313,7 +313,8 @@ class EstimatorCore:
         that publishes each as it comes puts μ on the wire before the status is computed."""
         robots = self._members(target)
         pi_tilde = self._estimate(robots)[0]
-        yield "mu", self._mu_fields(target, seq, now, pi_tilde[None])[0]
+        n_events = sum(int(self.robots[r].counts.sum()) for r in robots)
+        yield "mu", self._mu_fields([target], [seq], now, pi_tilde[None], [n_events])[0]
         yield from self.rest_stream(target, seq, now, status)
 
     def mu_messages(self, robots: list[str], seqs: list[int], now: float) -> list[dict[str, Any]]:
@@ -321,39 +322,47 @@ class EstimatorCore:
         censored as one stack, the others by `_estimate`, and every μ in one stacked solve
         (`estimator.batch`). The same values as `message_stream`'s μ of each robot, bit for bit."""
         plant = self.plant
-        pi_tildes = np.empty((len(robots), *plant.delta.shape))
+        counts = np.stack([self.robots[r].counts for r in robots])
+        pi_tildes = np.empty(counts.shape)
         plain = [k for k, r in enumerate(robots) if self._uncensored(r)]
         if plain:
-            counts = np.stack([self.robots[robots[k]].counts for k in plain])
-            pi_tildes[plain] = plain_pi_tilde(plant, counts, self.prior)
+            pi_tildes[plain] = plain_pi_tilde(plant, counts[plain], self.prior)
         for k in sorted(set(range(len(robots))) - set(plain)):
             pi_tildes[k] = self._estimate([robots[k]])[0]
-        return self._mu_fields([Robot(r) for r in robots], seqs, now, pi_tildes)
+        n_events = counts.sum(axis=(1, 2)).tolist()
+        return self._mu_fields([Robot(r) for r in robots], seqs, now, pi_tildes, n_events)
 
     def _mu_fields(
-        self, targets: list[Target] | Target, seqs: list[int] | int, now: float, pi_tildes: np.ndarray
+        self, targets: list[Target], seqs: list[int], now: float, pi_tildes: np.ndarray, n_events: list[int]
     ) -> list[dict[str, Any]]:
-        """The μ message of each target from its π̃ (a stack): μ and, under a policy, μ supervised."""
-        targets = targets if isinstance(targets, list) else [targets]
-        seqs = seqs if isinstance(seqs, list) else [seqs]
+        """The μ message of each target from its π̃ (a stack): μ and, under a policy, μ supervised.
+        `SolverError` if a μ is not finite, so that the messages need no check value by value."""
         mus = stacked_measures(self.plant, pi_tildes)
         supervised = mus.copy()
         policed = [(k, d) for k, t in enumerate(targets) if (d := self._disabled(t)) is not None and d.any()]
         if policed:
             picks = [k for k, _ in policed]
             supervised[picks] = stacked_measures(self.plant, pi_tildes[picks], ~np.stack([d for _, d in policed]))
-        states = list(self.plant.state_names)
-        out = []
-        for k, target in enumerate(targets):
-            robots = self._members(target)
-            n_events = sum(int(self.robots[r].counts.sum()) for r in robots)
-            out.append({
-                "robot": target.label, "plant": self.plant.name, "seq": seqs[k], "t": now, "states": states,
-                "mu": mus[k].tolist(), "mu_supervised": supervised[k].tolist(),
-                "policy": self.active_policy.get(target.id, 0) if isinstance(target, Robot) else 0,
-                "n_events": n_events,
-            })  # fmt: skip
-        return out
+        if not (np.isfinite(mus).all() and np.isfinite(supervised).all()):
+            raise SolverError("a language measure is not finite")
+        states, name = list(self.plant.state_names), self.plant.name
+        policy = self.active_policy
+        return [
+            {
+                "robot": target.label,
+                "plant": name,
+                "seq": seq,
+                "t": now,
+                "states": states,
+                "mu": mu,
+                "mu_supervised": sup,
+                "policy": policy.get(target.id, 0) if isinstance(target, Robot) else 0,
+                "n_events": count,
+            }
+            for target, seq, mu, sup, count in zip(
+                targets, seqs, mus.tolist(), supervised.tolist(), n_events, strict=True
+            )
+        ]
 
     def _members(self, target: Target) -> list[str]:
         """The robots an estimate is about: one, or the fleet's (all but those of another plant)."""
