@@ -16,9 +16,11 @@ never waiting; a burst of events costs a few list appends per sample, against 1.
   Queries are answered inside `poll`/`drain`, by the handler `serve` registered. An exception
   raised in a callback or a waiter is queued too, and `poll`/`drain` raise it as a `BusError` in
   the main loop: nothing is printed and dropped.
-- `request` sends a get (or `alive_request` / `alive_keys_request` a liveliness get) without waiting: the replies are
-  gathered on zenoh's thread, and the `done` callback runs with them on the main thread, inside
-  `poll`/`drain`, once the get is complete. An agent never stalls on a peer that does not answer.
+- `request` sends a get (or `alive_request` / `alive_keys_request` a liveliness get) without waiting:
+  the replies are gathered on zenoh's own thread (`indirect=False`: zenoh-python would otherwise
+  start a Python thread per get and per queryable, thousands of them in a shard of 1000 robots),
+  and the `done` callback runs with them on the main thread, inside `poll`/`drain`, once the get
+  is complete. An agent never stalls on a peer that does not answer.
   Gets never consolidate replies: a queryable may answer in several replies on one key (a replay
   in chunks), and every one is delivered.
 
@@ -189,7 +191,8 @@ class ZenohBus:
         """Answer gets on `key` (one concrete key): `handler(key, parameters)` gives the replies, in
         `poll`/`drain`. It is called with the key it was declared for, whatever the query's key
         expression (`lmid/*/plant` reaches every robot's plant queryable, each with its own key)."""
-        queryable = self.session.declare_queryable(key, lambda query: self._deliver(_Query(key, handler, query)))
+        deliver = zenoh.handlers.Callback(lambda query: self._deliver(_Query(key, handler, query)), indirect=False)
+        queryable = self.session.declare_queryable(key, deliver)
         self._entities.append(queryable)
 
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]:
@@ -211,7 +214,7 @@ class ZenohBus:
             except Exception as exc:  # raised in the agent's main loop by poll
                 self._deliver(exc)
 
-        handler = zenoh.handlers.Callback(on_reply, lambda: self._deliver(_Finished(done, replies)))
+        handler = zenoh.handlers.Callback(on_reply, lambda: self._deliver(_Finished(done, replies)), indirect=False)
         self.session.get(selector, handler, timeout=timeout_s, consolidation=zenoh.ConsolidationMode.NONE)
 
     def alive_request(self, key: str, done: AliveDone, timeout_s: float = 1.0) -> None:
@@ -220,6 +223,7 @@ class ZenohBus:
         handler = zenoh.handlers.Callback(
             lambda reply: seen.append(reply.ok is not None),
             lambda: self._deliver(_Finished(lambda _: done(any(seen)), [])),
+            indirect=False,
         )
         self.session.liveliness().get(key, handler, timeout=timeout_s)
 
@@ -230,6 +234,7 @@ class ZenohBus:
         handler = zenoh.handlers.Callback(
             lambda reply: found.append(str(reply.ok.key_expr)) if reply.ok is not None else None,
             lambda: self._deliver(_Finished(lambda _: done(found), [])),
+            indirect=False,
         )
         self.session.liveliness().get(key, handler, timeout=timeout_s)
 

@@ -1,16 +1,23 @@
 """`lmid estimator`: identifies Π̃ and μ for many robots and publishes the estimates.
 
 It subscribes to the events of `--robots` (a list, or '*' for every robot), counts each event
-exactly once (`estimator.service`), and publishes, at most every `--publish-interval-s` per robot,
-`lmid/<robot>/estimate/{pi_tilde,mu,status}` (the pooled `lmid/fleet/...` comes from `lmid pool`).
-μ, which the supervisor waits on, goes out at once; Π̃ and the status follow at the next tick, at
-most 1 ms later and before any new event is counted, so that on a busy machine the CPU first goes
-to delivering μ.
+exactly once (`estimator.service`), and publishes `lmid/<robot>/estimate/{mu,pi_tilde,status}` (the
+pooled `lmid/fleet/...` comes from `lmid pool`):
+- μ, which the supervisor waits on, for every robot with news at every tick (at most every
+  `--publish-interval-s` per robot), all robots of a tick in one stacked solve (`estimator.batch`);
+- Π̃ and the status, which cost a millisecond or more per robot, on the cadence of
+  `estimator.cadence`: at most once a second per robot and at most REST_PER_S robots a second over
+  the shard. They go out at the next tick after a μ, at most 1 ms later and before any new event
+  is counted, with that μ's seq and counts, so that on a busy machine the CPU first goes to μ. On
+  exit every robot's latest estimate goes out whole.
 
 A robot is counted only once it is known to be real: its event generator's liveliness token is
 present and its plant queryable answers with this estimator's plant model (asked without waiting,
-so one silent robot stalls nobody). Until then its events are dropped, not lost: once admitted, the
-robot's durable log gives them all.
+so one silent robot stalls nobody). Robots announcing themselves are queued and asked about up to
+VERIFY_IN_FLIGHT at once: a shard of every robot ('*') asks one liveliness get `lmid/*/alive/eventgen`
+for all of them, a shard with a list one per robot (its rights name its robots), and plant answers
+are read once per distinct plant (`PlantAnswers`). Until then a robot's events are dropped, not
+lost: once admitted, the robot's durable log gives them all.
 
 Nothing is lost or counted twice:
 - a checkpoint (`--state-dir`) is sealed with a checksum and written atomically every
@@ -58,7 +65,7 @@ from protocol.plant_io import load_plant, plant_fingerprint
 REPLAY_PAGE = 20_000  # events asked for at once; the log answers in chunks of 2000
 REPLAY_RETRY_S = 0.5  # after a page that brought nothing new; doubling up to REPLAY_RETRY_MAX_S
 REPLAY_RETRY_MAX_S = 5.0
-REPLAYS_IN_FLIGHT = 8  # robots whose log is being asked at once
+REPLAYS_IN_FLIGHT = 64  # robots whose log is being asked at once
 ASK_TIMEOUT_S = 8.0  # a get or liveliness query whose answer has not come by then is asked again
 REPLAY_OVERLAP_S = 1.0  # live events this soon after a replay may repeat what it counted: no diagnostic
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
@@ -67,7 +74,8 @@ MAX_FEEDS = 16  # robots listed whose events come through feeds of their own; be
 MAX_ROBOTS = 10_000  # robots counted by one estimator
 MAX_REFUSED = 10_000  # robots not admitted whose next check is remembered
 VERIFY_IN_FLIGHT = 1024  # robots being verified at once
-ALIVE_TIMEOUT_S = 2.0  # a liveliness get's answer, from the router
+ALIVE_TIMEOUT_S = 5.0  # for the answers about a window of robots (a loaded machine took 1.5 s for 1000)
+VERIFY_POLL_S = 0.01  # how soon to look again while robots wait for room in the window
 MAX_PLANTS_KNOWN = 64  # plant answers whose fingerprint is remembered
 VERIFY_RETRY_S = 1.0  # doubling up to VERIFY_RETRY_MAX_S while a robot cannot be verified
 VERIFY_RETRY_MAX_S = 30.0
@@ -320,7 +328,7 @@ class EstimatorAgent:
         per robot; and one plant get per robot. Returns the seconds until it should look again."""
         batch = self.admission.start(now)
         if not batch:
-            return 0.1 if not self.admission.waiting else REST_DELAY_S * 10
+            return VERIFY_POLL_S if self.admission.waiting else 0.1
         if self.config.robots is None and len(batch) > 1:
             asked = set(batch)
 
@@ -336,7 +344,8 @@ class EstimatorAgent:
                     keys.alive(robot, "eventgen"), lambda ok, r=robot: self._answered(r, "alive", ok), ALIVE_TIMEOUT_S
                 )
         for robot in batch:
-            self.bus.request(keys.plant(robot), lambda replies, r=robot: self._answered(r, "plant", replies), 2.0)
+            answered = lambda replies, r=robot: self._answered(r, "plant", replies)  # noqa: E731
+            self.bus.request(keys.plant(robot), answered, ALIVE_TIMEOUT_S)
         return 0.1
 
     def _answered(self, robot: str, what: str, answer: object) -> None:
@@ -354,9 +363,10 @@ class EstimatorAgent:
         self.admission.done(robot, bool(answers["alive"] and theirs), now)
         if answers["alive"] and theirs:
             other = next((name for fingerprint, name in theirs if fingerprint != self.fingerprint), None)
+            track = self.core.track(robot)  # a track at once: `_replay` asks the log of tracked robots only
             if other is not None:
                 detail = f"robot runs plant {other!r}, this estimator {self.plant.name!r}; counting nothing"
-                self.core.track(robot).mismatch = detail
+                track.mismatch = detail
                 self.diagnostics.report(robot, Reason.PLANT_MISMATCH, detail, now)
             self.admitted.add(robot)
             self._token(robot)

@@ -50,7 +50,7 @@ def test_made_up_robots_are_neither_counted_nor_pooled(pioneer, tmp_path):
 
 def test_old_events_by_the_thousand_cost_a_few_diagnostics_messages(pioneer, tmp_path):
     system = System(pioneer, tmp_path)
-    system.step(1.0)
+    system.step(1.5)  # past REPLAY_OVERLAP_S after the replay from seq 1 that follows admission
     old = messages.encode_many("event", events_from(pioneer, "r1", np.random.default_rng(3), 100))
     published_before = len(system.network.on("lmid/r1/diagnostics/"))
     for _ in range(100):  # ten seconds in which 1108 payloads of old events arrive every 0.1 s
