@@ -6,8 +6,8 @@ pooled `lmid/fleet/...` comes from `lmid pool`):
 - μ, which the supervisor waits on, for every robot with news at every tick (at most every
   `--publish-interval-s` per robot), all robots of a tick in one stacked solve (`estimator.batch`);
 - Π̃ and the status, which cost a millisecond or more per robot, on the cadence of
-  `estimator.cadence`: at most once a second per robot and at most REST_PER_S robots a second over
-  the shard. They go out at the next tick after a μ, at most 1 ms later and before any new event
+  `estimator.cadence`: at most every 0.1 s per robot and at most 50 robots a second over the
+  shard. They go out at the next tick after a μ, at most 1 ms later and before any new event
   is counted, with that μ's seq and counts, so that on a busy machine the CPU first goes to μ. On
   exit every robot's latest estimate goes out whole.
 

@@ -4,7 +4,8 @@ A shard publishes μ for every robot with news at every tick: it is cheap (`esti
 is what the supervisor and the latency target wait on. The rest of an estimate, Π̃ and the status
 (stopping rules, intervals), costs a millisecond or more per robot, so at 10 events/s × 1000 robots
 it cannot follow every μ. `RestCadence` decides whose rest goes out:
-- a robot's rest goes out at most every `interval_s` (its first one at once);
+- a robot's rest goes out at most every `interval_s` (its first one at once), 0.1 s by default, as
+  often as the status went out before;
 - at most `per_s` rests per second over the whole shard, with bursts of `burst`: a token bucket
   on the caller's clock, so the CPU the rests take is bounded however many robots the shard holds
   (1000 robots at 50 per second: each robot's Π̃ every 20 s);
@@ -14,7 +15,7 @@ Nothing is lost by waiting: a rest, when it goes out, carries the counts of the 
 
 from __future__ import annotations
 
-REST_INTERVAL_S = 1.0
+REST_INTERVAL_S = 0.1  # the status's old interval: a small shard publishes as often as before
 REST_PER_S = 50.0
 REST_BURST = 20
 REST_POLL_S = 0.05  # how soon to look again while rests wait for their turn
