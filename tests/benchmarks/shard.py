@@ -427,7 +427,9 @@ def shard_rows() -> list[Row]:
             "one second of events",
             Measured(second, " ev"),
             "no growing backlog",
-            late <= max(early, second * 0.1) * 1.5 and result["counted"] == result["total"],
+            # keeping up: the last third's backlog no larger than the first's (with slack for noise), and
+            # under one second of events; a plateau 18 s behind is not keeping up, though it does not grow
+            late <= max(early, second * 0.1) * 1.5 and late <= second and result["counted"] == result["total"],
         ),
         Row(
             f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: event → μ p99",
