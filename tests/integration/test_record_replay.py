@@ -136,8 +136,11 @@ def test_recording_equals_the_log_and_replays_to_the_same_estimates(agents, tmp_
         agents,
         ("eventgen", ("eventgen", "--id", "r1", *plant, "--log-dir", str(tmp_path / "events"), *connect), "ready"),
         ("estimator", ("estimator", "--robots", "r1", *plant, "--state-dir", str(tmp_path / "s1"), *connect), "ready"),
-        ("supervisor", ("supervisor", "--robots", "r1", *plant, "--min-events", "150", "--confidence", "0", *connect),
-         "ready"),  # the point-estimate rule acts within the run: the censored path gets exercised
+        (
+            "supervisor",
+            ("supervisor", "--robots", "r1", *plant, "--min-events", "150", "--confidence", "0", *connect),
+            "ready",
+        ),  # the point-estimate rule acts within the run: the censored path gets exercised
         ("record", ("record", str(recording_file), "--estimate-interval-s", "0", *connect), "recording to"),
         ("estimator2", ("estimator", "--robots", "r1", *plant, *fresh, *replay_connect), "ready"),  # fed by the replay
     )
