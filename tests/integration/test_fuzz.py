@@ -12,7 +12,7 @@ import numpy as np
 from agents.runtime import ZenohSettings, open_bus
 from protocol import inbound, keys, messages
 from tests.integration.processes import free_endpoint, wait_until
-from tests.integration.test_processes import Client, agents  # noqa: F401 - the fixture
+from tests.integration.test_processes import Client
 from tests.unit.test_protocol_wire import EXAMPLES
 
 V = messages.SCHEMA_VERSION
@@ -70,7 +70,7 @@ def mutated(kind: str, rng: np.random.Generator, robot: str = "r1") -> bytes:
     return bytes(rng.integers(0, 256, int(rng.integers(1, 300))).astype(np.uint8))
 
 
-def test_every_agent_survives_mutated_payloads_and_malformed_queries(agents, tmp_path):  # noqa: F811
+def test_every_agent_survives_mutated_payloads_and_malformed_queries(agents, tmp_path):
     endpoint = free_endpoint()
     connect = ("--connect", endpoint)
     agents.start("router", "router", "--listen", endpoint)
