@@ -66,7 +66,9 @@ class Probe:
 class Explorer:
     """One robot's probes: `step` is called with every estimate and returns the events to enable now."""
 
-    def __init__(self, plant: Plant, config: ExploreConfig, rng: np.random.Generator) -> None:
+    def __init__(self, plant: Plant, config: ExploreConfig, rng: np.random.Generator, start_events: int = 0) -> None:
+        """`start_events`: the robot's event count when this explorer begins (a supervisor restarted on a
+        long run passes it), from which its budget counts."""
         self.plant, self.config, self.rng = plant, config, rng
         self.targets = np.where(plant.defined, plant.delta, 0)
         self.spent = 0  # events spent probing
@@ -74,16 +76,13 @@ class Explorer:
         self.next_opportunity = 0
         self.memory = np.zeros(plant.delta.shape)  # the evidence, forgotten in time
         self.evidence = np.zeros(plant.delta.shape)  # as last seen
-        self.last_events = 0
-        self.first_events: int | None = None  # the event count when this explorer began: the budget's start
+        self.last_events = self.start_events = start_events
         self.probes = 0
 
     def step(self, n_events: int, disabled: np.ndarray, evidence: np.ndarray) -> np.ndarray:
         """The n×m events to enable for a probe now (all False: none), from the decided policy and the
         estimator's evidence (n×m counts of uncensored visits; a row whose counts fall began a segment)."""
         evidence = np.asarray(evidence, dtype=float)
-        if self.first_events is None:  # a supervisor (re)started on a long run spends from here on
-            self.first_events = self.last_events = n_events
         restarted = (evidence < self.evidence).any(axis=1, keepdims=True)
         fresh = np.where(restarted, evidence, evidence - self.evidence)
         elapsed = max(n_events - self.last_events, 0)
@@ -101,7 +100,7 @@ class Explorer:
 
     def _opportunity(self, n_events: int) -> bool:
         """Whether the budget allows a probe now (and one opportunity per probe length has not been used)."""
-        seen = n_events - (self.first_events or 0)
+        seen = n_events - self.start_events
         if n_events < self.next_opportunity or self.spent + self.config.probe_events > self.config.budget * seen:
             return False
         self.next_opportunity = n_events + self.config.probe_events

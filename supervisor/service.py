@@ -129,7 +129,7 @@ class SupervisorCore:
             return np.zeros(self.plant.delta.shape, dtype=bool)
         if current.explorer is None:
             seed = np.random.SeedSequence([self.seed, *robot.encode()])
-            current.explorer = Explorer(self.plant, self.explore, np.random.default_rng(seed))
+            current.explorer = Explorer(self.plant, self.explore, np.random.default_rng(seed), start_events=n_events)
         return current.explorer.step(n_events, decided, evidence)
 
     def _pairs(self, mask: np.ndarray) -> frozenset[tuple[str, str]]:

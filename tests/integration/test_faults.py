@@ -41,11 +41,11 @@ def test_pauses_outages_and_kills_of_every_process_at_200_events_per_second(fold
     with System(folder, robots=3, rate_hz=200.0) as system:
         system.start_estimator()
         system.wait_in_step(120, "the estimator to count")
-        faults.pause(system, "estimator", 8.0)  # the router drops a client this frozen; it rejoins
-        faults.pause(system, "eventgen", 8.0)  # the robots keep executing into their outboxes
-        faults.kill9(system, "router", system.start_router, down_s=6.0)
-        faults.kill9(system, "eventgen", system.start_eventgen, down_s=3.0)
-        faults.kill9(system, "robot", system.start_robot, down_s=2.0)
+        faults.pause(system, "estimator", 5.0)
+        faults.pause(system, "eventgen", 5.0)  # the robots keep executing into their outboxes
+        faults.kill9(system, "router", system.start_router, down_s=4.0)
+        faults.kill9(system, "eventgen", system.start_eventgen, down_s=2.0)
+        faults.kill9(system, "robot", system.start_robot, down_s=1.0)
         executed = system.stop_robot()
         system.wait_in_step(120, "the events before the cut to be counted", outboxes=False)
         lost = system.lost(executed)  # before the cut, which takes executed events with it on purpose

@@ -123,7 +123,7 @@ def test_up_runs_everything_and_stops_cleanly_leaving_no_process_behind(tmp_path
     counted = int(output.split(" events counted")[0].rsplit(" ", 1)[-1])
     assert counted > 300
     logs = sorted(p.name for p in (tmp_path / "s" / "logs").iterdir())
-    assert logs == ["estimator.log", "eventgen-1.log", "robot-1.log", "router.log", "supervisor.log"]
+    assert logs == ["estimator.log", "eventgen-1.log", "pool.log", "robot-1.log", "router.log", "supervisor.log"]
     assert children_of(up.pid) == []  # every child of up is gone
 
 

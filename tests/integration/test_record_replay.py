@@ -186,7 +186,9 @@ def test_recording_equals_the_log_and_replays_to_the_same_estimates(agents, tmp_
     print(f"compared {len(common)} estimates; incomplete publications: replayed {len(publications - ours)}")
     unequal = [(k, f["n_events"]) for k, f in common if not same_estimate(k, f, estimates[(k, f["n_events"])])]
     assert not unequal, f"replayed estimates differ from the recorded ones at {unequal[:10]}"
-    assert len(common) >= 10 and {k for k, f in common if f["n_events"] == last} == {"mu", "pi_tilde", "status"}
+    # Π̃ and the status go out on a cadence (at most every 0.1 s per robot), so the two runs share few
+    # n_events besides the last; that one they always share, whole, and every shared one must be equal
+    assert {k for k, f in common if f["n_events"] == last} == {"mu", "pi_tilde", "status"}
 
     report = identify_from(read_source(recording_file, None), recording.plants["r1"], StoppingConfig())
     for kind in ("mu", "pi_tilde", "status"):

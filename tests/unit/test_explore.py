@@ -51,7 +51,7 @@ def test_a_supervisor_restarted_on_a_long_run_spends_only_its_own_events_budget(
     evidence = np.zeros(pioneer.delta.shape)  # nothing known: every disable is worth probing
     probed = 0
     for restart in range(100_000, 300_000, 5000):
-        explorer = Explorer(pioneer, config, np.random.default_rng(restart))
+        explorer = Explorer(pioneer, config, np.random.default_rng(restart), start_events=restart)
         probed += 50 * sum(explorer.step(n, disabled, evidence).any() for n in range(restart, restart + 5000, 50))
     assert probed <= config.budget * 200_000
 
