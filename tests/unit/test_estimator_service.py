@@ -75,7 +75,7 @@ def test_closed_loop_estimate_converges_to_the_open_loop_one(pioneer):
     for state in ("q2", "q14", "q17"):
         enabled[pioneer.state_index[state], pioneer.event_index["i"]] = False
     rng = np.random.default_rng(11)
-    before = events_from(pioneer, "r1", rng, 12_000)
+    before = events_from(pioneer, "r1", rng, 20_000)
     last = pioneer.state_index[before[-1]["next"]]
     after = events_from(pioneer, "r1", rng, 60_000, enabled=enabled, policy=1, start_seq=20_001, start_state=last)
     core = EstimatorCore(pioneer)
