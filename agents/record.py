@@ -1,9 +1,11 @@
 """`lmid record FILE.mcap [--robots R1,R2|'*'] [--duration-s S]`: every lmid key into one MCAP file.
 
-It subscribes to every key of the chosen robots (`lmid/<robot>/**`) and to the fleet estimates,
+It subscribes to every key of the chosen robots that carries a message and to the fleet estimates,
 and writes each message it receives as JSON, one channel per key and one JSON Schema per message
-kind (`protocol.recording`): events, heads, raw reports and their receipts, estimates, policies,
-acknowledgements, diagnostics and sensors. Foxglove and the `mcap` CLI read the file as it is.
+kind (`protocol.recording`): events, heads, estimates, policies, acknowledgements, diagnostics and
+sensors; with `--raw` also the raw reports the robots send their generators and the receipts (as
+many messages again as events, and what they become is in the events). Foxglove and the `mcap` CLI
+read the file as it is.
 Estimates are snapshots that the estimator publishes up to every 5 ms per robot, and each one costs
 milliseconds to write as JSON, so of each estimate key the recorder keeps the latest once every
 `--estimate-interval-s` (0.1 s; 0 keeps every one), and always the last; every other message is
@@ -44,6 +46,8 @@ from protocol.recording import RecordingWriter, SeqTracker
 
 # kinds whose publishers keep the latest message and answer gets: asked for once on start
 HISTORY = (("estimate", "*"), ("policy",), ("policy", "active"), ("events", "head"), ("diagnostics", "*"))
+LIVE = (("events",), ("sensors", "*"), *HISTORY)  # what is recorded: every key that carries a message of its own
+RAW = (("raw",), ("raw", "ack"))  # with --raw: the robot's reports to its generator, and the receipts
 PROGRESS_INTERVAL_S = 10.0
 FINAL_FETCH_TIMEOUT_S = 3.0
 DRAIN_AT_CLOSE = 4096
@@ -59,6 +63,7 @@ class RecordConfig:
     duration_s: float | None = None
     estimate_interval_s: float = ESTIMATE_INTERVAL_S
     from_now: bool = False  # events from the first heard, not from seq 1
+    raw: bool = False  # the raw reports and receipts too (as many messages again as events)
     overwrite: bool = False
 
     def __post_init__(self) -> None:
@@ -106,11 +111,12 @@ class Recorder:
         self.duplicates = 0
         self.next_progress = 0.0
         robots = list(config.robots) if config.robots else None
-        if robots is None:
-            bus.subscribe(f"{keys.ROOT}/**", stream=True)
-        else:
-            for pattern in [f"{keys.ROOT}/{keys.FLEET}/**", *(keys.robot_key(r, "**") for r in robots)]:
-                bus.subscribe(pattern, stream=True)
+        live = LIVE + (RAW if config.raw else ())
+        for pattern in [
+            f"{keys.ROOT}/{keys.FLEET}/**",
+            *(p for chunks in live for p in keys.robot_pattern(robots, *chunks)),
+        ]:
+            bus.subscribe(pattern, stream=True)
         history = [f"{keys.ROOT}/{keys.FLEET}/estimate/*/*"]
         for chunks in HISTORY:
             history += keys.robot_pattern(robots, *chunks)
@@ -289,6 +295,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="record events from the first one heard (default: each robot's whole history, from its log)",
     )
     parser.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    parser.add_argument(
+        "--raw",
+        action="store_true",
+        help="also record the robots' raw reports to their generators and the receipts (as many messages as events)",
+    )
     add_zenoh_flags(parser)
     return parser
 
@@ -301,6 +312,7 @@ def config_from(args: argparse.Namespace) -> RecordConfig:
         args.estimate_interval_s,
         from_now=args.from_now,
         overwrite=args.overwrite,
+        raw=args.raw,
     )
 
 
