@@ -106,7 +106,9 @@ def test_a_foxglove_client_decodes_every_channel(tmp_path):
         agents.start("foxglove", "foxglove", "--port", "0", "--connect", endpoint)
         ready = wait_until(lambda: re.search(r"ws://127\.0\.0\.1:(\d+)", agents.log("foxglove")), 60, "the bridge")
         port = int(ready.group(1))
-        with open_bus(ZenohSettings((endpoint,))) as bus:
+        with open_bus(
+            ZenohSettings((endpoint,), connect_timeout_s=90)
+        ) as bus:  # up may take a while to start its router
             sent = lmid_messages(plant)
 
             def publish() -> None:

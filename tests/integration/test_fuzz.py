@@ -81,7 +81,7 @@ def test_every_agent_survives_mutated_payloads_and_malformed_queries(agents, tmp
     agents.start("estimator", "estimator", "--robots", "*", "--state-dir", str(tmp_path / "state"), *connect)
     agents.start("supervisor", "supervisor", "--robots", "*", *connect)
     rng = np.random.default_rng(20261216)
-    with open_bus(ZenohSettings((endpoint,))) as bus:
+    with open_bus(ZenohSettings((endpoint,), connect_timeout_s=90)) as bus:  # a loaded machine starts slowly
         client = Client(bus)
         mu = keys.estimate("r1", "mu")
         bus.subscribe(mu)

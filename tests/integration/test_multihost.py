@@ -41,7 +41,7 @@ ROOT = Path(__file__).resolve().parents[2]
 PLANT = load_plant("pioneer-2at")
 INTO_Q16 = {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}
 RATE_HZ = 200
-SWAP_STEP = 5000  # r4's own q16 step: after the cut begins, so its swap can only follow the heal
+SWAP_STEP = 9000  # r4's own q16 step: after the cut begins, so its swap can only follow the heal
 CUT_S = 30.0
 pytestmark = pytest.mark.timeout(400)
 
@@ -279,7 +279,10 @@ class TestTwoHosts:
         print(f"\nswap: policy {[state['active'][r][0] for r in ('r1', 'r2', 'r3')]} acknowledged by r1-r3")
 
     def test_a_30s_partition_loses_no_event_and_swaps_resume(self, loop, hosts):
-        head = wait_until(lambda: loop.state()["head"].get("r4", [0])[0] >= 2500 and log_seq(loop.log("r4")), 60, "r4")
+        # cut when r4 is 3000 events (15 s) short of its step, so the step falls inside the 30 s cut
+        head = wait_until(
+            lambda: loop.state()["head"].get("r4", [0])[0] >= SWAP_STEP - 3000 and log_seq(loop.log("r4")), 180, "r4"
+        )
         if head >= SWAP_STEP - 500:
             pytest.fail(f"r4 is at event {head} before the cut: too close to its scenario step at {SWAP_STEP}")
         robots = ("r1", "r2", "r3", "r4")

@@ -66,7 +66,7 @@ def test_nothing_lost_through_kill9_late_start_and_router_restart(agents, tmp_pa
         "0.2",
         *connect,
     )
-    with open_bus(ZenohSettings((endpoint,))) as bus:
+    with open_bus(ZenohSettings((endpoint,), connect_timeout_s=90)) as bus:  # a loaded machine starts slowly
         client = Client(bus)
         mu_key = keys.estimate("r1", "mu")
         bus.subscribe(mu_key)
@@ -150,7 +150,9 @@ def test_up_runs_the_physics_robot_end_to_end(tmp_path, pioneer):
         text=True,
     )
     try:
-        with open_bus(ZenohSettings((endpoint,))) as bus:
+        with open_bus(
+            ZenohSettings((endpoint,), connect_timeout_s=90)
+        ) as bus:  # up may take a while to start its router
             bus.subscribe(keys.estimate("r1", "mu"))
             client = Client(bus)
 
