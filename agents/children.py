@@ -20,7 +20,7 @@ from agents.runtime import PARENT_ENV, Interrupted, StopFlag
 from protocol.errors import InputError, LmidError
 
 STOP_GRACE_S = 10.0
-ROUTER_READY_S = 15.0
+ROUTER_READY_S = 60.0  # a bound to catch a router that never listens; a loaded machine can take 15 s to start one
 
 
 class ChildFailed(LmidError):
