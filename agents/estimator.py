@@ -227,6 +227,7 @@ class EstimatorAgent:
         self.head_seen: dict[str, float] = {}
         self.published_at: dict[str, float] = {}  # per robot, when its latest μ went out
         self.publish_seq: dict[str, int] = {}
+        self.mu_keys: dict[str, str] = {}  # per counted robot, its μ key
         self.next_checkpoint = 0.0
         self.now = 0.0
         self.rebuilt = rebuilt  # why the checkpoint was not used: told on each robot's diagnostics
@@ -503,7 +504,10 @@ class EstimatorAgent:
         for robot, seq, fields in zip(robots, seqs, self.core.mu_messages(robots, seqs, now), strict=True):
             # messages.encode's bytes, without its walk over every value: the core built these fields
             # itself and checked its μ finite as one array
-            self.bus.publish(keys.estimate(Robot(robot), "mu"), pack({"v": version, **fields}), latest=True)
+            key = self.mu_keys.get(robot)
+            if key is None:
+                key = self.mu_keys[robot] = keys.estimate(Robot(robot), "mu")
+            self.bus.publish(key, pack({"v": version, **fields}), latest=True)
             self.publish_seq[robot] = seq
             self.published_at[robot] = now
             self.cadence.stale(robot)

@@ -15,6 +15,11 @@ The batched open-loop π̃ (`plain_pi_tilde`) covers the common case, a row neve
 the estimate is the frequency n_ij / N_i scaled by 1 − θ_i: the same elementwise operations as
 `EstimatorCore._estimate`, on a stack. Rows observed under a policy that disabled some of their
 events need the iterative MLE of `estimator.censored`, one robot at a time.
+
+The other way round, a shard counts each robot's events of one tick, mostly one or two: below
+`SMALL_BATCH` events the counts, the stopping rules and the drift detector take them one by one in
+Python, since numpy's fixed cost per call (a microsecond or more, tens of calls) is then the larger.
+Both paths give the same state, whatever the batching (`tests/unit/test_stopping.py`, `test_drift.py`, `test_shard.py`).
 """
 
 from __future__ import annotations
@@ -24,6 +29,8 @@ import numpy as np
 from estimator.measure import BATCH_MAX_STATES, measure_of
 from protocol.errors import SolverError
 from protocol.plant import Plant
+
+SMALL_BATCH = 8  # batches of at most this many events are taken element by element
 
 
 def stacked_measures(plant: Plant, pi_tildes: np.ndarray, enabled: np.ndarray | None = None) -> np.ndarray:

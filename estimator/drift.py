@@ -42,6 +42,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import gammaln, ndtri
 
+from estimator.batch import SMALL_BATCH
 from protocol.errors import InputError
 from protocol.plant import Plant
 
@@ -117,6 +118,8 @@ class DriftDetector:
         The batch is grouped by state with one stable sort, so the Python work is per state visited
         and per chunk closed, not per event; within a state, visits keep their order."""
         states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+        if states.size <= SMALL_BATCH:  # a few events: one by one costs less than the sort
+            return [a for s, e in zip(states.tolist(), events.tolist(), strict=True) if (a := self.observe(s, e))]
         order = states.argsort(kind="stable")
         sorted_states = states[order]
         changes = ((sorted_states[1:] != sorted_states[:-1]).nonzero()[0] + 1).tolist()

@@ -83,6 +83,10 @@ class Sequence:
         seq = columns.seq
         if not columns.size:
             return Taken(columns)
+        if not self.held and columns.size == 1 and int(seq[0]) == self.last_seq + 1:  # the commonest case
+            self.last_seq += 1
+            self.head_seq = max(self.head_seq, self.last_seq)
+            return Taken(columns)
         if not self.held and seq[0] == self.last_seq + 1 and (seq[1:] - seq[:-1] == 1).all():  # the common case
             self.last_seq = int(seq[-1])
             self.head_seq = max(self.head_seq, self.last_seq)

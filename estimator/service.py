@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from estimator.batch import plain_pi_tilde, stacked_measures
+from estimator.batch import SMALL_BATCH, plain_pi_tilde, stacked_measures
 from estimator.censored import identify_row
 from estimator.drift import Alarm, DriftDetector
 from estimator.modes import PRIOR, Mode, make_mode
@@ -68,6 +68,7 @@ class RobotTrack:
         self.drift = DriftDetector(plant)
         self.sequence = Sequence()
         self.by_version: dict[int, np.ndarray] = {}
+        self.total = np.zeros(plant.delta.shape, dtype=np.int64)  # the sum of by_version, kept as it grows
         self.monitor = StoppingMonitor(plant, config)
         self.mismatch = ""
 
@@ -77,15 +78,23 @@ class RobotTrack:
 
     @property
     def counts(self) -> np.ndarray:
-        total = np.zeros(self.plant.delta.shape, dtype=np.int64)
-        for counts in self.by_version.values():
-            total += counts
-        return total
+        """Every counted event per (state, event), over all policy versions (a copy)."""
+        return self.total.copy()
 
     def count(self, columns: EventColumns, versions: list[int]) -> None:
         """Add counted events to the counts of their policy versions (`versions`: those in `columns`)
-        and to the stopping rules."""
+        and to the stopping rules. A batch of a few events, a shard's usual one (one robot's events
+        of one tick), is added element by element: numpy's fixed cost per call is the larger."""
         s, e, v = columns.state, columns.event, columns.policy
+        if len(s) <= SMALL_BATCH and len(versions) == 1:
+            counts = self.by_version.get(versions[0])
+            if counts is None:
+                counts = self.by_version[versions[0]] = np.zeros(self.plant.delta.shape, dtype=np.int64)
+            for state, event in zip(s.tolist(), e.tolist(), strict=True):
+                counts[state, event] += 1
+                self.total[state, event] += 1
+            self.monitor.observe(s, e)
+            return
         n, m = self.plant.n_states, self.plant.n_events
         for version in versions:
             pick = slice(None) if len(versions) == 1 else v == version
@@ -94,6 +103,7 @@ class RobotTrack:
                 self.by_version[version] += flat
             else:
                 self.by_version[version] = flat
+            self.total += flat
         self.monitor.observe(s, e)
 
     def state(self) -> dict[str, Any]:
@@ -107,6 +117,7 @@ class RobotTrack:
         self.sequence.restore(state)
         shape = self.plant.delta.shape
         self.by_version = {int(k): np.array(v, dtype=np.int64).reshape(shape) for k, v in state["by_version"].items()}
+        self.total = sum(self.by_version.values(), np.zeros(shape, dtype=np.int64))
         self.monitor.restore(state["monitor"])
 
 
@@ -132,6 +143,8 @@ class EstimatorCore:
         self.active_policy: dict[str, int] = {}
         self.interval_cache: dict[Target, tuple[float, dict[str, Any]]] = {}
         self.changed: dict[str, None] = {}  # robots whose estimate has news since the caller last took it
+        self.censored_rows: dict[str, dict[int, np.ndarray | None]] = {}  # `_censored_rows`, remembered
+        self.plain: dict[str, bool] = {}  # `_uncensored`, remembered until it may change
 
     def track(self, robot: str) -> RobotTrack:
         if robot not in self.robots:
@@ -167,7 +180,12 @@ class EstimatorCore:
         track = self.robots[robot]
         if counted.size:
             v = counted.policy
-            versions = [int(v[0])] if (v == v[0]).all() else np.unique(v).tolist()  # mostly one
+            versions = [int(v[0])] if len(v) == 1 or (v == v[0]).all() else np.unique(v).tolist()  # mostly one
+            if self.plain.get(robot) and any(
+                self._censored_rows(robot, x) is not None or (x and x not in self.policies.get(robot, {}))
+                for x in versions
+            ):
+                del self.plain[robot]  # counts under a policy that disables events, or unknown: look again
             track.count(counted, versions)
             self.changed[robot] = None
             self._follow(robot, counted, versions, result)
@@ -180,7 +198,7 @@ class EstimatorCore:
         known = self.policies.get(robot, {})
         states, events, versions = counted.state, counted.event, counted.policy
         censoring: dict[int, np.ndarray] = {  # per version seen, per state: does the policy disable events there?
-            v: np.asarray(known[v].any(axis=1)) for v in versions_seen if v in known and known[v].any()
+            v: rows for v in versions_seen if (rows := self._censored_rows(robot, v)) is not None
         }
         if censoring:  # a censored state's mix may move: that is no drift
             censored = np.zeros(states.size, dtype=bool)
@@ -193,6 +211,15 @@ class EstimatorCore:
         if track.mode is not None:
             for s, e, v in zip(states.tolist(), events.tolist(), versions.tolist(), strict=True):
                 track.mode.observe(s, e, ~known[v][s] if v in censoring and censoring[v][s] else None)
+
+    def _censored_rows(self, robot: str, version: int) -> np.ndarray | None:
+        """Per state, whether policy `version` of `robot` disables events there; None if it disables
+        nothing or is not known (remembered per robot until its next policy)."""
+        rows = self.censored_rows.setdefault(robot, {})
+        if version not in rows:
+            mask = self.policies.get(robot, {}).get(version)
+            rows[version] = mask.any(axis=1) if mask is not None and mask.any() else None
+        return rows[version]
 
     def note_head(self, robot: str, seq: int) -> bool:
         """The generator's latest seq; whether events are known that are not counted yet."""
@@ -210,6 +237,8 @@ class EstimatorCore:
                 raise Rejected(Reason.UNKNOWN_EVENT, f"{event!r:.64} in policy {version}")
             mask[self.plant.state_index[state], self.plant.event_index[event]] = True
         self.policies.setdefault(robot, {})[version] = mask
+        self.censored_rows.pop(robot, None)
+        self.plain.pop(robot, None)
         self.active_policy[robot] = max(version, self.active_policy.get(robot, 0))
         self.track(robot)
         self.changed[robot] = None
@@ -322,7 +351,7 @@ class EstimatorCore:
         censored as one stack, the others by `_estimate`, and every μ in one stacked solve
         (`estimator.batch`). The same values as `message_stream`'s μ of each robot, bit for bit."""
         plant = self.plant
-        counts = np.stack([self.robots[r].counts for r in robots])
+        counts = np.stack([self.robots[r].total for r in robots])
         pi_tildes = np.empty(counts.shape)
         plain = [k for k, r in enumerate(robots) if self._uncensored(r)]
         if plain:
@@ -379,6 +408,12 @@ class EstimatorCore:
     def _uncensored(self, robot: str) -> bool:
         """Whether `_estimate` of this robot is the plain frequency: the cumulative mode, every counted
         policy version known, and no row visited under a version that disabled some of its events."""
+        plain = self.plain.get(robot)
+        if plain is None:
+            plain = self.plain[robot] = self._look_uncensored(robot)
+        return plain
+
+    def _look_uncensored(self, robot: str) -> bool:
         track = self.robots[robot]
         if track.mode is not None:
             return False
@@ -494,3 +529,5 @@ class EstimatorCore:
                     mask[i, j] = True
                 self.policies.setdefault(robot, {})[int(version)] = mask
                 self.active_policy[robot] = max(int(version), self.active_policy.get(robot, 0))
+        self.plain.clear()
+        self.censored_rows.clear()

@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.special import ndtri
 
+from estimator.batch import SMALL_BATCH
 from protocol.errors import InputError
 from protocol.plant import Plant
 
@@ -117,15 +118,50 @@ class StoppingMonitor:
         self.imbalance = np.zeros(plant.n_states, dtype=np.int64)  # departures − arrivals
         self.n_events = 0
         self.pf_met_at = 0
+        self._delta: list[list[int]] | None = None  # δ as lists, for `_observe_few`
 
     def observe(self, states: np.ndarray, events: np.ndarray) -> None:
         """Take a batch of events (already validated by the estimator)."""
         states = np.asarray(states, dtype=np.int64)
-        targets = self.plant.delta[states, np.asarray(events, dtype=np.int64)]
-        if len(states) == 0:
+        if len(states) <= SMALL_BATCH:
+            self._observe_few(states.tolist(), np.asarray(events, dtype=np.int64).tolist())
             return
+        targets = self.plant.delta[states, np.asarray(events, dtype=np.int64)]
         self._gaussian(states)
         self._perron_frobenius(states, targets)
+        self.n_events += len(states)
+
+    def _observe_few(self, states: list[int], events: list[int]) -> None:
+        """The same as `observe`, event by event in Python, for a batch of a few events (a shard's
+        usual one: one robot's events of one tick), where numpy's fixed costs per call dominate. A
+        state meets a bound at the visit that brings its count to it: visits grow by one."""
+        if not states:
+            return
+        if self._delta is None:
+            self._delta = self.plant.delta.tolist()
+        visits, required, rows = self.visits, self.n_required, self.row_required
+        for k, state in enumerate(states):
+            visits[state] += 1
+            seen = visits[state]
+            if seen == required:
+                self.gaussian_met_at[state] = self.n_events + k + 1
+            if seen == rows[state]:
+                self.row_met_at[state] = self.n_events + k + 1
+        imbalance, met_at = self.imbalance, self.pf_met_at
+        norm = int(np.abs(imbalance).sum()) if not met_at else 0
+        threshold = self.config.eta / self.plant.n_states + 1e-15
+        for k, (state, event) in enumerate(zip(states, events, strict=True)):
+            target = self._delta[state][event]
+            if state != target:
+                if not met_at:
+                    norm += abs(imbalance[state] + 1) - abs(imbalance[state])
+                    norm += abs(imbalance[target] - 1) - abs(imbalance[target])
+                imbalance[state] += 1
+                imbalance[target] -= 1
+            index = self.n_events + k + 1
+            if not met_at and index >= self.n_stop and norm / index <= threshold:
+                met_at = index
+        self.pf_met_at = met_at
         self.n_events += len(states)
 
     def _gaussian(self, states: np.ndarray) -> None:

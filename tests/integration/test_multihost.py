@@ -269,19 +269,11 @@ def swapped(state: dict, robot: str, after: float = 0.0) -> bool:
 
 
 class TestTwoHosts:
-    def test_estimates_flow_and_the_optimum_is_swapped_onto_the_robots(self, loop):
-        state = wait_until(
-            lambda: (s := loop.state()) and all(swapped(s, r) for r in ("r1", "r2", "r3")) and s, 120, "the swaps"
-        )
-        assert all(state["mu"].get(r, 0) >= 2000 for r in ("r1", "r2", "r3")) and state["mu"].get("r4", 0) > 0
-        assert state["fleet"]["pioneer-2at"]["n_events"] > 0
-        assert not swapped(state, "r4"), "r4's optimum has not moved yet"
-        print(f"\nswap: policy {[state['active'][r][0] for r in ('r1', 'r2', 'r3')]} acknowledged by r1-r3")
-
     def test_a_30s_partition_loses_no_event_and_swaps_resume(self, loop, hosts):
-        # cut when r4 is 3000 events (15 s) short of its step, so the step falls inside the 30 s cut
+        # the first test of the class, so that load before it cannot run r4 to its step: cut once r4 is
+        # at most 6000 events (30 s, the cut's length) short of its step, so the step falls before the heal
         head = wait_until(
-            lambda: loop.state()["head"].get("r4", [0])[0] >= SWAP_STEP - 3000 and log_seq(loop.log("r4")), 180, "r4"
+            lambda: loop.state()["head"].get("r4", [0])[0] >= SWAP_STEP - 6000 and log_seq(loop.log("r4")), 180, "r4"
         )
         if head >= SWAP_STEP - 500:
             pytest.fail(f"r4 is at event {head} before the cut: too close to its scenario step at {SWAP_STEP}")
@@ -315,6 +307,13 @@ class TestTwoHosts:
               f"first head across {link_back - healed_at:.2f} s after the heal; every robot back in step after "
               f"{max(in_step.values()):.2f} s ({', '.join(f'{r} {t:.2f}' for r, t in in_step.items())}); "
               f"r4's policy swapped {swap_at - healed_at:.2f} s after the heal")  # fmt: skip
+
+    def test_estimates_flow_and_the_optimum_is_swapped_onto_the_robots(self, loop):
+        robots = ("r1", "r2", "r3", "r4")
+        state = wait_until(lambda: (s := loop.state()) and all(swapped(s, r) for r in robots) and s, 120, "the swaps")
+        assert all(state["mu"].get(r, 0) >= 2000 for r in robots)
+        assert state["fleet"]["pioneer-2at"]["n_events"] > 0
+        print(f"\nswap: policy {[state['active'][r][0] for r in robots]} acknowledged by r1-r4")
 
     def test_a_rogue_client_is_refused_and_nothing_forbidden_is_delivered(self, loop, hosts):
         plan, attempts = self._plan(loop)

@@ -156,6 +156,9 @@ def test_a_batch_raises_the_alarms_of_its_events_one_by_one_and_its_window_is_ex
         a for k in range(0, len(states), 777) for a in batched.observe_many(states[k : k + 777], evs[k : k + 777])
     ]
     assert singles == batches and singles  # the step raised at least one alarm, at the same events
+    few, cuts = DriftDetector(pioneer), np.random.default_rng(3).integers(1, 13, len(states)).cumsum()
+    small = [a for k, end in zip([0, *cuts], cuts, strict=False) for a in few.observe_many(states[k:end], evs[k:end])]
+    assert small == singles  # batches of 1 to 12 events, below and above SCALAR_BATCH
     q1 = pioneer.state_index["q1"]
     visits = [e for s, e in zip(states, evs, strict=True) if s == q1]
     tested = len(visits) - len(visits) % batched.check_every  # the window as of the row's latest test

@@ -24,7 +24,8 @@ def latest(network, robot, kind):
 
 
 def test_batched_estimates_are_what_each_robot_alone_would_publish(pioneer, tmp_path, rng):
-    """30 robots, a third under a policy, fed a few events per tick: every μ published is the
+    """30 robots, a third under a policy, a third under one from halfway, fed a few events per tick
+    (1 to 10, counted element by element or with numpy): every μ published is the
     per-robot `message_stream`'s μ for the same counts, and on exit every robot's last Π̃ is the one of
     its last μ's counts, value for value."""
     network = FakeNetwork()
@@ -41,14 +42,22 @@ def test_batched_estimates_are_what_each_robot_alone_would_publish(pioneer, tmp_
         if k % 3 == 0:
             estimator.core.note_policy(robot, 1, disabled)
             streams[robot] = events_from(pioneer, robot, rng, 200, enabled=~mask, policy=1)
+        elif k % 3 == 1:  # uncensored at first, then under a policy that comes later
+            first = events_from(pioneer, robot, rng, 100)
+            streams[robot] = first + events_from(pioneer, robot, rng, 100, enabled=~mask, policy=2, start_seq=101)
         else:
             streams[robot] = events_from(pioneer, robot, rng, 200)
-    now = 1000.0
-    for step in range(20):
+    now, sent = 1000.0, dict.fromkeys(robots, 0)
+    for step in range(40):
         for k, robot in enumerate(robots):
-            chunk = streams[robot][step * 10 : step * 10 + 1 + k % 10]
+            if k % 3 == 1 and sent[robot] == 100 and 2 not in estimator.core.policies.get(robot, {}):
+                estimator.core.note_policy(robot, 2, disabled)  # known a tick before its first event
+                continue
+            end = 100 if k % 3 == 1 and sent[robot] < 100 else 200  # the events under policy 2 come after it
+            chunk = streams[robot][sent[robot] : min(end, sent[robot] + 1 + (k + step) % 10)]
             if chunk:
                 sender.publish(keys.events(robot), messages.encode_many("event", chunk))
+                sent[robot] += len(chunk)
         mus = len(network.on("lmid/")), pump(estimator, now)
         for robot in robots:  # every μ of this tick, against the robot alone, with the counts of now
             mu = latest(network, robot, "mu")
@@ -58,7 +67,8 @@ def test_batched_estimates_are_what_each_robot_alone_would_publish(pioneer, tmp_
                     **estimator.core.messages(Robot(robot), mu["seq"], now)["mu"],
                 }
         now += 0.01
-    assert mus[0] > 0
+    assert mus[0] > 0 and all(n > 120 for n in sent.values())
+    assert all(estimator.core.robots[r].by_version.get(2, np.zeros(1)).sum() > 0 for r in robots[1::3])
     estimator.close(now)
     for robot in robots:
         mu, pi = latest(network, robot, "mu"), latest(network, robot, "pi_tilde")

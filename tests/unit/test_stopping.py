@@ -67,12 +67,16 @@ def test_monitor_gives_the_exact_event_index_whatever_the_batching(pioneer, rng)
     config = StoppingConfig(epsilon=0.1, eta=0.1)
     states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), rng).run(30_000)
     gaussian, pf = brute_force(pioneer, states, events, config)
-    for cuts in ([30_000], rng.integers(1, 3000, 40).cumsum()):
+    whole = None
+    # one batch; large batches (numpy); batches of 1 to 12 events (element by element below SCALAR_BATCH)
+    for cuts in ([30_000], rng.integers(1, 3000, 40).cumsum(), rng.integers(1, 13, 6000).cumsum()):
         monitor = StoppingMonitor(pioneer, config)
         for chunk in np.split(np.arange(30_000), [c for c in cuts if c < 30_000]):
             monitor.observe(states[chunk], events[chunk])
         np.testing.assert_array_equal(monitor.gaussian_met_at, gaussian)
         assert monitor.pf_met_at == pf > 0
+        whole = whole or monitor.state()
+        assert monitor.state() == whole  # visits, rule 1 per row, the imbalance: the same whatever the batching
 
 
 def coverage_plant() -> Plant:
