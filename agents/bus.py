@@ -83,6 +83,7 @@ def parse_parameters(text: str) -> dict[str, str]:
 # estimator's replays retry).
 FEED_CAPACITY = 65_536
 FEED_BURST = 64  # samples a busy feed yields in a row before the next feed's turn
+WAITER_JOIN_S = 5.0  # how long closing a feed waits for its waiter thread to leave zenoh
 
 
 class Feed:
@@ -94,8 +95,10 @@ class Feed:
         key = str(subscriber.key_expr)
         self.key = None if "*" in key else key  # without wildcards every sample has this key: no str() per sample
         self.lent = False  # the waiter owns the channel: the main thread must not take from it
+        self.closed = False
         self._armed = threading.Event()
-        threading.Thread(target=self._wait, name=f"feed {subscriber.key_expr}", daemon=True).start()
+        self._waiter = threading.Thread(target=self._wait, name=f"feed {subscriber.key_expr}", daemon=True)
+        self._waiter.start()
 
     def take(self, into: list[Sample], limit: int) -> int:
         """Move up to `limit` waiting samples into `into` (none while lent); how many it moved."""
@@ -119,8 +122,10 @@ class Feed:
 
     def _wait(self) -> None:
         handler = self.subscriber.handler  # its own object: recv here, try_recv and undeclare elsewhere
-        while True:
+        while not self.closed:
             self._armed.wait()
+            if self.closed:
+                return
             try:
                 sample = handler.recv()
             except zenoh.ZError:  # the channel closed: the subscriber was undeclared
@@ -132,8 +137,12 @@ class Feed:
             self.deliver((self, sample))
 
     def close(self) -> None:
+        """Undeclare, and wait for the waiter to end: a daemon thread still inside zenoh's `recv` when
+        the interpreter finalizes is unwound by force, and the process aborts ("exception not rethrown")."""
+        self.closed = True
         self.subscriber.undeclare()
         self._armed.set()  # a waiter still parked wakes, finds the channel closed, and ends
+        self._waiter.join(WAITER_JOIN_S)
 
 
 class ZenohBus:

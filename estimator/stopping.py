@@ -118,7 +118,9 @@ class StoppingMonitor:
         self.imbalance = np.zeros(plant.n_states, dtype=np.int64)  # departures − arrivals
         self.n_events = 0
         self.pf_met_at = 0
-        self._delta: list[list[int]] | None = None  # δ as lists, for `_observe_few`
+        self._delta: list[list[int]] | None = None  # δ and the row bounds as lists, for `_observe_few`
+        self._rows: list[int] = []
+        self._norm: int | None = None  # ‖imbalance‖₁ while rule 2 waits, kept by `_observe_few`
 
     def observe(self, states: np.ndarray, events: np.ndarray) -> None:
         """Take a batch of events (already validated by the estimator)."""
@@ -135,32 +137,30 @@ class StoppingMonitor:
         """The same as `observe`, event by event in Python, for a batch of a few events (a shard's
         usual one: one robot's events of one tick), where numpy's fixed costs per call dominate. A
         state meets a bound at the visit that brings its count to it: visits grow by one."""
-        if not states:
-            return
         if self._delta is None:
-            self._delta = self.plant.delta.tolist()
-        visits, required, rows = self.visits, self.n_required, self.row_required
-        for k, state in enumerate(states):
-            visits[state] += 1
-            seen = visits[state]
-            if seen == required:
-                self.gaussian_met_at[state] = self.n_events + k + 1
-            if seen == rows[state]:
-                self.row_met_at[state] = self.n_events + k + 1
+            self._delta, self._rows = self.plant.delta.tolist(), self.row_required.tolist()
+        visits, required, rows, delta = self.visits, self.n_required, self._rows, self._delta
         imbalance, met_at = self.imbalance, self.pf_met_at
-        norm = int(np.abs(imbalance).sum()) if not met_at else 0
-        threshold = self.config.eta / self.plant.n_states + 1e-15
+        if not met_at and self._norm is None:
+            self._norm = int(np.abs(imbalance).sum())
+        norm, threshold = self._norm, self.config.eta / self.plant.n_states + 1e-15
         for k, (state, event) in enumerate(zip(states, events, strict=True)):
-            target = self._delta[state][event]
-            if state != target:
-                if not met_at:
-                    norm += abs(imbalance[state] + 1) - abs(imbalance[state])
-                    norm += abs(imbalance[target] - 1) - abs(imbalance[target])
-                imbalance[state] += 1
-                imbalance[target] -= 1
             index = self.n_events + k + 1
+            seen = int(visits[state]) + 1
+            visits[state] = seen
+            if seen == required:
+                self.gaussian_met_at[state] = index
+            if seen == rows[state]:
+                self.row_met_at[state] = index
+            target = delta[state][event]
+            if state != target:  # a self-loop departs and arrives: it changes nothing
+                out, into = int(imbalance[state]), int(imbalance[target])
+                imbalance[state], imbalance[target] = out + 1, into - 1
+                if not met_at:
+                    norm += abs(out + 1) - abs(out) + abs(into - 1) - abs(into)
             if not met_at and index >= self.n_stop and norm / index <= threshold:
                 met_at = index
+        self._norm = None if met_at else norm
         self.pf_met_at = met_at
         self.n_events += len(states)
 
@@ -201,6 +201,7 @@ class StoppingMonitor:
                 met_at = index
         self.imbalance[:] = imbalance
         self.pf_met_at = met_at
+        self._norm = None
 
     @property
     def pf_residual(self) -> float:
@@ -231,6 +232,7 @@ class StoppingMonitor:
             setattr(self, name, value)
         self.n_events = n_events
         self.pf_met_at = int(state["pf_met_at"])
+        self._norm = None
 
 
 def stopping_report(

@@ -119,6 +119,20 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def thread_cpu_s(pid: int) -> dict[str, float]:
+    """CPU seconds per kind of thread of a process so far: the main thread ("main"), zenoh's runtime
+    threads, Python's helper threads, each kind by its name without its number."""
+    used: dict[str, float] = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            fields = (task / "stat").read_text().rsplit(")", 1)[1].split()
+            name = "main" if task.name == str(pid) else (task / "comm").read_text().strip().rstrip("0123456789-")
+        except OSError:  # the thread ended meanwhile
+            continue
+        used[name] = used.get(name, 0.0) + (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return used
+
+
 # -- the load generator (its own process) ----------------------------------------------------------------
 
 
@@ -403,6 +417,7 @@ def shard_rows() -> list[Row]:
     with TemporaryDirectory() as folder, deployment(robots + few, False, Path(folder), listed=False) as setup:
         baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
         before = {name: cpu_s(pid) for name, pid in setup.pids.items()}
+        threads_before = thread_cpu_s(setup.pids["estimator"])
         try:
             result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S)
         except NotAdmitted as exc:
@@ -410,6 +425,7 @@ def shard_rows() -> list[Row]:
                         "one second of events", Measured(len(robots) * SHARD_RATE_HZ, " ev"), "no growing backlog",
                         False)]  # fmt: skip
         used = {name: cpu_s(pid) - before[name] for name, pid in setup.pids.items()}
+        threads = {k: v - threads_before.get(k, 0.0) for k, v in thread_cpu_s(setup.pids["estimator"]).items()}
     backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
     third = max(1, len(backlog) // 3)
     early, late = statistics.mean(backlog[:third]), statistics.mean(backlog[-third:])
@@ -417,9 +433,11 @@ def shard_rows() -> list[Row]:
     base_p50, base_p99 = _percentiles(baseline["latencies"])
     second = len(robots) * SHARD_RATE_HZ
     per_event = {name: seconds / result["counted"] * 1e6 for name, seconds in used.items()}
+    busiest = sorted(threads.items(), key=lambda item: -item[1])[:4]
+    split = ", ".join(f"{name} {seconds / result['counted'] * 1e6:.0f}" for name, seconds in busiest)
     note = (f"mean {early:.0f} in the first third, {late:.0f} in the last; {result['counted']} of {result['total']} "
             f"counted; generator at most {result['worst_lag_s'] * 1e3:.0f} ms behind its schedule; CPU per event: "
-            f"estimator {per_event['estimator']:.0f} µs, router {per_event['router']:.0f} µs")  # fmt: skip
+            f"estimator {per_event['estimator']:.0f} µs ({split}), router {per_event['router']:.0f} µs")  # fmt: skip
     return [
         Row(
             f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",

@@ -20,15 +20,23 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
-def wait_until(condition: Callable[[], object], timeout_s: float, what: str, poll_s: float = 0.05) -> object:
-    """Poll `condition` until it is truthy; fail with `what` after `timeout_s`."""
+def wait_until(
+    condition: Callable[[], object],
+    timeout_s: float,
+    what: str,
+    poll_s: float = 0.05,
+    explain: Callable[[], str] | None = None,
+) -> object:
+    """Poll `condition` until it is truthy; fail with `what` after `timeout_s`, and with what `explain`
+    says of the last look (what was still missing)."""
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         value = condition()
         if value:
             return value
         time.sleep(poll_s)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+    detail = f": {explain()}" if explain is not None else ""
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}{detail}")
 
 
 class Agents:

@@ -222,7 +222,11 @@ def settle(deployment: Deployment, robots: list[str] | tuple[str, ...]) -> tuple
         found["state"] = deployment.state()
         return all(found["state"]["pi_tilde"].get(r, {}).get("n_events") == found[r][1] for r in robots)
 
-    wait_until(counted, 60, "the estimates to count every logged event", poll_s=0.3)
+    def short() -> str:
+        counts = {r: (found["state"]["pi_tilde"].get(r, {}).get("n_events"), found[r][1]) for r in robots}
+        return f"(estimate, log) events where they differ: { ({r: c for r, c in counts.items() if c[0] != c[1]}) }"
+
+    wait_until(counted, 60, "the estimates to count every logged event", poll_s=0.3, explain=short)
     state = found.pop("state")
     return state, found
 
@@ -310,7 +314,13 @@ class TestTwoHosts:
 
     def test_estimates_flow_and_the_optimum_is_swapped_onto_the_robots(self, loop):
         robots = ("r1", "r2", "r3", "r4")
-        state = wait_until(lambda: (s := loop.state()) and all(swapped(s, r) for r in robots) and s, 120, "the swaps")
+        seen: dict = {}
+
+        def all_swapped() -> dict | bool:
+            seen.update(loop.state())
+            return all(swapped(seen, r) for r in robots) and dict(seen)
+
+        state = wait_until(all_swapped, 120, "the swaps", explain=lambda: f"policies acknowledged: {seen['active']}")
         assert all(state["mu"].get(r, 0) >= 2000 for r in robots)
         assert state["fleet"]["pioneer-2at"]["n_events"] > 0
         print(f"\nswap: policy {[state['active'][r][0] for r in robots]} acknowledged by r1-r4")
