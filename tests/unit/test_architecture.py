@@ -7,6 +7,8 @@ import sys
 import zipfile
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -39,6 +41,7 @@ def test_readme_test_command_is_what_ci_runs():
     assert test_command in (ROOT / ".ci" / "run").read_text()
 
 
+@pytest.mark.timeout(600)  # a real build: pip sets up an isolated build environment (on a loaded machine, minutes)
 def test_the_install_builds_without_a_c_compiler(tmp_path):
     """The compiled event parser is optional: with no usable compiler the build warns and succeeds,
     and lmid then parses events in pure Python (which gives identical results)."""
@@ -49,7 +52,7 @@ def test_the_install_builds_without_a_c_compiler(tmp_path):
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         shutil.copy(ROOT / name, tmp_path / name)
     env = {**os.environ, "CC": "/bin/false", "LDSHARED": "/bin/false"}
-    wheel = [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-cache-dir", "-v", "-w", "wheels", "."]
+    wheel = [sys.executable, "-m", "pip", "wheel", "--no-deps", "-v", "-w", "wheels", "."]
     build = subprocess.run(wheel, cwd=tmp_path, capture_output=True, text=True, env=env)
     assert build.returncode == 0, build.stderr[-2000:]
     assert 'building extension "protocol._event_columns" failed' in build.stdout + build.stderr
