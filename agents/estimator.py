@@ -6,10 +6,10 @@ pooled `lmid/fleet/...` comes from `lmid pool`):
 - μ, which the supervisor waits on, for every robot with news at every tick (at most every
   `--publish-interval-s` per robot), all robots of a tick in one stacked solve (`estimator.batch`);
 - Π̃ and the status, which cost a millisecond or more per robot, on the cadence of
-  `estimator.cadence`: at most every 0.1 s per robot and at most 50 robots a second over the
-  shard. They go out at the next tick after a μ, at most 1 ms later and before any new event
-  is counted, with that μ's seq and counts, so that on a busy machine the CPU first goes to μ. On
-  exit every robot's latest estimate goes out whole.
+  `estimator.cadence`: at most every 0.1 s per robot, at most 50 robots a second over the
+  shard, and at most 10 % of the time in CPU. They go out at the next tick after a μ, at most
+  1 ms later and before any new event is counted, with that μ's seq and counts, so that on a
+  busy machine the CPU first goes to μ. On exit every robot's latest estimate goes out whole.
 
 A robot is counted only once it is known to be real: its event generator's liveliness token is
 present and its plant queryable answers with this estimator's plant model (asked without waiting,
@@ -513,13 +513,18 @@ class EstimatorAgent:
             self.cadence.stale(robot)
 
     def _finish(self) -> None:
-        """Π̃ and the status of the robots the cadence picked, with the seq and time of their latest μ."""
+        """Π̃ and the status of the robots the cadence picked, with the seq and time of their latest μ;
+        the cadence is told their CPU time, its budget."""
         rest, self.rest = self.rest, []
+        if not rest:
+            return
+        started = time.thread_time()
         for robot in rest:
             target = Robot(robot)
             stream = self.core.rest_stream(target, self.publish_seq[robot], self.published_at[robot])
             for kind, fields in stream:
                 self.bus.publish(keys.estimate(target, kind), messages.encode(kind, fields), latest=True)
+        self.cadence.spent(time.thread_time() - started)
 
     def close(self, now: float) -> None:
         """Count what has come, and publish every estimate not out yet, whatever the rate limits."""

@@ -7,8 +7,13 @@ it cannot follow every μ. `RestCadence` decides whose rest goes out:
 - a robot's rest goes out at most every `interval_s` (its first one at once), 0.1 s by default, as
   often as the status went out before;
 - at most `per_s` rests per second over the whole shard, with bursts of `burst`: a token bucket
-  on the caller's clock, so the CPU the rests take is bounded however many robots the shard holds
-  (1000 robots at 50 per second: each robot's Π̃ every 20 s);
+  on the caller's clock (1000 robots at 50 per second: each robot's Π̃ every 20 s);
+- at most a `share` of the time, 10 % by default: the caller says what each batch of rests cost
+  (`spent`, its CPU seconds), and rests wait while that budget is overdrawn, so the CPU the rests
+  take is bounded however many robots the shard holds and however costly its plant makes a rest
+  (a status takes about 4 ms for the Pioneer on a loaded machine: 50 a second would be a fifth of
+  a core); and no more at once than the credit pays for at their recent cost, since a tick's
+  rests hold back the next tick's μ;
 - robots wait in the order their rest went stale, so every one gets its turn (round robin).
 Nothing is lost by waiting: a rest, when it goes out, carries the counts of the robot's latest μ.
 """
@@ -18,16 +23,28 @@ from __future__ import annotations
 REST_INTERVAL_S = 0.1  # the status's old interval: a small shard publishes as often as before
 REST_PER_S = 50.0
 REST_BURST = 20
+REST_SHARE = 0.1  # of the time, at most, spent on rests
+REST_CREDIT_S = 0.1  # the most CPU time rests may spend in one burst
 REST_POLL_S = 0.05  # how soon to look again while rests wait for their turn
 
 
 class RestCadence:
     """Which robots' Π̃ and status are due, given when each went out and the shard's budget."""
 
-    def __init__(self, interval_s: float = REST_INTERVAL_S, per_s: float = REST_PER_S, burst: int = REST_BURST) -> None:
+    def __init__(
+        self,
+        interval_s: float = REST_INTERVAL_S,
+        per_s: float = REST_PER_S,
+        burst: int = REST_BURST,
+        share: float = REST_SHARE,
+    ) -> None:
         self.interval_s = interval_s
         self.per_s = per_s
         self.burst = burst
+        self.share = share
+        self.credit_s = REST_CREDIT_S  # CPU seconds rests may still spend; negative: overdrawn
+        self.cost_s = 0.0  # what one rest has cost lately (CPU seconds, a moving average)
+        self.given = 0  # rests of the latest `due`, whose cost `spent` is told
         self.waiting: dict[str, None] = {}  # robots whose latest rest is not out yet, stalest first
         self.sent_at: dict[str, float] = {}
         self.tokens = float(burst)
@@ -40,19 +57,34 @@ class RestCadence:
     def due(self, now: float, skip: dict[str, None] | set[str] | None = None) -> list[str]:
         """The waiting robots whose rest goes out now (not those in `skip`), taken from the queue."""
         if self.refilled_at is not None:
-            self.tokens = min(float(self.burst), self.tokens + (now - self.refilled_at) * self.per_s)
+            elapsed = max(0.0, now - self.refilled_at)
+            self.tokens = min(float(self.burst), self.tokens + elapsed * self.per_s)
+            self.credit_s = min(REST_CREDIT_S, self.credit_s + elapsed * self.share)
         self.refilled_at = now
         out: list[str] = []
+        self.given = 0
+        if self.credit_s <= 0.0:
+            return out
+        # no more than the credit pays for at the recent cost: a burst of rests would hold back μ
+        room = min(self.tokens, max(1.0, self.credit_s / self.cost_s) if self.cost_s > 0 else self.tokens)
         for robot in self.waiting:
-            if self.tokens < len(out) + 1:
+            if room < len(out) + 1:
                 break
             if (skip is None or robot not in skip) and now - self.sent_at.get(robot, -1e18) >= self.interval_s:
                 out.append(robot)
         self.tokens -= len(out)
+        self.given = len(out)
         for robot in out:
             del self.waiting[robot]
             self.sent_at[robot] = now
         return out
+
+    def spent(self, cpu_s: float) -> None:
+        """The rests that the latest `due` gave out cost `cpu_s` seconds of CPU."""
+        self.credit_s -= cpu_s
+        if self.given:
+            each = cpu_s / self.given
+            self.cost_s = each if self.cost_s == 0.0 else 0.8 * self.cost_s + 0.2 * each
 
     def take_all(self) -> list[str]:
         """Every waiting robot, whatever the budget (on exit: nothing is left unpublished)."""

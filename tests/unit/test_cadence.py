@@ -34,3 +34,40 @@ def test_a_robot_with_news_not_yet_published_waits_and_take_all_empties_the_queu
     cadence.stale("r2")
     assert cadence.due(0.0, skip={"r1": None}) == ["r2"]
     assert cadence.take_all() == ["r1"] and cadence.due(5.0) == []
+
+
+def test_costly_rests_take_at_most_their_share_of_the_time_over_the_whole_run():
+    """Each rest costs 4 ms of CPU (a status on a loaded machine) or 100 ms (a large plant's): over
+    60 s the rests' CPU stays within `share` of the time, plus one burst of credit, at every moment,
+    and after the first second no tick's rests take more than 15 ms (or one rest)."""
+    for cost_s in (0.004, 0.1):
+        cadence = RestCadence(interval_s=0.1, per_s=50.0, burst=20, share=0.1)
+        robots = [f"r{k}" for k in range(1000)]
+        spent, now, sent = 0.0, 0.0, 0
+        for _ in range(6000):  # 60 s in ticks of 10 ms, every robot with news at every tick
+            for robot in robots:
+                cadence.stale(robot)
+            out = cadence.due(now)
+            cadence.spent(cost_s * len(out))
+            spent, sent = spent + cost_s * len(out), sent + len(out)
+            assert spent <= 0.1 * now + 0.1 + cost_s * 20  # at most one burst beyond the share, all along
+            # once the cost is known, no burst of rests holds back the μ of the next tick for long
+            assert now < 1.0 or len(out) * cost_s <= max(cost_s, 0.015)
+            now += 0.01
+        assert spent >= 0.1 * 60 * 0.9  # and the budget is used: rests are not starved either
+        assert sent <= 50 * 60 + 20
+
+
+def test_cheap_rests_keep_a_small_shards_interval():
+    cadence = RestCadence(interval_s=0.1, per_s=50.0, burst=20, share=0.1)
+    sent, now = [], 0.0
+    for _ in range(1000):  # 10 s, 3 robots with news every 10 ms, each rest costing 0.5 ms
+        for robot in ("r1", "r2", "r3"):
+            cadence.stale(robot)
+        out = cadence.due(now)
+        cadence.spent(0.0005 * len(out))
+        sent += out
+        now += 0.01
+    assert all(
+        sent.count(r) >= 85 for r in ("r1", "r2", "r3")
+    )  # about every 0.1 s each (ticks of 10 ms): not throttled
