@@ -25,7 +25,7 @@ import zenoh
 
 from agents.bus import ZenohBus
 from agents.children import Children, ProcessSpec
-from agents.runtime import ZenohSettings, client_config, open_bus
+from agents.runtime import ZenohSettings, client_config, open_bus, serve_plant
 from agents.up import UpConfig, plan_processes
 from protocol import keys, messages
 from protocol.plant_io import load_plant
@@ -83,6 +83,26 @@ def raw_rate(endpoint: str, payloads: list[bytes]) -> float:
     return count[0] / elapsed
 
 
+class StandInGenerator:
+    """What the estimator asks of a robot's event generator before and while it counts the robot: its
+    liveliness token, its plant, and its log (`events/log?after=SEQ`, from the payloads `sent` so far).
+    Queries are answered while the benchmark polls its bus."""
+
+    def __init__(self, bus: ZenohBus, robot: str) -> None:
+        self.sent: list[tuple[int, bytes]] = []  # (last seq, payload) in the order published
+        bus.token(keys.alive(robot, "eventgen"))
+        serve_plant(bus, robot, load_plant("pioneer-2at"))
+        bus.serve(keys.event_log(robot), self._log)
+
+    def publish(self, publish, payload: bytes, last_seq: int) -> None:
+        self.sent.append((last_seq, payload))
+        publish(payload)
+
+    def _log(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
+        after = int(parameters.get("after", "0"))
+        return [(key, payload) for last, payload in self.sent if last > after]
+
+
 def put_all(publisher: zenoh.Publisher, payloads: list[bytes]) -> None:
     """The publishing loop of both rates, so that they differ only in who receives."""
     for payload in payloads:
@@ -94,9 +114,14 @@ def estimator_rate(endpoint: str, robot: str, payloads: list[bytes], total: int)
     with open_bus(ZenohSettings((endpoint,))) as bus:
         bus.subscribe(keys.estimate(robot, "mu"))
         wait_until(lambda: bus.alive(keys.alive(robot, "estimator")), 30, "the estimator")
+        generator = StandInGenerator(bus, robot)
         publisher = bus.session.declare_publisher(keys.events(robot), congestion_control=zenoh.CongestionControl.BLOCK)
+        per_payload = total // len(payloads)
+        generator.publish(publisher.put, payloads[0], per_payload)  # its admission, kept out of the clock:
+        wait_until(lambda: bus.poll(0.1), 30, "the first estimate")  # once verified, the log gives it
+        generator.sent += [(per_payload * (k + 1), p) for k, p in enumerate(payloads[1:], start=1)]
         started = time.perf_counter()
-        put_all(publisher, payloads)
+        put_all(publisher, payloads[1:])
         counted = 0
         deadline = time.monotonic() + 120
         while counted < total and time.monotonic() < deadline:
@@ -105,7 +130,7 @@ def estimator_rate(endpoint: str, robot: str, payloads: list[bytes], total: int)
                 counted = max(counted, messages.decode("mu", sample.payload)["n_events"])
         elapsed = time.perf_counter() - started
         publisher.undeclare()
-    return counted / elapsed
+    return (counted - per_payload) / elapsed
 
 
 def ingest_rows() -> list[Row]:
@@ -173,17 +198,21 @@ def latency_rows() -> list[Row]:
     ):
         bus.subscribe(keys.estimate("l1", "mu"))
         wait_until(lambda: bus.alive(keys.alive("l1", "estimator")), 30, "the estimator")
+        generator = StandInGenerator(bus, "l1")
         sent: dict[int, float] = {}
         latencies: list[float] = []
         first = messages.encode_many("event", [events[0]])
-        bus.publish(keys.events("l1"), first)  # the estimator asks for the plant once: keep that out
-        wait_until(lambda: bus.poll(0.1), 10, "the first estimate")
+        # the estimator verifies the robot and replays its log once: keep that out
+        generator.publish(lambda p: bus.publish(keys.events("l1"), p), first, 1)
+        wait_until(lambda: bus.poll(0.1), 30, "the first estimate")
         next_at = time.perf_counter()
         for event in events[1:]:
             while time.perf_counter() < next_at:
                 _collect(bus, sent, latencies, 0.0005)
             sent[event["seq"]] = time.perf_counter()
-            bus.publish(keys.events("l1"), messages.encode_many("event", [event]))
+            generator.publish(
+                lambda p: bus.publish(keys.events("l1"), p), messages.encode_many("event", [event]), event["seq"]
+            )
             next_at += 0.01
         deadline = time.perf_counter() + 2
         while time.perf_counter() < deadline and sent:  # the last events' estimates, still on their way
