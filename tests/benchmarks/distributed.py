@@ -27,8 +27,12 @@ from agents.bus import ZenohBus
 from agents.children import Children, ProcessSpec
 from agents.runtime import ZenohSettings, client_config, open_bus, serve_plant
 from agents.up import UpConfig, plan_processes
+from estimator.service import EstimatorCore
 from protocol import keys, messages
+from protocol.event_columns import EventColumns
+from protocol.keys import Robot
 from protocol.plant_io import load_plant
+from robot_sim import MarkovRobot
 from tests.benchmarks.harness import Measured, Row
 from tests.integration.processes import LMID, free_endpoint, wait_until
 from tests.support.events import events_from
@@ -285,6 +289,16 @@ def _collect(bus: ZenohBus, sent: dict[int, float], latencies: list[float], time
         latencies.append(now - sent.pop(seq))
 
 
+def _estimate_of(plant, pi_tilde: np.ndarray, seed: int, events: int = 200_000) -> dict:
+    """The Π̃ message an estimator publishes after `events` events of a robot whose π̃ is `pi_tilde`:
+    evidence enough for the supervisor to decide at once."""
+    states, evs = MarkovRobot(plant, pi_tilde, np.random.default_rng(seed)).run(events)
+    core = EstimatorCore(plant)
+    columns = EventColumns(np.arange(1, events + 1), states, evs, np.zeros(events, dtype=np.int64))
+    core.ingest("p1", columns)
+    return core.messages(Robot("p1"), 1, 0.0, status=False)["pi_tilde"]
+
+
 def policy_swap_rows(swaps: int = 100) -> list[Row]:
     endpoint = free_endpoint()
     plant = load_plant("pioneer-2at")
@@ -292,6 +306,7 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
     drifted = nominal.copy()
     q16 = plant.state_index["q16"]
     drifted[q16, plant.event_index["X"]], drifted[q16, plant.event_index["s"]] = 0.70, 0.25
+    estimates = [_estimate_of(plant, pi, seed) for seed, pi in enumerate((drifted, nominal))]  # the optimum moves
     with (
         processes(
             [
@@ -310,17 +325,7 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
         latencies = []
         acked = 0
         for k in range(swaps + 1):
-            estimate = {
-                "robot": "p1",
-                "seq": k + 1,
-                "t": 0.0,
-                "theta": plant.theta.tolist(),
-                "states": list(plant.state_names),
-                "events": list(plant.event_names),
-                "pi_tilde": (drifted if k % 2 == 0 else nominal).tolist(),
-                "counts": [[0] * 22] * 17,
-                "n_events": 1,
-            }
+            estimate = {**estimates[k % 2], "seq": k + 1}
             started = time.perf_counter()
             bus.publish(keys.estimate("p1", "pi_tilde"), messages.encode("pi_tilde", estimate))
             while True:
@@ -334,6 +339,10 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
                         latencies.append(time.perf_counter() - started)
                     break
         echo_p50, echo_p99 = echo_round_trip(endpoint)
+    if not latencies:  # known since the anytime-valid supervisor: alternating estimates swap nothing
+        return [Row("policy swap, optimum-changing estimate → robot ack, p99",
+                    Measured(None, "", f"not measured: no swap acknowledged in {swaps} estimates"),
+                    "raw zenoh round trip, p99", Measured(echo_p99, "s"), "p99 ≤ 20 ms", False)]  # fmt: skip
     p50, p99 = _percentiles(latencies)
     return [
         Row(
