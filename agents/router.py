@@ -13,6 +13,7 @@ import zenoh
 
 from agents.parsing import Parser
 from agents.runtime import DEFAULT_ENDPOINT, StopFlag, router_config
+from protocol.errors import InputError
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +32,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     stop = StopFlag().install()
-    with zenoh.open(router_config(args.listen or [DEFAULT_ENDPOINT], args.config)):
+    listen = args.listen or [DEFAULT_ENDPOINT]
+    try:
+        session = zenoh.open(router_config(listen, args.config))
+    except zenoh.ZError as exc:  # a port in use, an address not ours: the user's to fix
+        reason = str(exc).splitlines()[0].split(" at /")[0]
+        raise InputError(f"cannot listen on {', '.join(listen)}: {reason}") from None
+    with session:
         print(f"lmid router: listening on {', '.join(args.listen or [DEFAULT_ENDPOINT])}", flush=True)
         stop.wait(args.duration_s)
     return 0

@@ -127,11 +127,21 @@ def _base_config(config_file: Path | None) -> zenoh.Config:
     return config
 
 
+def _endpoints(config: zenoh.Config, where: str, endpoints: list[str] | tuple[str, ...]) -> None:
+    """Set `where` ("connect" or "listen") to `endpoints`; one that zenoh cannot parse is an InputError."""
+    try:
+        config.insert_json5(f"{where}/endpoints", json.dumps(list(endpoints)))
+    except zenoh.ZError:
+        raise InputError(
+            f"--{where} {', '.join(endpoints)}: not a zenoh endpoint (<protocol>/<address>, e.g. tcp/127.0.0.1:7447)"
+        ) from None
+
+
 def client_config(settings: ZenohSettings) -> zenoh.Config:
     config = _base_config(settings.config_file)
     config.insert_json5("mode", '"client"')
     if not settings.config_file or settings.connect != (DEFAULT_ENDPOINT,):
-        config.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
+        _endpoints(config, "connect", settings.connect)
     config.insert_json5("connect/timeout_ms", str(round(settings.connect_timeout_s * 1000)))
     config.insert_json5("connect/retry", '{"period_init_ms": 250, "period_max_ms": 500}')
     config.insert_json5("listen/endpoints", "[]")
@@ -141,7 +151,7 @@ def client_config(settings: ZenohSettings) -> zenoh.Config:
 def router_config(listen: list[str], config_file: Path | None) -> zenoh.Config:
     config = _base_config(config_file)
     config.insert_json5("mode", '"router"')
-    config.insert_json5("listen/endpoints", json.dumps(listen))
+    _endpoints(config, "listen", listen)
     return config
 
 

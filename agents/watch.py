@@ -36,7 +36,7 @@ from agents.bus import Bus, Sample
 from agents.parsing import Parser
 from agents.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
 from protocol import inbound, keys, recording
-from protocol.errors import Rejected
+from protocol.errors import InputError, Rejected
 
 KINDS = ("estimate/pi_tilde", "estimate/mu", "estimate/status", "policy", "policy/active", "diagnostics/*")
 
@@ -132,6 +132,8 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     if args.robot:
         keys.check_id(args.robot)
+    if not 0.0 < args.timeout_s <= 86_400:  # also refuses nan
+        raise InputError(f"--timeout-s must lie in (0, 86400], got {args.timeout_s}")
     model = WatchModel()
     stop = StopFlag().install()
     console = Console()

@@ -102,6 +102,14 @@ CASES = {
     "solve, bad yaml": (["solve", "{badplant}"], "bad.yaml:2:8: not valid YAML"),
     "plot world, no folder": (["plot", "world", "/nonexistent/x.png"], "cannot write"),
     "plot convergence, not a log": (["plot", "convergence", "x.png", "--log", "README.md"], "holds no events"),
+    "agent, endpoint unparseable": (
+        ["estimator", "--connect", "garbage", "--state-dir", "{tmp}/e", "--duration-s", "3"],
+        "not a zenoh endpoint",
+    ),
+    "router, endpoint unparseable": (["router", "--listen", "bogus", "--duration-s", "1"], "not a zenoh endpoint"),
+    "router, port taken": (["router", "--listen", "{silent}", "--duration-s", "1"], "cannot listen on"),
+    "watch, timeout not a number": (["watch", "--once", "--timeout-s", "nan"], "--timeout-s must lie"),
+    "watch, timeout zero": (["watch", "--once", "--timeout-s", "0"], "--timeout-s must lie"),
 }
 
 
