@@ -200,9 +200,11 @@ def test_a_second_copy_of_each_process_refuses_to_start(tmp_path):
         agents.stop_all()
     up_dir = tmp_path / "up"
     first = subprocess.Popen((*LMID, "up", "--listen", free_endpoint(), "--state-dir", str(up_dir)), text=True,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
-    try:
-        wait_until(lambda: len(children_of(first.pid)) >= 5, 90, "the first up to start everything")
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
+    said: list[str] = []  # its output, read all along so that it never blocks on a full pipe
+    threading.Thread(target=lambda: said.extend(first.stdout), daemon=True).start()
+    try:  # it says "router on" once every process is started (before, a log could still be on its way)
+        wait_until(lambda: any("router on" in line for line in said), 90, "the first up to start everything")
         before = sorted(p.name for p in (up_dir / "logs").iterdir())
         code, stderr, _ = run("up", "--listen", free_endpoint(), "--state-dir", str(up_dir))
         assert code == 2 and "another lmid up" in one_line(stderr)
