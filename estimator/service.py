@@ -87,24 +87,25 @@ class RobotTrack:
         of one tick), is added element by element: numpy's fixed cost per call is the larger."""
         s, e, v = columns.state, columns.event, columns.policy
         if len(s) <= SMALL_BATCH and len(versions) == 1:
-            counts = self.by_version.get(versions[0])
-            if counts is None:
-                counts = self.by_version[versions[0]] = np.zeros(self.plant.delta.shape, dtype=np.int64)
+            counts = self._of_version(versions[0])
             for state, event in zip(s.tolist(), e.tolist(), strict=True):
                 counts[state, event] += 1
                 self.total[state, event] += 1
-            self.monitor.observe(s, e)
-            return
-        n, m = self.plant.n_states, self.plant.n_events
-        for version in versions:
-            pick = slice(None) if len(versions) == 1 else v == version
-            flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
-            if version in self.by_version:
-                self.by_version[version] += flat
-            else:
-                self.by_version[version] = flat
-            self.total += flat
+        else:
+            n, m = self.plant.n_states, self.plant.n_events
+            for version in versions:
+                pick = slice(None) if len(versions) == 1 else v == version
+                flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
+                self._of_version(version)[...] += flat
+                self.total += flat
         self.monitor.observe(s, e)
+
+    def _of_version(self, version: int) -> np.ndarray:
+        """The counts under policy `version`, created empty the first time."""
+        counts = self.by_version.get(version)
+        if counts is None:
+            counts = self.by_version[version] = np.zeros(self.plant.delta.shape, dtype=np.int64)
+        return counts
 
     def state(self) -> dict[str, Any]:
         return {
