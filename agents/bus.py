@@ -24,6 +24,14 @@ never waiting; a burst of events costs a few list appends per sample, against 1.
   Gets never consolidate replies: a queryable may answer in several replies on one key (a replay
   in chunks), and every one is delivered.
 
+`expect(key)` says that a concrete key will carry a stream of samples on a wildcard subscription (a
+shard of every robot, `lmid/*/events`). zenoh routes a sample whose key it has no resource for by
+matching the key against every resource the session declared, per sample: beside a thousand
+robots' estimates and tokens that walk cost the receiving session 466 µs a sample, against 9.7 µs
+once the key is declared (`session.declare_keyexpr`), since a declared resource keeps its route
+(`python -m tests.benchmarks --only routing`). An agent expects only keys it accepted (the estimator: robots it
+admitted), so a flood of made-up keys does not grow the tree every other sample is matched against.
+
 `publish(..., latest=True)` keeps the last payload of that key and answers gets on it, so a late
 subscriber that asks with `subscribe(..., history=True)` gets the latest estimate or policy at once.
 """
@@ -70,6 +78,7 @@ class Bus(Protocol):
     def drain(self, limit: int) -> list[Sample]: ...
     def token(self, key: str) -> None: ...
     def alive(self, key: str) -> bool: ...
+    def expect(self, key: str) -> None: ...
 
 
 def parse_parameters(text: str) -> dict[str, str]:
@@ -157,6 +166,7 @@ class ZenohBus:
         self._burst = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._latest: dict[str, bytes] = {}
+        self._expected: dict[str, zenoh.KeyExpr] = {}
         self._entities: list[Any] = []  # subscribers, queryables, tokens: kept alive until close
 
     def publish(self, key: str, payload: bytes, *, latest: bool = False) -> None:
@@ -325,6 +335,11 @@ class ZenohBus:
         """Whether a liveliness token matching `key` is declared anywhere."""
         return any(reply.ok is not None for reply in self.session.liveliness().get(key, timeout=1.0))
 
+    def expect(self, key: str) -> None:
+        """Declare `key` (concrete) to zenoh, so that its samples are routed by a cached route."""
+        if key not in self._expected:
+            self._expected[key] = self.session.declare_keyexpr(key)
+
     def close(self) -> None:
         for feed in self._feeds:
             feed.close()
@@ -333,7 +348,10 @@ class ZenohBus:
             entity.undeclare()
         for publisher in self._publishers.values():
             publisher.undeclare()
+        for key_expr in self._expected.values():
+            self.session.undeclare(key_expr)
         self._entities.clear()
+        self._expected.clear()
         self._publishers.clear()
 
 

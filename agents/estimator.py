@@ -237,14 +237,24 @@ class EstimatorAgent:
             for key in keys.robot_pattern(robots, *what.split("/")):
                 bus.subscribe(key, history=what != "events", stream=what == "events" and feeds)
         self.tokens: set[str] = set()
-        for robot in robots or sorted(self.admitted):
+        for robot in robots or ():
             self._token(robot)
+        for robot in sorted(self.admitted):
+            self._accept(robot)
 
     def _token(self, robot: str) -> None:
         """Say on the network that this estimator counts `robot` (with '*': once it is admitted)."""
         if robot not in self.tokens:
             self.tokens.add(robot)
             self.bus.token(keys.alive(robot, "estimator"))
+
+    def _accept(self, robot: str) -> None:
+        """`robot` is admitted: its token, and its event keys declared to the transport (`Bus.expect`),
+        which then routes each of its events by a cached route."""
+        self.admitted.add(robot)
+        self._token(robot)
+        self.bus.expect(keys.events(robot))
+        self.bus.expect(keys.event_head(robot))
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, sample: Sample, now: float) -> None:
@@ -369,8 +379,7 @@ class EstimatorAgent:
                 detail = f"robot runs plant {other!r}, this estimator {self.plant.name!r}; counting nothing"
                 track.mismatch = detail
                 self.diagnostics.report(robot, Reason.PLANT_MISMATCH, detail, now)
-            self.admitted.add(robot)
-            self._token(robot)
+            self._accept(robot)
             self.wanted.add(robot)  # from its first seq: the log has everything
             if self.rebuilt:
                 self.diagnostics.report(robot, Reason.CHECKPOINT, f"recounted from the event log: {self.rebuilt}", now)

@@ -8,7 +8,7 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import decisions, distributed, ecosystem, faults, numerics, physics, shard, tracking
+from tests.benchmarks import decisions, distributed, ecosystem, faults, numerics, physics, routing, shard, tracking
 from tests.benchmarks.harness import Row, print_table
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -21,6 +21,7 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "fleet": distributed.fleet_rows,
     "tls-acl": shard.tls_acl_rows,
     "shard": shard.shard_rows,
+    "routing": routing.routing_rows,
     "tracking": tracking.tracking_rows,
     "swap-events": decisions.swap_rows,
     "decisions": decisions.false_disable_rows,

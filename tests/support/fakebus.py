@@ -38,6 +38,7 @@ class FakeBus:
         self.handlers: list[tuple[str, Handler]] = []
         self.latest: dict[str, bytes] = {}
         self.tokens: list[str] = []
+        self.expected: set[str] = set()
         self.connected = True
         self.closed = False
 
@@ -98,6 +99,11 @@ class FakeBus:
 
     def token(self, key: str) -> None:
         self.tokens.append(key)
+
+    def expect(self, key: str) -> None:
+        if "*" in key or "$" in key:
+            raise ValueError(f"expect takes a concrete key, not {key!r}")  # zenoh's declare_keyexpr would take it
+        self.expected.add(key)
 
     def alive(self, key: str) -> bool:
         return any(matches(key, t) for bus in self.network.buses if bus.connected for t in bus.tokens)

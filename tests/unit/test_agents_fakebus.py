@@ -617,3 +617,20 @@ def _recording(method, into):
         return method(key, *args, **kwargs)
 
     return record
+
+
+def test_the_estimator_declares_the_event_keys_of_the_robots_it_admits_and_of_no_other(pioneer, tmp_path):
+    """`Bus.expect` spares zenoh a walk over every declared resource per event; a flood of made-up ids
+    must not grow what is declared, and a restart declares its restored robots before any event."""
+    system = System(pioneer, tmp_path, robots=("r1", "r2"))
+    rogue = system.network.bus()
+    fake = messages.encode_many("event", events_from(pioneer, "r9", np.random.default_rng(3), 5))
+    for k in range(50):
+        system.step(0.1)
+        rogue.publish(keys.events(f"r9x{k}"), fake)
+    wanted = {key for r in ("r1", "r2") for key in (keys.events(r), keys.event_head(r))}
+    assert system.estimator.core.robots["r1"].last_seq > 0 and system.estimator.core.robots["r2"].last_seq > 0
+    assert system.estimator.bus.expected == wanted
+    saved = system.estimator.core.state()
+    restarted = EstimatorAgent(system.estimator.config, system.network.bus(), pioneer, saved)
+    assert restarted.bus.expected == wanted

@@ -170,3 +170,16 @@ def test_liveliness_is_asked_without_waiting(bus):
     bus.alive_request("t/dead/*", answers.append)
     wait_until(lambda: bus.poll(0.05) is None and len(answers) == 2, 10, "both liveliness requests")
     assert sorted(answers) == [False, True]
+
+
+def test_an_expected_key_still_arrives_on_a_wildcard_feed_with_its_own_key(bus):
+    bus.subscribe("t/*/events", stream=True)
+    bus.expect("t/a/events")
+    bus.expect("t/a/events")  # twice: declared once
+    assert list(bus._expected) == ["t/a/events"]
+    for k in range(10):
+        bus.publish("t/a/events", str(k).encode())
+        bus.publish("t/b/events", str(k).encode())
+    got = drain(bus, 20)
+    assert [int(s.payload) for s in got if s.key == "t/a/events"] == list(range(10))
+    assert [int(s.payload) for s in got if s.key == "t/b/events"] == list(range(10))
