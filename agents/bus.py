@@ -34,6 +34,9 @@ admitted), so a flood of made-up keys does not grow the tree every other sample 
 
 `publish(..., latest=True)` keeps the last payload of that key and answers gets on it, so a late
 subscriber that asks with `subscribe(..., history=True)` gets the latest estimate or policy at once.
+`declare(key, latest=...)` makes the publisher and queryable ahead of the first publish: beside a
+thousand robots' keys each zenoh declaration costs about a millisecond (it matches the new key
+against every resource), better paid when a robot is admitted than in the path of its estimates.
 """
 
 from __future__ import annotations
@@ -79,6 +82,7 @@ class Bus(Protocol):
     def token(self, key: str) -> None: ...
     def alive(self, key: str) -> bool: ...
     def expect(self, key: str) -> None: ...
+    def declare(self, key: str, *, latest: bool = False) -> None: ...
 
 
 def parse_parameters(text: str) -> dict[str, str]:
@@ -166,23 +170,32 @@ class ZenohBus:
         self._burst = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._latest: dict[str, bytes] = {}
+        self._served: set[str] = set()  # keys whose latest payload a queryable answers
         self._expected: dict[str, zenoh.KeyExpr] = {}
         self._entities: list[Any] = []  # subscribers, queryables, tokens: kept alive until close
 
     def publish(self, key: str, payload: bytes, *, latest: bool = False) -> None:
         publisher = self._publishers.get(key)
-        if publisher is None:
-            publisher = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
-            self._publishers[key] = publisher
+        if publisher is None or (latest and key not in self._served):
+            self.declare(key, latest=latest)
+            publisher = self._publishers[key]
         if latest:
-            if key not in self._latest:
-                self._latest[key] = payload
-                self.serve(key, self._answer_latest)
             self._latest[key] = payload
         publisher.put(payload)
 
+    def declare(self, key: str, *, latest: bool = False) -> None:
+        """Declare the publisher of `key` (with `latest`, the queryable of its latest payload too)
+        ahead of its first publish."""
+        if key not in self._publishers:
+            block = zenoh.CongestionControl.BLOCK
+            self._publishers[key] = self.session.declare_publisher(key, congestion_control=block)
+        if latest and key not in self._served:
+            self._served.add(key)
+            self.serve(key, self._answer_latest)
+
     def _answer_latest(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:
-        return [(key, self._latest[key])]
+        payload = self._latest.get(key)
+        return [] if payload is None else [(key, payload)]
 
     def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None:
         """`stream`: a high-rate key (events), read from a FIFO feed; otherwise a callback delivers

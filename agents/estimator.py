@@ -21,7 +21,8 @@ lost: once admitted, the robot's durable log gives them all.
 
 Nothing is lost or counted twice:
 - a checkpoint (`--state-dir`) is sealed with a checksum and written atomically every
-  `--checkpoint-interval-s` and on exit; after a kill -9 the estimator restores it and asks each
+  `--checkpoint-interval-s` (less often if taking it would cost over 2 % of the time) and on
+  exit; after a kill -9 the estimator restores it and asks each
   robot's log for what came after. A checkpoint that fails its checksum or its invariants is never
   used: the estimator says so in one line, moves it aside, and recounts from the logs (`--rebuild`
   does the same on purpose);
@@ -249,12 +250,16 @@ class EstimatorAgent:
             self.bus.token(keys.alive(robot, "estimator"))
 
     def _accept(self, robot: str) -> None:
-        """`robot` is admitted: its token, and its event keys declared to the transport (`Bus.expect`),
-        which then routes each of its events by a cached route."""
+        """`robot` is admitted: its token; its event keys declared to the transport (`Bus.expect`),
+        which then routes each of its events by a cached route; and, if it is counted, its estimates'
+        publishers (`Bus.declare`), now rather than in the path of its first estimates."""
         self.admitted.add(robot)
         self._token(robot)
         self.bus.expect(keys.events(robot))
         self.bus.expect(keys.event_head(robot))
+        if not self.core.track(robot).mismatch:
+            for kind in ("mu", "pi_tilde", "status"):
+                self.bus.declare(keys.estimate(Robot(robot), kind), latest=True)
 
     # -- input ---------------------------------------------------------------------------------
     def handle(self, sample: Sample, now: float) -> None:
@@ -477,8 +482,10 @@ class EstimatorAgent:
                 wait = min(wait, REPLAY_RETRY_S)
         wait = min(wait, self._publish_news(now))
         if now >= self.next_checkpoint:
+            started = time.thread_time()
             self.writer.submit(self.core.state())
-            self.next_checkpoint = now + self.config.checkpoint_interval_s
+            cost = time.thread_time() - started
+            self.next_checkpoint = now + checkpoint.next_checkpoint_in(self.config.checkpoint_interval_s, cost)
         wait = min(wait, self.diagnostics.flush(now))
         return min(wait, REST_DELAY_S) if self.rest else wait
 
@@ -592,7 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
     parser.add_argument("--state-dir", type=Path, default=Path("lmid-state"), help="checkpoint folder")
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="min time between estimates")
-    parser.add_argument("--checkpoint-interval-s", type=float, default=1.0)
+    parser.add_argument(
+        "--checkpoint-interval-s", type=float, default=1.0, help="at least this often (at most 2 %% of the CPU)"
+    )
     parser.add_argument(
         "--mode",
         default="cumulative",

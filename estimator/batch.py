@@ -54,10 +54,11 @@ def stacked_measures(plant: Plant, pi_tildes: np.ndarray, enabled: np.ndarray | 
 
 def plain_pi_tilde(plant: Plant, counts: np.ndarray, prior: np.ndarray) -> np.ndarray:
     """π̃ of robots none of whose rows was ever censored, from their counts (R×n×m): frequencies
-    scaled by 1 − θ, the prior in rows never visited."""
+    scaled by 1 − θ, the prior in rows never visited. A visited row is divided by its visits as
+    `EstimatorCore._estimate` divides it (an unvisited one by 1, then replaced): the same bits."""
     visits = counts.sum(axis=2)
-    p = np.divide(counts, visits[..., None], out=np.zeros(counts.shape), where=visits[..., None] > 0)
-    pi_tilde = p * (1.0 - plant.theta)[None, :, None]
     unvisited = visits == 0
-    pi_tilde[unvisited] = np.broadcast_to(prior, counts.shape)[unvisited]
+    pi_tilde = counts / np.maximum(visits, 1)[..., None] * (1.0 - plant.theta)[None, :, None]
+    if unvisited.any():
+        pi_tilde = np.where(unvisited[..., None], prior[None], pi_tilde)
     return pi_tilde

@@ -8,7 +8,10 @@ transitions the plant has, the counts summing to `last_seq` less the seqs its de
 uncounted, the stopping-rule monitor agreeing with the counts, policies naming controllable pairs.
 Anything else is `CheckpointError`, and the agent recounts from the durable logs instead: a bad
 checkpoint is never used, not even in part. `CheckpointWriter` does the writing on a thread of its
-own, so an fsync never stalls the agent's loop.
+own, so an fsync never stalls the agent's loop. Taking the state is the loop's own work, tens of
+milliseconds for a thousand robots: `next_checkpoint_in` spaces checkpoints so that it takes at most
+CHECKPOINT_SHARE of the time. Nothing is lost by a later checkpoint: after a crash the logs give
+whatever came after it.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ from protocol.errors import LmidError
 from protocol.plant import Plant
 
 CHECKPOINT_VERSION = 2
+CHECKPOINT_SHARE = 0.02  # of the time, at most, spent taking the state for checkpoints
 _TAG = b"lmidckpt"
 
 
@@ -107,6 +111,12 @@ def _whole(value: Any) -> int:
     if value.__class__ is not int or value < 0:
         raise ValueError(f"{value!r:.40} is not a whole number >= 0")
     return value
+
+
+def next_checkpoint_in(interval_s: float, cost_s: float) -> float:
+    """Seconds until the next checkpoint: `interval_s`, or longer if taking the state cost `cost_s`
+    of CPU, so that checkpoints take at most CHECKPOINT_SHARE of the time."""
+    return max(interval_s, cost_s / CHECKPOINT_SHARE)
 
 
 class CheckpointWriter:

@@ -353,12 +353,15 @@ class EstimatorCore:
         (`estimator.batch`). The same values as `message_stream`'s μ of each robot, bit for bit."""
         plant = self.plant
         counts = np.stack([self.robots[r].total for r in robots])
-        pi_tildes = np.empty(counts.shape)
         plain = [k for k, r in enumerate(robots) if self._uncensored(r)]
-        if plain:
-            pi_tildes[plain] = plain_pi_tilde(plant, counts[plain], self.prior)
-        for k in sorted(set(range(len(robots))) - set(plain)):
-            pi_tildes[k] = self._estimate([robots[k]])[0]
+        if len(plain) == len(robots):  # the usual case: no fancy indexing
+            pi_tildes = plain_pi_tilde(plant, counts, self.prior)
+        else:
+            pi_tildes = np.empty(counts.shape)
+            if plain:
+                pi_tildes[plain] = plain_pi_tilde(plant, counts[plain], self.prior)
+            for k in sorted(set(range(len(robots))) - set(plain)):
+                pi_tildes[k] = self._estimate([robots[k]])[0]
         n_events = counts.sum(axis=(1, 2)).tolist()
         return self._mu_fields([Robot(r) for r in robots], seqs, now, pi_tildes, n_events)
 

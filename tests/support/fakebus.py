@@ -39,6 +39,7 @@ class FakeBus:
         self.latest: dict[str, bytes] = {}
         self.tokens: list[str] = []
         self.expected: set[str] = set()
+        self.declared: set[str] = set()
         self.connected = True
         self.closed = False
 
@@ -99,6 +100,9 @@ class FakeBus:
 
     def token(self, key: str) -> None:
         self.tokens.append(key)
+
+    def declare(self, key: str, *, latest: bool = False) -> None:
+        self.declared.add(key)
 
     def expect(self, key: str) -> None:
         if "*" in key or "$" in key:

@@ -619,7 +619,7 @@ def _recording(method, into):
     return record
 
 
-def test_the_estimator_declares_the_event_keys_of_the_robots_it_admits_and_of_no_other(pioneer, tmp_path):
+def test_the_estimator_declares_the_keys_of_the_robots_it_admits_and_of_no_other(pioneer, tmp_path):
     """`Bus.expect` spares zenoh a walk over every declared resource per event; a flood of made-up ids
     must not grow what is declared, and a restart declares its restored robots before any event."""
     system = System(pioneer, tmp_path, robots=("r1", "r2"))
@@ -629,8 +629,10 @@ def test_the_estimator_declares_the_event_keys_of_the_robots_it_admits_and_of_no
         system.step(0.1)
         rogue.publish(keys.events(f"r9x{k}"), fake)
     wanted = {key for r in ("r1", "r2") for key in (keys.events(r), keys.event_head(r))}
+    estimates = {keys.estimate(keys.Robot(r), kind) for r in ("r1", "r2") for kind in ("mu", "pi_tilde", "status")}
     assert system.estimator.core.robots["r1"].last_seq > 0 and system.estimator.core.robots["r2"].last_seq > 0
     assert system.estimator.bus.expected == wanted
+    assert system.estimator.bus.declared == estimates
     saved = system.estimator.core.state()
     restarted = EstimatorAgent(system.estimator.config, system.network.bus(), pioneer, saved)
-    assert restarted.bus.expected == wanted
+    assert (restarted.bus.expected, restarted.bus.declared) == (wanted, estimates)

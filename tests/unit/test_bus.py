@@ -183,3 +183,17 @@ def test_an_expected_key_still_arrives_on_a_wildcard_feed_with_its_own_key(bus):
     got = drain(bus, 20)
     assert [int(s.payload) for s in got if s.key == "t/a/events"] == list(range(10))
     assert [int(s.payload) for s in got if s.key == "t/b/events"] == list(range(10))
+
+
+def test_a_key_declared_ahead_answers_gets_only_once_it_has_a_payload(bus):
+    def ask():  # the queryable answers inside poll/drain, as the agent's loop runs them
+        answers = []
+        bus.request("t/est", answers.append, timeout_s=5.0)
+        wait_until(lambda: bus.poll(0.01) is None and answers, 10, "the get to complete")
+        return [s.payload for s in answers[0]]
+
+    bus.declare("t/est", latest=True)
+    assert ask() == []
+    bus.publish("t/est", b"one", latest=True)
+    bus.publish("t/est", b"two", latest=True)
+    assert ask() == [b"two"]

@@ -86,3 +86,10 @@ def test_two_writers_of_one_checkpoint_never_share_a_temporary_file(pioneer, sav
     assert [w.exitcode for w in writers] == [0, 0]
     assert checkpoint.load(path, pioneer, plant_fingerprint(pioneer)) == state
     assert [p.name for p in tmp_path.iterdir()] == [path.name]
+
+
+def test_checkpoints_are_spaced_so_that_taking_them_costs_at_most_their_share():
+    assert checkpoint.next_checkpoint_in(1.0, 0.001) == 1.0  # cheap: the interval asked for
+    for cost_s in (0.02, 0.08, 0.5, 5.0):  # a thousand robots and more
+        spaced = checkpoint.next_checkpoint_in(1.0, cost_s)
+        assert spaced >= 1.0 and cost_s / spaced <= checkpoint.CHECKPOINT_SHARE + 1e-12
