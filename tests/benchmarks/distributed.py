@@ -325,7 +325,10 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
         latencies = []
         acked = 0
         for k in range(swaps + 1):
-            estimate = {**estimates[k % 2], "seq": k + 1}
+            # each estimate follows a drift alarm on every row (its segment numbers rise), as when the
+            # robot's behaviour changes: on renewed evidence the anytime-valid rule may undo its last
+            # decision, where on the same evidence it keeps a sure disable for the whole run
+            estimate = {**estimates[k % 2], "seq": k + 1, "segments": [k + 1] * plant.n_states}
             started = time.perf_counter()
             bus.publish(keys.estimate("p1", "pi_tilde"), messages.encode("pi_tilde", estimate))
             while True:
@@ -339,7 +342,7 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
                         latencies.append(time.perf_counter() - started)
                     break
         echo_p50, echo_p99 = echo_round_trip(endpoint)
-    if not latencies:  # known since the anytime-valid supervisor: alternating estimates swap nothing
+    if not latencies:
         return [Row("policy swap, optimum-changing estimate → robot ack, p99",
                     Measured(None, "", f"not measured: no swap acknowledged in {swaps} estimates"),
                     "raw zenoh round trip, p99", Measured(echo_p99, "s"), "p99 ≤ 20 ms", False)]  # fmt: skip
