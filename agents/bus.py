@@ -169,14 +169,13 @@ class ZenohBus:
         self._next_feed = 0  # feeds are drained in turn, so a busy one cannot starve the others
         self._burst = 0
         self._publishers: dict[str, zenoh.Publisher] = {}
-        self._latest: dict[str, bytes] = {}
-        self._served: set[str] = set()  # keys whose latest payload a queryable answers
+        self._latest: dict[str, bytes | None] = {}  # per key a queryable answers, its latest payload
         self._expected: dict[str, zenoh.KeyExpr] = {}
         self._entities: list[Any] = []  # subscribers, queryables, tokens: kept alive until close
 
     def publish(self, key: str, payload: bytes, *, latest: bool = False) -> None:
         publisher = self._publishers.get(key)
-        if publisher is None or (latest and key not in self._served):
+        if publisher is None or (latest and key not in self._latest):
             self.declare(key, latest=latest)
             publisher = self._publishers[key]
         if latest:
@@ -189,8 +188,8 @@ class ZenohBus:
         if key not in self._publishers:
             block = zenoh.CongestionControl.BLOCK
             self._publishers[key] = self.session.declare_publisher(key, congestion_control=block)
-        if latest and key not in self._served:
-            self._served.add(key)
+        if latest and key not in self._latest:
+            self._latest[key] = None  # nothing published yet: a get is answered with nothing
             self.serve(key, self._answer_latest)
 
     def _answer_latest(self, key: str, parameters: dict[str, str]) -> list[tuple[str, bytes]]:

@@ -39,6 +39,6 @@ def main(argv: list[str]) -> int:
         reason = str(exc).splitlines()[0].split(" at /")[0]
         raise InputError(f"cannot listen on {', '.join(listen)}: {reason}") from None
     with session:
-        print(f"lmid router: listening on {', '.join(args.listen or [DEFAULT_ENDPOINT])}", flush=True)
+        print(f"lmid router: listening on {', '.join(listen)}", flush=True)
         stop.wait(args.duration_s)
     return 0

@@ -51,7 +51,7 @@ def receive(endpoint: str, mode: str) -> None:
         bus = ZenohBus(session)
         for robot in robots():
             for kind in ("mu", "pi_tilde", "status"):
-                bus.publish(keys.estimate(keys.Robot(robot), kind), b"", latest=True)
+                bus.declare(keys.estimate(keys.Robot(robot), kind), latest=True)
             bus.token(keys.alive(robot, "estimator"))
             if mode == "expected":
                 bus.expect(keys.events(robot))
