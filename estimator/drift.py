@@ -112,6 +112,10 @@ class DriftDetector:
         self.open_chunks[state] = []
         return self._close_chunk(state, chunk, self.seen)
 
+    def observe_few(self, states: list[int], events: list[int]) -> list[Alarm]:
+        """A few events, as lists, one by one: the same as `observe_many`, without its sort."""
+        return [a for s, e in zip(states, events, strict=True) if (a := self.observe(s, e))]
+
     def observe_many(self, states: np.ndarray, events: np.ndarray) -> list[Alarm]:
         """Take events (int arrays) in order; the alarms they raise, in order.
 
@@ -119,7 +123,7 @@ class DriftDetector:
         and per chunk closed, not per event; within a state, visits keep their order."""
         states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
         if states.size <= SMALL_BATCH:  # a few events: one by one costs less than the sort
-            return [a for s, e in zip(states.tolist(), events.tolist(), strict=True) if (a := self.observe(s, e))]
+            return self.observe_few(states.tolist(), events.tolist())
         order = states.argsort(kind="stable")
         sorted_states = states[order]
         changes = ((sorted_states[1:] != sorted_states[:-1]).nonzero()[0] + 1).tolist()

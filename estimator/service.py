@@ -83,22 +83,24 @@ class RobotTrack:
 
     def count(self, columns: EventColumns, versions: list[int]) -> None:
         """Add counted events to the counts of their policy versions (`versions`: those in `columns`)
-        and to the stopping rules. A batch of a few events, a shard's usual one (one robot's events
-        of one tick), is added element by element: numpy's fixed cost per call is the larger."""
+        and to the stopping rules."""
         s, e, v = columns.state, columns.event, columns.policy
-        if len(s) <= SMALL_BATCH and len(versions) == 1:
-            counts = self._of_version(versions[0])
-            for state, event in zip(s.tolist(), e.tolist(), strict=True):
-                counts[state, event] += 1
-                self.total[state, event] += 1
-        else:
-            n, m = self.plant.n_states, self.plant.n_events
-            for version in versions:
-                pick = slice(None) if len(versions) == 1 else v == version
-                flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
-                self._of_version(version)[...] += flat
-                self.total += flat
+        n, m = self.plant.n_states, self.plant.n_events
+        for version in versions:
+            pick = slice(None) if len(versions) == 1 else v == version
+            flat = np.bincount(s[pick] * m + e[pick], minlength=n * m).reshape(n, m)
+            self._of_version(version)[...] += flat
+            self.total += flat
         self.monitor.observe(s, e)
+
+    def count_few(self, states: list[int], events: list[int], version: int) -> None:
+        """The same for a few events of one policy version, as lists (a shard's usual batch: one robot's
+        events of one tick), element by element: numpy's fixed cost per call is the larger there."""
+        counts, total = self._of_version(version), self.total
+        for state, event in zip(states, events, strict=True):
+            counts[state, event] += 1
+            total[state, event] += 1
+        self.monitor.observe_few(states, events)
 
     def _of_version(self, version: int) -> np.ndarray:
         """The counts under policy `version`, created empty the first time."""
@@ -182,25 +184,30 @@ class EstimatorCore:
         if counted.size:
             v = counted.policy
             versions = [int(v[0])] if len(v) == 1 or (v == v[0]).all() else np.unique(v).tolist()  # mostly one
-            if self.plain.get(robot) and any(
-                self._censored_rows(robot, x) is not None or (x and x not in self.policies.get(robot, {}))
-                for x in versions
+            censoring: dict[int, np.ndarray] = {  # per version, per state: does the policy disable events there?
+                x: rows for x in versions if (rows := self._censored_rows(robot, x)) is not None
+            }
+            if self.plain.get(robot) and (
+                censoring or any(x and x not in self.policies.get(robot, {}) for x in versions)
             ):
                 del self.plain[robot]  # counts under a policy that disables events, or unknown: look again
-            track.count(counted, versions)
+            if counted.size <= SMALL_BATCH and len(versions) == 1 and not censoring and track.mode is None:
+                states, events = counted.state.tolist(), counted.event.tolist()  # the shard's usual batch
+                track.count_few(states, events, versions[0])
+                result.alarms += track.drift.observe_few(states, events)
+            else:
+                track.count(counted, versions)
+                self._follow(robot, counted, censoring, result)
             self.changed[robot] = None
-            self._follow(robot, counted, versions, result)
             result.accepted = counted.size
         result.behind = track.sequence.behind
 
-    def _follow(self, robot: str, counted: EventColumns, versions_seen: list[int], result: Ingested) -> None:
-        """Feed the drift detector and the tracking mode, in seq order, with each event's policy."""
+    def _follow(self, robot: str, counted: EventColumns, censoring: dict[int, np.ndarray], result: Ingested) -> None:
+        """Feed the drift detector and the tracking mode, in seq order, with each event's policy
+        (`censoring`: per version seen that disables events, the states where it does)."""
         track = self.robots[robot]
         known = self.policies.get(robot, {})
         states, events, versions = counted.state, counted.event, counted.policy
-        censoring: dict[int, np.ndarray] = {  # per version seen, per state: does the policy disable events there?
-            v: rows for v in versions_seen if (rows := self._censored_rows(robot, v)) is not None
-        }
         if censoring:  # a censored state's mix may move: that is no drift
             censored = np.zeros(states.size, dtype=bool)
             for v, rows in censoring.items():

@@ -118,22 +118,22 @@ class StoppingMonitor:
         self.imbalance = np.zeros(plant.n_states, dtype=np.int64)  # departures − arrivals
         self.n_events = 0
         self.pf_met_at = 0
-        self._delta: list[list[int]] | None = None  # δ and the row bounds as lists, for `_observe_few`
+        self._delta: list[list[int]] | None = None  # δ and the row bounds as lists, for `observe_few`
         self._rows: list[int] = []
-        self._norm: int | None = None  # ‖imbalance‖₁ while rule 2 waits, kept by `_observe_few`
+        self._norm: int | None = None  # ‖imbalance‖₁ while rule 2 waits, kept by `observe_few`
 
     def observe(self, states: np.ndarray, events: np.ndarray) -> None:
         """Take a batch of events (already validated by the estimator)."""
         states = np.asarray(states, dtype=np.int64)
         if len(states) <= SMALL_BATCH:
-            self._observe_few(states.tolist(), np.asarray(events, dtype=np.int64).tolist())
+            self.observe_few(states.tolist(), np.asarray(events, dtype=np.int64).tolist())
             return
         targets = self.plant.delta[states, np.asarray(events, dtype=np.int64)]
         self._gaussian(states)
         self._perron_frobenius(states, targets)
         self.n_events += len(states)
 
-    def _observe_few(self, states: list[int], events: list[int]) -> None:
+    def observe_few(self, states: list[int], events: list[int]) -> None:
         """The same as `observe`, event by event in Python, for a batch of a few events (a shard's
         usual one: one robot's events of one tick), where numpy's fixed costs per call dominate. A
         state meets a bound at the visit that brings its count to it: visits grow by one."""

@@ -382,32 +382,28 @@ static PyObject *columns(PyObject *Py_UNUSED(module), PyObject *args) {
         if (count < 0) Py_RETURN_NONE;
         total += count;
     }
-    PyObject *buffers[4] = {NULL, NULL, NULL, NULL};
+    /* one buffer, the four columns one after the other: one bytes object, one numpy view over it */
+    PyObject *buffer = PyBytes_FromStringAndSize(NULL, 4 * total * (Py_ssize_t)sizeof(int64_t));
+    if (buffer == NULL) return NULL;
     int64_t *cols[4];
-    for (int c = 0; c < 4; c++) {
-        buffers[c] = PyBytes_FromStringAndSize(NULL, total * (Py_ssize_t)sizeof(int64_t));
-        if (buffers[c] == NULL) goto fail;
-        cols[c] = (int64_t *)PyBytes_AS_STRING(buffers[c]);
-    }
+    for (int c = 0; c < 4; c++) cols[c] = (int64_t *)PyBytes_AS_STRING(buffer) + c * total;
     Py_ssize_t row = 0;
     for (Py_ssize_t k = 0; k < n_payloads; k++) {
         PyObject *payload = PyList_GET_ITEM(payloads, k);
         if (fill(PyBytes_AS_STRING(payload), PyBytes_GET_SIZE(payload), table, &expect, cols, &row) < 0) {
-            for (int c = 0; c < 4; c++) Py_DECREF(buffers[c]);
+            Py_DECREF(buffer);
             Py_RETURN_NONE;
         }
     }
-    return Py_BuildValue("NNNN", buffers[0], buffers[1], buffers[2], buffers[3]);
-fail:
-    for (int c = 0; c < 4; c++) Py_XDECREF(buffers[c]);
-    return NULL;
+    return buffer;
 }
 
 static PyMethodDef METHODS[] = {
     {"table", table_new, METH_VARARGS, "table(states, events, delta, version) -> the plant's lookup table"},
     {"columns", columns, METH_VARARGS,
-     "columns(table, payloads, robot, max_payload_bytes, max_events_per_message) -> (seq, state, event, policy) "
-     "as int64 bytes, or None if any payload is not a plain valid event message of that robot"},
+     "columns(table, payloads, robot, max_payload_bytes, max_events_per_message) -> the seq, state, event and "
+     "policy columns one after the other as int64 bytes, or None if any payload is not a plain valid event "
+     "message of that robot"},
     {NULL, NULL, 0, NULL},
 };
 

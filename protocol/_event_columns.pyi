@@ -2,7 +2,7 @@
 
 from typing import Any
 
-def table(states: list[str], events: list[str], delta: bytes) -> Any: ...
+def table(states: list[str], events: list[str], delta: bytes, version: int) -> Any: ...
 def columns(
     table: Any, payloads: list[bytes], robot: str, max_payload_bytes: int, max_events_per_message: int
-) -> tuple[bytes, bytes, bytes, bytes] | None: ...
+) -> bytes | None: ...  # seq, state, event, policy: int64 columns one after the other

@@ -127,7 +127,8 @@ class EventDecoder:
         )
         if parsed is None:
             return None
-        return EventColumns(*(np.frombuffer(column, dtype=np.int64) for column in parsed))
+        seq, state, event, policy = np.frombuffer(parsed, dtype=np.int64).reshape(4, -1)
+        return EventColumns(seq, state, event, policy)
 
 
 def event_rows(plant: Plant, payload: bytes, robot: str) -> list[tuple[int, int, int, int]]:

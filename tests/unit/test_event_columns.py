@@ -62,7 +62,7 @@ class Compiled:
         parsed = _event_columns.columns(
             self.table, payloads, robot, messages.MAX_PAYLOAD_BYTES, messages.MAX_EVENTS_PER_MESSAGE
         )
-        return None if parsed is None else EventColumns(*(np.frombuffer(c, dtype=np.int64) for c in parsed))
+        return None if parsed is None else EventColumns(*np.frombuffer(parsed, dtype=np.int64).reshape(4, -1))
 
 
 def rows_of(columns: EventColumns) -> list[tuple[int, int, int, int]]:
