@@ -332,6 +332,7 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
             counted = Counted(session, robots)
             time.sleep(0.5)  # not a synchronisation: lets the subscription reach the router before events flow
             start = time.time() + 1.0
+            feeder_before, observer_before = cpu_s(feeder.process.pid), time.process_time()
             feeder.go(start)
             backlog: list[tuple[float, int]] = []
             deadline = start + (events / rate if rate else 0) + 120
@@ -344,10 +345,14 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
                 time.sleep(0.1)
             finished = time.time()
             report = feeder.done()
+            cpu = {
+                "feeder": cpu_s(feeder.process.pid) - feeder_before,
+                "observer": time.process_time() - observer_before,
+            }
             counted.subscriber.undeclare()
         reached = counted.reached(total)
         elapsed = (reached if reached is not None else finished) - start
-        return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog,
+        return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog, "cpu_s": cpu,
                 "latencies": counted.latencies(start, rate, skip_s) if rate else [], **report}  # fmt: skip
     finally:
         feeder.close()
@@ -432,12 +437,17 @@ def shard_rows() -> list[Row]:
     p50, p99 = _percentiles(result["latencies"])
     base_p50, base_p99 = _percentiles(baseline["latencies"])
     second = len(robots) * SHARD_RATE_HZ
+    used.update(result["cpu_s"])  # the load generator's and this observer's, over the same round
     per_event = {name: seconds / result["counted"] * 1e6 for name, seconds in used.items()}
+    cores = len(os.sched_getaffinity(0))
+    budget = cores / second * 1e6  # CPU µs the machine has per event at this rate
     busiest = sorted(threads.items(), key=lambda item: -item[1])[:4]
     split = ", ".join(f"{name} {seconds / result['counted'] * 1e6:.0f}" for name, seconds in busiest)
     note = (f"mean {early:.0f} in the first third, {late:.0f} in the last; {result['counted']} of {result['total']} "
             f"counted; generator at most {result['worst_lag_s'] * 1e3:.0f} ms behind its schedule; CPU per event: "
-            f"estimator {per_event['estimator']:.0f} µs ({split}), router {per_event['router']:.0f} µs")  # fmt: skip
+            f"estimator {per_event['estimator']:.0f} µs ({split}), router {per_event['router']:.0f} µs, load generator "
+            f"{per_event['feeder']:.0f} µs, this observer of every μ {per_event['observer']:.0f} µs; "
+            f"{cores} cores give {budget:.0f} µs per event at {second:.0f} ev/s")  # fmt: skip
     return [
         Row(
             f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",
