@@ -21,6 +21,7 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "fleet": distributed.fleet_rows,
     "tls-acl": shard.tls_acl_rows,
     "shard": shard.shard_rows,
+    "shard-floor": shard.floor_rows,
     "routing": routing.routing_rows,
     "tracking": tracking.tracking_rows,
     "swap-events": decisions.swap_rows,

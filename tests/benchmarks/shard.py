@@ -11,7 +11,12 @@
   counted, sampled every 0.1 s; the latency of an event runs from its scheduled send time to the first
   μ that counts it, so a generator that falls behind its schedule makes the figure worse, not better.
 
+- `shard-floor`: the same load through a relay in the shard's place, which estimates nothing and
+  answers each event with one μ-sized message: what the transport, the load generator and the
+  observer alone cost on this machine, the least any estimator shard could need.
+
     python -m tests.benchmarks.shard feed SETTINGS.json     (the load generator, run by the rows)
+    python -m tests.benchmarks.shard relay ENDPOINT         (the relay of `shard-floor`)
 """
 
 from __future__ import annotations
@@ -39,6 +44,7 @@ from agents.deploy import make_certs, render
 from agents.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
 from protocol import keys, messages
 from protocol.fleet import load_fleet
+from protocol.keys import Robot
 from protocol.plant_io import load_plant, plant_to_mapping
 from tests.benchmarks.distributed import _percentiles
 from tests.benchmarks.harness import Measured, Row
@@ -54,6 +60,7 @@ SHARD_ROBOTS = 1000
 SHARD_RATE_HZ = 10.0
 SHARD_SECONDS = 30.0
 WARM_UP_S = 3.0
+BURST_S = 0.001  # the load generator sleeps at most once a millisecond: a sleep per event cost it more than the put
 
 
 @dataclass(frozen=True)
@@ -80,9 +87,12 @@ class Setup:
 
 
 @contextmanager
-def deployment(robots: list[str], secure: bool, folder: Path, listed: bool = True) -> Iterator[Setup]:
+def deployment(
+    robots: list[str], secure: bool, folder: Path, listed: bool = True, relay: bool = False
+) -> Iterator[Setup]:
     """A router and one estimator shard for `robots`, plain or with the rendered TLS + ACL configs; with
-    `listed` false the shard takes every robot ('*'), as one subscription (see `shard_rows`)."""
+    `listed` false the shard takes every robot ('*'), as one subscription (see `shard_rows`); with
+    `relay` (plain TCP only) the shard is `relay`, which estimates nothing (see `floor_rows`)."""
     port = free_endpoint().rsplit(":", 1)[1]
     endpoint = f"tls/127.0.0.1:{port}" if secure else f"tcp/127.0.0.1:{port}"
     setup = Setup(endpoint)
@@ -103,6 +113,8 @@ def deployment(robots: list[str], secure: bool, folder: Path, listed: bool = Tru
     selection = ",".join(robots) if listed else "*"
     estimator = (*LMID, "estimator", "--robots", selection, "--state-dir", str(folder / "estimator"),
                  *setup.argv("estimator-bench"))  # fmt: skip
+    if relay:
+        estimator = (sys.executable, "-m", "tests.benchmarks.shard", "relay", setup.endpoint)
     children = Children(folder)
     try:
         for spec in (setup.router(), ProcessSpec("estimator", estimator)):
@@ -189,6 +201,40 @@ def feed(settings_path: Path) -> None:
             entity.undeclare()
 
 
+def relay(endpoint: str) -> None:
+    """The transport without the estimator: take every robot's events as a shard does (one wildcard
+    FIFO subscription, each admitted robot's key declared) and answer each payload with one μ-sized
+    message, on the robot's μ key, that says how many of its events came. A robot is admitted at its
+    first head, by one get of its log, as a shard's first replay."""
+    follow_parent()
+    shape = {"v": messages.SCHEMA_VERSION, "plant": PLANT.name, "states": list(PLANT.state_names),
+             "mu": [0.5] * PLANT.n_states, "mu_supervised": [0.5] * PLANT.n_states, "policy": 0}  # fmt: skip
+    with zenoh.open(client_config(ZenohSettings((endpoint,), connect_timeout_s=30))) as session:
+        feed = session.declare_subscriber(
+            keys.robot_pattern(None, "events", "**")[0], zenoh.handlers.FifoChannel(65_536)
+        )
+        counted: dict[str, int] = {}
+        publishers, declared = {}, []
+        while True:  # until the benchmark stops this process
+            sample = feed.recv()
+            key = str(sample.key_expr)
+            robot = keys.robot_of(key)
+            if key.endswith("/head"):
+                if robot not in counted:
+                    replies = session.get(keys.event_log(robot), consolidation=zenoh.ConsolidationMode.NONE)
+                    counted[robot] = sum(len(msgpack.unpackb(r.ok.payload.to_bytes())) for r in replies if r.ok)
+                    declared += [session.declare_keyexpr(keys.events(robot)), session.declare_keyexpr(key)]
+                    publishers[robot] = session.declare_publisher(keys.estimate(Robot(robot), "mu"))
+                else:
+                    continue
+            elif robot in counted:
+                counted[robot] += 1  # the load generator sends one event per payload
+            else:
+                continue
+            message = {**shape, "robot": robot, "n_events": counted[robot], "t": time.time()}
+            publishers[robot].put(msgpack.packb(message))
+
+
 def _answer(query: zenoh.Query, key: str, payload: bytes) -> None:
     """Reply, then finish the query at once: the asker's get completes now, not at its timeout."""
     query.reply(key, payload)
@@ -207,7 +253,9 @@ def send_time(start: float, rate: float, robots: int, index: int, seq: int) -> f
 
 
 def _send(publishers: dict, payloads: dict, sent: dict, start: float, rate: float) -> float:
-    """Put every robot's events on schedule (rate 0: as fast as possible); the worst lag behind it."""
+    """Put every robot's events on schedule (rate 0: as fast as possible), each at its time or up to
+    `BURST_S` after it (which counts against the latencies, measured from the schedule); the worst lag
+    behind it."""
     robots = list(publishers)
     if rate <= 0:
         time.sleep(max(0.0, start - time.time()))
@@ -223,8 +271,8 @@ def _send(publishers: dict, payloads: dict, sent: dict, start: float, rate: floa
     worst = 0.0
     for due, robot, k in order:
         now = time.time()
-        if now < due:
-            time.sleep(due - now)
+        if now < due:  # wake a little after it: what fell due meanwhile goes out in one burst, late, never early
+            time.sleep(due - now + BURST_S)
         else:
             worst = max(worst, now - due)
         publishers[robot].put(payloads[robot][k])
@@ -410,6 +458,15 @@ def tls_acl_rows() -> list[Row]:
 
 
 def shard_rows() -> list[Row]:
+    return _shard_rows(relay=False)
+
+
+def floor_rows() -> list[Row]:
+    """`shard_rows` with the relay in the estimator's place: the transport's cost alone."""
+    return _shard_rows(relay=True)
+
+
+def _shard_rows(relay: bool) -> list[Row]:
     """One shard subscribed to every robot ('*', one subscription), over plain TCP: an estimator given an
     explicit list subscribes once per robot, and `agents.bus` gives every such subscription a waiter
     thread of its own (3079 threads for 1010 robots, which stalled this 2-core VM: see docs/deploy.md).
@@ -419,14 +476,18 @@ def shard_rows() -> list[Row]:
     robots = [f"b{k}" for k in range(1, int(os.environ.get("LMID_SHARD_ROBOTS", SHARD_ROBOTS)) + 1)]
     few = [f"c{k}" for k in range(1, 11)]
     events = int(SHARD_SECONDS * SHARD_RATE_HZ)
-    with TemporaryDirectory() as folder, deployment(robots + few, False, Path(folder), listed=False) as setup:
+    shard = "relay (no estimation)" if relay else "shard"
+    with (
+        TemporaryDirectory() as folder,
+        deployment(robots + few, False, Path(folder), listed=False, relay=relay) as setup,
+    ):
         baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
         before = {name: cpu_s(pid) for name, pid in setup.pids.items()}
         threads_before = thread_cpu_s(setup.pids["estimator"])
         try:
             result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S)
         except NotAdmitted as exc:
-            return [Row(f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s", Measured(None, "", str(exc)),
+            return [Row(f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s", Measured(None, "", str(exc)),
                         "one second of events", Measured(len(robots) * SHARD_RATE_HZ, " ev"), "no growing backlog",
                         False)]  # fmt: skip
         used = {name: cpu_s(pid) - before[name] for name, pid in setup.pids.items()}
@@ -445,12 +506,12 @@ def shard_rows() -> list[Row]:
     split = ", ".join(f"{name} {seconds / result['counted'] * 1e6:.0f}" for name, seconds in busiest)
     note = (f"mean {early:.0f} in the first third, {late:.0f} in the last; {result['counted']} of {result['total']} "
             f"counted; generator at most {result['worst_lag_s'] * 1e3:.0f} ms behind its schedule; CPU per event: "
-            f"estimator {per_event['estimator']:.0f} µs ({split}), router {per_event['router']:.0f} µs, load generator "
+            f"{shard} {per_event['estimator']:.0f} µs ({split}), router {per_event['router']:.0f} µs, load generator "
             f"{per_event['feeder']:.0f} µs, this observer of every μ {per_event['observer']:.0f} µs; "
             f"{cores} cores give {budget:.0f} µs per event at {second:.0f} ev/s")  # fmt: skip
     return [
         Row(
-            f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",
+            f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",
             Measured(float(max(backlog)), " ev", note),
             "one second of events",
             Measured(second, " ev"),
@@ -460,9 +521,9 @@ def shard_rows() -> list[Row]:
             late <= max(early, second * 0.1) * 1.5 and late <= second and result["counted"] == result["total"],
         ),
         Row(
-            f"one shard, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: event → μ p99",
+            f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: event → μ p99",
             Measured(p99, "s", f"p50 {p50 * 1e3:.1f} ms, {len(result['latencies'])} events"),
-            "the same shard, 10 robots fed",
+            f"the same {shard}, 10 robots fed",
             Measured(base_p99, "s", f"p50 {base_p50 * 1e3:.1f} ms"),
             "p99 ≤ 50 ms",
             p99 <= 0.050,
@@ -471,4 +532,7 @@ def shard_rows() -> list[Row]:
 
 
 if __name__ == "__main__":
-    {"feed": feed}[sys.argv[1]](Path(sys.argv[2]))
+    if sys.argv[1] == "relay":
+        relay(sys.argv[2])
+    else:
+        feed(Path(sys.argv[2]))
