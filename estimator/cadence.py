@@ -12,8 +12,9 @@ it cannot follow every μ. `RestCadence` decides whose rest goes out:
   (`spent`, its CPU seconds), and rests wait while that budget is overdrawn, so the CPU the rests
   take is bounded however many robots the shard holds and however costly its plant makes a rest
   (a status takes about 4 ms for the Pioneer on a loaded machine: 50 a second would be a fifth of
-  a core); and no more at once than the credit pays for at their recent cost, since a tick's
-  rests hold back the next tick's μ;
+  a core); and no more at once than the credit pays for at their recent cost, at most 10 ms
+  however long the shard was quiet, since a tick's rests hold back the next tick's μ (the
+  event → μ target is 50 ms);
 - robots wait in the order their rest went stale, so every one gets its turn (round robin).
 Nothing is lost by waiting: a rest, when it goes out, carries the counts of the robot's latest μ.
 """
@@ -24,7 +25,7 @@ REST_INTERVAL_S = 0.1  # the status's old interval: a small shard publishes as o
 REST_PER_S = 50.0
 REST_BURST = 20
 REST_SHARE = 0.1  # of the time, at most, spent on rests
-REST_CREDIT_S = 0.1  # the most CPU time rests may spend in one burst
+REST_CREDIT_S = 0.01  # the most CPU time rests may spend in one burst: a burst holds back the μ behind it
 REST_POLL_S = 0.05  # how soon to look again while rests wait for their turn
 
 

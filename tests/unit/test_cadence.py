@@ -58,6 +58,21 @@ def test_costly_rests_take_at_most_their_share_of_the_time_over_the_whole_run():
         assert sent <= 50 * 60 + 20
 
 
+def test_after_a_quiet_spell_the_rests_saved_up_hold_back_the_next_mu_by_a_burst_of_credit_at_most():
+    """However long the shard was quiet, the credit it saved up pays for one short burst (10 ms, a fifth
+    of the 50 ms event → μ target, or one rest), not for a burst of every robot waiting."""
+    for cost_s in (0.0005, 0.004, 0.03):
+        cadence = RestCadence(interval_s=0.1, per_s=50.0, burst=20, share=0.1)
+        cadence.stale("r0")
+        cadence.spent(cost_s * len(cadence.due(0.0)))  # the cost of a rest is known from now on
+        for k in range(1000):
+            cadence.stale(f"r{k}")
+        for quiet_s in (1.0, 10.0, 600.0):
+            out = cadence.due(quiet_s)
+            cadence.spent(cost_s * len(out))
+            assert out and len(out) * cost_s <= max(0.010, cost_s) + 1e-12
+
+
 def test_cheap_rests_keep_a_small_shards_interval():
     cadence = RestCadence(interval_s=0.1, per_s=50.0, burst=20, share=0.1)
     sent, now = [], 0.0
