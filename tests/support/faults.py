@@ -58,6 +58,9 @@ class System:
         self.bus_context = None
         self.latest: dict[str, object] = {}
         self.arrived: dict[str, float] = {}  # when each key's latest value came
+        self.mu_keys = {keys.estimate(r, "mu"): r for r in self.ids}
+        # per robot, (published at, counted + missing) of the μ estimates since the head it was last compared with
+        self.accounted: dict[str, list[tuple[float, int]]] = {r: [] for r in self.ids}
         self.unreceipted_at_kill = 0  # the outboxes' unreceipted reports at the last kill -9
 
     # -- processes -------------------------------------------------------------------------------
@@ -104,10 +107,15 @@ class System:
     def pump(self) -> None:
         while (sample := self.bus.poll(0)) is not None:
             try:
-                self.latest[sample.key] = inbound.read(sample.key, sample.payload)
+                value = inbound.read(sample.key, sample.payload)
             except Rejected:
                 continue
-            self.arrived[sample.key] = time.monotonic()
+            now = time.monotonic()
+            self.latest[sample.key] = value
+            self.arrived[sample.key] = now
+            robot = self.mu_keys.get(sample.key)
+            if robot is not None:
+                self.accounted[robot].append((value.t, value.n_events + self.missing_of(robot)))
 
     def heads(self) -> dict[str, int]:
         self.pump()
@@ -115,18 +123,26 @@ class System:
 
     def counted(self) -> dict[str, int]:
         self.pump()
-        return {r: getattr(self.latest.get(keys.estimate(r, "mu")), "n_events", 0) for r in self.ids}
+        return {r: self.counted_of(r) for r in self.ids}
+
+    def counted_of(self, robot: str) -> int:
+        """The events the estimator's latest μ estimate counted for `robot` (no pump)."""
+        return getattr(self.latest.get(keys.estimate(robot, "mu")), "n_events", 0)
 
     def missing(self) -> dict[str, int]:
         self.pump()
-        status = {r: self.latest.get(keys.estimate(r, "status")) for r in self.ids}
-        return {r: (s.gaps.get("missing", 0) if s is not None else 0) for r, s in status.items()}
+        return {r: self.missing_of(r) for r in self.ids}
+
+    def missing_of(self, robot: str) -> int:
+        """The seqs the estimator's latest status declares missing for `robot` (no pump)."""
+        status = self.latest.get(keys.estimate(robot, "status"))
+        return status.gaps.get("missing", 0) if status is not None else 0
 
     def in_step(self, since: float = 0.0, outboxes: bool = True) -> bool:
         """Every robot's outbox is drained (what is unacknowledged is only what is in flight), and its
-        counted events plus its known-missing seqs equal its generator's head; by heads and outbox
-        reports that came after `since`, so that none predates the fault."""
-        heads, counted, missing = self.heads(), self.counted(), self.missing()
+        counted events plus its known-missing seqs equal its generator's head (`accounted_for`); by
+        heads and outbox reports that came after `since`, so that none predates the fault."""
+        heads = self.heads()
         outboxes_now = {r: self.latest.get(keys.raw_outbox(r)) for r in self.ids}
         fresh = all(
             self.arrived.get(keys.event_head(r), 0.0) > since
@@ -135,13 +151,37 @@ class System:
         )
         slack = max(10, self.rate_hz / 10)  # reports in flight
         drained = not outboxes or all(o is not None and o.unacknowledged <= slack for o in outboxes_now.values())
-        return fresh and drained and all(heads[r] > 0 and counted[r] + missing[r] == heads[r] for r in self.ids)
+        return fresh and drained and all(heads[r] > 0 and self.accounted_for(r) for r in self.ids)
+
+    def accounted_for(self, robot: str) -> bool:
+        """Whether the estimator's counted events plus known-missing seqs equal the robot's latest head:
+        by its latest μ estimate, or by any μ published since the generator announced that head.
+
+        While the robots run the head (announced twice a second) stands still as the count moves
+        past it, so the latest count equals it only in the few milliseconds after each head, which a
+        look now and then seldom meets (at 2000 events/s, almost never). The μ estimates since the
+        head were each the latest for a moment: this is the same equality, looked at on every one.
+        Published after the head, a count cannot equal it by running ahead of the generator."""
+        head = self.latest.get(keys.event_head(robot))
+        if head is None:
+            return False
+        self.accounted[robot] = [(t, n) for t, n in self.accounted[robot] if t >= head.t]
+        latest = self.counted_of(robot) + self.missing_of(robot)
+        return latest == head.seq or any(n == head.seq for _, n in self.accounted[robot])
 
     def wait_in_step(self, timeout_s: float, what: str, outboxes: bool = True) -> float:
         """Wait until the system is back in step; the seconds it took, from now (the fault's end).
-        `outboxes=False` once the robots are stopped: they say nothing any more."""
+        `outboxes=False` once the robots are stopped: they say nothing any more. What came before
+        now is taken in first, so that no head or outbox report queued during the fault counts as
+        after it."""
+        self.pump()
         started = time.monotonic()
-        wait_until(lambda: self.in_step(started, outboxes), timeout_s, what)
+
+        def explain() -> str:
+            outbox = {r: getattr(self.latest.get(keys.raw_outbox(r)), "unacknowledged", None) for r in self.ids}
+            return f"heads {self.heads()}, counted {self.counted()}, missing {self.missing()}, unacknowledged {outbox}"
+
+        wait_until(lambda: self.in_step(started, outboxes), timeout_s, what, explain=explain)
         return time.monotonic() - started
 
     def wait_events(self, n: int, timeout_s: float) -> None:
