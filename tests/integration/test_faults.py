@@ -22,12 +22,15 @@ def folder(tmp_path):
 
 
 @pytest.mark.timeout(600)
-def test_a_late_start_ten_chunks_behind_then_kill9_then_a_flipped_checkpoint(folder):
+def test_a_late_start_ten_chunks_behind_then_a_flipped_checkpoint_then_kill9(folder):
+    """The flipped checkpoint comes right after the late start: the recount then pages through a log
+    already past 10 chunks, but not through the events a kill -9 first would have let the robot add
+    at 2000 a second (the recount's time grows with the log; a restart from a checkpoint's does not)."""
     with System(folder, robots=1, rate_hz=2000.0) as system:
         faults.late_start(system, 20_000)
-        faults.kill9(system, "estimator", system.start_estimator)
         faults.flipped_checkpoint(system)
         assert "recounting from the event logs" in system.agents.log("estimator")
+        faults.kill9(system, "estimator", system.start_estimator)
         executed = system.stop_robot()
         system.wait_in_step(120, "the last events to be counted", outboxes=False)
         lost = system.lost(executed)
