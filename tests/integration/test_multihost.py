@@ -41,12 +41,8 @@ ROOT = Path(__file__).resolve().parents[2]
 PLANT = load_plant("pioneer-2at")
 INTO_Q16 = {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}
 RATE_HZ = 200
+SWAP_STEP = 9000  # r4's own q16 step: after the cut begins, so its swap can only follow the heal
 CUT_S = 30.0
-CUT_EVENTS = int(CUT_S * RATE_HZ)  # what each robot logs during the cut
-# r4's own q16 step: after the cut begins, so its swap can only follow the heal; the cut begins once r4
-# is at most CUT_EVENTS short of it (1000 events in, a few seconds after it starts: no assertion is about
-# the events before the cut, and the deployment costs both cores while they come)
-SWAP_STEP = 1000 + CUT_EVENTS
 pytestmark = pytest.mark.timeout(400)
 
 
@@ -279,11 +275,9 @@ def swapped(state: dict, robot: str, after: float = 0.0) -> bool:
 class TestTwoHosts:
     def test_a_30s_partition_loses_no_event_and_swaps_resume(self, loop, hosts):
         # the first test of the class, so that load before it cannot run r4 to its step: cut once r4 is
-        # at most CUT_EVENTS (the cut's length) short of its step, so the step falls before the heal
+        # at most 6000 events (30 s, the cut's length) short of its step, so the step falls before the heal
         head = wait_until(
-            lambda: loop.state()["head"].get("r4", [0])[0] >= SWAP_STEP - CUT_EVENTS and log_seq(loop.log("r4")),
-            180,
-            "r4",
+            lambda: loop.state()["head"].get("r4", [0])[0] >= SWAP_STEP - 6000 and log_seq(loop.log("r4")), 180, "r4"
         )
         if head >= SWAP_STEP - 500:
             pytest.fail(f"r4 is at event {head} before the cut: too close to its scenario step at {SWAP_STEP}")
