@@ -20,6 +20,7 @@ import json
 import sys
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -99,40 +100,46 @@ def _tag(payload: bytes) -> str | None:
 
 
 def attack(plan_path: Path) -> None:
-    """Each attempt: {"name", "config", "puts": [[key, payload-map], ...], "repeat", "subscribe": key?}."""
+    """Each attempt: {"name", "config", "puts": [[key, payload-map], ...], "repeat", "subscribe": key?}.
+
+    The attempts run at once, each on a thread with a session of its own: none depends on another
+    (what one puts carries its tag, and the subscriber of another leaves rogue payloads out), and one
+    after the other their connect timeouts, puts and listening took most of the test's time."""
     plan = json.loads(plan_path.read_text())
-    results = []
-    for attempt in plan["attempts"]:
-        config = client_config(ZenohSettings(config_file=Path(attempt["config"]), connect_timeout_s=1))
-        result: dict[str, Any] = {"name": attempt["name"]}
-        try:
-            session = zenoh.open(config)
-        except zenoh.ZError as exc:
-            result.update(connected=False, error=str(exc).splitlines()[0][:200])
-            results.append(result)
-            continue
-        with session:
-            heard: list[str] = []
-            subscriber = None
-            if attempt.get("subscribe"):
-
-                def on_heard(sample: zenoh.Sample, h: list[str] = heard) -> None:
-                    if b"rogue" not in sample.payload.to_bytes():  # its own puts come back from its session
-                        h.append(str(sample.key_expr))
-
-                subscriber = session.declare_subscriber(attempt["subscribe"], on_heard)
-            sent = 0
-            for _ in range(attempt.get("repeat", 1)):
-                for key, fields in attempt["puts"]:
-                    session.put(key, msgpack.packb({**fields, "rogue": attempt["tag"]}, use_bin_type=True))
-                    sent += 1
-                time.sleep(0.05)  # spreads the puts over a second or so: not a synchronisation
-            if subscriber is not None:
-                time.sleep(attempt.get("listen_s", 0.0))  # how long the rogue listens for what it may not read
-                subscriber.undeclare()
-            result.update(connected=True, sent=sent, heard=len(heard), ended_at=time.time())
-        results.append(result)
+    with ThreadPoolExecutor(len(plan["attempts"])) as pool:
+        results = list(pool.map(_attempt, plan["attempts"]))
     print(json.dumps(results), flush=True)
+
+
+def _attempt(attempt: dict[str, Any]) -> dict[str, Any]:
+    config = client_config(ZenohSettings(config_file=Path(attempt["config"]), connect_timeout_s=1))
+    result: dict[str, Any] = {"name": attempt["name"]}
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        result.update(connected=False, error=str(exc).splitlines()[0][:200])
+        return result
+    with session:
+        heard: list[str] = []
+        subscriber = None
+        if attempt.get("subscribe"):
+
+            def on_heard(sample: zenoh.Sample, h: list[str] = heard) -> None:
+                if b"rogue" not in sample.payload.to_bytes():  # its own puts come back from its session
+                    h.append(str(sample.key_expr))
+
+            subscriber = session.declare_subscriber(attempt["subscribe"], on_heard)
+        sent = 0
+        for _ in range(attempt.get("repeat", 1)):
+            for key, fields in attempt["puts"]:
+                session.put(key, msgpack.packb({**fields, "rogue": attempt["tag"]}, use_bin_type=True))
+                sent += 1
+            time.sleep(0.05)  # spreads the puts over a second or so: not a synchronisation
+        if subscriber is not None:
+            time.sleep(attempt.get("listen_s", 0.0))  # how long the rogue listens for what it may not read
+            subscriber.undeclare()
+        result.update(connected=True, sent=sent, heard=len(heard), ended_at=time.time())
+    return result
 
 
 if __name__ == "__main__":
