@@ -30,8 +30,9 @@ of the next event (for log scores and particle weights), and credible intervals.
   fixed forgetting rate on a ramp. With the switching discount the weights never degenerate, so
   there is nothing to resample, and the exact filter over the set beats a sampled one.
 
-`update` takes events in order (the particle smoother steps every row at once, its t-th visit in
-the batch at step t, since its rows are independent). `concentration` summarises each row as one
+`update` takes events in order, each with the row of events its policy allowed (the forgetting
+mode and the particle smoother step every row at once, its t-th visit in the batch at step t,
+since their rows are independent: the same numbers as one event at a time, to the last bit). `concentration` summarises each row as one
 Dirichlet for `estimator.uncertainty`: the effective number of visits behind the point estimate
 plus the prior's ½ per event. A weighted average Σ_t a_t y_t of independent draws has the sampling
 variance of an unweighted one of (Σ a_t)² / Σ a_t² draws (Kish's effective sample size), which for
@@ -99,9 +100,12 @@ class Mode(ABC):
     def alphas(self) -> tuple[np.ndarray, np.ndarray]:
         """The posterior as (weights k×n, α k×n×m), a mixture of Dirichlets per row."""
 
-    def update(self, states: np.ndarray, events: np.ndarray) -> None:
-        for s, e in zip(np.asarray(states).tolist(), np.asarray(events).tolist(), strict=True):
-            self.observe(s, e)
+    def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
+        """Take events in order; `enabled`, if given, holds each event's row of the events its policy
+        allowed (all True where nothing was disabled). The same as `observe` one by one."""
+        lines = [None] * len(states) if enabled is None else list(enabled)
+        for s, e, line in zip(np.asarray(states).tolist(), np.asarray(events).tolist(), lines, strict=True):
+            self.observe(s, e, line)
 
     def pi_tilde(self) -> np.ndarray:
         return self.p_hat() * (1.0 - self.plant.theta)[:, None]
@@ -143,8 +147,8 @@ class Cumulative(Mode):
         visits = self.counts[state].sum()
         return self.counts[state] / visits if visits else self.predictive(state)
 
-    def update(self, states: np.ndarray, events: np.ndarray) -> None:
-        n, m = self.plant.delta.shape
+    def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
+        n, m = self.plant.delta.shape  # a count is a count, whatever the policy allowed
         self.counts += np.bincount(np.asarray(states) * m + np.asarray(events), minlength=n * m).reshape(n, m)
 
     def p_hat(self) -> np.ndarray:
@@ -177,9 +181,10 @@ class Forgetting(Mode):
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
         self._step(state, event, enabled)
 
-    def update(self, states: np.ndarray, events: np.ndarray) -> None:
-        for rows, evs in steps(states, events):
-            self._step(rows, evs, None)
+    def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
+        states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+        for pick in steps(states):
+            self._step(states[pick], events[pick], None if enabled is None else enabled[pick])
 
     def _step(self, rows: int | np.ndarray, events: int | np.ndarray, enabled: np.ndarray | None) -> None:
         """One visit to each of `rows` (distinct states), or to the one state `rows`."""
@@ -280,9 +285,10 @@ class ParticleSmoother(Mode):
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
         self._step(np.array([state]), np.array([event]), None if enabled is None else enabled[None])
 
-    def update(self, states: np.ndarray, events: np.ndarray) -> None:
-        for rows, evs in steps(states, events):
-            self._step(rows, evs, None)
+    def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
+        states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+        for pick in steps(states):
+            self._step(states[pick], events[pick], None if enabled is None else enabled[pick])
 
     def _step(self, rows: np.ndarray, events: np.ndarray, enabled: np.ndarray | None) -> None:
         """One visit to each of `rows` (distinct states, so every row's update is independent)."""
@@ -375,10 +381,11 @@ class ParticleSmoother(Mode):
         return np.divide(1.0, share, out=np.zeros(len(prior)), where=within > 0) + prior
 
 
-def steps(states: np.ndarray, events: np.ndarray) -> Iterator[tuple[np.ndarray, np.ndarray]]:
-    """A batch of visits as steps of distinct states: step t holds every state's t-th visit in the batch
-    (with its event), so rows that are independent can be updated together, each in its own order."""
-    states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+def steps(states: np.ndarray) -> Iterator[np.ndarray]:
+    """A batch of visits as steps of distinct states, by position in the batch: step t holds every
+    state's t-th visit in the batch, so rows that are independent can be updated together, each in
+    its own order."""
+    states = np.asarray(states, dtype=np.int64)
     order = np.argsort(states, kind="stable")
     ordered = states[order]
     starts = np.searchsorted(ordered, ordered, side="left")
@@ -387,8 +394,7 @@ def steps(states: np.ndarray, events: np.ndarray) -> Iterator[tuple[np.ndarray, 
     by_rank = np.argsort(rank, kind="stable")
     bounds = np.searchsorted(rank[by_rank], np.arange(rank.max(initial=-1) + 2))
     for t in range(len(bounds) - 1):
-        pick = by_rank[bounds[t] : bounds[t + 1]]
-        yield states[pick], events[pick]
+        yield by_rank[bounds[t] : bounds[t + 1]]
 
 
 def forget_and_add(

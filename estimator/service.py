@@ -217,8 +217,13 @@ class EstimatorCore:
             alarms = track.drift.observe_many(states, events)
         result.alarms += alarms
         if track.mode is not None:
-            for s, e, v in zip(states.tolist(), events.tolist(), versions.tolist(), strict=True):
-                track.mode.observe(s, e, ~known[v][s] if v in censoring and censoring[v][s] else None)
+            enabled = None
+            if censoring:  # each censored event with the row its policy allowed; the rest allowed everything
+                enabled = np.ones((states.size, self.plant.n_events), dtype=bool)
+                for v, rows in censoring.items():
+                    pick = np.flatnonzero((versions == v) & rows[states])
+                    enabled[pick] = ~known[v][states[pick]]
+            track.mode.update(states, events, enabled)
 
     def _censored_rows(self, robot: str, version: int) -> np.ndarray | None:
         """Per state, whether policy `version` of `robot` disables events there; None if it disables

@@ -82,6 +82,32 @@ def test_pf_restarts_a_row_on_a_step_and_follows_it(pioneer):
     assert pf.p_hat()[q9, a] == pytest.approx(0.9, abs=0.04)
 
 
+@pytest.mark.parametrize("name", MODES)
+def test_a_batch_under_changing_policies_is_its_events_one_by_one_to_the_last_bit(pioneer, name):
+    """`update` steps the rows together: with some events censored (each its own enabled row, policies
+    changing in the batch), others not, and a drift restart inside it, every number is what `observe`
+    gives one event at a time."""
+    q9, a, o = pioneer.state_index["q9"], pioneer.event_index["A"], pioneer.event_index["o"]
+    states, evs = events(pioneer, 6000, 21)
+    states[-1500:], evs[-1500:] = q9, np.where(np.random.default_rng(22).random(1500) < 0.95, a, o)  # a step at q9
+    rng = np.random.default_rng(23)
+    enabled = np.ones((states.size, pioneer.n_events), dtype=bool)
+    censored = rng.random(states.size) < 0.3
+    enabled[censored] = rng.random((int(censored.sum()), pioneer.n_events)) > 0.4
+    enabled[np.arange(states.size), evs] = True  # an event seen was allowed
+    batched, single = make_mode(name, pioneer), make_mode(name, pioneer)
+    for chunk in np.array_split(np.arange(states.size), 7):
+        batched.update(states[chunk], evs[chunk], enabled[chunk])
+    for s, e, line in zip(states.tolist(), evs.tolist(), enabled, strict=True):
+        single.observe(s, e, line)
+    if name == "pf":
+        assert batched.restarts == single.restarts >= 1
+    np.testing.assert_array_equal(batched.p_hat(), single.p_hat())
+    np.testing.assert_array_equal(batched.concentration(), single.concentration())
+    for got, want in zip(batched.alphas(), single.alphas(), strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_pf_keeps_up_with_the_q16_ramp(pioneer, seed):
     q16 = pioneer.state_index["q16"]
