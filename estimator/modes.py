@@ -30,17 +30,17 @@ of the next event (for log scores and particle weights), and credible intervals.
   fixed forgetting rate on a ramp. With the switching discount the weights never degenerate, so
   there is nothing to resample, and the exact filter over the set beats a sampled one.
 
-`update` takes events in order, each with the row of events its policy allowed (the forgetting
-mode and the particle smoother step every row at once, its t-th visit in the batch at step t,
-since their rows are independent: the same numbers as one event at a time, to the last bit). `concentration` summarises each row as one
-Dirichlet for `estimator.uncertainty`: the effective number of visits behind the point estimate
-plus the prior's ½ per event. A weighted average Σ_t a_t y_t of independent draws has the sampling
-variance of an unweighted one of (Σ a_t)² / Σ a_t² draws (Kish's effective sample size), which for
-the forgetting mode is (1 + λ)/(1 − λ) visits at steady state, about twice the Dirichlet's Σα of
-1/(1 − λ): the posterior's own spread made its 90 % intervals cover 98 %. The particle smoother's
-estimate is a weighted mixture of such averages; its variance is Σ_kl w_k w_l Σ_t a_kt a_lt, kept
-by recursions per pair of particles (a trend particle counted as the discounted average it
-reads on a still row).
+`update` takes events in order, each with the row of events its policy allowed (the forgetting mode
+and the particle smoother step every row at once, its t-th visit in the batch at step t, since their
+rows are independent: the same numbers as one event at a time, to the last bit). `concentration`
+summarises each row as one Dirichlet for `estimator.uncertainty`: the effective number of visits
+behind the point estimate plus the prior's ½ per event. A weighted average Σ_t a_t y_t of
+independent draws has the sampling variance of an unweighted one of (Σ a_t)² / Σ a_t² draws (Kish's
+effective sample size), which for the forgetting mode is (1 + λ)/(1 − λ) visits at steady state,
+about twice the Dirichlet's Σα of 1/(1 − λ): the posterior's own spread made its 90 % intervals
+cover 98 %. The particle smoother's estimate is a weighted mixture of such averages; its variance is
+Σ_kl w_k w_l Σ_t a_kt a_lt, kept by recursions per pair of particles (a trend particle counted as
+the discounted average it reads on a still row).
 
 Under supervision an observation only says which enabled event happened. `observe(..., enabled=row)`
 then updates the enabled events' proportions and leaves the rest as it was: the split between
