@@ -33,7 +33,9 @@ from protocol import messages
 
 def probe(config: Path) -> None:
     lock = threading.Lock()
-    state: dict[str, Any] = {"mu": {}, "pi_tilde": {}, "gaps": {}, "head": {}, "active": {}, "fleet": {}, "rogue": {}}
+    state: dict[str, Any] = {
+        "mu": {}, "pi_tilde": {}, "gaps": {}, "head": {}, "active": {}, "policy": {}, "fleet": {}, "rogue": {}
+    }  # fmt: skip
     history: dict[str, list[tuple[float, int]]] = {}  # per robot: (when received, n_events) of each new mu
     heads: dict[str, list[float]] = {}  # per robot: when each head was received
 
@@ -56,13 +58,17 @@ def probe(config: Path) -> None:
                 state["mu"][parts[1]] = n
             elif parts[2:] == ["estimate", "pi_tilde"]:
                 m = messages.decode("pi_tilde", payload)
-                state["pi_tilde"][parts[1]] = {"n_events": m["n_events"], "counts": m["counts"]}
+                heard = state["pi_tilde"].get(parts[1], {}).get("heard", 0) + 1
+                state["pi_tilde"][parts[1]] = {"n_events": m["n_events"], "counts": m["counts"], "heard": heard}
             elif parts[2:] == ["estimate", "status"]:
                 state["gaps"][parts[1]] = messages.decode("status", payload)["gaps"]["missing"]
             elif parts[2:] == ["events", "head"]:
                 m = messages.decode("head", payload)
                 state["head"][parts[1]] = [m["seq"], m["t"]]
                 heads.setdefault(parts[1], []).append(time.time())
+            elif parts[2:] == ["policy"] and b"rogue" not in payload:
+                m = messages.decode("policy", payload)
+                state["policy"][parts[1]] = [m["version"], sorted(map(tuple, m["disabled"])), time.time()]
             elif parts[2:] == ["policy", "active"]:
                 m = messages.decode("policy_active", payload)
                 state["active"][parts[1]] = [m["version"], sorted(map(tuple, m["disabled"])), time.time()]

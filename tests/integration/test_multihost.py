@@ -320,7 +320,14 @@ class TestTwoHosts:
             seen.update(loop.state())
             return all(swapped(seen, r) for r in robots) and dict(seen)
 
-        state = wait_until(all_swapped, 120, "the swaps", explain=lambda: f"policies acknowledged: {seen['active']}")
+        def explain() -> str:
+            heard = {r: (seen["mu"].get(r), p.get("n_events"), p.get("heard")) for r, p in seen["pi_tilde"].items()}
+            return (
+                f"policies acknowledged: {seen['active']}; published: {seen['policy']}; "
+                f"(μ events, Π̃ events, Π̃ messages heard) per robot: {heard}"
+            )
+
+        state = wait_until(all_swapped, 120, "the swaps", explain=explain)
         assert all(state["mu"].get(r, 0) >= 2000 for r in robots)
         assert state["fleet"]["pioneer-2at"]["n_events"] > 0
         print(f"\nswap: policy {[state['active'][r][0] for r in robots]} acknowledged by r1-r4")
