@@ -95,7 +95,7 @@ def grab_watcher(mission: Mission, grabs: list[tuple[str, float, float]]) -> Pol
 
 
 def _run_with_progress(mission: Mission, duration_s: float, policy_for: PolicyFor) -> MissionRecord:
-    from agents.cli import LazyProgress
+    from agents.commands import LazyProgress
 
     chunks = max(1, round(duration_s / CHUNK_S))
     with LazyProgress(chunks, "simulating") as progress:

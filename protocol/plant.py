@@ -16,8 +16,6 @@ from dataclasses import dataclass
 from functools import cached_property
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import breadth_first_order
 
 from protocol.errors import PlantError, PlantWarning
 
@@ -168,14 +166,16 @@ class Plant:
         return self.pi_nominal
 
     def reachable(self) -> np.ndarray:
-        """Boolean mask of the states reachable from the initial state."""
-        rows, cols = np.nonzero(self.defined)
-        graph = sp.csr_matrix(
-            (np.ones(len(rows)), (rows, self.delta[rows, cols])), shape=(self.n_states, self.n_states)
-        )
-        order = breadth_first_order(graph, self.initial, directed=True, return_predecessors=False)
+        """Boolean mask of the states reachable from the initial state: a breadth-first search, one
+        numpy step per level (every agent checks its plant at start, and scipy's graph search would
+        cost each of them its import)."""
         mask = np.zeros(self.n_states, dtype=bool)
-        mask[order] = True
+        mask[self.initial] = True
+        frontier = np.array([self.initial])
+        while frontier.size:
+            ahead = self.delta[frontier][self.defined[frontier]]
+            frontier = np.unique(ahead[~mask[ahead]])
+            mask[frontier] = True
         return mask
 
     def warn_unreachable(self) -> None:

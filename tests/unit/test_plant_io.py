@@ -125,6 +125,34 @@ def test_unreachable_states_warn():
         plant_from_mapping(BASE)
 
 
+def test_reachability_is_a_search_of_every_path_from_the_initial_state():
+    """Random plants (sparse and dense, some with long chains, a thousand states) against a plain
+    breadth-first search over their transitions, one state at a time."""
+    rng = np.random.default_rng(5)
+    for n, m, density in ((1, 1, 1.0), (5, 2, 0.3), (40, 3, 0.2), (1000, 2, 0.5), (300, 1, 0.99)):
+        for _ in range(5):
+            defined = rng.random((n, m)) < density
+            data = {
+                "name": "random", "theta": 0.1, "initial": "s0",
+                "states": [{"name": f"s{i}", "chi": 0.0} for i in range(n)],
+                "events": [{"name": f"e{j}", "controllable": bool(j % 2)} for j in range(m)],
+                "transitions": [
+                    {"from": f"s{i}", "event": f"e{j}", "to": f"s{int(rng.integers(n))}", "pi": 0.9 / defined[i].sum()}
+                    for i, j in zip(*np.nonzero(defined), strict=True)
+                ],
+            }  # fmt: skip
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", PlantWarning)
+                plant = plant_from_mapping(data)
+            seen, queue = {plant.initial}, [plant.initial]
+            for i in queue:
+                for j in np.flatnonzero(plant.defined[i]):
+                    if (k := int(plant.delta[i, j])) not in seen:
+                        seen.add(k)
+                        queue.append(k)
+            assert np.flatnonzero(plant.reachable()).tolist() == sorted(seen)
+
+
 def test_file_errors(tmp_path):
     with pytest.raises(PlantError, match=r"no plant file 'missing.yaml'.*shipped: pioneer-2at"):
         load_plant("missing.yaml")
