@@ -34,6 +34,16 @@ def test_cores_never_import_zenoh():
     assert result.stdout.strip() == "False"
 
 
+def test_an_agent_starts_without_the_offline_commands_modules():
+    """Every process of a fleet starts through `agents.cli`: the lightest agents load neither scipy nor
+    rich nor the offline commands (most of a second of CPU at each start on a slow machine)."""
+    heavy = ("scipy", "rich", "agents.commands", "agents.offline", "estimator")
+    for module in ("agents.cli", "agents.router", "agents.eventgen"):
+        code = f"import sys, {module}; print(sorted(m for m in {heavy!r} if m in sys.modules))"
+        result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
+        assert result.stdout.strip() == "[]", f"{module} loads {result.stdout.strip()}"
+
+
 def test_readme_test_command_is_what_ci_runs():
     readme = (ROOT / "README.md").read_text()
     blocks = re.findall(r"```\n(.*?)\n```", readme, flags=re.S)
