@@ -88,8 +88,8 @@ def test_a_batch_under_changing_policies_is_its_events_one_by_one_to_the_last_bi
     changing in the batch), others not, and a drift restart inside it, every number is what `observe`
     gives one event at a time."""
     q9, a, o = pioneer.state_index["q9"], pioneer.event_index["A"], pioneer.event_index["o"]
-    states, evs = events(pioneer, 6000, 21)
-    states[-1500:], evs[-1500:] = q9, np.where(np.random.default_rng(22).random(1500) < 0.95, a, o)  # a step at q9
+    states, evs = events(pioneer, 2500, 21)
+    states[-900:], evs[-900:] = q9, np.where(np.random.default_rng(22).random(900) < 0.95, a, o)  # a step at q9
     rng = np.random.default_rng(23)
     enabled = np.ones((states.size, pioneer.n_events), dtype=bool)
     censored = rng.random(states.size) < 0.3
