@@ -33,7 +33,7 @@ from protocol.event_columns import EventColumns
 from protocol.keys import Robot
 from protocol.plant_io import load_plant
 from robot_sim import MarkovRobot
-from tests.benchmarks.harness import Measured, Row
+from tests.benchmarks.harness import Measured, Row, p50_p99
 from tests.integration.processes import LMID, free_endpoint, wait_until
 from tests.support.events import events_from
 
@@ -187,11 +187,6 @@ def ingest_rows() -> list[Row]:
     ]
 
 
-def _percentiles(samples: list[float]) -> tuple[float, float]:
-    ordered = sorted(samples)
-    return statistics.median(ordered), ordered[min(len(ordered) - 1, int(0.99 * len(ordered)))]
-
-
 def latency_rows() -> list[Row]:
     endpoint = free_endpoint()
     events = pioneer_events("l1", 600, seed=3)
@@ -223,7 +218,7 @@ def latency_rows() -> list[Row]:
             _collect(bus, sent, latencies, 0.01)
         echo_p50, echo_p99 = echo_round_trip(endpoint)
     pauses, longest = machine_pauses()
-    p50, p99 = _percentiles(latencies)
+    p50, p99 = p50_p99(latencies)
     note = f"p50 {p50 * 1e3:.2f} ms, {len(latencies)} of {len(events) - 1} events"
     machine = f"p50 {echo_p50 * 1e3:.2f} ms; a bare loop paused {pauses}× > 2 ms in 5 s, longest {longest * 1e3:.0f} ms"
     return [
@@ -276,7 +271,7 @@ def echo_round_trip(endpoint: str, n: int = 600, interval_s: float = 0.01) -> tu
         publisher.put(b"stop")
         subscriber.undeclare()
         publisher.undeclare()
-    return _percentiles(latencies)
+    return p50_p99(latencies)
 
 
 def _collect(bus: ZenohBus, sent: dict[int, float], latencies: list[float], timeout_s: float) -> None:
@@ -299,7 +294,7 @@ def _estimate_of(plant, pi_tilde: np.ndarray, seed: int, events: int = 200_000) 
     return core.messages(Robot("p1"), 1, 0.0, status=False)["pi_tilde"]
 
 
-def policy_swap_rows(swaps: int = 100) -> list[Row]:
+def policy_swap_rows(swaps: int = 1000) -> list[Row]:
     endpoint = free_endpoint()
     plant = load_plant("pioneer-2at")
     nominal = plant.nominal_pi_tilde()
@@ -346,7 +341,7 @@ def policy_swap_rows(swaps: int = 100) -> list[Row]:
         return [Row("policy swap, optimum-changing estimate → robot ack, p99",
                     Measured(None, "", f"not measured: no swap acknowledged in {swaps} estimates"),
                     "raw zenoh round trip, p99", Measured(echo_p99, "s"), "p99 ≤ 20 ms", False)]  # fmt: skip
-    p50, p99 = _percentiles(latencies)
+    p50, p99 = p50_p99(latencies)
     return [
         Row(
             "policy swap, optimum-changing estimate → robot ack, p99",

@@ -7,6 +7,7 @@ and reported as such, never guessed.
 
 from __future__ import annotations
 
+import math
 import multiprocessing
 import statistics
 import time
@@ -16,6 +17,13 @@ from typing import Any
 
 from rich.console import Console
 from rich.table import Table
+
+
+def p50_p99(samples: list[float]) -> tuple[float, float]:
+    """The median and the 99th percentile by nearest rank: the smallest sample that at least 99 % of
+    the samples do not exceed (of 1000 latencies the 990th; of 100 the 99th, not the largest)."""
+    ordered = sorted(samples)
+    return statistics.median(ordered), ordered[max(0, math.ceil(0.99 * len(ordered)) - 1)]
 
 
 @dataclass(frozen=True)

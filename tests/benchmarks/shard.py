@@ -46,8 +46,7 @@ from protocol import keys, messages
 from protocol.fleet import load_fleet
 from protocol.keys import Robot
 from protocol.plant_io import load_plant, plant_to_mapping
-from tests.benchmarks.distributed import _percentiles
-from tests.benchmarks.harness import Measured, Row
+from tests.benchmarks.harness import Measured, Row, p50_p99
 from tests.integration.processes import LMID, free_endpoint
 from tests.support.events import events_from
 
@@ -430,7 +429,7 @@ def tls_acl_rows() -> list[Row]:
             for secure, (setup, folder) in setups.items():
                 latencies[secure] += run_round(setup, [robot], LATENCY_EVENTS, 100.0, folder)["latencies"]
     plain, tls = statistics.median(rates[False]), statistics.median(rates[True])
-    (plain_p50, plain_p99), (tls_p50, tls_p99) = _percentiles(latencies[False]), _percentiles(latencies[True])
+    (plain_p50, plain_p99), (tls_p50, tls_p99) = p50_p99(latencies[False]), p50_p99(latencies[True])
     plain_rates, tls_rates = rates[False], rates[True]
 
     def spread(rates: list[float]) -> str:
@@ -495,8 +494,8 @@ def _shard_rows(relay: bool) -> list[Row]:
     backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
     third = max(1, len(backlog) // 3)
     early, late = statistics.mean(backlog[:third]), statistics.mean(backlog[-third:])
-    p50, p99 = _percentiles(result["latencies"])
-    base_p50, base_p99 = _percentiles(baseline["latencies"])
+    p50, p99 = p50_p99(result["latencies"])
+    base_p50, base_p99 = p50_p99(baseline["latencies"])
     second = len(robots) * SHARD_RATE_HZ
     used.update(result["cpu_s"])  # the load generator's and this observer's, over the same round
     per_event = {name: seconds / result["counted"] * 1e6 for name, seconds in used.items()}
