@@ -158,7 +158,11 @@ def build_parser() -> argparse.ArgumentParser:
         default=Path("lmid-state"),
         help="event logs, checkpoints and agent logs (default ./lmid-state)",
     )
-    parser.add_argument("--fresh", action="store_true", help="delete --state-dir first")
+    parser.add_argument(
+        "--fresh",
+        action="store_true",
+        help="empty --state-dir first (only a state dir of lmid up, with nothing running on it)",
+    )
     parser.add_argument("--robots-per-process", type=int, default=8)
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="estimator publish interval")
     parser.add_argument("--seed", type=int, default=0)
@@ -195,7 +199,11 @@ def check_listening(endpoint: str) -> None:
 
 
 def lock_state_dir(config: UpConfig) -> DirectoryLock:
-    """One `lmid up` per state dir; `--fresh` empties it only once the lock is ours."""
+    """One `lmid up` per state dir; `--fresh` empties it only once the lock is ours (`empty`)."""
+    state = config.state_dir
+    # refused before up.lock is made, which would make the directory look like a state dir of up
+    if config.fresh and state.is_dir() and not (state / "up.lock").exists() and any(state.iterdir()):
+        raise InputError(f"--fresh empties only a state dir of lmid up, and {state} is not one (no up.lock)")
     try:
         config.state_dir.mkdir(parents=True, exist_ok=True)
         lock = DirectoryLock(config.state_dir / "up.lock", f"state dir {config.state_dir}")
@@ -204,9 +212,11 @@ def lock_state_dir(config: UpConfig) -> DirectoryLock:
     except OSError as exc:
         raise InputError(f"cannot use state dir {config.state_dir}: {exc.strerror or exc}") from None
     if config.fresh:
-        for entry in config.state_dir.iterdir():
-            if entry.name != "up.lock":
-                shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        try:
+            empty(config.state_dir)
+        except InputError:
+            lock.close()
+            raise
     try:
         (config.state_dir / "logs").mkdir(parents=True, exist_ok=True)
         probe = config.state_dir / "logs" / ".writable"
@@ -216,6 +226,29 @@ def lock_state_dir(config: UpConfig) -> DirectoryLock:
         lock.close()
         raise InputError(f"cannot write in state dir {config.state_dir}: {exc.strerror or exc}") from None
     return lock
+
+
+def empty(state_dir: Path) -> None:
+    """`--fresh`: delete what an earlier `lmid up` left in `state_dir` (`lock_state_dir` has checked that
+    it is a state dir of `lmid up`: one with its `up.lock`, or empty), once every lock in it is ours:
+    an event generator or an estimator still running on it keeps its files open, and deleting them
+    would lose what it writes from then on."""
+    entries = [e for e in state_dir.iterdir() if e.name != "up.lock"]
+    held = []
+    try:
+        for path in sorted(state_dir.rglob("*.lock")):
+            if path.name != "up.lock" or path.parent != state_dir:
+                try:
+                    held.append(DirectoryLock(path, str(path)))
+                except Locked as exc:
+                    raise InputError(f"--fresh: {exc}; stop it first") from None
+        for entry in entries:
+            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+    except OSError as exc:
+        raise InputError(f"--fresh cannot empty {state_dir}: {exc.strerror or exc}") from None
+    finally:
+        for lock in held:
+            lock.close()
 
 
 def main(argv: list[str]) -> int:

@@ -1,0 +1,52 @@
+"""`lmid up --fresh`: it empties a state dir of `lmid up`, and nothing that another process still uses.
+
+Locks are `flock`s, held per open file, so a lock taken here in the test stands for a process (an
+event generator, an estimator) that still runs on the state dir."""
+
+import pytest
+
+from agents.up import UpConfig, lock_state_dir
+from protocol.durable import DirectoryLock
+from protocol.errors import InputError
+
+
+def previous_run(state):
+    """What an earlier `lmid up` leaves: its lock, event logs with their locks, a checkpoint, logs."""
+    (state / "events").mkdir(parents=True)
+    (state / "logs").mkdir()
+    (state / "up.lock").write_text("123")
+    for name, text in (("events/r1.events", "log"), ("events/r1.events.lock", ""), ("estimator.lock", ""),
+                       ("estimator-pioneer-2at.ckpt", "ckpt"), ("logs/router.log", "")):  # fmt: skip
+        (state / name).write_text(text)
+
+
+def test_fresh_empties_a_state_dir_that_nothing_uses(tmp_path):
+    previous_run(tmp_path / "s")
+    lock = lock_state_dir(UpConfig(state_dir=tmp_path / "s", fresh=True))
+    lock.close()
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == ["logs", "up.lock"]
+
+
+@pytest.mark.parametrize("held", ["events/r1.events.lock", "estimator.lock"])
+def test_fresh_refuses_while_a_process_holds_a_lock_in_it_and_deletes_nothing(tmp_path, held):
+    state = tmp_path / "s"
+    previous_run(state)
+    running = DirectoryLock(state / held, "a process still running")
+    try:
+        with pytest.raises(InputError, match=r"--fresh: .* in use by pid .*; stop it first"):
+            lock_state_dir(UpConfig(state_dir=state, fresh=True))
+        assert (state / "events" / "r1.events").read_text() == "log"
+        assert (state / "estimator-pioneer-2at.ckpt").read_text() == "ckpt"
+        lock_state_dir(UpConfig(state_dir=state)).close()  # the refusal left the dir usable: up.lock was freed
+    finally:
+        running.close()
+
+
+def test_fresh_refuses_a_directory_that_is_not_a_state_dir_of_up(tmp_path):
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "thesis.tex").write_text("years of work")
+    for _ in range(2):  # the refusal leaves nothing behind that would make it look like one the next time
+        with pytest.raises(InputError, match="empties only a state dir of lmid up"):
+            lock_state_dir(UpConfig(state_dir=tmp_path / "mine", fresh=True))
+    assert [p.name for p in (tmp_path / "mine").iterdir()] == ["thesis.tex"]
+    lock_state_dir(UpConfig(state_dir=tmp_path / "new", fresh=True)).close()  # a new (empty) dir is fine
