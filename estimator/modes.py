@@ -295,7 +295,10 @@ class ParticleSmoother(Mode):
         self._every = None
         defined = self.used[rows]
         slot = self.slot_of[rows, events]
-        allowed = defined if enabled is None else defined & np.take_along_axis(enabled, self.slots[rows], axis=1)
+        allowed = defined
+        if enabled is not None:
+            allowed = defined & np.take_along_axis(enabled, self.slots[rows], axis=1)
+            allowed[np.arange(len(rows)), slot] = True  # the event seen was allowed, whatever its policy said
         free = ~(defined & ~allowed).any(axis=1)  # rows seen with nothing disabled
         particle_rows = self._particle_rows(rows)
         along = np.arange(len(rows))
@@ -413,12 +416,17 @@ def forget_and_add(
     (`enabled`, one line per row) a visit says nothing about the events it disabled, so for those
     rows the update leaves the split between enabled and disabled mass as it was, and the split
     among the disabled events too (forgetting would otherwise pull them towards the prior's even
-    split, and keep only their total).
+    split, and keep only their total). The event seen counts as allowed whatever its line says: a
+    robot that breaks its policy must not make a row's enabled mass zero (the particle smoother's
+    likelihoods then went to NaN, for good).
     """
     lam = np.asarray(rate, dtype=float).reshape(-1, 1, 1) if np.ndim(rate) else float(rate)
     a = alpha[..., rows, :]
     defined = defined[rows]
     seen = (..., events) if np.ndim(rows) == 0 else (..., np.arange(np.size(rows)), events)
+    if enabled is not None:
+        enabled = np.array(enabled, dtype=bool)
+        enabled[seen] = True  # the event seen was allowed, whatever its policy said
     if enabled is None or not (defined & ~enabled).any():
         a = lam * a + (1.0 - lam) * prior[rows]
         a[seen] += 1.0

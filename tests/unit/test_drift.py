@@ -108,6 +108,29 @@ def test_a_batch_under_changing_policies_is_its_events_one_by_one_to_the_last_bi
         np.testing.assert_array_equal(got, want)
 
 
+@pytest.mark.parametrize("name", MODES)
+def test_an_event_its_policy_disabled_counts_as_allowed_and_never_poisons_the_estimate(pioneer, name):
+    """A robot that breaks its policy (or a policy announced wrongly) shows an event its enabled row
+    disables: the row is read as allowing it, so the estimate stays a distribution, and is what the
+    same events give with that event enabled, bit for bit."""
+    states, evs = events(pioneer, 3000, 24)
+    rng = np.random.default_rng(25)
+    contrary = rng.random((states.size, pioneer.n_events)) > 0.5
+    contrary[rng.random(states.size) < 0.3] = False  # some rows allow nothing at all
+    contrary[np.arange(states.size), evs] = False  # every event seen is one its row disables
+    honest = contrary.copy()
+    honest[np.arange(states.size), evs] = True
+    broken, fixed, one_by_one = make_mode(name, pioneer), make_mode(name, pioneer), make_mode(name, pioneer)
+    broken.update(states, evs, contrary)
+    fixed.update(states, evs, honest)
+    for s, e, line in zip(states.tolist(), evs.tolist(), contrary, strict=True):
+        one_by_one.observe(s, e, line)
+    for mode in (broken, one_by_one):
+        np.testing.assert_array_equal(mode.p_hat(), fixed.p_hat())
+    p = broken.p_hat()
+    assert np.isfinite(p).all() and np.allclose(p[pioneer.defined.any(axis=1)].sum(axis=1), 1.0)
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_pf_keeps_up_with_the_q16_ramp(pioneer, seed):
     q16 = pioneer.state_index["q16"]
