@@ -59,7 +59,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     signal.signal(signal.SIGINT, signal.default_int_handler)  # from here, KeyboardInterrupt below
     try:
         with warnings.catch_warnings():
-            warnings.simplefilter("ignore" if getattr(args, "json", False) else "default")
+            warnings.simplefilter("default")  # on stderr, so never in the way of --json on stdout
             warnings.showwarning = _show_warning
             return handler(args)
     except LmidError as exc:

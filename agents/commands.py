@@ -21,7 +21,7 @@ from rich.table import Table
 
 from agents import plant_cmd
 from agents.offline import identify_from, identify_report, load_pi_tilde, read_source, solve_report, spec_report
-from agents.parsing import Parser
+from agents.parsing import Parser, seed_value
 from estimator.stopping import StoppingConfig
 from protocol.errors import InputError
 from protocol.plant_io import load_plant, shipped_plants
@@ -98,7 +98,7 @@ def build_parser(agents: Mapping[str, tuple[str, str]]) -> argparse.ArgumentPars
     )
     identify.add_argument("--robot", help="with --from: the robot whose events to use (if the file holds several)")
     identify.add_argument("--mode", default="cumulative", help="with --from: the estimator mode (default cumulative)")
-    identify.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    identify.add_argument("--seed", type=seed_value, default=0, help="random seed (default 0)")
     identify.add_argument("--epsilon", type=_fraction, default=0.05, help="rule 1 error bound ε")
     identify.add_argument(
         "--lambda", dest="lam", type=_fraction, default=0.05, help="rule 1 risk λ: P{|error| ≥ ε} ≤ λ"

@@ -64,8 +64,11 @@ def make_certs(fleet: Fleet, out: Path) -> list[str]:
         raise DeployError(f"{out} holds one of ca.key and ca.pem but not the other: restore it or use a new --out")
     now = datetime.datetime.now(datetime.UTC)
     if ca_key_path.exists():
-        ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), password=None)
-        ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
+        try:
+            ca_key = serialization.load_pem_private_key(ca_key_path.read_bytes(), password=None)
+            ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
+        except (ValueError, TypeError) as exc:  # damaged, or not what it is named: never overwritten
+            raise DeployError(f"{out}: ca.key and ca.pem are not a PEM key and certificate ({exc})") from None
         said.append(f"kept {ca_path}")
     else:
         ca_key = ec.generate_private_key(ec.SECP256R1())
@@ -428,14 +431,20 @@ def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
     fleet = load_fleet(args.fleet)
     check_plants(fleet)
-    if args.action == "certs":
-        for line in make_certs(fleet, args.out):
-            print(line)
-    elif args.action == "render":
-        certs = args.certs or args.out
-        installed = (args.install_dir or args.out).resolve()
-        written = render(fleet, certs, args.out, installed, args.lmid)
-        print(f"lmid deploy: wrote {len(written)} files in {args.out}")
+    if args.action in ("certs", "render"):
+        if args.out.exists() and not args.out.is_dir():
+            raise DeployError(f"--out {args.out} is a file, not a folder")
+        try:
+            if args.action == "certs":
+                for line in make_certs(fleet, args.out):
+                    print(line)
+            else:
+                certs = args.certs or args.out
+                installed = (args.install_dir or args.out).resolve()
+                written = render(fleet, certs, args.out, installed, args.lmid)
+                print(f"lmid deploy: wrote {len(written)} files in {args.out}")
+        except OSError as exc:
+            raise DeployError(f"cannot write in {args.out}: {exc.strerror or exc}") from None
     else:
         for line in explain(fleet):
             print(line)

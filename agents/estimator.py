@@ -49,7 +49,7 @@ from pathlib import Path
 import msgpack
 
 from agents.bus import Bus, Sample
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import checkpoint
 from estimator.cadence import RestCadence
@@ -102,8 +102,8 @@ class EstimatorConfig:
             keys.check_id(robot)
         if self.robots is not None and not self.robots:
             raise InputError("--robots names no robot (use '*' for every robot)")
-        if self.publish_interval_s < 0 or self.checkpoint_interval_s <= 0:
-            raise InputError("intervals must be positive")
+        if not (0.0 <= self.publish_interval_s < float("inf") and 0.0 < self.checkpoint_interval_s < float("inf")):
+            raise InputError("--publish-interval-s must be >= 0 and --checkpoint-interval-s > 0, both finite")
         if self.mode not in MODES:
             raise InputError(f"{self.mode!r} is not an estimator mode; choose one of {MODES}")
         if not 0.0 < self.forgetting_rate <= 1.0:
@@ -626,7 +626,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--rebuild", action="store_true", help="ignore the checkpoint (moved aside) and recount from the event logs"
     )
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 

@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.bus import Bus, Sample
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds, seed_value
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, LmidError, Reason, Rejected
@@ -267,8 +267,8 @@ def build_parser() -> argparse.ArgumentParser:
         help="folder of the durable event logs (default lmid-state/events)",
     )
     parser.add_argument("--sim", default="markov", help=f"what the robot is ({', '.join(SIMS)})")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the particle filters (physics)")
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--seed", type=seed_value, default=0, help="seed of the particle filters (physics)")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from agents.bus import Bus, Sample
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds
 from agents.runtime import add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys
 from protocol.errors import InputError, Rejected
@@ -221,7 +221,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
     parser.add_argument("--robots", default="*", help="robot ids separated by commas, or '*' for all (default)")
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 

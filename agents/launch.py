@@ -20,7 +20,7 @@ from pathlib import Path
 
 from agents.children import ChildFailed, Children, ProcessSpec
 from agents.deploy import check_plants, process_argv
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds
 from agents.runtime import Interrupted, StopFlag
 from agents.up import check_plan
 from protocol.durable import DirectoryLock, Locked
@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=DEFAULT_DEPLOY_DIR,
         help=f"the configs of `lmid deploy render` (default ./{DEFAULT_DEPLOY_DIR})",
     )
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     return parser
 
 

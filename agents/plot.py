@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds, seed_value
 from estimator.frequency import FrequencyEstimator
 from estimator.modes import PRIOR
 from estimator.service import INTERVAL_LEVEL
@@ -50,8 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="what", required=True, parser_class=Parser)
     world = sub.add_parser("world", help="the arena and the robot's path in one mission (Fig. 4)")
     world.add_argument("file", type=Path, help="PNG file to write")
-    world.add_argument("--duration-s", type=float, default=600.0, help="simulated seconds (default 600)")
-    world.add_argument("--seed", type=int, default=0)
+    world.add_argument("--duration-s", type=seconds, default=600.0, help="simulated seconds (default 600)")
+    world.add_argument("--seed", type=seed_value, default=0)
     world.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
     conv = sub.add_parser("convergence", help="Π̃ elements against the number of events (Figs. 6-7)")
     conv.add_argument("file", type=Path, help="PNG file to write")
@@ -67,6 +67,12 @@ def main(argv: list[str]) -> int:
     plant = load_plant(args.plant)
     if not args.file.parent.is_dir():
         raise InputError(f"cannot write {args.file}: no folder {args.file.parent}")
+    if args.file.is_dir():
+        raise InputError(f"cannot write {args.file}: it is a folder")
+    formats = plt.figure().canvas.get_supported_filetypes()  # checked before a mission runs minutes for nothing
+    plt.close("all")
+    if args.file.suffix.lower().lstrip(".") not in formats:
+        raise InputError(f"{args.file}: plot writes {', '.join(f'.{f}' for f in sorted(formats))}")
     if args.what == "world":
         if not 0 < args.duration_s <= 1e6:
             raise InputError(f"--duration-s must lie in (0, 1e6], got {args.duration_s}")

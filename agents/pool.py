@@ -14,7 +14,7 @@ import argparse
 from dataclasses import dataclass
 
 from agents.bus import Bus, Sample
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator.pooling import PoolCore
 from protocol import inbound, keys, messages
@@ -90,7 +90,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--interval-s", type=float, default=INTERVAL_S, help=f"publish at most this often (default {INTERVAL_S:g} s)"
     )
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 

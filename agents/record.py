@@ -37,7 +37,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from agents.bus import Bus, Sample
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds
 from agents.runtime import add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys, messages, recording
 from protocol.errors import InputError, Rejected
@@ -282,7 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = Parser(prog="lmid record", description=__doc__.split("\n\n")[0])
     parser.add_argument("file", type=Path, help="the MCAP file to write (FILE.mcap)")
     parser.add_argument("--robots", default="*", help="robot ids separated by commas, or '*' for all (default)")
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds (default: on Ctrl-C)")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds (default: on Ctrl-C)")
     parser.add_argument(
         "--estimate-interval-s",
         type=float,

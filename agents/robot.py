@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from agents.bus import Bus, Sample
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds, seed_value
 from agents.robot_physics import PhysicsHost
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
 from protocol import inbound, keys, messages
@@ -321,7 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=VelocityModelConfig.friction_noise,
         help=f"physics robot: floor-friction process noise, relative (default {VelocityModelConfig.friction_noise})",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the robots' randomness (with their start count)")
+    parser.add_argument(
+        "--seed", type=seed_value, default=0, help="seed of the robots' randomness (with their start count)"
+    )
     parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi (robot_sim.scenario)")
     parser.add_argument(
         "--state-dir",
@@ -335,7 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=OUTBOX_EVENTS,
         help=f"raw reports kept until the generator logs them: rate × the outage to ride out (default {OUTBOX_EVENTS})",
     )
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 

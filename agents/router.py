@@ -11,7 +11,7 @@ from pathlib import Path
 
 import zenoh
 
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds
 from agents.runtime import DEFAULT_ENDPOINT, StopFlag, router_config
 from protocol.errors import InputError
 
@@ -25,7 +25,7 @@ def build_parser() -> argparse.ArgumentParser:
         help=f"endpoint to listen on (repeatable; default {DEFAULT_ENDPOINT})",
     )
     parser.add_argument("--config", type=Path, metavar="FILE", help="a zenoh JSON5 config file")
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     return parser
 
 

@@ -12,7 +12,7 @@ import argparse
 from dataclasses import dataclass
 
 from agents.bus import Bus, Sample
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds
 from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Reason, Rejected
@@ -137,7 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=ExploreConfig.budget,
         help="with --explore: the largest share of events spent with a disabled event enabled again",
     )
-    parser.add_argument("--duration-s", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 

@@ -29,7 +29,7 @@ from rich.console import Console
 from rich.live import Live
 
 from agents.children import ChildFailed, Children, ProcessSpec, tcp_address
-from agents.parsing import Parser
+from agents.parsing import Parser, seconds, seed_value
 from agents.runtime import DEFAULT_ENDPOINT, Interrupted, StopFlag, ZenohSettings, open_bus
 from agents.watch import WatchModel, subscribe_all
 from protocol.durable import DirectoryLock, Locked
@@ -147,7 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--mode", default="cumulative", help="estimator mode: cumulative, forgetting or pf")
     parser.add_argument("--scenario", type=Path, metavar="FILE", help="scheduled changes of pi for every robot")
-    parser.add_argument("--duration-s", "--duration", type=float, help="stop after this many seconds")
+    parser.add_argument("--duration-s", "--duration", type=seconds, help="stop after this many seconds")
     parser.add_argument("--listen", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
     parser.add_argument(
         "--connect", metavar="ENDPOINT", help="start no router: attach every agent to the one running there"
@@ -165,7 +165,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--robots-per-process", type=int, default=8)
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="estimator publish interval")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_value, default=0)
     return parser
 
 

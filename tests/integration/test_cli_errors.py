@@ -110,6 +110,29 @@ CASES = {
     "router, port taken": (["router", "--listen", "{silent}", "--duration-s", "1"], "cannot listen on"),
     "watch, timeout not a number": (["watch", "--once", "--timeout-s", "nan"], "--timeout-s must lie"),
     "watch, timeout zero": (["watch", "--once", "--timeout-s", "0"], "--timeout-s must lie"),
+    "identify, negative seed": (["identify", "pioneer-2at", "--events", "10", "--seed", "-1"], "a seed >= 0"),
+    "eventgen, negative seed": (["eventgen", "--id", "r1", "--sim", "physics", "--seed", "-1"], "a seed >= 0"),
+    "plot world, negative seed": (["plot", "world", "--seed", "-1", "{tmp}/w.png"], "a seed >= 0"),
+    "plot world, unknown format": (["plot", "world", "--duration-s", "10", "{tmp}/w.txt"], "plot writes .avif"),
+    "plot world, a folder": (["plot", "world", "{tmp}"], "it is a folder"),
+    "router, negative duration": (["router", "--duration-s", "-1"], "positive, finite number of seconds"),
+    "up, duration not a number": (["up", "--duration-s", "nan", "--state-dir", "{tmp}/u"], "finite number of"),
+    "estimator, checkpoint interval nan": (
+        ["estimator", "--checkpoint-interval-s", "nan", "--state-dir", "{tmp}/e", "--duration-s", "1"],
+        "--checkpoint-interval-s > 0",
+    ),
+    "deploy certs, out a file": (
+        ["deploy", "certs", "deploy/fleet.example.yaml", "--out", "{tmp}/a-file"],
+        "is a file, not a folder",
+    ),
+    "deploy certs, out unmakeable": (
+        ["deploy", "certs", "deploy/fleet.example.yaml", "--out", "{tmp}/a-file/certs"],
+        "cannot write in",
+    ),
+    "deploy certs, damaged CA": (
+        ["deploy", "certs", "deploy/fleet.example.yaml", "--out", "{damaged}"],
+        "are not a PEM key and certificate",
+    ),
 }
 
 
@@ -117,12 +140,16 @@ CASES = {
 def test_a_users_mistake_is_one_line_and_exit_code_2(name, tmp_path, silent_server):
     argv, message = CASES[name]
     (tmp_path / "a-file").write_text("not a folder")
+    (tmp_path / "damaged").mkdir()
+    for name in ("ca.key", "ca.pem"):  # a CA damaged on disk: refused, and never overwritten
+        (tmp_path / "damaged" / name).write_text("corrupt\n")
     fields = {
         "dead": free_endpoint(),
         "silent": silent_server,
         "free": free_endpoint(),
         "tmp": str(tmp_path),
         "badplant": bad_plant(tmp_path),
+        "damaged": str(tmp_path / "damaged"),
     }
     code, stderr, took = run(*(a.format(**fields) for a in argv), cwd=Path(__file__).resolve().parents[2])
     line = one_line(stderr)
