@@ -34,7 +34,8 @@ def test_plot_convergence_reads_an_event_log(tmp_path, pioneer, capsys):
     [
         (["plot", "convergence", "x.png", "--log", "/nonexistent.events"], "no event log"),
         (["plot", "convergence", "x.png", "--log", "/dev/null", "--elements", "q1:Z"], "not a transition"),
-        (["plot", "world", "x.png", "--duration-s", "0"], "--duration-s must lie in"),
+        (["plot", "world", "x.png", "--duration-s", "0"], "a positive, finite number of seconds"),
+        (["plot", "world", "x.png", "--duration-s", "2e6"], "--duration-s must lie in"),
         (["plot", "world", "/nonexistent/x.png", "--duration-s", "1"], "cannot write"),
         (["plot", "convergence", "x.png", "--log", "README.md"], "holds no events"),
     ],
