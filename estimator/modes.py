@@ -149,7 +149,8 @@ class Cumulative(Mode):
 
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
         n, m = self.plant.delta.shape  # a count is a count, whatever the policy allowed
-        self.counts += np.bincount(np.asarray(states) * m + np.asarray(events), minlength=n * m).reshape(n, m)
+        cells = np.asarray(states, dtype=np.int64) * m + np.asarray(events, dtype=np.int64)
+        self.counts += np.bincount(cells, minlength=n * m).reshape(n, m)
 
     def p_hat(self) -> np.ndarray:
         visits = self.counts.sum(axis=1, keepdims=True)
@@ -183,8 +184,9 @@ class Forgetting(Mode):
 
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
         states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+        lines = None if enabled is None else np.asarray(enabled, dtype=bool)
         for pick in steps(states):
-            self._step(states[pick], events[pick], None if enabled is None else enabled[pick])
+            self._step(states[pick], events[pick], None if lines is None else lines[pick])
 
     def _step(self, rows: int | np.ndarray, events: int | np.ndarray, enabled: np.ndarray | None) -> None:
         """One visit to each of `rows` (distinct states), or to the one state `rows`."""
@@ -287,8 +289,9 @@ class ParticleSmoother(Mode):
 
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
         states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
+        lines = None if enabled is None else np.asarray(enabled, dtype=bool)
         for pick in steps(states):
-            self._step(states[pick], events[pick], None if enabled is None else enabled[pick])
+            self._step(states[pick], events[pick], None if lines is None else lines[pick])
 
     def _step(self, rows: np.ndarray, events: np.ndarray, enabled: np.ndarray | None) -> None:
         """One visit to each of `rows` (distinct states, so every row's update is independent)."""

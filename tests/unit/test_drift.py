@@ -102,6 +102,12 @@ def test_a_batch_under_changing_policies_is_its_events_one_by_one_to_the_last_bi
         single.observe(s, e, line)
     if name == "pf":
         assert batched.restarts == single.restarts >= 1
+    fresh = make_mode(name, pioneer)
+    fresh.update([], [], None)  # plain lists, empty or not, as well as arrays
+    fresh.update(states[:50].tolist(), evs[:50].tolist(), enabled[:50].tolist())
+    again = make_mode(name, pioneer)
+    again.update(states[:50], evs[:50], enabled[:50])
+    np.testing.assert_array_equal(fresh.p_hat(), again.p_hat())
     np.testing.assert_array_equal(batched.p_hat(), single.p_hat())
     np.testing.assert_array_equal(batched.concentration(), single.concentration())
     for got, want in zip(batched.alphas(), single.alphas(), strict=True):
