@@ -242,8 +242,8 @@ def empty(state_dir: Path) -> None:
                     held.append(DirectoryLock(path, str(path)))
                 except Locked as exc:
                     raise InputError(f"--fresh: {exc}; stop it first") from None
-        for entry in entries:
-            shutil.rmtree(entry) if entry.is_dir() else entry.unlink()
+        for entry in entries:  # a link goes, not what it points to
+            shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
     except OSError as exc:
         raise InputError(f"--fresh cannot empty {state_dir}: {exc.strerror or exc}") from None
     finally:
