@@ -201,47 +201,64 @@ def check_listening(endpoint: str) -> None:
 def lock_state_dir(config: UpConfig) -> DirectoryLock:
     """One `lmid up` per state dir; `--fresh` empties it only once the lock is ours (`empty`)."""
     state = config.state_dir
-    # refused before up.lock is made, which would make the directory look like a state dir of up
-    if config.fresh and state.is_dir() and not (state / "up.lock").exists() and any(state.iterdir()):
-        raise InputError(f"--fresh empties only a state dir of lmid up, and {state} is not one (no up.lock)")
+    if config.fresh and state.is_dir():
+        foreign_entries(state)  # before up.lock is made in a directory that is not lmid's
     try:
-        config.state_dir.mkdir(parents=True, exist_ok=True)
-        lock = DirectoryLock(config.state_dir / "up.lock", f"state dir {config.state_dir}")
+        state.mkdir(parents=True, exist_ok=True)
+        lock = DirectoryLock(state / "up.lock", f"state dir {state}")
     except Locked as exc:
         raise InputError(f"{exc}: another lmid up runs on it") from None
     except OSError as exc:
-        raise InputError(f"cannot use state dir {config.state_dir}: {exc.strerror or exc}") from None
+        raise InputError(f"cannot use state dir {state}: {exc.strerror or exc}") from None
     if config.fresh:
         try:
-            empty(config.state_dir)
+            empty(state)
         except InputError:
             lock.close()
             raise
     try:
-        (config.state_dir / "logs").mkdir(parents=True, exist_ok=True)
-        probe = config.state_dir / "logs" / ".writable"
+        (state / "logs").mkdir(parents=True, exist_ok=True)
+        probe = state / "logs" / ".writable"
         probe.write_bytes(b"")
         probe.unlink()
     except OSError as exc:
         lock.close()
-        raise InputError(f"cannot write in state dir {config.state_dir}: {exc.strerror or exc}") from None
+        raise InputError(f"cannot write in state dir {state}: {exc.strerror or exc}") from None
     return lock
 
 
+MADE_BY_UP = ("up.lock", "logs", "events", "robots")  # and the estimator's files, named estimator*
+
+
+def foreign_entries(state_dir: Path) -> None:
+    """Refuse `--fresh` on a directory holding anything `lmid up` does not make there: it may be a
+    user's folder, given by mistake (or one a plain `lmid up` was once run on)."""
+    foreign = sorted(
+        e.name for e in state_dir.iterdir() if e.name not in MADE_BY_UP and not e.name.startswith("estimator")
+    )
+    if foreign:
+        listed = ", ".join(foreign[:3]) + (f" and {len(foreign) - 3} more" if len(foreign) > 3 else "")
+        raise InputError(
+            f"--fresh empties only what lmid up made, and {state_dir} also holds {listed}: empty it yourself"
+        )
+
+
 def empty(state_dir: Path) -> None:
-    """`--fresh`: delete what an earlier `lmid up` left in `state_dir` (`lock_state_dir` has checked that
-    it is a state dir of `lmid up`: one with its `up.lock`, or empty), once every lock in it is ours:
-    an event generator or an estimator still running on it keeps its files open, and deleting them
-    would lose what it writes from then on."""
+    """`--fresh`: delete what an earlier `lmid up` left in `state_dir`, once every lock in it is ours: an
+    event generator or an estimator still running on it keeps its files open, and deleting them would
+    lose what it writes from then on. Everything is checked before anything is deleted; a link is
+    removed, never followed (nor is a lock behind one taken: its target is not lmid's)."""
+    foreign_entries(state_dir)
     entries = [e for e in state_dir.iterdir() if e.name != "up.lock"]
     held = []
     try:
         for path in sorted(state_dir.rglob("*.lock")):
-            if path.name != "up.lock" or path.parent != state_dir:
-                try:
-                    held.append(DirectoryLock(path, str(path)))
-                except Locked as exc:
-                    raise InputError(f"--fresh: {exc}; stop it first") from None
+            if path.is_symlink() or path == state_dir / "up.lock":
+                continue
+            try:
+                held.append(DirectoryLock(path, str(path)))
+            except Locked as exc:
+                raise InputError(f"--fresh: {exc}; stop it first") from None
         for entry in entries:  # a link goes, not what it points to
             shutil.rmtree(entry) if entry.is_dir() and not entry.is_symlink() else entry.unlink()
     except OSError as exc:
