@@ -92,6 +92,22 @@ class Mode(ABC):
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
         """Take one event σ_event seen at q_state, with `enabled` the events the policy allowed there."""
 
+    def visits(self, states: object, events: object) -> tuple[np.ndarray, np.ndarray]:
+        """`states` and `events` as int arrays, each pair a transition of the plant; `InputError` if one is
+        not (the live estimator's decoder refuses those first; a mode fed one directly must not count it
+        as another state's or event's, nor turn its estimate NaN)."""
+        s, e = np.asarray(states, dtype=np.int64).ravel(), np.asarray(events, dtype=np.int64).ravel()
+        if s.shape != e.shape:
+            raise InputError(f"{s.size} states but {e.size} events")
+        n, m = self.plant.delta.shape
+        inside = (s >= 0) & (s < n) & (e >= 0) & (e < m)
+        bad = ~inside
+        bad[inside] = ~self.plant.defined[s[inside], e[inside]]
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise InputError(f"visit {k}: event {int(e[k])} is not a transition of state {int(s[k])} in the plant")
+        return s, e
+
     @abstractmethod
     def p_hat(self) -> np.ndarray:
         """The n×m point estimate of p (rows sum to 1 over defined events)."""
@@ -103,8 +119,9 @@ class Mode(ABC):
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
         """Take events in order; `enabled`, if given, holds each event's row of the events its policy
         allowed (all True where nothing was disabled). The same as `observe` one by one."""
-        lines = [None] * len(states) if enabled is None else list(enabled)
-        for s, e, line in zip(np.asarray(states).tolist(), np.asarray(events).tolist(), lines, strict=True):
+        states, events = self.visits(states, events)
+        lines = [None] * len(states) if enabled is None else list(np.asarray(enabled, dtype=bool))
+        for s, e, line in zip(states.tolist(), events.tolist(), lines, strict=True):
             self.observe(s, e, line)
 
     def pi_tilde(self) -> np.ndarray:
@@ -141,6 +158,7 @@ class Cumulative(Mode):
         return a / a.sum()
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
+        self.visits(state, event)
         self.counts[state, event] += 1.0
 
     def row(self, state: int) -> np.ndarray:
@@ -149,7 +167,8 @@ class Cumulative(Mode):
 
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
         n, m = self.plant.delta.shape  # a count is a count, whatever the policy allowed
-        cells = np.asarray(states, dtype=np.int64) * m + np.asarray(events, dtype=np.int64)
+        states, events = self.visits(states, events)
+        cells = states * m + events
         self.counts += np.bincount(cells, minlength=n * m).reshape(n, m)
 
     def p_hat(self) -> np.ndarray:
@@ -180,11 +199,12 @@ class Forgetting(Mode):
         return self.alpha[state] / self.alpha[state].sum()
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
-        self._step(state, event, enabled)
+        self.visits(state, event)
+        self._step(state, event, None if enabled is None else np.asarray(enabled, dtype=bool))
 
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
-        states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
-        lines = None if enabled is None else np.asarray(enabled, dtype=bool)
+        states, events = self.visits(states, events)
+        lines = None if enabled is None else np.asarray(enabled, dtype=bool).reshape(len(states), -1)
         for pick in steps(states):
             self._step(states[pick], events[pick], None if lines is None else lines[pick])
 
@@ -285,11 +305,12 @@ class ParticleSmoother(Mode):
         return full
 
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
-        self._step(np.array([state]), np.array([event]), None if enabled is None else enabled[None])
+        rows, events = self.visits(state, event)
+        self._step(rows, events, None if enabled is None else np.asarray(enabled, dtype=bool)[None])
 
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
-        states, events = np.asarray(states, dtype=np.int64), np.asarray(events, dtype=np.int64)
-        lines = None if enabled is None else np.asarray(enabled, dtype=bool)
+        states, events = self.visits(states, events)
+        lines = None if enabled is None else np.asarray(enabled, dtype=bool).reshape(len(states), -1)
         for pick in steps(states):
             self._step(states[pick], events[pick], None if lines is None else lines[pick])
 

@@ -137,6 +137,23 @@ def test_an_event_its_policy_disabled_counts_as_allowed_and_never_poisons_the_es
     assert np.isfinite(p).all() and np.allclose(p[pioneer.defined.any(axis=1)].sum(axis=1), 1.0)
 
 
+@pytest.mark.parametrize("name", MODES)
+def test_a_visit_the_plant_does_not_have_is_refused_and_changes_nothing(pioneer, name):
+    """An event that is no transition of its state, or indices outside the plant: `InputError`, in
+    `observe` and in `update`, before anything is counted (pf had turned NaN for good; cumulative had
+    counted an event index m as the next state's first event)."""
+    q16 = pioneer.state_index["q16"]
+    undefined = int(np.flatnonzero(~pioneer.defined[q16])[0])
+    mode, untouched = make_mode(name, pioneer), make_mode(name, pioneer)
+    states, evs = events(pioneer, 200, 26)
+    for bad_state, bad_event in ((q16, undefined), (-1, 0), (pioneer.n_states, 0), (1, pioneer.n_events), (1, -1)):
+        with pytest.raises(InputError, match="is not a transition of state"):
+            mode.observe(bad_state, bad_event)
+        with pytest.raises(InputError, match="is not a transition of state"):
+            mode.update(np.r_[states, bad_state], np.r_[evs, bad_event])
+    np.testing.assert_array_equal(mode.p_hat(), untouched.p_hat())
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3])
 def test_pf_keeps_up_with_the_q16_ramp(pioneer, seed):
     q16 = pioneer.state_index["q16"]
