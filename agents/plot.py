@@ -74,8 +74,10 @@ def main(argv: list[str]) -> int:
     if args.file.suffix.lower().lstrip(".") not in formats:
         raise InputError(f"{args.file}: plot writes {', '.join(f'.{f}' for f in sorted(formats))}")
     if args.what == "world":
-        if not 0 < args.duration_s <= 1e6:
-            raise InputError(f"--duration-s must lie in (0, 1e6], got {args.duration_s}")
+        if not DT_S <= args.duration_s <= 1e6:
+            raise InputError(
+                f"--duration-s must lie in [{DT_S:g}, 1e6] (a step of the robot at least), got {args.duration_s}"
+            )
         mission = Mission(plant, MissionConfig(), args.seed)
         grabs: list[tuple[str, float, float]] = []
         record = _run_with_progress(mission, args.duration_s, grab_watcher(mission, grabs))
@@ -230,5 +232,7 @@ def _save(fig: plt.Figure, file: Path, **options: str) -> None:
         fig.savefig(file, dpi=120, **options)
     except OSError as exc:
         raise InputError(f"cannot write {file}: {exc.strerror or exc}") from None
+    except RuntimeError as exc:  # a format whose backend needs a program this machine lacks (.pgf: xelatex)
+        raise InputError(f"cannot write {file}: {exc}") from None
     finally:
         plt.close(fig)

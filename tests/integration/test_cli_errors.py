@@ -115,6 +115,7 @@ CASES = {
     "plot world, negative seed": (["plot", "world", "--seed", "-1", "{tmp}/w.png"], "a seed >= 0"),
     "plot world, unknown format": (["plot", "world", "--duration-s", "10", "{tmp}/w.txt"], "plot writes .avif"),
     "plot world, a folder": (["plot", "world", "{tmp}"], "it is a folder"),
+    "plot world, shorter than a step": (["plot", "world", "--duration-s", "1e-12", "{tmp}/w.png"], "a step of the"),
     "router, negative duration": (["router", "--duration-s", "-1"], "positive, finite number of seconds"),
     "up, duration not a number": (["up", "--duration-s", "nan", "--state-dir", "{tmp}/u"], "finite number of"),
     "estimator, checkpoint interval nan": (

@@ -44,3 +44,18 @@ def test_plot_mistakes_are_one_line(capsys, argv, message):
     with pytest.raises(SystemExit) as info:
         raise SystemExit(main(argv))
     assert info.value.code == 2 and message in capsys.readouterr().err
+
+
+def test_a_format_whose_backend_cannot_run_here_is_one_error(tmp_path, monkeypatch):
+    """Matplotlib raises RuntimeError for a format whose program is missing (.pgf without xelatex)."""
+    import matplotlib.figure
+
+    from agents.plot import _save
+    from protocol.errors import InputError
+
+    def missing_program(self, *args, **kwargs):
+        raise RuntimeError("'xelatex' not found")
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", missing_program)
+    with pytest.raises(InputError, match=r"cannot write .*w\.pgf: 'xelatex' not found"):
+        _save(matplotlib.figure.Figure(), tmp_path / "w.pgf")
