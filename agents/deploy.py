@@ -69,6 +69,8 @@ def make_certs(fleet: Fleet, out: Path) -> list[str]:
             ca = x509.load_pem_x509_certificate(ca_path.read_bytes())
         except (ValueError, TypeError) as exc:  # damaged, or not what it is named: never overwritten
             raise DeployError(f"{out}: ca.key and ca.pem are not a PEM key and certificate ({exc})") from None
+        if not _pair(ca_key, ca, serialization) or not _is_ca(ca, x509):
+            raise DeployError(f"{out}: ca.key is not the key of ca.pem, or ca.pem is not a CA: restore them")
         said.append(f"kept {ca_path}")
     else:
         ca_key = ec.generate_private_key(ec.SECP256R1())
@@ -95,6 +97,17 @@ def make_certs(fleet: Fleet, out: Path) -> list[str]:
         if cert_path.exists() or key_path.exists():
             if not (cert_path.exists() and key_path.exists()):
                 raise DeployError(f"{out} holds only one of {cert_path.name} and {key_path.name}: restore the other")
+            try:
+                kept_key = serialization.load_pem_private_key(key_path.read_bytes(), password=None)
+                kept = x509.load_pem_x509_certificate(cert_path.read_bytes())
+                signed = kept.issuer == ca.subject and _signed_by(kept, ca)
+            except (ValueError, TypeError):
+                kept_key, kept, signed = None, None, False
+            if not signed or not _pair(kept_key, kept, serialization):
+                raise DeployError(
+                    f"{out}: {key_path.name} and {cert_path.name} are not a key and its certificate from ca.pem: "
+                    "restore them, or delete both to make new ones"
+                )
             said.append(f"kept {cert_path}")
         else:
             key = ec.generate_private_key(ec.SECP256R1())
@@ -128,6 +141,33 @@ def make_certs(fleet: Fleet, out: Path) -> list[str]:
                 _write_secret(password, secrets.token_urlsafe(24).encode())
                 said.append(f"made {password}")
     return said
+
+
+def _pair(key: Any, cert: Any, serialization: Any) -> bool:
+    """Whether `key` is the private key of `cert`'s public key."""
+    if key is None or cert is None:
+        return False
+    spki = serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo
+    return bool(key.public_key().public_bytes(*spki) == cert.public_key().public_bytes(*spki))
+
+
+def _is_ca(cert: Any, x509: Any) -> bool:
+    try:
+        return bool(cert.extensions.get_extension_for_class(x509.BasicConstraints).value.ca)
+    except x509.ExtensionNotFound:
+        return False
+
+
+def _signed_by(cert: Any, ca: Any) -> bool:
+    """Whether `ca`'s key signed `cert` (the fleet's certificates are ECDSA)."""
+    from cryptography.exceptions import InvalidSignature
+    from cryptography.hazmat.primitives.asymmetric import ec
+
+    try:
+        ca.public_key().verify(cert.signature, cert.tbs_certificate_bytes, ec.ECDSA(cert.signature_hash_algorithm))
+    except (InvalidSignature, TypeError, ValueError, AttributeError):
+        return False
+    return True
 
 
 def _pem_key(key: Any, serialization: Any) -> bytes:

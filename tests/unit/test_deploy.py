@@ -55,6 +55,37 @@ def test_certs_are_made_once_and_never_overwritten(tmp_path):
         make_certs(fleet, out)
 
 
+def test_kept_keys_that_do_not_belong_to_their_certificates_or_the_ca_are_refused(tmp_path):
+    """Keys kept across runs must still be what they are named: the CA's key of a CA, each process's key
+    of its certificate, signed by that CA. Otherwise new certificates would not verify, and nothing is
+    overwritten."""
+    fleet, _ = loopback_fleet(tmp_path, 7000)
+    good = tmp_path / "good"
+    make_certs(fleet, good)
+    other = tmp_path / "other"
+    make_certs(fleet, other)  # another CA, and other keys
+
+    def variant(name, change):
+        out = tmp_path / name
+        out.mkdir()
+        for path in good.iterdir():
+            (out / path.name).write_bytes(path.read_bytes())
+        change(out)
+        before = {p.name: p.read_bytes() for p in out.iterdir()}
+        with pytest.raises(DeployError, match="restore them"):
+            make_certs(fleet, out)
+        assert {p.name: p.read_bytes() for p in out.iterdir()} == before
+
+    def put(source, pairs):  # out/target ← source/origin, for each (target, origin)
+        return lambda out: [(out / target).write_bytes((source / origin).read_bytes()) for target, origin in pairs]
+
+    variant("ca-key-of-a-leaf", put(good, [("ca.key", "robots-1.key")]))
+    variant("leaf-as-ca", put(good, [("ca.key", "robots-1.key"), ("ca.pem", "robots-1.pem")]))
+    variant("empty-leaf-key", lambda out: (out / "robots-1.key").write_bytes(b""))
+    variant("leaf-of-another-ca", put(other, [("robots-1.key", "robots-1.key"), ("robots-1.pem", "robots-1.pem")]))
+    variant("leaf-key-of-another", put(good, [("robots-1.key", "router-one.key")]))
+
+
 def test_each_certificate_names_its_process_and_routers_their_addresses(tmp_path):
     fleet, _ = loopback_fleet(tmp_path, 7000)
     make_certs(fleet, tmp_path)
