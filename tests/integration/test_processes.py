@@ -55,7 +55,7 @@ def test_nothing_lost_through_kill9_late_start_and_router_restart(agents, tmp_pa
     connect = ("--connect", endpoint)
     agents.start("router", "router", "--listen", endpoint)
     agents.start("eventgen", "eventgen", "--id", "r1", "--log-dir", str(tmp_path / "events"), *connect)
-    agents.start("robot", "robot", "--id", "r1", "--rate-hz", "300", *connect)
+    agents.start("robot", "robot", "--id", "r1", "--rate-hz", "300", "--state-dir", str(tmp_path / "robots"), *connect)
     estimator = (
         "estimator",
         "--robots",

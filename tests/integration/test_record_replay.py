@@ -145,7 +145,8 @@ def test_recording_equals_the_log_and_replays_to_the_same_estimates(agents, tmp_
         ("estimator2", ("estimator", "--robots", "r1", *plant, *fresh, *replay_connect), "ready"),  # fed by the replay
     )
     with Client(connect=endpoint) as client:
-        agents.start("robot", "robot", "--id", "r1", *plant, "--rate-hz", "400", "--seed", "7", *connect)
+        robot_state = ("--state-dir", str(tmp_path / "robots"))  # its start count, and so its stream, per run
+        agents.start("robot", "robot", "--id", "r1", *plant, "--rate-hz", "400", "--seed", "7", *robot_state, *connect)
         wait_until(lambda: head(client) >= EVENTS, 120, f"{EVENTS} events")
         assert agents.stop("robot") == 0
 
