@@ -2,8 +2,9 @@
 
 It subscribes to `lmid/<robot>/estimate/pi_tilde`, synthesises the optimal policy for each new
 estimate (`supervisor.service`), and publishes a new version on `lmid/<robot>/policy` only when
-the disabled set changes. On start it reads the robots' `policy/active` acknowledgements, so a
-restarted supervisor continues their version numbers.
+the disabled set changes, and again every 2 s until the robot acknowledges it on `policy/active`
+(a put that falls in a network partition is lost for good). On start it reads those
+acknowledgements, so a restarted supervisor continues their version numbers.
 """
 
 from __future__ import annotations
@@ -57,6 +58,8 @@ class SupervisorAgent:
                 self._resume(sample)
         for key in keys.robot_pattern(robots, "estimate", "pi_tilde"):
             bus.subscribe(key, history=True)
+        for key in keys.robot_pattern(robots, "policy", "active"):
+            bus.subscribe(key)  # acknowledgements: a policy not acknowledged is published again
         self.tokens: set[str] = set()
         for robot in robots or ():
             self._token(robot)
@@ -66,6 +69,15 @@ class SupervisorAgent:
         if robot not in self.tokens and len(self.tokens) < MAX_ROBOTS:
             self.tokens.add(robot)
             self.bus.token(keys.alive(robot, "supervisor"))
+
+    def _acknowledged(self, sample: Sample, now: float) -> None:
+        try:
+            ack = inbound.read(sample.key, sample.payload)
+        except Rejected as exc:
+            self.diagnostics.rejected(keys.robot_of(sample.key), exc, now)
+            return
+        if isinstance(ack, inbound.PolicyAck):
+            self.core.acknowledged(ack.robot, ack.version)
 
     def _resume(self, sample: Sample) -> None:
         try:
@@ -78,6 +90,9 @@ class SupervisorAgent:
 
     def handle(self, sample: Sample, now: float) -> None:
         robot = keys.robot_of(sample.key)
+        if sample.key.endswith("/policy/active"):
+            self._acknowledged(sample, now)
+            return
         try:
             estimate = inbound.read(sample.key, sample.payload)
             if not isinstance(estimate, inbound.PiTildeEstimate) or not isinstance(estimate.target, keys.Robot):
@@ -104,6 +119,8 @@ class SupervisorAgent:
             if policy is not None:
                 self.bus.publish(keys.policy(robot), messages.encode("policy", policy), latest=True)
         self.pending.clear()
+        for policy in self.core.resends(now):
+            self.bus.publish(keys.policy(policy["robot"]), messages.encode("policy", policy), latest=True)
         return min(0.1, self.diagnostics.flush(now))
 
     def close(self, now: float) -> None:

@@ -35,11 +35,17 @@ from supervisor.anytime import decide
 from supervisor.explore import ExploreConfig, Explorer
 from supervisor.optimal import synthesize
 
+RESEND_S = 2.0  # a policy the robot has not acknowledged within this long is published again
+RESEND_MOST = 100  # policies published again at one look, at most
+
 
 @dataclass
 class RobotPolicy:
     version: int = 0
     disabled: frozenset[tuple[str, str]] = frozenset()  # as published
+    message: dict[str, Any] | None = field(default=None, repr=False)  # the latest policy published
+    sent_at: float = 0.0  # when it was last published
+    acknowledged: int = 0  # the latest version the robot says it runs
     decided: np.ndarray | None = None  # the rule's disabled mask, before any probe
     segments: np.ndarray | None = None  # the evidence's segment numbers at the last decision
     explorer: Explorer | None = field(default=None, repr=False)
@@ -70,7 +76,27 @@ class SupervisorCore:
     def resume(self, robot: str, version: int, disabled: list[list[str]]) -> None:
         current = self.robots.setdefault(robot, RobotPolicy())
         if version > current.version:
-            self.robots[robot] = RobotPolicy(version, frozenset((s, e) for s, e in disabled))
+            self.robots[robot] = RobotPolicy(version, frozenset((s, e) for s, e in disabled), acknowledged=version)
+
+    def acknowledged(self, robot: str, version: int) -> None:
+        """The robot says it runs policy `version` (its `policy/active`)."""
+        current = self.robots.get(robot)
+        if current is not None:
+            current.acknowledged = max(current.acknowledged, version)
+
+    def resends(self, now: float) -> list[dict[str, Any]]:
+        """The policies to publish again: a put is lost for good when it falls in a network partition
+        (a subscriber is told nothing it missed), so until the robot acknowledges its latest version,
+        that policy goes out again every `RESEND_S` (the robot ignores a version it already runs)."""
+        out = []
+        for current in self.robots.values():
+            if len(out) >= RESEND_MOST:
+                break
+            stale = current.message is not None and current.acknowledged < current.version
+            if stale and now - current.sent_at >= RESEND_S:
+                current.sent_at = now
+                out.append(current.message)
+        return out
 
     def on_estimate(self, estimate: PiTildeEstimate, now: float) -> dict[str, Any] | None:
         """A robot's pi_tilde estimate, as `protocol.inbound` reads it → a new policy message, or None if
@@ -93,7 +119,8 @@ class SupervisorCore:
         if disabled == current.disabled and current.version > 0:
             return None
         current.version, current.disabled = current.version + 1, disabled
-        return {
+        current.sent_at = now
+        current.message = {
             "robot": robot,
             "version": current.version,
             "t": now,
@@ -104,6 +131,7 @@ class SupervisorCore:
             "unidentified": "worst_case" if rule == "anytime" else "nominal_prior",
             "exploring": [list(pair) for pair in sorted(self._pairs(probing))],
         }
+        return current.message
 
     def _evidence(self, estimate: PiTildeEstimate) -> tuple[np.ndarray, np.ndarray] | None:
         """The estimate's evidence and segments, checked, if the anytime rule applies to it."""
