@@ -21,30 +21,10 @@ from rich.table import Table
 
 from agents import plant_cmd
 from agents.offline import identify_from, identify_report, load_pi_tilde, read_source, solve_report, spec_report
-from agents.parsing import Parser, seed_value
+from agents.parsing import Parser, fraction, positive_int, seed_value
 from estimator.stopping import StoppingConfig
 from protocol.errors import InputError
 from protocol.plant_io import load_plant, shipped_plants
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a number >= 1, got {value}")
-    return value
-
-
-def _fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not 0.0 < value < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {value}")
-    return value
 
 
 def build_parser(agents: Mapping[str, tuple[str, str]]) -> argparse.ArgumentParser:
@@ -88,7 +68,7 @@ def build_parser(agents: Mapping[str, tuple[str, str]]) -> argparse.ArgumentPars
     )
     identify.add_argument("plant", nargs="?", help=plant_help + "; with --from, overrides the recording's own")
     source = identify.add_mutually_exclusive_group(required=True)
-    source.add_argument("--events", type=_positive_int, metavar="N", help="simulate N events")
+    source.add_argument("--events", type=positive_int, metavar="N", help="simulate N events")
     source.add_argument(
         "--from",
         dest="source",
@@ -99,11 +79,9 @@ def build_parser(agents: Mapping[str, tuple[str, str]]) -> argparse.ArgumentPars
     identify.add_argument("--robot", help="with --from: the robot whose events to use (if the file holds several)")
     identify.add_argument("--mode", default="cumulative", help="with --from: the estimator mode (default cumulative)")
     identify.add_argument("--seed", type=seed_value, default=0, help="random seed (default 0)")
-    identify.add_argument("--epsilon", type=_fraction, default=0.05, help="rule 1 error bound ε")
-    identify.add_argument(
-        "--lambda", dest="lam", type=_fraction, default=0.05, help="rule 1 risk λ: P{|error| ≥ ε} ≤ λ"
-    )
-    identify.add_argument("--eta", type=_fraction, default=0.01, help="rule 2 tolerance η")
+    identify.add_argument("--epsilon", type=fraction, default=0.05, help="rule 1 error bound ε")
+    identify.add_argument("--lambda", dest="lam", type=fraction, default=0.05, help="rule 1 risk λ: P{|error| ≥ ε} ≤ λ")
+    identify.add_argument("--eta", type=fraction, default=0.01, help="rule 2 tolerance η")
     identify.add_argument("--json", action="store_true", help="print JSON instead of tables")
     identify.set_defaults(handler=_identify)
 

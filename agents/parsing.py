@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
-from typing import NoReturn
+from collections.abc import Callable
+from typing import NoReturn, TypeVar
 
 EXIT_USAGE = 2
+Number = TypeVar("Number", int, float)
 
 
 class Parser(argparse.ArgumentParser):
@@ -13,23 +15,36 @@ class Parser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+def _argument(
+    text: str, convert: Callable[[str], Number], kind: str, accept: Callable[[Number], bool], bounds: str
+) -> Number:
+    """`text` as `convert` reads it, if `accept` takes it; else the error argparse prints in one line."""
+    try:
+        value = convert(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected {kind}, got {text!r}") from None
+    if not accept(value):
+        raise argparse.ArgumentTypeError(f"expected {bounds}, got {text}")
+    return value
+
+
+def positive_int(text: str) -> int:
+    """A count: a whole number from 1."""
+    return _argument(text, int, "a whole number", lambda v: v >= 1, "a number >= 1")
+
+
+def fraction(text: str) -> float:
+    """A probability or tolerance strictly between 0 and 1."""
+    return _argument(text, float, "a number", lambda v: 0.0 < v < 1.0, "a number in (0, 1)")
+
+
 def seed_value(text: str) -> int:
     """A `--seed`: a whole number from 0 (numpy's seed sequences take no negative one)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected a seed >= 0, got {value}")
-    return value
+    return _argument(text, int, "a whole number", lambda v: v >= 0, "a seed >= 0")
 
 
 def seconds(text: str) -> float:
     """A length of time in seconds (`--duration-s`): a positive, finite number."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
-    if not 0.0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a positive, finite number of seconds, got {text}")
-    return value
+    return _argument(
+        text, float, "a number of seconds", lambda v: 0.0 < v < float("inf"), "a positive, finite number of seconds"
+    )

@@ -116,13 +116,10 @@ class Mode(ABC):
     def alphas(self) -> tuple[np.ndarray, np.ndarray]:
         """The posterior as (weights k×n, α k×n×m), a mixture of Dirichlets per row."""
 
+    @abstractmethod
     def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
         """Take events in order; `enabled`, if given, holds each event's row of the events its policy
         allowed (all True where nothing was disabled). The same as `observe` one by one."""
-        states, events = self.visits(states, events)
-        lines = [None] * len(states) if enabled is None else list(np.asarray(enabled, dtype=bool))
-        for s, e, line in zip(states.tolist(), events.tolist(), lines, strict=True):
-            self.observe(s, e, line)
 
     def pi_tilde(self) -> np.ndarray:
         return self.p_hat() * (1.0 - self.plant.theta)[:, None]
@@ -183,7 +180,22 @@ class Cumulative(Mode):
         return self.counts.sum(axis=1) + self.prior.sum(axis=1)
 
 
-class Forgetting(Mode):
+class Stepped(Mode):
+    """A mode whose rows are updated by visits, each on its own: a batch goes in steps (`steps`), each
+    step one visit to every state with one left, the same numbers as one visit at a time."""
+
+    def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
+        states, events = self.visits(states, events)
+        lines = None if enabled is None else np.asarray(enabled, dtype=bool).reshape(len(states), -1)
+        for pick in steps(states):
+            self._step(states[pick], events[pick], None if lines is None else lines[pick])
+
+    @abstractmethod
+    def _step(self, rows: np.ndarray, events: np.ndarray, enabled: np.ndarray | None) -> None:
+        """One visit to each of `rows` (distinct states), with the row of events each one's policy allowed."""
+
+
+class Forgetting(Stepped):
     name = "forgetting"
 
     def __init__(self, plant: Plant, forgetting_rate: float = 0.99) -> None:
@@ -201,12 +213,6 @@ class Forgetting(Mode):
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
         self.visits(state, event)
         self._step(state, event, None if enabled is None else np.asarray(enabled, dtype=bool))
-
-    def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
-        states, events = self.visits(states, events)
-        lines = None if enabled is None else np.asarray(enabled, dtype=bool).reshape(len(states), -1)
-        for pick in steps(states):
-            self._step(states[pick], events[pick], None if lines is None else lines[pick])
 
     def _step(self, rows: int | np.ndarray, events: int | np.ndarray, enabled: np.ndarray | None) -> None:
         """One visit to each of `rows` (distinct states), or to the one state `rows`."""
@@ -227,7 +233,7 @@ class Forgetting(Mode):
         return effective + prior
 
 
-class ParticleSmoother(Mode):
+class ParticleSmoother(Stepped):
     """The particles' arrays hold each row's defined events only, in `width` slots (its events in
     order, then padding that stays 0), so a row's work is over its few events, not all m."""
 
@@ -307,12 +313,6 @@ class ParticleSmoother(Mode):
     def observe(self, state: int, event: int, enabled: np.ndarray | None = None) -> None:
         rows, events = self.visits(state, event)
         self._step(rows, events, None if enabled is None else np.asarray(enabled, dtype=bool)[None])
-
-    def update(self, states: np.ndarray, events: np.ndarray, enabled: np.ndarray | None = None) -> None:
-        states, events = self.visits(states, events)
-        lines = None if enabled is None else np.asarray(enabled, dtype=bool).reshape(len(states), -1)
-        for pick in steps(states):
-            self._step(states[pick], events[pick], None if lines is None else lines[pick])
 
     def _step(self, rows: np.ndarray, events: np.ndarray, enabled: np.ndarray | None) -> None:
         """One visit to each of `rows` (distinct states, so every row's update is independent)."""
