@@ -3,7 +3,7 @@
 A user's mistake (a missing file, a bad plant, a bad number) is one line on stderr and exit
 code 2, never a traceback. An agent (`lmid robot`, `lmid estimator`, ...) imports its own module
 and nothing else: every process of a fleet starts through here, and the offline commands
-(`agents.commands`: solve, identify, plant, plants) import rich, scipy and the estimator's
+(`agents.offline.commands`: solve, identify, plant, plants) import rich, scipy and the estimator's
 reports, which cost an agent that needs none of them most of a second of CPU at every start.
 """
 
@@ -26,24 +26,24 @@ import warnings
 from collections.abc import Sequence
 from typing import Any
 
-from agents.parsing import EXIT_USAGE
+from agents.common.parsing import EXIT_USAGE
 from protocol.errors import LmidError
 
 AGENTS = {
-    "up": ("agents.up", "the main job: an embedded router and every agent for N robots"),
-    "router": ("agents.router", "a zenoh router (router-mode session)"),
-    "robot": ("agents.robot", "simulated robot(s) that enforce the current policy"),
-    "eventgen": ("agents.eventgen", "the continuous-to-discrete event generator and durable event log"),
-    "estimator": ("agents.estimator", "identify Π̃ and μ per robot and publish the estimates"),
-    "supervisor": ("agents.supervisor", "synthesise and publish the optimal policy per robot"),
-    "deploy": ("agents.deploy", "a fleet's certificates, zenoh configs and systemd units; check explains it"),
-    "launch": ("agents.launch", "start one host's processes of a fleet, with their configs, until stopped"),
-    "pool": ("agents.pool", "the fleet estimate per plant, summed from the shards' per-robot counts"),
-    "watch": ("agents.watch", "live terminal view of estimates and policies"),
-    "plot": ("agents.plot", "PNG pictures: a physics run's world and path, Π̃ convergence from an event log"),
-    "record": ("agents.record", "record every lmid key into one MCAP file (Foxglove and the mcap CLI read it)"),
-    "replay": ("agents.replay", "publish a recording again, standing in for its robots' event generators"),
-    "foxglove": ("agents.foxglove", "bridge the lmid keys to a Foxglove live server"),
+    "up": ("agents.deployment.up", "the main job: an embedded router and every agent for N robots"),
+    "router": ("agents.processes.router", "a zenoh router (router-mode session)"),
+    "robot": ("agents.processes.robot", "simulated robot(s) that enforce the current policy"),
+    "eventgen": ("agents.processes.eventgen", "the continuous-to-discrete event generator and durable event log"),
+    "estimator": ("agents.processes.estimator", "identify Π̃ and μ per robot and publish the estimates"),
+    "supervisor": ("agents.processes.supervisor", "synthesise and publish the optimal policy per robot"),
+    "deploy": ("agents.deployment.deploy", "a fleet's certificates, zenoh configs, systemd units; check explains it"),
+    "launch": ("agents.deployment.launch", "start one host's processes of a fleet until stopped"),
+    "pool": ("agents.processes.pool", "the fleet estimate per plant, summed from the shards' per-robot counts"),
+    "watch": ("agents.tools.watch", "live terminal view of estimates and policies"),
+    "plot": ("agents.offline.plot", "PNG pictures: a physics run's world and path, Π̃ convergence from an event log"),
+    "record": ("agents.interop.record", "record every lmid key into one MCAP file (Foxglove and the mcap CLI read it)"),
+    "replay": ("agents.interop.replay", "publish a recording again, standing in for its robots' event generators"),
+    "foxglove": ("agents.interop.foxglove", "bridge the lmid keys to a Foxglove live server"),
 }
 EXIT_FAILURE = 1
 
@@ -52,7 +52,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in AGENTS:
         return _run_agent(argv[0], argv[1:])
-    from agents.commands import build_parser  # the offline commands' modules, only when one is asked for
+    from agents.offline.commands import build_parser  # the offline commands' modules, only when one is asked for
 
     args = build_parser(AGENTS).parse_args(argv)
     handler = args.handler
@@ -74,7 +74,7 @@ def _run_agent(name: str, argv: list[str]) -> int:
     """Agents import zenoh, so they load only when asked for; their errors read like ours."""
     module = importlib.import_module(AGENTS[name][0])
     zenoh = importlib.import_module("zenoh")
-    runtime = importlib.import_module("agents.runtime")
+    runtime = importlib.import_module("agents.common.runtime")
     runtime.follow_parent()
     try:
         return int(module.main(argv))

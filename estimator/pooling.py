@@ -9,7 +9,7 @@ hosts, counted them. From the merged groups it computes the same estimate as the
 (`estimator.censored`), the plain n/N where no policy disabled anything, the plant's prior on rows
 never visited.
 
-Pure: no zenoh. `agents.pool` subscribes, decodes (`protocol.inbound`) and publishes.
+Pure: no zenoh. `agents.processes.pool` subscribes, decodes (`protocol.inbound`) and publishes.
 """
 
 from __future__ import annotations

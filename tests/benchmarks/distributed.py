@@ -23,10 +23,10 @@ from tempfile import TemporaryDirectory
 import numpy as np
 import zenoh
 
-from agents.bus import ZenohBus
-from agents.children import Children, ProcessSpec
-from agents.runtime import ZenohSettings, client_config, open_bus, serve_plant
-from agents.up import UpConfig, plan_processes
+from agents.common.bus import ZenohBus
+from agents.common.runtime import ZenohSettings, client_config, open_bus, serve_plant
+from agents.deployment.children import Children, ProcessSpec
+from agents.deployment.up import UpConfig, plan_processes
 from estimator.service import EstimatorCore
 from protocol import keys, messages
 from protocol.event_columns import EventColumns

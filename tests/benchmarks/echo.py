@@ -10,7 +10,7 @@ import sys
 
 import zenoh
 
-from agents.runtime import ZenohSettings, client_config
+from agents.common.runtime import ZenohSettings, client_config
 
 
 def main(endpoint: str) -> None:

@@ -24,9 +24,9 @@ from tempfile import TemporaryDirectory
 
 import numpy as np
 
-from agents.children import ProcessSpec
-from agents.runtime import ZenohSettings, open_bus
-from agents.up import UpConfig, plan_processes
+from agents.common.runtime import ZenohSettings, open_bus
+from agents.deployment.children import ProcessSpec
+from agents.deployment.up import UpConfig, plan_processes
 from protocol import keys, messages
 from protocol.random_plant import random_plant
 from protocol.recording import Recording

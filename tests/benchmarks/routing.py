@@ -25,9 +25,9 @@ from tempfile import TemporaryDirectory
 import numpy as np
 import zenoh
 
-from agents.bus import ZenohBus
-from agents.children import Children, ProcessSpec
-from agents.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
+from agents.common.bus import ZenohBus
+from agents.common.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
+from agents.deployment.children import Children, ProcessSpec
 from protocol import keys, messages
 from tests.benchmarks.harness import Measured, Row
 from tests.benchmarks.shard import PLANT, cpu_s

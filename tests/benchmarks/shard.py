@@ -39,9 +39,9 @@ import numpy as np
 import yaml
 import zenoh
 
-from agents.children import Children, ProcessSpec
-from agents.deploy import make_certs, render
-from agents.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
+from agents.common.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
+from agents.deployment.children import Children, ProcessSpec
+from agents.deployment.deploy import make_certs, render
 from protocol import keys, messages
 from protocol.fleet import load_fleet
 from protocol.keys import Robot
@@ -467,7 +467,7 @@ def floor_rows() -> list[Row]:
 
 def _shard_rows(relay: bool) -> list[Row]:
     """One shard subscribed to every robot ('*', one subscription), over plain TCP: an estimator given an
-    explicit list subscribes once per robot, and `agents.bus` gives every such subscription a waiter
+    explicit list subscribes once per robot, and `agents.common.bus` gives every such subscription a waiter
     thread of its own (3079 threads for 1010 robots, which stalled this 2-core VM: see docs/deploy.md).
     The baseline round feeds 10 other robots of the same shard first (c1..c10, also at 10 ev/s): the
     same path with a hundredth of the load. CPU seconds of the estimator and the router over the

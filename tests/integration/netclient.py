@@ -27,7 +27,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from agents.runtime import ZenohSettings, client_config
+from agents.common.runtime import ZenohSettings, client_config
 from protocol import messages
 
 

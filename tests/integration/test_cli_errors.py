@@ -188,7 +188,7 @@ runpy.run_module("agents.cli", run_name="__main__")
 """
 
 
-@pytest.mark.parametrize("module", ["rich", "numpy", "agents.offline", "zenoh"])
+@pytest.mark.parametrize("module", ["rich", "numpy", "agents.offline.reports", "zenoh"])
 def test_a_sigint_while_the_command_still_imports_is_exit_130_and_no_traceback(module, tmp_path):
     """Python and numpy take seconds to import on a busy machine: Ctrl-C then must not print a trace.
     The signal comes exactly when `module` is first imported, for a command and for an agent."""

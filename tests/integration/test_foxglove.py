@@ -20,7 +20,7 @@ import pytest
 import websockets
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from agents.runtime import ZenohSettings, open_bus
+from agents.common.runtime import ZenohSettings, open_bus
 from protocol import keys, messages
 from protocol.plant_io import load_plant
 from tests.integration.processes import Agents, free_endpoint, wait_until

@@ -9,7 +9,7 @@ import math
 import msgpack
 import numpy as np
 
-from agents.runtime import ZenohSettings, open_bus
+from agents.common.runtime import ZenohSettings, open_bus
 from protocol import inbound, keys, messages
 from tests.integration.processes import free_endpoint, wait_until
 from tests.integration.test_processes import Client

@@ -31,7 +31,7 @@ import numpy as np
 import pytest
 import yaml
 
-from agents.deploy import make_certs, render
+from agents.deployment.deploy import make_certs, render
 from protocol.fleet import load_fleet
 from protocol.plant_io import load_plant
 from robot_sim.eventlog import scan

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.runtime import ZenohSettings, open_bus
+from agents.common.runtime import ZenohSettings, open_bus
 from estimator import checkpoint
 from protocol import keys, messages
 from protocol.plant_io import load_plant, plant_fingerprint

@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 import yaml
 
-from agents.client import Client
-from agents.offline import identify_from, read_source
+from agents.interop.client import Client
+from agents.offline.reports import identify_from, read_source
 from estimator.stopping import StoppingConfig
 from protocol import inbound, keys
 from protocol.plant_io import load_plant, plant_from_mapping, plant_to_mapping

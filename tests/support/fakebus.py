@@ -11,7 +11,7 @@ from __future__ import annotations
 from collections import deque
 from collections.abc import Callable
 
-from agents.bus import AliveDone, AliveKeysDone, Done, Handler, Sample, parse_parameters
+from agents.common.bus import AliveDone, AliveKeysDone, Done, Handler, Sample, parse_parameters
 from protocol.keys import matches
 
 

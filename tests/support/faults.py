@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.runtime import ZenohSettings, open_bus
+from agents.common.runtime import ZenohSettings, open_bus
 from estimator import checkpoint
 from protocol import inbound, keys
 from protocol.errors import Rejected

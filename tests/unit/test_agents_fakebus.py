@@ -6,12 +6,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from agents.bus import Sample
-from agents.estimator import EstimatorAgent, EstimatorConfig
-from agents.eventgen import EventGenAgent, EventGenConfig
-from agents.pool import PoolAgent, PoolConfig
-from agents.robot import RobotAgent, RobotConfig
-from agents.supervisor import SupervisorAgent, SupervisorConfig
+from agents.common.bus import Sample
+from agents.processes.estimator import EstimatorAgent, EstimatorConfig
+from agents.processes.eventgen import EventGenAgent, EventGenConfig
+from agents.processes.pool import PoolAgent, PoolConfig
+from agents.processes.robot import RobotAgent, RobotConfig
+from agents.processes.supervisor import SupervisorAgent, SupervisorConfig
 from protocol import keys, messages, plant_from_mapping, plant_to_mapping
 from robot_sim.eventlog import scan
 from robot_sim.scenario import Scenario
@@ -453,7 +453,7 @@ def test_a_drifting_robot_raises_a_drift_alarm_and_estimates_carry_intervals(pio
 def test_watch_shows_what_a_user_subscribes_to(pioneer, tmp_path):
     from rich.console import Console
 
-    from agents.watch import WatchModel
+    from agents.tools.watch import WatchModel
 
     system = System(pioneer, tmp_path)
     system.step(2.0)
@@ -553,7 +553,7 @@ def test_an_outage_longer_than_the_outbox_becomes_a_declared_gap_and_nothing_els
 
 
 def test_a_damaged_checkpoint_is_said_moved_aside_and_recounted_from_the_log(pioneer, tmp_path):
-    from agents.estimator import open_state
+    from agents.processes.estimator import open_state
 
     system = System(pioneer, tmp_path)
     system.step(1.5)

@@ -16,13 +16,14 @@ CORE_PACKAGES = ("protocol", "estimator", "supervisor", "robot_sim")
 
 
 def core_modules() -> list[str]:
-    """Every module of the core packages (found on disk, so a new one cannot be left out), and agents.offline."""
+    """Every module of the core packages (found on disk, so a new one cannot be left out), and
+    agents.offline.reports."""
     import pkgutil
 
     found = list(CORE_PACKAGES)
     for package in CORE_PACKAGES:
         found += [m.name for m in pkgutil.walk_packages([str(ROOT / package)], prefix=f"{package}.")]
-    return [*found, "agents.offline"]
+    return [*found, "agents.offline.reports"]
 
 
 CORES = core_modules()
@@ -37,8 +38,8 @@ def test_cores_never_import_zenoh():
 def test_an_agent_starts_without_the_offline_commands_modules():
     """Every process of a fleet starts through `agents.cli`: the lightest agents load neither scipy nor
     rich nor the offline commands (most of a second of CPU at each start on a slow machine)."""
-    heavy = ("scipy", "rich", "agents.commands", "agents.offline", "estimator")
-    for module in ("agents.cli", "agents.router", "agents.eventgen"):
+    heavy = ("scipy", "rich", "agents.offline.commands", "agents.offline.reports", "estimator")
+    for module in ("agents.cli", "agents.processes.router", "agents.processes.eventgen"):
         code = f"import sys, {module}; print(sorted(m for m in {heavy!r} if m in sys.modules))"
         result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=ROOT)
         assert result.stdout.strip() == "[]", f"{module} loads {result.stdout.strip()}"

@@ -6,7 +6,7 @@ import time
 import pytest
 import zenoh
 
-from agents.bus import FEED_BURST, BusError, ZenohBus
+from agents.common.bus import FEED_BURST, BusError, ZenohBus
 from tests.integration.processes import wait_until
 
 

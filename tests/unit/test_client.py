@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from agents.client import Client, NoAnswer
-from agents.watch import WatchModel, print_json
+from agents.interop.client import Client, NoAnswer
+from agents.tools.watch import WatchModel, print_json
 from protocol import inbound, keys, messages
 from protocol.plant_io import plant_to_mapping
 from tests.support.fakebus import FakeNetwork

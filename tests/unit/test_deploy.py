@@ -14,10 +14,10 @@ from cryptography import x509
 from cryptography.x509.oid import NameOID
 
 from agents import cli
-from agents.deploy import DeployError, make_certs, render, router_acl
-from agents.launch import plan
-from agents.runtime import ZenohSettings, client_config, open_session
-from agents.up import check_plan
+from agents.common.runtime import ZenohSettings, client_config, open_session
+from agents.deployment.deploy import DeployError, make_certs, render, router_acl
+from agents.deployment.launch import plan
+from agents.deployment.up import check_plan
 from protocol.fleet import fleet_from_mapping, load_fleet
 from tests.integration.processes import wait_until
 

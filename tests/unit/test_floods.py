@@ -4,8 +4,8 @@ every bound, made-up robots, old events replayed by the thousand, a robot nobody
 import msgpack
 import numpy as np
 
-from agents.bus import Sample
-from agents.estimator import EstimatorAgent, EstimatorConfig
+from agents.common.bus import Sample
+from agents.processes.estimator import EstimatorAgent, EstimatorConfig
 from protocol import keys, messages
 from protocol.errors import Reason
 from tests.support.events import events_from
@@ -82,9 +82,9 @@ def test_a_robot_nobody_answers_for_stalls_no_other_robot(pioneer, tmp_path):
 def test_a_flood_of_made_up_robots_ten_times_the_bound_keeps_the_estimators_memory_bounded(
     pioneer, tmp_path, monkeypatch
 ):
-    import agents.estimator
+    import agents.processes.estimator
 
-    monkeypatch.setattr(agents.estimator, "MAX_REFUSED", 40)
+    monkeypatch.setattr(agents.processes.estimator, "MAX_REFUSED", 40)
     system = System(pioneer, tmp_path)
     rng = np.random.default_rng(4)
     for k in range(400):  # 10× the bound, a few per tick, so that every one is asked about and refused
@@ -102,15 +102,15 @@ def test_a_flood_of_made_up_robots_ten_times_the_bound_keeps_the_estimators_memo
 
 
 def test_estimates_of_ten_times_the_robots_a_supervisor_serves_are_refused_past_the_bound(pioneer, monkeypatch):
-    import agents.supervisor
-    from agents.supervisor import SupervisorAgent, SupervisorConfig
+    import agents.processes.supervisor
+    from agents.processes.supervisor import SupervisorAgent, SupervisorConfig
     from estimator.service import EstimatorCore
     from protocol.event_columns import EventColumns
     from protocol.keys import Robot
     from robot_sim import MarkovRobot
     from tests.support.fakebus import FakeNetwork
 
-    monkeypatch.setattr(agents.supervisor, "MAX_ROBOTS", 20)
+    monkeypatch.setattr(agents.processes.supervisor, "MAX_ROBOTS", 20)
     agent = SupervisorAgent(SupervisorConfig(None, min_events=0), FakeNetwork().bus(), pioneer)
     core = EstimatorCore(pioneer)
     states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), np.random.default_rng(5)).run(500)

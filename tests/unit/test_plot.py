@@ -50,7 +50,7 @@ def test_a_format_whose_backend_cannot_run_here_is_one_error(tmp_path, monkeypat
     """Matplotlib raises RuntimeError for a format whose program is missing (.pgf without xelatex)."""
     import matplotlib.figure
 
-    from agents.plot import _save
+    from agents.offline.plot import _save
     from protocol.errors import InputError
 
     def missing_program(self, *args, **kwargs):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from agents.cli import main
-from agents.plot import POINTS, convergence_curves, grab_watcher
+from agents.offline.plot import POINTS, convergence_curves, grab_watcher
 from protocol import messages
 from robot_sim.eventlog import EventLog
 from robot_sim.mission import Mission

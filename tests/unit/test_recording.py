@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from agents.record import RecordConfig, Recorder
+from agents.interop.record import RecordConfig, Recorder
 from protocol import keys, messages
 from protocol.plant_io import plant_to_mapping
 from protocol.recording import LogView, Recording, RecordingWriter, SeqTracker
@@ -100,9 +100,9 @@ def test_log_view_serves_what_was_replayed_and_declares_what_the_recording_lacks
 
 
 def test_a_recorder_started_late_pages_through_the_whole_history_ten_pages_deep(tmp_path, pioneer, monkeypatch):
-    import agents.record
+    import agents.interop.record
 
-    monkeypatch.setattr(agents.record, "MAX_REPLAY_LIMIT", 3)  # 30 events of history: ten pages
+    monkeypatch.setattr(agents.interop.record, "MAX_REPLAY_LIMIT", 3)  # 30 events of history: ten pages
     network = FakeNetwork()
     robot_side, recorder_bus = network.bus(), network.bus()
     body = [{k: v for k, v in e.items() if k != "v"} for e in events_from(pioneer, "r1", np.random.default_rng(4), 40)]

@@ -4,7 +4,7 @@ a bounded number of ticks, the impostors among them not."""
 
 import numpy as np
 
-from agents.estimator import VERIFY_IN_FLIGHT, EstimatorAgent, EstimatorConfig
+from agents.processes.estimator import VERIFY_IN_FLIGHT, EstimatorAgent, EstimatorConfig
 from protocol import keys, messages
 from protocol.keys import Robot
 from protocol.plant_io import plant_to_mapping

@@ -5,8 +5,8 @@ import itertools
 import numpy as np
 import pytest
 
-from agents.bus import Sample
-from agents.supervisor import SupervisorAgent, SupervisorConfig, build_parser
+from agents.common.bus import Sample
+from agents.processes.supervisor import SupervisorAgent, SupervisorConfig, build_parser
 from estimator.service import EstimatorCore
 from protocol import messages
 from protocol.errors import InputError

@@ -5,7 +5,7 @@ event generator, an estimator) that still runs on the state dir."""
 
 import pytest
 
-from agents.up import UpConfig, lock_state_dir
+from agents.deployment.up import UpConfig, lock_state_dir
 from protocol.durable import DirectoryLock
 from protocol.errors import InputError
 

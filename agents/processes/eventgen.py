@@ -30,9 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser, seconds, seed_value
-from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser, seconds, seed_value
+from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, LmidError, Reason, Rejected
 from protocol.plant import Plant

@@ -31,7 +31,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from agents.parsing import Parser
+from agents.common.parsing import Parser
 from protocol import keys
 from protocol.errors import LmidError
 from protocol.fleet import ROUTER_LINK, Fleet, Process, Rights, load_fleet, rights

@@ -11,8 +11,8 @@ from pathlib import Path
 
 import zenoh
 
-from agents.parsing import Parser, seconds
-from agents.runtime import DEFAULT_ENDPOINT, StopFlag, router_config
+from agents.common.parsing import Parser, seconds
+from agents.common.runtime import DEFAULT_ENDPOINT, StopFlag, router_config
 from protocol.errors import InputError
 
 

@@ -38,9 +38,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser
-from agents.runtime import (
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser
+from agents.common.runtime import (
     StopFlag,
     add_zenoh_flags,
     open_bus,

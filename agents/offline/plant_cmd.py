@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from agents.offline import load_pi_tilde
+from agents.offline.reports import load_pi_tilde
 from estimator.measure import language_measure, transition_cost_matrix
 from protocol.errors import InputError
 from protocol.gen_format import gen_text, load_gen_plant, sidecar, sidecar_path

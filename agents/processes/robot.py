@@ -5,7 +5,7 @@ event on `lmid/<robot>/raw`; if the policy leaves no enabled event at its state,
 the mission and restarts it at the initial state (its generator records the jump as a resync).
 `--sim physics` runs the pymunk world `--speed` times faster than real time, publishes its sensors
 on `lmid/<robot>/sensors/<name>`, sends the commands it executes on `raw`, and hears its DFSA state
-back on `lmid/<robot>/events` (agents.robot_physics). Either way a disabled controllable event is
+back on `lmid/<robot>/events` (agents.processes.robot_physics). Either way a disabled controllable event is
 never executed.
 
 A robot starts once its event generator is alive, and from then on never waits for it: every
@@ -31,10 +31,10 @@ from typing import Any
 
 import numpy as np
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser, seconds, seed_value
-from agents.robot_physics import PhysicsHost
-from agents.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser, seconds, seed_value
+from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_agent, serve_plant
+from agents.processes.robot_physics import PhysicsHost
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant

@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 from matplotlib.patches import Circle, Rectangle
 
-from agents.parsing import Parser, seconds, seed_value
+from agents.common.parsing import Parser, seconds, seed_value
 from estimator.frequency import FrequencyEstimator
 from estimator.modes import PRIOR
 from estimator.service import INTERVAL_LEVEL
@@ -103,7 +103,7 @@ def grab_watcher(mission: Mission, grabs: list[tuple[str, float, float]]) -> Pol
 
 
 def _run_with_progress(mission: Mission, duration_s: float, policy_for: PolicyFor) -> MissionRecord:
-    from agents.commands import LazyProgress
+    from agents.offline.commands import LazyProgress
 
     chunks = max(1, round(duration_s / CHUNK_S))
     with LazyProgress(chunks, "simulating") as progress:

@@ -1,7 +1,7 @@
 """Child processes of `lmid up` (and of `lmid launch`): started, watched, and stopped in order.
 
 Each child is started with `subprocess` in a session of its own, its output in a log file, and
-$LMID_PARENT_PID set, so it dies with its parent however the parent dies (`agents.runtime`).
+$LMID_PARENT_PID set, so it dies with its parent however the parent dies (`agents.common.runtime`).
 `stop` sends SIGTERM to the agents first, so they write their checkpoints, then to the routers,
 and kills what has not stopped within `STOP_GRACE_S`. A child that fails is named with the last
 line of its log, where its one-line error is.
@@ -16,7 +16,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-from agents.runtime import PARENT_ENV, Interrupted, StopFlag
+from agents.common.runtime import PARENT_ENV, Interrupted, StopFlag
 from protocol.errors import InputError, LmidError
 
 STOP_GRACE_S = 10.0

@@ -35,7 +35,7 @@ from typing import Protocol
 
 import zenoh
 
-from agents.bus import Bus, Sample, ZenohBus
+from agents.common.bus import Bus, Sample, ZenohBus
 from protocol import keys, messages
 from protocol.diagnostics import OVERFLOW as OVERFLOW_ROBOT
 from protocol.diagnostics import DiagnosticCounter

@@ -32,9 +32,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser, seconds
-from agents.runtime import add_zenoh_flags, parse_selection, run_agent
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser, seconds
+from agents.common.runtime import add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys
 from protocol.errors import InputError, Rejected
 

@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser, seconds
-from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser, seconds
+from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator.pooling import PoolCore
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Reason, Rejected

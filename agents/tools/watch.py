@@ -32,9 +32,9 @@ from rich.console import Console, Group
 from rich.live import Live
 from rich.table import Table
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser
-from agents.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser
+from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
 from protocol import inbound, keys, recording
 from protocol.errors import InputError, Rejected
 

@@ -19,9 +19,9 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 from rich.table import Table
 
-from agents import plant_cmd
-from agents.offline import identify_from, identify_report, load_pi_tilde, read_source, solve_report, spec_report
-from agents.parsing import Parser, fraction, positive_int, seed_value
+from agents.common.parsing import Parser, fraction, positive_int, seed_value
+from agents.offline import plant_cmd
+from agents.offline.reports import identify_from, identify_report, load_pi_tilde, read_source, solve_report, spec_report
 from estimator.stopping import StoppingConfig
 from protocol.errors import InputError
 from protocol.plant_io import load_plant, shipped_plants

@@ -36,9 +36,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser, seconds
-from agents.runtime import add_zenoh_flags, parse_selection, run_agent
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser, seconds
+from agents.common.runtime import add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys, messages, recording
 from protocol.errors import InputError, Rejected
 from protocol.inbound import MAX_REPLAY_LIMIT

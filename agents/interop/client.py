@@ -1,6 +1,6 @@
 """The Python client of lmid: what a robot's estimates, policy and plant are, from your own code.
 
-    from agents.client import Client
+    from agents.interop.client import Client
 
     with Client(connect="tcp/127.0.0.1:7447") as c:
         plant = c.plant("r1")                # the robot's plant model (a protocol.plant.Plant)
@@ -33,8 +33,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
-from agents.bus import Bus, Sample
-from agents.runtime import CONNECT_TIMEOUT_S, DEFAULT_ENDPOINT, ZenohSettings, open_bus
+from agents.common.bus import Bus, Sample
+from agents.common.runtime import CONNECT_TIMEOUT_S, DEFAULT_ENDPOINT, ZenohSettings, open_bus
 from protocol import inbound, keys
 from protocol.errors import InputError, LmidError, Rejected
 from protocol.keys import Fleet, Robot, Target

@@ -7,7 +7,7 @@ and config, the state dir is locked (one `lmid up` per state dir), and the liste
 free: `up` never attaches to a router that is already running there unless asked to with
 `--connect ENDPOINT` (then it starts no router of its own). Each child is started with `subprocess`
 in a session of its own, with its output in `<state-dir>/logs/`, and dies with `up` however `up`
-dies (the kernel's parent-death signal, see `agents.runtime`). Live progress shows events and
+dies (the kernel's parent-death signal, see `agents.common.runtime`). Live progress shows events and
 policies per robot. Ctrl-C, SIGTERM or `--duration-s` stop the agents first (so they write their
 checkpoints), then the router, waiting on each and killing what does not stop; a summary follows. A
 child that fails is named with the last line of its log. State (event logs, checkpoints) persists
@@ -28,10 +28,10 @@ from pathlib import Path
 from rich.console import Console
 from rich.live import Live
 
-from agents.children import ChildFailed, Children, ProcessSpec, tcp_address
-from agents.parsing import Parser, seconds, seed_value
-from agents.runtime import DEFAULT_ENDPOINT, Interrupted, StopFlag, ZenohSettings, open_bus
-from agents.watch import WatchModel, subscribe_all
+from agents.common.parsing import Parser, seconds, seed_value
+from agents.common.runtime import DEFAULT_ENDPOINT, Interrupted, StopFlag, ZenohSettings, open_bus
+from agents.deployment.children import ChildFailed, Children, ProcessSpec, tcp_address
+from agents.tools.watch import WatchModel, subscribe_all
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError, LmidError
 from protocol.plant_io import load_plant

@@ -2,7 +2,7 @@
 
 It runs what `lmid deploy render` configured for that host: its router first (and waits until it
 listens), then the event generators, robots, estimator shards, pools and supervisors placed there,
-each with its own zenoh config (`DIR/<process>.json5`) and the arguments `agents.deploy` gives it.
+each with its own zenoh config (`DIR/<process>.json5`) and the arguments `agents.deployment.deploy` gives it.
 Like `lmid up`, every child is checked by its own parser before anything starts, logs into
 `<state_dir>/logs/<process>.log`, dies with `launch` however it dies, and is stopped in order on
 Ctrl-C, SIGTERM or `--duration-s`: agents first, so they write their checkpoints, then the router.
@@ -18,11 +18,11 @@ import sys
 import time
 from pathlib import Path
 
-from agents.children import ChildFailed, Children, ProcessSpec
-from agents.deploy import check_plants, process_argv
-from agents.parsing import Parser, seconds
-from agents.runtime import Interrupted, StopFlag
-from agents.up import check_plan
+from agents.common.parsing import Parser, seconds
+from agents.common.runtime import Interrupted, StopFlag
+from agents.deployment.children import ChildFailed, Children, ProcessSpec
+from agents.deployment.deploy import check_plants, process_argv
+from agents.deployment.up import check_plan
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError
 from protocol.fleet import Fleet, load_fleet, tls_address

@@ -48,9 +48,9 @@ from pathlib import Path
 
 import msgpack
 
-from agents.bus import Bus, Sample
-from agents.parsing import Parser, seconds
-from agents.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser, seconds
+from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import checkpoint
 from estimator.cadence import RestCadence
 from estimator.modes import MODES

@@ -1,0 +1,1 @@
+"""Tools for looking at a running system from a terminal: watch."""
