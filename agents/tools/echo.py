@@ -1,0 +1,118 @@
+"""`lmid echo KEYEXPR`: every message on the matching lmid keys, decoded, one JSON object per line.
+
+Like `ros2 topic echo`: `lmid echo 'lmid/r1/events'`, `lmid echo 'lmid/*/estimate/mu' --once`,
+`lmid echo 'lmid/r1/**' --count 20`. Every payload is decoded through `protocol.inbound`, as an agent
+would decode it, so events, raw reports, heads, receipts, estimates, policies, sensors and
+diagnostics all print as their fields; an array of events (or raw reports) prints one line per item.
+A payload an agent would refuse is not printed: one line on stderr says which key and why.
+`--history` first prints the latest message of keys that keep one (estimates, policies, heads).
+`--timeout-s` ends the wait when nothing more comes (exit 1 if nothing came at all).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TextIO
+
+from agents.common.bus import Bus, Sample
+from agents.common.parsing import Parser, positive_int, seconds
+from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
+from agents.tools.traffic import json_lines
+from protocol import keys
+from protocol.errors import InputError, Rejected
+
+POLL_S = 0.1
+
+
+@dataclass(frozen=True)
+class EchoConfig:
+    key_expr: str
+    count: int | None = None  # lines to print, then stop (`--once` is 1)
+    timeout_s: float | None = None  # stop after this long with nothing new
+    history: bool = False
+
+    def __post_init__(self) -> None:
+        check_key_expr(self.key_expr)
+
+
+def check_key_expr(key_expr: str) -> str:
+    """An lmid key expression: `lmid/` and then chunks of an id's alphabet, `*`, `**` or `$*`."""
+    chunks = key_expr.split("/")
+    if chunks[0] != keys.ROOT or len(chunks) < 2 or any(not c for c in chunks):
+        raise InputError(f"{key_expr!r} is not an lmid key expression: it starts with 'lmid/' (e.g. lmid/r1/events)")
+    for chunk in chunks[1:]:
+        if chunk not in ("*", "**") and not all(ch.isalnum() or ch in "_-*$@" for ch in chunk):
+            raise InputError(f"{key_expr!r}: the chunk {chunk!r} is neither a name nor a wildcard")
+    return key_expr
+
+
+@dataclass
+class Printer:
+    """Prints samples as JSON lines until `count` lines are out; says on `errors` what it refused."""
+
+    out: TextIO
+    errors: TextIO
+    count: int | None = None
+    printed: int = 0
+    refused: int = 0
+
+    @property
+    def done(self) -> bool:
+        return self.count is not None and self.printed >= self.count
+
+    def take(self, sample: Sample) -> None:
+        try:
+            lines = json_lines(sample.key, sample.payload)
+        except Rejected as exc:
+            self.refused += 1
+            print(f"lmid echo: refused a message on {sample.key}: {exc.reason}: {exc.detail}", file=self.errors)
+            return
+        for line in lines:
+            if self.done:
+                return
+            print(json.dumps(line), file=self.out, flush=True)
+            self.printed += 1
+
+
+def run(
+    config: EchoConfig, bus: Bus, stop: StopFlag, printer: Printer, clock: Callable[[], float] = time.monotonic
+) -> int:
+    """Print until `count` lines, `timeout_s` of quiet, or a stop; the exit code (1: nothing came)."""
+    bus.subscribe(config.key_expr, history=config.history, stream=True)
+    quiet_since = now = clock()
+    while not stop.is_set() and not printer.done:
+        if config.timeout_s is not None and now - quiet_since >= config.timeout_s:
+            break
+        sample = bus.poll(POLL_S)
+        while sample is not None and not printer.done:
+            printer.take(sample)
+            quiet_since = clock()
+            sample = bus.poll(0)
+        now = clock()
+    return 0 if printer.printed else 1
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid echo", description=__doc__.splitlines()[0])
+    parser.add_argument("key_expr", metavar="KEYEXPR", help="an lmid key or key expression, e.g. 'lmid/r1/events'")
+    parser.add_argument("--once", action="store_true", help="print one message and exit")
+    parser.add_argument("--count", type=positive_int, help="print this many messages (lines) and exit")
+    parser.add_argument("--timeout-s", type=seconds, help="exit after this long without a new message")
+    parser.add_argument("--history", action="store_true", help="first the latest message of keys that keep one")
+    add_zenoh_flags(parser)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    if args.once and args.count:
+        raise InputError("--once and --count say the same thing: give one of them")
+    config = EchoConfig(args.key_expr, 1 if args.once else args.count, args.timeout_s, args.history)
+    stop = StopFlag().install()
+    with open_bus(zenoh_settings(args), stop) as bus:
+        return run(config, bus, stop, Printer(sys.stdout, sys.stderr, config.count))

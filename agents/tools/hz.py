@@ -1,0 +1,97 @@
+"""`lmid hz KEYEXPR`: the rate of the messages on the matching lmid keys, as `ros2 topic hz` gives it.
+
+Once a second it prints the average rate over the last `--window` gaps between messages, with the
+smallest and largest gap and their standard deviation; `--per-key` prints a line per key instead
+of one for all keys that match. It stops on Ctrl-C, after `--duration-s`, or with `--json` lines
+for a program to read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, TextIO
+
+from agents.common.bus import Bus
+from agents.common.parsing import Parser, positive_int, seconds
+from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
+from agents.tools.echo import check_key_expr
+from agents.tools.traffic import DEFAULT_WINDOW, Gaps, Traffic
+
+REPORT_EVERY_S = 1.0
+POLL_S = 0.05
+
+
+@dataclass(frozen=True)
+class HzConfig:
+    key_expr: str
+    window: int = DEFAULT_WINDOW
+    duration_s: float | None = None
+    per_key: bool = False
+    json: bool = False
+
+    def __post_init__(self) -> None:
+        check_key_expr(self.key_expr)
+
+
+def report(label: str, summary: dict[str, Any]) -> str:
+    """One line in ros2's words."""
+    if summary["rate_hz"] is None:
+        return f"{label}: {summary['messages']} message(s), no rate yet"
+    return (
+        f"{label}: average rate: {summary['rate_hz']:.3f} Hz\n"
+        f"\tmin: {summary['min_s']:.4f}s max: {summary['max_s']:.4f}s std dev: {summary['std_dev_s']:.5f}s "
+        f"window: {summary['window']}"
+    )
+
+
+def run(config: HzConfig, bus: Bus, stop: StopFlag, out: TextIO, clock: Callable[[], float] = time.monotonic) -> int:
+    """Listen and report once a second; the exit code (1: nothing came)."""
+    every, per_key = Gaps(config.window), Traffic(config.window)
+    bus.subscribe(config.key_expr, stream=True)
+    start = clock()
+    next_report = start + REPORT_EVERY_S
+    while not stop.is_set() and (config.duration_s is None or clock() - start < config.duration_s):
+        sample = bus.poll(POLL_S)
+        while sample is not None:
+            now = clock()
+            every.observe(now)
+            per_key.observe(sample.key, now)
+            sample = bus.poll(0)
+        if clock() >= next_report:
+            next_report += REPORT_EVERY_S
+            _print(config, every, per_key, out)
+    _print(config, every, per_key, out)
+    return 0 if every.count else 1
+
+
+def _print(config: HzConfig, every: Gaps, per_key: Traffic, out: TextIO) -> None:
+    lines = [(k, g.summary()) for k, g in sorted(per_key.keys.items())] if config.per_key else []
+    lines = lines or [(config.key_expr, every.summary())]
+    for label, summary in lines:
+        print(json.dumps({"key": label, **summary}) if config.json else report(label, summary), file=out, flush=True)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = Parser(prog="lmid hz", description=__doc__.splitlines()[0])
+    parser.add_argument("key_expr", metavar="KEYEXPR", help="an lmid key or key expression, e.g. 'lmid/r1/events'")
+    parser.add_argument(
+        "--window", type=positive_int, default=DEFAULT_WINDOW, help="gaps the statistics cover (default 10000)"
+    )
+    parser.add_argument("--duration-s", type=seconds, help="stop after this long (default: at Ctrl-C)")
+    parser.add_argument("--per-key", action="store_true", help="a line per matching key instead of one for all")
+    parser.add_argument("--json", action="store_true", help="print each report as a JSON object")
+    add_zenoh_flags(parser)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    args = build_parser().parse_args(argv)
+    config = HzConfig(args.key_expr, args.window, args.duration_s, args.per_key, args.json)
+    stop = StopFlag().install()
+    with open_bus(zenoh_settings(args), stop) as bus:
+        return run(config, bus, stop, sys.stdout)
