@@ -83,6 +83,7 @@ class Bus(Protocol):
     def alive(self, key: str) -> bool: ...
     def expect(self, key: str) -> None: ...
     def declare(self, key: str, *, latest: bool = False) -> None: ...
+    def router_up(self) -> bool: ...
 
 
 def parse_parameters(text: str) -> dict[str, str]:
@@ -342,6 +343,10 @@ class ZenohBus:
 
     def token(self, key: str) -> None:
         self._entities.append(self.session.liveliness().declare_token(key))
+
+    def router_up(self) -> bool:
+        """Whether this session is linked to a router now (a client without one hears nothing)."""
+        return bool(self.session.info.routers_zid())
 
     def alive(self, key: str) -> bool:
         """Whether a liveliness token matching `key` is declared anywhere."""

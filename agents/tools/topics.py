@@ -19,11 +19,10 @@ from typing import Any
 from agents.common.bus import Bus
 from agents.common.parsing import Parser, seconds
 from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
-from agents.tools.traffic import Traffic
+from agents.tools.traffic import EVERY_TOKEN, Traffic
 from protocol import keys
 
 EVERY_KEY = f"{keys.ROOT}/**"
-EVERY_TOKEN = f"{keys.ROOT}/*/alive/*"
 POLL_S = 0.05
 
 

@@ -22,6 +22,7 @@ from typing import Any
 from protocol import keys, recording
 from protocol.errors import Rejected
 
+EVERY_TOKEN = f"{keys.ROOT}/*/alive/*"  # every agent's liveliness token
 MAX_KEYS = 100_000  # keys `Traffic` keeps; more are counted, not kept
 DEFAULT_WINDOW = 10_000  # gaps a rate is computed over, as ros2 topic hz's default window
 

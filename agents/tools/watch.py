@@ -17,6 +17,15 @@ loop and under the policy. It subscribes with history, so it shows the latest es
 `--once` prints one snapshot as soon as an estimate is in (or after `--timeout-s`) and exits.
 `--json` prints, instead of tables, every message as it arrives, one JSON object per line: its key
 and kind, then its fields as they travel (the same JSON as in a recording of `lmid record`).
+
+The view says how fresh it is: its title gives the age of the newest message, and "no router" once
+the session has lost its router (what is shown is then what came before). The estimator's admission
+of a robot (its events wait, reported as `unverified_robot`, until it has checked the robot's
+generator and plant) is how every robot starts, so the diagnostics column counts it apart from
+faults ("admitting" until the robot's first estimate). The overview fits 80 columns: a robot's
+disabled pairs are counted there and listed in `--robot R`'s detail. `--robot R` naming a robot that
+nothing on the network knows (no liveliness token, no message) is an error once connected, naming
+the robots that exist.
 """
 
 from __future__ import annotations
@@ -35,20 +44,30 @@ from rich.table import Table
 from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser
 from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
+from agents.tools.traffic import EVERY_TOKEN
 from protocol import inbound, keys, recording
 from protocol.errors import InputError, Rejected
 
 KINDS = ("estimate/pi_tilde", "estimate/mu", "estimate/status", "policy", "policy/active", "diagnostics/*")
 
 
+ADMISSION = frozenset({"unverified_robot"})  # diagnostics of a robot's admission: how every robot starts
+UNKNOWN_GRACE_S = 3.0  # how long `--robot R` waits for a sign of R before calling it unknown
+DISABLED_SHOWN = 2  # disabled pairs the overview lists; more are counted
+# the overview's columns and their widest cells: seven columns and their borders fit 80 characters
+COLUMNS = (("robot", 12), ("events", 9), ("rule 1", 7), ("μ(init)", 7), ("policy", 9), ("disabled", 14), ("faults", 16))
+
+
 @dataclass
 class WatchModel:
-    """The latest message of each kind, per robot (diagnostics: per agent), as typed values."""
+    """The latest message of each kind, per robot (diagnostics: per agent), as typed values, and when
+    the newest came (`now` as the caller's monotonic clock gives it)."""
 
     latest: dict[str, dict[str, Any]] = field(default_factory=dict)
     refused: int = 0  # samples that did not decode (shown, never fatal)
+    newest_at: float | None = None
 
-    def take(self, sample: Sample) -> None:
+    def take(self, sample: Sample, now: float = 0.0) -> None:
         try:
             message = inbound.read(sample.key, sample.payload)
         except Rejected:
@@ -57,30 +76,36 @@ class WatchModel:
         route = keys.route(sample.key)
         if isinstance(route.target, keys.Robot):
             self.latest.setdefault(route.target.id, {})[route.kind] = message
+            self.newest_at = now
 
-    def overview(self) -> Table:
-        table = Table(title="lmid: robots")
-        for column in ("robot", "events", "rule 1 met", "μ(initial)", "policy (active)", "disabled", "diagnostics"):
-            table.add_column(column)
+    def title(self, now: float | None, router_up: bool = True) -> str:
+        """What the view is: its age, and whether the router is still there."""
+        if now is None:
+            return "lmid: robots"
+        if self.newest_at is None:
+            return "lmid: robots (no router)" if not router_up else "lmid: robots (nothing heard yet)"
+        age = f"newest message {max(0.0, now - self.newest_at):.1f} s ago"
+        return f"lmid: robots (no router; {age})" if not router_up else f"lmid: robots ({age})"
+
+    def overview(self, now: float | None = None, router_up: bool = True) -> Table:
+        table = Table(title=self.title(now, router_up))
+        for column, widest in COLUMNS:
+            table.add_column(column, no_wrap=True, overflow="ellipsis", max_width=widest)
         for robot, latest in sorted(self.latest.items()):
             status, mu = latest.get("estimate/status"), latest.get("estimate/mu")
             per_state = status.gaussian.get("per_state", []) if status else []
             met = sum(1 for s in per_state if isinstance(s, dict) and s.get("met_at"))
             visited = sum(1 for s in per_state if isinstance(s, dict) and s.get("visits"))
             policy, active = latest.get("policy"), latest.get("policy/active")
-            diagnostics = [m for kind, m in latest.items() if kind.startswith("diagnostics/")]
-            rejects = sum(sum(d.counts.values()) for d in diagnostics)
-            newest = max(diagnostics, key=lambda d: d.t) if diagnostics else None
-            last = f" (last: {newest.agent} {newest.reason})" if rejects and newest else ""
             n_events = mu.n_events if mu else status.n_events if status else "—"
             table.add_row(
                 robot,
                 str(n_events),
-                f"{met}/{visited} visited" if per_state else "—",
+                f"{met}/{visited}" if per_state else "—",
                 f"{mu.mu[0]:.4f}" if mu is not None and mu.mu.size else "—",
                 f"{policy.version if policy else '—'} ({active.version if active else '—'})",
-                " ".join(f"{s}:{e}" for s, e in (policy.disabled if policy else ())) or "—",
-                f"{rejects}{last}",
+                disabled_cell(policy.disabled if policy else ()),
+                faults_cell(latest, estimated=mu is not None),
             )
         return table
 
@@ -101,8 +126,37 @@ class WatchModel:
             table.add_row(state, f"{mu.mu[i]:.4f}", f"{mu.mu_supervised[i]:.4f}", row or "—")
         return table
 
-    def view(self, robot: str | None) -> Group:
-        return Group(self.overview(), *([self.detail(robot)] if robot else []))
+    def view(self, robot: str | None, now: float | None = None, router_up: bool = True) -> Group:
+        return Group(self.overview(now, router_up), *([self.detail(robot)] if robot else []))
+
+
+def disabled_cell(disabled: Any) -> str:
+    """The first pairs a policy disables, and how many more."""
+    pairs = [f"{s}:{e}" for s, e in disabled]
+    if len(pairs) <= DISABLED_SHOWN:
+        return " ".join(pairs) or "—"
+    return f"{' '.join(pairs[:DISABLED_SHOWN])} +{len(pairs) - DISABLED_SHOWN}"
+
+
+def faults_cell(latest: dict[str, Any], estimated: bool) -> str:
+    """Refused inputs and alarms counted on the robot's diagnostics, with the newest reason (which agent
+    counted it is in `--json`); the
+    admission's own reports are not faults (while they are all there is, and no estimate came yet,
+    the robot is being admitted)."""
+    diagnostics = [m for kind, m in latest.items() if kind.startswith("diagnostics/")]
+    faults = sum(n for d in diagnostics for reason, n in d.counts.items() if reason not in ADMISSION)
+    if not faults:
+        return "admitting" if not estimated and diagnostics else "0"
+    newest = max((d for d in diagnostics if d.reason not in ADMISSION), key=lambda d: d.t, default=None)
+    return f"{faults} {newest.reason}" if newest else str(faults)
+
+
+def unknown_robot(robot: str, tokens: list[str], model: WatchModel) -> str | None:
+    """Why `--robot robot` shows nothing, naming the robots that exist; None if something knows it."""
+    known = sorted({key.split("/")[1] for key in tokens} | set(model.latest))
+    if robot in known:
+        return None
+    return f"no robot {robot!r} on this network; robots: {', '.join(known) if known else 'none'}"
 
 
 def subscribe_all(bus: Bus, robot: str | None) -> None:
@@ -146,6 +200,8 @@ def main(argv: list[str]) -> int:
         show = lambda sample: print_json(model, sample)  # noqa: E731 - one line is clearer
     with open_bus(settings, stop) as bus:
         subscribe_all(bus, args.robot)
+        if args.robot:
+            check_robot_exists(bus, args.robot, model, stop)
         if args.once:
             while (
                 time.monotonic() < deadline
@@ -170,10 +226,30 @@ def main(argv: list[str]) -> int:
             while not stop.is_set():
                 sample = bus.poll(0.25)
                 while sample is not None:
-                    model.take(sample)
+                    model.take(sample, time.monotonic())
                     sample = bus.poll(0)
-                live.update(model.view(args.robot))
+                live.update(model.view(args.robot, time.monotonic(), bus.router_up()))
     return 0
+
+
+def check_robot_exists(
+    bus: Bus, robot: str, model: WatchModel, stop: StopFlag, grace_s: float = UNKNOWN_GRACE_S
+) -> None:
+    """Once connected: `InputError` naming the robots that exist if nothing knows `robot` within
+    `grace_s` (no liveliness token of any of its agents, no message about it)."""
+    deadline = time.monotonic() + grace_s
+    while not stop.is_set():
+        tokens: list[list[str]] = []
+        bus.alive_keys_request(EVERY_TOKEN, tokens.append)
+        while not tokens and time.monotonic() < deadline + 2.0:
+            sample = bus.poll(0.05)
+            if sample is not None:
+                model.take(sample, time.monotonic())
+        why = unknown_robot(robot, tokens[0] if tokens else [], model)
+        if why is None:
+            return
+        if time.monotonic() >= deadline:
+            raise InputError(why)
 
 
 def print_json(model: WatchModel, sample: Sample) -> None:

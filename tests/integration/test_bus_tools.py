@@ -1,4 +1,4 @@
-"""`lmid topics`, `echo` and `hz` against a running `lmid up`, as a user types them."""
+"""`lmid topics`, `echo`, `hz` and `watch --robot` against a running `lmid up`, as a user types them."""
 
 from __future__ import annotations
 
@@ -68,3 +68,9 @@ def test_hz_gives_the_rate_of_a_robots_events(running):
     last = json.loads(result.stdout.splitlines()[-1])
     assert last["messages"] > 10 and last["rate_hz"] > 1.0
     assert last["min_s"] <= 1 / last["rate_hz"] <= last["max_s"]
+
+
+def test_watch_of_an_unknown_robot_names_the_robots_there_are(running):
+    result = tool("watch", "--robot", "nosuch", "--once", "--timeout-s", "30", "--connect", running)
+    assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
+    assert "no robot 'nosuch' on this network; robots: r1, r2" in result.stderr

@@ -109,6 +109,9 @@ class FakeBus:
             raise ValueError(f"expect takes a concrete key, not {key!r}")  # zenoh's declare_keyexpr would take it
         self.expected.add(key)
 
+    def router_up(self) -> bool:
+        return self.connected
+
     def alive(self, key: str) -> bool:
         return any(matches(key, t) for bus in self.network.buses if bus.connected for t in bus.tokens)
 
