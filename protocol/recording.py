@@ -8,8 +8,8 @@ Layout of a recording (`RecordingWriter` writes it, `Recording` reads it):
   field's type;
 - one MCAP message per lmid message: a payload holding an array of events (or raw reports) becomes
   one MCAP message per event. Its JSON is the message map as it travelled, "v" included, so
-  re-encoding it gives the same message. `log_time` and `publish_time` are when the recorder took
-  it (ns since the epoch);
+  re-encoding it gives the same message. `log_time` and `publish_time` are when it happened, its
+  own `t` (ns since the epoch; for sensors, whose `t` is simulated, when the recorder took it);
 - seqs the recorder fetched from a robot's durable log after missing them live are recorded on
   their usual topic; the log's declared gaps (seqs that name no event) on `/lmid/<robot>/events/log`
   with schema `lmid.gap`;
@@ -33,6 +33,8 @@ from typing import IO, Any
 import yaml
 from mcap.exceptions import McapError
 from mcap.reader import make_reader
+from mcap.records import Attachment, Channel, Message, Metadata, Schema
+from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from protocol import inbound, keys, messages
@@ -96,6 +98,17 @@ def message_maps(key: str, payload: bytes) -> list[dict[str, Any]]:
         return [dict(event) for event in value.events]
     data = messages.unpack(payload)
     return list(data) if isinstance(data, list) else [data]
+
+
+def log_time_ns(kind: str, fields: dict[str, Any], received_ns: int) -> int:
+    """When a message happened, as its MCAP log time: its own `t` (seconds since the epoch, as every
+    agent stamps what it publishes), so a recording plays in the order things happened, history
+    fetched late from a log included; the time it was received for sensors (their `t` is the
+    simulator's) and for a `t` that is not a positive finite number."""
+    t = fields.get("t")
+    if kind in messages.SENSORS or not isinstance(t, int | float) or not 0 < t < 1e11:
+        return received_ns
+    return int(t * 1e9)
 
 
 @dataclass(frozen=True, slots=True)
@@ -238,6 +251,49 @@ class _Reader:
 
     def __exit__(self, *exc: object) -> None:
         self._file.close()
+
+
+def salvage(cut: Path, out: Path) -> int:
+    """Copy what a recording cut short (its writer killed: no summary, a torn last chunk) holds up to
+    its last whole record into a finished recording at `out`; the number of messages kept.
+
+    The file is read as a stream, record by record, as it was written: schemas, channels, messages
+    of every whole chunk, attachments (the plants) and metadata; the torn tail ends the stream."""
+    kept = 0
+    try:
+        source = open(cut, "rb")  # noqa: SIM115 - closed below, after the writer
+    except OSError as exc:
+        raise InputError(f"cannot read {cut}: {exc.strerror or exc}") from None
+    try:
+        target = open(out, "xb")  # noqa: SIM115
+    except OSError as exc:
+        source.close()
+        raise InputError(f"cannot write {out}: {exc.strerror or exc}") from None
+    with source, target:
+        writer = Writer(target, compression=CompressionType.ZSTD)
+        writer.start(profile=PROFILE, library="lmid record --recover")
+        schemas: dict[int, int] = {}
+        channels: dict[int, int] = {}
+        try:
+            for record in StreamReader(source, validate_crcs=True).records:
+                if isinstance(record, Schema):
+                    schemas[record.id] = writer.register_schema(record.name, record.encoding, record.data)
+                elif isinstance(record, Channel) and record.schema_id in schemas:
+                    channels[record.id] = writer.register_channel(
+                        record.topic, record.message_encoding, schemas[record.schema_id]
+                    )
+                elif isinstance(record, Message) and record.channel_id in channels:
+                    writer.add_message(channels[record.channel_id], record.log_time, record.data, record.publish_time)
+                    kept += 1
+                elif isinstance(record, Attachment):
+                    when, name = (record.create_time, record.log_time), record.name
+                    writer.add_attachment(*when, name, record.media_type, record.data)
+                elif isinstance(record, Metadata):
+                    writer.add_metadata(record.name, record.metadata)
+        except (McapError, ValueError, EOFError, OSError, struct.error):
+            pass  # the torn tail: everything before it is kept
+        writer.finish()
+    return kept
 
 
 def _summary(summary: Any, path: Path) -> Any:

@@ -22,8 +22,10 @@ is attached to the file.
 
 Messages an lmid agent would refuse are not recorded; they are counted by reason and named when
 the recorder stops. It stops on Ctrl-C, SIGTERM or after `--duration-s`, and then finishes the
-file (its index and summary): a recorder killed with SIGKILL leaves a file without a summary, which
-`lmid replay` refuses.
+file (its index and summary). Each message's log time is when it happened, its own `t`, history
+fetched from a log too, so the file plays in order. A recorder killed with SIGKILL leaves a file
+without a summary, which readers refuse; `lmid record --recover FILE` keeps everything in it up to
+its last whole chunk (the cut file is kept beside it as FILE.cut).
 """
 
 from __future__ import annotations
@@ -157,7 +159,7 @@ class Recorder:
         elif kind == "head" and robot is not None:
             self.heads[robot] = max(self.heads.get(robot, 0), maps[0]["seq"])
         for fields in maps:
-            self.writer.write(key, kind, fields, log_time)
+            self.writer.write(key, kind, fields, recording.log_time_ns(kind, fields, log_time))
 
     def _flush_snapshots(self, now: float, every: bool = False) -> float:
         """Record the latest estimate of each key whose interval has passed (`every`: all); seconds
@@ -213,10 +215,11 @@ class Recorder:
             if isinstance(item, inbound.EventMaps):
                 for event in item.events:
                     if tracker.take(event["seq"]):
-                        self.writer.log_item(robot, dict(event), log_time)
+                        self.writer.log_item(robot, dict(event), recording.log_time_ns("event", event, log_time))
             elif isinstance(item, inbound.Gap):
                 tracker.settle(item.first, item.last)
-                self.writer.log_item(robot, messages.unpack(sample.payload), log_time)
+                gap = messages.unpack(sample.payload)
+                self.writer.log_item(robot, gap, recording.log_time_ns(recording.GAP_KIND, gap, log_time))
         return tracker.missing < missing
 
     def _ask_plant(self, robot: str) -> None:
@@ -296,6 +299,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     parser.add_argument(
+        "--recover",
+        action="store_true",
+        help="FILE is a recording cut short (a killed recorder): keep what it holds up to its last whole chunk",
+    )
+    parser.add_argument(
         "--raw",
         action="store_true",
         help="also record the robots' raw reports to their generators and the receipts (as many messages as events)",
@@ -316,8 +324,28 @@ def config_from(args: argparse.Namespace) -> RecordConfig:
     )
 
 
+def recover(path: Path) -> str:
+    """Salvage the cut recording `path` in place: the cut file moves to PATH.cut, what it holds up to
+    its last whole chunk becomes PATH; what was done, in one line."""
+    cut = path.with_name(path.name + ".cut")
+    if not path.is_file():
+        raise InputError(f"{path}: no such recording to recover")
+    if cut.exists():
+        raise InputError(f"{cut} exists: move it away first (it may be an earlier cut file)")
+    path.rename(cut)
+    try:
+        kept = recording.salvage(cut, path)
+    except InputError:
+        cut.rename(path)
+        raise
+    return f"lmid record: {path}: recovered {kept} messages up to the last whole chunk; the cut file is {cut}"
+
+
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    if args.recover:
+        print(recover(args.file), flush=True)
+        return 0
     config = config_from(args)
     writer = RecordingWriter(config.file, LIBRARY)
     say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731 - one line is clearer

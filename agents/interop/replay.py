@@ -2,11 +2,18 @@
 
 Messages go out on their keys in the order and at the pace they were recorded, `--speed` times
 faster (`--speed inf`: as fast as the bus takes them). `--kinds` chooses what is published; the
-default, `events,events/head,policy,policy/active,sensors`, is what the robots, their event
-generators and the supervisor said, so that a fresh `lmid estimator` (and `lmid foxglove`, or
-`lmid watch`) can be rerun on it. Add `estimates` to replay the recorded estimates too (for a
-viewer, with no estimator running); leave out `policy` to rerun `lmid supervisor` instead of the
-recorded one. The other kinds are `diagnostics` and `raw`.
+default, `events,events/head,sensors`, is what the robots and their event generators said, so that
+a fresh `lmid estimator` and `lmid supervisor` (and `lmid foxglove`, or `lmid watch`) can be rerun
+on it. Add `policy,policy/active` to replay the recorded supervisor too (a robot runs what a policy
+says: they are never sent unless asked for), `estimates` to replay the recorded estimates (for a
+viewer, with no estimator running). The other kinds are `diagnostics` and `raw`.
+
+A replay never speaks for a live robot. Before it publishes anything it asks the network for the
+liveliness tokens of each robot it would replay, and refuses in one line (exit 2) if a robot's
+event generator or the robot itself is alive: its keys are a live robot's, and a recorded policy
+or event there would reach it. `--as PREFIX` replays the recording under other robot ids
+(`--as copy-` replays r1 as copy-r1: keys, messages and plants), which nothing live answers to.
+Fleet estimates (`lmid/fleet/...`) are about the recorded robots and are not replayed under `--as`.
 
 While it replays events, `replay` stands in for each robot's event generator, so an estimator
 admits and counts the robot exactly as it would live: it holds the generator's liveliness token,
@@ -51,6 +58,7 @@ from agents.common.runtime import (
 )
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Rejected
+from protocol.plant import Plant
 from protocol.recording import GAP_KIND, Entry, LogView, Recording
 
 KINDS: dict[str, tuple[str, ...]] = {
@@ -63,7 +71,8 @@ KINDS: dict[str, tuple[str, ...]] = {
     "diagnostics": ("diagnostics",),
     "raw": ("raw", "raw_ack"),
 }
-DEFAULT_KINDS = ("events", "events/head", "policy", "policy/active", "sensors")
+DEFAULT_KINDS = ("events", "events/head", "sensors")
+LIVE_AGENTS = ("eventgen", "robot")  # a robot with either of these alive is live: a replay must not speak for it
 STREAMS = {"event", "raw", *messages.SENSORS}  # published plainly; every other kind is kept and answers gets
 MAX_PER_TICK = 4000  # messages published between two looks at the queries waiting
 MAX_EVENTS_PER_PAYLOAD = 2000  # as the event generator's log replies
@@ -77,10 +86,13 @@ class ReplayConfig:
     kinds: tuple[str, ...] = DEFAULT_KINDS
     speed: float = 1.0
     linger_s: float = 5.0
+    rename: str = ""  # `--as`: a prefix for every replayed robot id
 
     def __post_init__(self) -> None:
         for robot in self.robots or ():
             keys.check_id(robot)
+        if self.rename and not all(ch.isalnum() or ch in "_-" for ch in self.rename):
+            raise InputError(f"--as {self.rename!r}: a robot id prefix is letters, digits, '_' or '-'")
         unknown = sorted(set(self.kinds) - set(KINDS))
         if unknown or not self.kinds:
             raise InputError(f"--kinds: unknown {unknown}; choose among {', '.join(KINDS)}")
@@ -233,6 +245,49 @@ class ReplayAgent:
             self.say(f"lmid replay: stopped early: {self.summary(now - self.started)}")
 
 
+def renamed(prefix: str, entries: list[Entry], plants: dict[str, Plant]) -> tuple[list[Entry], dict[str, Plant]]:
+    """The entries and plants with every robot id prefixed (keys and `robot` fields); fleet entries
+    left out. An id that the prefix makes invalid is an `InputError`."""
+    if not prefix:
+        return entries, plants
+    names: dict[str, str] = {}
+
+    def name(robot: str) -> str:
+        if robot not in names:
+            try:
+                names[robot] = keys.check_id(prefix + robot)
+            except keys.KeyExprError as exc:
+                raise InputError(f"--as {prefix!r}: {exc}") from None
+        return names[robot]
+
+    out = []
+    for entry in entries:
+        robot = keys.robot_of(entry.key)
+        if robot == keys.FLEET:
+            continue
+        key = "/".join((keys.ROOT, name(robot), *entry.key.split("/")[2:]))
+        fields = {**entry.fields, "robot": name(robot)} if "robot" in entry.fields else entry.fields
+        out.append(Entry(key, entry.kind, entry.log_time_ns, fields))
+    return out, {name(robot): plant for robot, plant in plants.items()}
+
+
+def live_robots(bus: Bus, robots: set[str]) -> list[str]:
+    """Those of `robots` whose event generator or robot process holds its liveliness token now."""
+    return sorted(r for r in robots if any(bus.alive(keys.alive(r, agent)) for agent in LIVE_AGENTS))
+
+
+def refuse_live(bus: Bus, entries: list[Entry], plants: dict[str, Plant]) -> None:
+    """`InputError` if any robot the replay would speak for is live on this network."""
+    robots = {keys.robot_of(e.key) for e in entries} - {keys.FLEET} | set(plants)
+    live = live_robots(bus, robots)
+    if live:
+        shown = ", ".join(live[:5]) + (f" and {len(live) - 5} more" if len(live) > 5 else "")
+        raise InputError(
+            f"{shown} {'is' if len(live) == 1 else 'are'} live on this network (event generator or robot alive): "
+            "a replay would publish on its keys; replay under other ids with --as PREFIX"
+        )
+
+
 def _body(fields: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in fields.items() if k != "v"}
 
@@ -256,13 +311,16 @@ def build_parser() -> argparse.ArgumentParser:
         "--kinds", default=",".join(DEFAULT_KINDS), help=f"what to publish, of {', '.join(KINDS)} (default %(default)s)"
     )
     parser.add_argument("--linger-s", type=float, default=5.0, help="keep answering queries this long after the end")
+    parser.add_argument(
+        "--as", dest="rename", default="", metavar="PREFIX", help="replay every robot as PREFIX<id> (e.g. copy-r1)"
+    )
     add_zenoh_flags(parser)
     return parser
 
 
 def config_from(args: argparse.Namespace) -> ReplayConfig:
     kinds = tuple(k for k in args.kinds.split(",") if k)
-    return ReplayConfig(args.file, parse_selection(args.robots), kinds, args.speed, args.linger_s)
+    return ReplayConfig(args.file, parse_selection(args.robots), kinds, args.speed, args.linger_s, args.rename)
 
 
 def main(argv: list[str]) -> int:
@@ -272,9 +330,11 @@ def main(argv: list[str]) -> int:
     entries = list(recording.entries(config.robots))
     if not any(e.kind in config.message_kinds for e in entries):
         raise InputError(f"{config.file} holds no {','.join(config.kinds)} messages of robots {config.robots or 'any'}")
+    entries, recording.plants = renamed(config.rename, entries, recording.plants)
     say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731 - one line is clearer
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args), stop) as bus:
+        refuse_live(bus, entries, recording.plants)
         agent = ReplayAgent(config, bus, recording, entries, stop, say)
         print(f"lmid replay: {config.file}, {len(agent.queue)} messages at {config.speed:g}×", flush=True)
         run_loop(bus, agent, stop, clock=time.monotonic)

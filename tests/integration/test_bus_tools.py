@@ -74,3 +74,24 @@ def test_watch_of_an_unknown_robot_names_the_robots_there_are(running):
     result = tool("watch", "--robot", "nosuch", "--once", "--timeout-s", "30", "--connect", running)
     assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
     assert "no robot 'nosuch' on this network; robots: r1, r2" in result.stderr
+
+
+def test_a_replay_into_a_running_system_is_refused_unless_renamed(running, tmp_path):
+    recording = tmp_path / "run.mcap"
+    made = tool("record", str(recording), "--robots", "r1", "--duration-s", "3", "--connect", running)
+    assert made.returncode == 0, made.stderr
+    refused = tool("replay", str(recording), "--speed", "inf", "--connect", running)
+    assert refused.returncode == 2 and refused.stderr.count("\n") == 1, refused.stderr
+    assert "r1 is live on this network" in refused.stderr and "--as PREFIX" in refused.stderr
+    copy = subprocess.Popen(
+        (*LMID, "replay", str(recording), "--as", "copy-", "--linger-s", "30", "--connect", running),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        heard = tool("echo", "lmid/copy-r1/events", "--count", "3", "--timeout-s", "60", "--connect", running)
+        assert heard.returncode == 0, heard.stderr
+        assert {json.loads(line)["robot"] for line in heard.stdout.splitlines()} == {"copy-r1"}
+    finally:
+        copy.terminate()
+        copy.wait(30)

@@ -176,7 +176,9 @@ def test_recording_equals_the_log_and_replays_to_the_same_estimates(agents, tmp_
     replayed = []
     with Client(connect=replay_endpoint) as client:
         stream = client.estimates("r1", kinds=("mu", "pi_tilde", "status"), timeout_s=60)
-        agents.start("replay", "replay", str(recording_file), "--speed", "2", "--linger-s", "60", *replay_connect)
+        kinds = ("--kinds", "events,events/head,policy,policy/active")  # the recorded supervisor too: none runs here
+        pace = ("--speed", "2", "--linger-s", "60")
+        agents.start("replay", "replay", str(recording_file), *pace, *kinds, *replay_connect)
         for value in stream:
             replayed.append(as_fields(value))
             if value.n_events == last and len({k for k, f in replayed if f["n_events"] == last}) == 3:

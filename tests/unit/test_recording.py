@@ -12,6 +12,7 @@ from mcap.reader import make_reader
 
 from agents.interop.record import RecordConfig, Recorder
 from protocol import keys, messages
+from protocol.errors import InputError
 from protocol.plant_io import plant_to_mapping
 from protocol.recording import LogView, Recording, RecordingWriter, SeqTracker
 from tests.support.events import events_from
@@ -21,7 +22,9 @@ from tests.support.fakebus import FakeNetwork
 def test_recorder_fills_holes_from_the_log_thins_estimates_and_attaches_plants(tmp_path, pioneer):
     network = FakeNetwork()
     robot_side, recorder_bus = network.bus(), network.bus()
-    events = [{"v": 2, **e} for e in events_from(pioneer, "r1", np.random.default_rng(3), 30)]
+    events = [
+        {"v": 2, **e, "t": 1.8e9 + e["seq"] / 100} for e in events_from(pioneer, "r1", np.random.default_rng(3), 30)
+    ]
     body = [{k: v for k, v in e.items() if k != "v"} for e in events]
     robot_side.serve(keys.event_log("r1"), lambda key, p: [(key, messages.encode_array("event", [
         e for e in body if int(p["after"]) < e["seq"] <= int(p["after"]) + int(p["limit"])]))])  # fmt: skip
@@ -50,8 +53,10 @@ def test_recorder_fills_holes_from_the_log_thins_estimates_and_attaches_plants(t
     recorder.tick(0.5)
     recorder.close(0.6)
     recording = Recording.open(path)
-    seqs = [e.fields["seq"] for e in recording.entries(["r1"], ["event"])]
-    assert sorted(seqs) == list(range(1, 31)) and len(seqs) == 30
+    recorded = list(recording.entries(["r1"], ["event"]))
+    # in the order they happened (their own t), the history fetched from the log after 21..30 included
+    assert [e.fields["seq"] for e in recorded] == list(range(1, 31))
+    assert all(e.log_time_ns == int(e.fields["t"] * 1e9) for e in recorded)
     assert [e.fields["n_events"] for e in recording.entries(["r1"], ["mu"])] == [1, 5]
     assert plant_to_mapping(recording.plants["r1"]) == plant_to_mapping(pioneer)
     assert recorder.refused["not_msgpack"] == 1
@@ -160,3 +165,59 @@ def test_every_truncation_of_a_recording_is_a_named_error(tmp_path, pioneer):
         except InputError:
             named += 1
     assert named >= 290  # every cut short of the whole file lacks its summary or breaks a record
+
+
+def test_a_replay_refuses_a_live_robot_and_publishes_nothing(tmp_path, pioneer):
+    from agents.interop.replay import refuse_live, renamed
+    from protocol.recording import Entry
+
+    network = FakeNetwork()
+    live, bus = network.bus(), network.bus()
+    live.token(keys.alive("r1", "eventgen"))
+    entries = [Entry("lmid/r1/events", "event", 1, {"robot": "r1", "seq": 1}), Entry("lmid/r2/raw", "raw", 2, {})]
+    with pytest.raises(InputError, match=r"^r1 is live on this network .* --as PREFIX"):
+        refuse_live(bus, entries, {"r2": pioneer})
+    assert network.published == []
+    live.token(keys.alive("r2", "robot"))  # a robot process counts as live too
+    with pytest.raises(InputError, match=r"^r1, r2 are live"):
+        refuse_live(bus, entries, {})
+    copies, plants = renamed("copy-", [*entries, Entry("lmid/fleet/estimate/p/mu", "mu", 3, {})], {"r2": pioneer})
+    assert [e.key for e in copies] == ["lmid/copy-r1/events", "lmid/copy-r2/raw"]  # fleet estimates left out
+    assert copies[0].fields["robot"] == "copy-r1" and plants == {"copy-r2": pioneer}
+    refuse_live(bus, copies, plants)  # nothing live answers to the new ids
+    with pytest.raises(InputError, match="--as"):
+        renamed("x" * 64, entries, {})
+
+
+def test_a_recording_cut_by_a_kill_is_recovered_up_to_its_last_whole_chunk(tmp_path, pioneer):
+    """A recorder killed mid-run leaves its whole chunks on disk: `--recover` keeps every message in
+    them, in order, with the plant; at every length the file was cut to, it keeps a prefix or says why."""
+    from agents.interop.record import recover
+
+    path = tmp_path / "killed.mcap"
+    writer = RecordingWriter(path, "test")
+    writer.attach_plant("r1", pioneer, 1)
+    events = events_from(pioneer, "r1", np.random.default_rng(9), 30_000)  # several 1 MB chunks
+    for e in events:
+        writer.log_item("r1", {"v": 2, **e}, e["seq"])
+    writer._file.flush()  # what a SIGKILL leaves: the chunks written so far, no summary
+    killed = path.read_bytes()
+    with pytest.raises(InputError):
+        Recording.open(path)
+    line = recover(path)
+    kept = [e.fields for e in Recording.open(path).entries(["r1"], ["event"])]
+    assert 20_000 <= len(kept) < 30_000 and f"recovered {len(kept)} messages" in line
+    assert [{k: v for k, v in e.items() if k != "v"} for e in kept] == events[: len(kept)]
+    assert Recording.open(path).plants["r1"].name == pioneer.name
+    assert (tmp_path / "killed.mcap.cut").read_bytes() == killed
+    with pytest.raises(InputError, match="exists"):
+        recover(path)  # never overwrites an earlier cut file
+    for length in range(0, len(killed), len(killed) // 40):
+        cut = tmp_path / f"cut{length}.mcap"
+        cut.write_bytes(killed[:length])
+        try:
+            recover(cut)
+        except InputError:
+            continue
+        prefix = [e.fields["seq"] for e in Recording.open(cut).entries(["r1"], ["event"])]
+        assert prefix == list(range(1, len(prefix) + 1))
