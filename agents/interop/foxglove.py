@@ -14,7 +14,16 @@ free one and the ready line says which). In the Foxglove app: "Open connection",
 | `/R/pi_tilde` | JSON `{n_events, pi_tilde: {state: {event: π̃}}, counts: {state: {event: n}}}` | `estimate/pi_tilde` |
 | `/R/mu` | JSON `{n_events, policy, mu: {state: μ}, mu_supervised: {state: μ}}` | `estimate/mu` |
 | `/R/policy` | JSON `{version, based_on, disabled: ["state:event", ...], n_disabled}` | `policy` |
+| `/R/policy_active` | JSON `{version, disabled}`, what the robot acknowledged it runs | `policy/active` |
+| `/R/status` | JSON `{n_events, rule_1, perron_frobenius, gaps, prior_rows}` | `estimate/status` |
+| `/R/events` | JSON `{seq, t, state, event, next, policy}`, one message per event | `events` |
+| `/R/diagnostics` | JSON `{agent, t, counts, reason, detail}`, per agent that reports | `diagnostics/*` |
+| `/R/plant` | JSON, the robot's plant in the plant-file format | the `plant` queryable |
 | `/fleet/P/pi_tilde`, `/fleet/P/mu` | as above, pooled over the robots of plant P | `lmid/fleet/estimate/P/...` |
+
+Every channel but the sensors', the path and the events keeps its latest message: a viewer that
+connects later (after the policy was decided, say) is sent it the moment it subscribes, as a zenoh
+subscriber with history gets the latest at once.
 
 The JSON fields are keyed by state and event names, so a Plot panel plots `/r1/mu.mu.q0` or
 `/r1/pi_tilde.pi_tilde.q1.X` directly. Poses are sent at most `POSE_HZ` times a second and the
@@ -37,12 +46,14 @@ from agents.common.parsing import Parser, seconds
 from agents.common.runtime import add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys
 from protocol.errors import InputError, Rejected
+from protocol.plant_io import plant_to_mapping
 
 FRAME = "arena"
 PATH_POSES = 2000
 POSE_HZ = 30.0
 PATH_HZ = 2.0
 DEFAULT_PORT = 8765
+LATE_VIEWER_S = 0.05  # how soon a viewer that subscribes gets the latest message of a channel
 
 PI_TILDE_SCHEMA = {
     "title": "lmid.foxglove.pi_tilde",
@@ -69,6 +80,28 @@ POLICY_SCHEMA = {
         "n_disabled": {"type": "integer"},
     },
 }
+
+
+def _object(title: str, **fields: str) -> dict[str, Any]:
+    return {
+        "title": f"lmid.foxglove.{title}",
+        "type": "object",
+        "properties": {k: {"type": v} for k, v in fields.items()},
+    }
+
+
+POLICY_ACTIVE_SCHEMA = _object("policy_active", version="integer", disabled="array")
+STATUS_SCHEMA = _object(
+    "status", n_events="integer", rule_1="object", perron_frobenius="object", gaps="object", prior_rows="array"
+)
+EVENT_SCHEMA = _object(
+    "event", seq="integer", t="number", state="string", event="string", next="string", policy="integer"
+)
+DIAGNOSTICS_SCHEMA = _object(
+    "diagnostics", agent="string", t="number", counts="object", reason="string", detail="string"
+)
+PLANT_SCHEMA = _object("plant", name="string", states="array", events="array", transitions="array")
+STREAMS = ("pose", "path", "laser", "events")  # channels of a stream; every other keeps its latest message
 
 
 @dataclass(frozen=True)
@@ -116,21 +149,79 @@ def policy_view(value: inbound.Policy) -> dict[str, Any]:
     return {"version": value.version, "based_on": value.based_on, "disabled": disabled, "n_disabled": len(disabled)}
 
 
+def status_view(value: inbound.StatusEstimate) -> dict[str, Any]:
+    """The stopping rules without their per-state lists (`lmid watch --robot` has those), the gaps and prior rows."""
+    rule_1 = {k: v for k, v in value.gaussian.items() if k != "per_state"}
+    rule_2 = {k: v for k, v in value.perron_frobenius.items() if k != "per_state"}
+    return {
+        "n_events": value.n_events,
+        "rule_1": rule_1,
+        "perron_frobenius": rule_2,
+        "gaps": value.gaps,
+        "prior_rows": list(value.prior_rows),
+    }
+
+
+def event_view(event: dict[str, Any]) -> dict[str, Any]:
+    return {k: event[k] for k in ("seq", "t", "state", "event", "next", "policy")}
+
+
+def diagnostic_view(value: inbound.Diagnostic) -> dict[str, Any]:
+    return {"agent": value.agent, "t": value.t, "counts": value.counts, "reason": value.reason, "detail": value.detail}
+
+
+class Subscriptions:
+    """Which topics viewers subscribed to, kept until the bridge's main loop takes them: the server's
+    listener (`listener`) appends to it on the SDK's own thread, and does nothing else there."""
+
+    def __init__(self) -> None:
+        self.topics: deque[str] = deque()
+
+    def listener(self) -> Any:
+        """A `foxglove.websocket.ServerListener` that notes every subscription here."""
+        from foxglove.websocket import ServerListener
+
+        topics = self.topics
+
+        class Noting(ServerListener):
+            def on_subscribe(self, client: Any, channel: Any) -> None:
+                topics.append(channel.topic)
+
+        return Noting()
+
+    def take(self) -> list[str]:
+        taken = []
+        while self.topics:
+            taken.append(self.topics.popleft())
+        return taken
+
+
 class FoxgloveBridge:
     """Decodes lmid samples and logs them on Foxglove channels (created on first use)."""
 
-    def __init__(self, config: FoxgloveConfig, bus: Bus, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(
+        self,
+        config: FoxgloveConfig,
+        bus: Bus,
+        subscriptions: Subscriptions | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
         import foxglove  # only the bridge needs the SDK
 
         self.fx = foxglove
+        self.bus = bus
         self.clock = clock
+        self.subscriptions = subscriptions or Subscriptions()
         self.channels: dict[str, Any] = {}
+        self.latest: dict[str, dict[str, Any]] = {}  # per latest-value topic, its last message
         self.paths: dict[str, deque[Any]] = {}
         self.sent_at: dict[str, float] = {}
+        self.plants_asked: set[str] = set()
         self.refused = 0
         robots = list(config.robots) if config.robots else None
         for chunks, history in ((("sensors", "odometry"), False), (("sensors", "laser"), False),
-                                (("estimate", "*"), True), (("policy",), True)):  # fmt: skip
+                                (("estimate", "*"), True), (("policy",), True), (("policy", "active"), True),
+                                (("events",), False), (("diagnostics", "*"), True)):  # fmt: skip
             for key in keys.robot_pattern(robots, *chunks):
                 bus.subscribe(key, history=history)
         bus.subscribe(f"{keys.ROOT}/{keys.FLEET}/estimate/*/*", history=True)
@@ -151,6 +242,30 @@ class FoxgloveBridge:
             self._json(f"/{where}/mu", MU_SCHEMA, mu_view(value))
         elif isinstance(value, inbound.Policy):
             self._json(f"/{where}/policy", POLICY_SCHEMA, policy_view(value))
+        elif isinstance(value, inbound.PolicyAck):
+            view = {"version": value.version, "disabled": [f"{s}:{e}" for s, e in value.disabled]}
+            self._json(f"/{where}/policy_active", POLICY_ACTIVE_SCHEMA, view)
+        elif isinstance(value, inbound.StatusEstimate):
+            self._json(f"/{where}/status", STATUS_SCHEMA, status_view(value))
+        elif isinstance(value, inbound.EventMaps):
+            for event in value.events:
+                self._json(f"/{where}/events", EVENT_SCHEMA, event_view(event))
+        elif isinstance(value, inbound.Diagnostic):
+            self._json(f"/{where}/diagnostics", DIAGNOSTICS_SCHEMA, diagnostic_view(value))
+        if isinstance(route.target, keys.Robot) and where not in self.plants_asked:
+            self.plants_asked.add(where)
+            self.bus.request(keys.plant(where), lambda replies, r=where: self._plant(r, replies))
+
+    def _plant(self, robot: str, replies: list[Sample]) -> None:
+        for sample in replies:
+            try:
+                reply = inbound.read(sample.key, sample.payload)
+            except Rejected:
+                self.refused += 1
+                continue
+            if isinstance(reply, inbound.PlantReply):
+                self._json(f"/{robot}/plant", PLANT_SCHEMA, plant_to_mapping(reply.plant))
+                return
 
     def _channel(self, topic: str, make: Callable[[], Any]) -> Any:
         channel = self.channels.get(topic)
@@ -160,6 +275,8 @@ class FoxgloveBridge:
 
     def _json(self, topic: str, schema: dict[str, Any], message: dict[str, Any]) -> None:
         self._channel(topic, lambda: self.fx.Channel(topic, schema=schema)).log(message)
+        if topic.rsplit("/", 1)[-1] not in STREAMS:
+            self.latest[topic] = message
 
     def _due(self, topic: str, hz: float) -> bool:
         now = self.clock()
@@ -204,7 +321,13 @@ class FoxgloveBridge:
         )
 
     def tick(self, now: float) -> float:
-        return 0.5
+        """Send each topic a viewer just subscribed to its latest message (to every subscriber of it:
+        the others get the same value again, which a latest-value channel allows)."""
+        for topic in dict.fromkeys(self.subscriptions.take()):
+            message = self.latest.get(topic)
+            if message is not None:
+                self.channels[topic].log(message)
+        return LATE_VIEWER_S
 
     def close(self, now: float) -> None:
         for channel in self.channels.values():
@@ -237,12 +360,15 @@ def main(argv: list[str]) -> int:
         import foxglove
     except ImportError:
         raise InputError("lmid foxglove needs the Foxglove SDK: pip install 'lmid[foxglove]'") from None
+    subscriptions = Subscriptions()
     try:
-        server = foxglove.start_server(name="lmid", host=config.host, port=config.port)
+        server = foxglove.start_server(
+            name="lmid", host=config.host, port=config.port, server_listener=subscriptions.listener()
+        )
     except RuntimeError as exc:
         raise InputError(f"cannot serve on {config.host}:{config.port}: {exc}") from None
     ready = f"lmid foxglove: ready, serving ws://{config.host}:{server.port} (foxglove.sdk.v1)"
     try:
-        return run_agent(args, config.duration_s, lambda bus: FoxgloveBridge(config, bus), ready)
+        return run_agent(args, config.duration_s, lambda bus: FoxgloveBridge(config, bus, subscriptions), ready)
     finally:
         server.stop()

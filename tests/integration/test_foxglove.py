@@ -12,6 +12,7 @@ import base64
 import json
 import re
 import struct
+import threading
 import time
 from pathlib import Path
 
@@ -22,11 +23,12 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
 from agents.common.runtime import ZenohSettings, open_bus
 from protocol import keys, messages
-from protocol.plant_io import load_plant
+from protocol.plant_io import load_plant, plant_to_mapping
 from tests.integration.processes import Agents, free_endpoint, wait_until
 
 ROBOT = "f1"
-TOPICS = {f"/{ROBOT}/{name}" for name in ("pose", "path", "laser", "mu", "pi_tilde", "policy")}
+LATEST = ("mu", "pi_tilde", "policy", "policy_active", "status", "diagnostics", "plant")  # kept for late viewers
+TOPICS = {f"/{ROBOT}/{name}" for name in ("pose", "path", "laser", "events", *LATEST)}
 
 
 def lmid_messages(plant) -> list[tuple[str, str, dict]]:
@@ -48,6 +50,15 @@ def lmid_messages(plant) -> list[tuple[str, str, dict]]:
           "concentration": [1.0] * n, "mode": "cumulative"}),
         (keys.policy(ROBOT), "policy",
          {"robot": ROBOT, "version": 2, "t": 1.0, "disabled": [["q2", "i"], ["q3", "i"]], "based_on": 5}),
+        (keys.policy_active(ROBOT), "policy_active",
+         {"robot": ROBOT, "version": 2, "t": 1.1, "disabled": [["q2", "i"], ["q3", "i"]]}),
+        (keys.estimate(ROBOT, "status"), "status",
+         {**head, "n_events": 40, "gaussian": {"met": False, "per_state": []}, "perron_frobenius": {"met_at": 0},
+          "prior_rows": ["q16"], "intervals": {}, "gaps": {"missing": 0, "declared": []}}),
+        (keys.events(ROBOT), "event",
+         {"robot": ROBOT, "seq": 41, "t": 1.2, "state": "q0", "event": "s", "next": "q1", "policy": 2}),
+        (keys.diagnostics(ROBOT, "estimator"), "diagnostics",
+         {"robot": ROBOT, "agent": "estimator", "t": 1.3, "counts": {"drift": 1}, "reason": "drift", "detail": "q1"}),
     ]  # fmt: skip
 
 
@@ -62,14 +73,15 @@ def decoder(channel: dict):
     return message.FromString
 
 
-async def first_of_each(port: int, publish, timeout_s: float) -> dict[str, object]:
-    """Subscribe to every channel advertised; keep publishing until one message of each topic came."""
+async def first_of_each(port: int, publish, timeout_s: float, wanted: set[str] = TOPICS) -> dict[str, object]:
+    """Subscribe to every channel advertised; keep calling `publish` (when nothing comes for 0.25 s)
+    until one message of each of `wanted` came."""
     decoded: dict[str, object] = {}
     channels: dict[int, dict] = {}
     async with websockets.connect(f"ws://127.0.0.1:{port}", subprotocols=["foxglove.sdk.v1"]) as ws:
         assert ws.subprotocol == "foxglove.sdk.v1"
         deadline = time.monotonic() + timeout_s
-        while not set(decoded) >= TOPICS and time.monotonic() < deadline:
+        while not set(decoded) >= wanted and time.monotonic() < deadline:
             try:
                 frame = await asyncio.wait_for(ws.recv(), 0.25)
             except TimeoutError:
@@ -106,16 +118,23 @@ def test_a_foxglove_client_decodes_every_channel(tmp_path):
         agents.start("foxglove", "foxglove", "--port", "0", "--connect", endpoint)
         ready = wait_until(lambda: re.search(r"ws://127\.0\.0\.1:(\d+)", agents.log("foxglove")), 60, "the bridge")
         port = int(ready.group(1))
-        with open_bus(
-            ZenohSettings((endpoint,), connect_timeout_s=90)
-        ) as bus:  # up may take a while to start its router
+        with open_bus(ZenohSettings((endpoint,), connect_timeout_s=90)) as bus:
             sent = lmid_messages(plant)
+            reply = messages.encode("plant", {"robot": ROBOT, "plant": plant_to_mapping(plant)})
+            bus.serve(keys.plant(ROBOT), lambda key, _: [(key, reply)])
+            answering = threading.Event()
+            answer = threading.Thread(target=serve_until, args=(bus, answering), daemon=True)
+            answer.start()
 
             def publish() -> None:
                 for key, kind, fields in sent:
                     bus.publish(key, messages.encode(kind, fields))
 
             got = asyncio.run(first_of_each(port, publish, 90.0))
+            # a viewer that connects now, with nothing published any more, is sent every latest value at once
+            late = asyncio.run(first_of_each(port, lambda: None, 10.0, {f"/{ROBOT}/{name}" for name in LATEST}))
+            answering.set()
+            answer.join(10)
     finally:
         codes = agents.stop_all()
         print(agents.log("foxglove"))
@@ -137,6 +156,19 @@ def test_a_foxglove_client_decodes_every_channel(tmp_path):
         and pi_tilde["counts"]["q0"]["s"] == 3
     )
     assert got[f"/{ROBOT}/policy"] == {"version": 2, "based_on": 5, "disabled": ["q2:i", "q3:i"], "n_disabled": 2}
+    assert got[f"/{ROBOT}/policy_active"] == {"version": 2, "disabled": ["q2:i", "q3:i"]}
+    assert got[f"/{ROBOT}/events"] == {"seq": 41, "t": 1.2, "state": "q0", "event": "s", "next": "q1", "policy": 2}
+    assert got[f"/{ROBOT}/status"]["prior_rows"] == ["q16"] and "per_state" not in got[f"/{ROBOT}/status"]["rule_1"]
+    assert got[f"/{ROBOT}/diagnostics"]["counts"] == {"drift": 1}
+    assert got[f"/{ROBOT}/plant"]["name"] == plant.name
+    assert set(late) == {f"/{ROBOT}/{name}" for name in LATEST}, f"a late viewer missed {set(TOPICS) - set(late)}"
+    assert late[f"/{ROBOT}/policy"] == got[f"/{ROBOT}/policy"]
+
+
+def serve_until(bus, done: threading.Event) -> None:
+    """Answer the bridge's plant query (queries are answered inside `poll`) until `done`."""
+    while not done.is_set():
+        bus.poll(0.05)
 
 
 def test_the_shipped_layout_shows_what_the_bridge_publishes(pioneer):
