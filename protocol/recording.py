@@ -8,8 +8,10 @@ Layout of a recording (`RecordingWriter` writes it, `Recording` reads it):
   field's type;
 - one MCAP message per lmid message: a payload holding an array of events (or raw reports) becomes
   one MCAP message per event. Its JSON is the message map as it travelled, "v" included, so
-  re-encoding it gives the same message. `log_time` and `publish_time` are when it happened, its
-  own `t` (ns since the epoch; for sensors, whose `t` is simulated, when the recorder took it);
+  re-encoding it gives the same message. `log_time` is when it happened, its own `t` (ns since the
+  epoch; for sensors, whose `t` is simulated, when the recorder took it), so players show the run in
+  the order it happened; `publish_time` is when the recorder received it (`Entry.received_ns`), so a
+  recorder's lag can be read off the file;
 - seqs the recorder fetched from a robot's durable log after missing them live are recorded on
   their usual topic; the log's declared gaps (seqs that name no event) on `/lmid/<robot>/events/log`
   with schema `lmid.gap`;
@@ -119,6 +121,7 @@ class Entry:
     kind: str
     log_time_ns: int
     fields: dict[str, Any]
+    received_ns: int = 0  # when the recorder received it (0: not known)
 
     @property
     def robot(self) -> str:
@@ -141,15 +144,18 @@ class RecordingWriter:
         self.counts: dict[str, int] = {}  # messages written per kind
         self.plants: dict[str, str] = {}  # robot → plant name, of the attachments written
 
-    def log_item(self, robot: str, fields: dict[str, Any], log_time_ns: int) -> None:
+    def log_item(self, robot: str, fields: dict[str, Any], log_time_ns: int, received_ns: int | None = None) -> None:
         """An event or a declared gap that the robot's durable log gave (`fields` checked by the caller)."""
         if "first" in fields:
-            self.write(keys.event_log(robot), GAP_KIND, fields, log_time_ns)
+            self.write(keys.event_log(robot), GAP_KIND, fields, log_time_ns, received_ns)
         else:
-            self.write(keys.events(robot), "event", fields, log_time_ns)
+            self.write(keys.events(robot), "event", fields, log_time_ns, received_ns)
 
-    def write(self, key: str, kind: str, fields: dict[str, Any], log_time_ns: int) -> None:
-        """One message map of `kind`, received on `key` (see `kind_of`, `message_maps`)."""
+    def write(
+        self, key: str, kind: str, fields: dict[str, Any], log_time_ns: int, received_ns: int | None = None
+    ) -> None:
+        """One message map of `kind`, received on `key` (see `kind_of`, `message_maps`) at `received_ns`
+        (default: `log_time_ns`)."""
         channel = self._channels.get(key)
         if channel is None:
             schema = self._schemas.get(kind)
@@ -158,7 +164,7 @@ class RecordingWriter:
                 schema = self._schemas[kind] = self._writer.register_schema(f"lmid.{kind}", "jsonschema", data)
             channel = self._channels[key] = self._writer.register_channel(topic(key), ENCODING, schema)
         data = json.dumps(fields, separators=(",", ":")).encode()
-        self._writer.add_message(channel, log_time_ns, data, log_time_ns)
+        self._writer.add_message(channel, log_time_ns, data, log_time_ns if received_ns is None else received_ns)
         self.counts[kind] = self.counts.get(kind, 0) + 1
 
     def attach_plant(self, robot: str, plant: Plant, log_time_ns: int) -> None:
@@ -224,7 +230,7 @@ class Recording:
                         continue
                     if wanted_robots is not None and keys.robot_of(key) not in wanted_robots:
                         continue
-                    yield Entry(key, kind, message.log_time, json.loads(message.data))
+                    yield Entry(key, kind, message.log_time, json.loads(message.data), message.publish_time)
             except (McapError, ValueError, EOFError, OSError, struct.error) as exc:
                 raise InputError(f"{self.path}: damaged recording ({_what(exc)})") from None
 

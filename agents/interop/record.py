@@ -159,7 +159,7 @@ class Recorder:
         elif kind == "head" and robot is not None:
             self.heads[robot] = max(self.heads.get(robot, 0), maps[0]["seq"])
         for fields in maps:
-            self.writer.write(key, kind, fields, recording.log_time_ns(kind, fields, log_time))
+            self.writer.write(key, kind, fields, recording.log_time_ns(kind, fields, log_time), log_time)
 
     def _flush_snapshots(self, now: float, every: bool = False) -> float:
         """Record the latest estimate of each key whose interval has passed (`every`: all); seconds
@@ -215,11 +215,12 @@ class Recorder:
             if isinstance(item, inbound.EventMaps):
                 for event in item.events:
                     if tracker.take(event["seq"]):
-                        self.writer.log_item(robot, dict(event), recording.log_time_ns("event", event, log_time))
+                        happened = recording.log_time_ns("event", event, log_time)
+                        self.writer.log_item(robot, dict(event), happened, log_time)
             elif isinstance(item, inbound.Gap):
                 tracker.settle(item.first, item.last)
                 gap = messages.unpack(sample.payload)
-                self.writer.log_item(robot, gap, recording.log_time_ns(recording.GAP_KIND, gap, log_time))
+                self.writer.log_item(robot, gap, recording.log_time_ns(recording.GAP_KIND, gap, log_time), log_time)
         return tracker.missing < missing
 
     def _ask_plant(self, robot: str) -> None:

@@ -267,7 +267,7 @@ def renamed(prefix: str, entries: list[Entry], plants: dict[str, Plant]) -> tupl
             continue
         key = "/".join((keys.ROOT, name(robot), *entry.key.split("/")[2:]))
         fields = {**entry.fields, "robot": name(robot)} if "robot" in entry.fields else entry.fields
-        out.append(Entry(key, entry.kind, entry.log_time_ns, fields))
+        out.append(Entry(key, entry.kind, entry.log_time_ns, fields, entry.received_ns))
     return out, {name(robot): plant for robot, plant in plants.items()}
 
 

@@ -2,7 +2,8 @@
 
 - recording overhead: 16 Markov robots at 200 events/s with `lmid record` running. The recorder's
   backlog is computed from the file itself: at each event it recorded, the events of that robot the
-  generator had published by then (their `t`) minus those recorded (their `log_time`), both on this
+  generator had published by then (their `t`) minus those recorded (when the recorder received them,
+  the MCAP `publish_time`; the log time is the event's own `t`), both on this
   machine's clock. The estimator's worst backlog (head seq − counted) with the recorder is set beside
   the same fleet without it; and the estimator's ingest of that recording replayed as fast as it
   goes (`lmid replay --speed inf` stands in for the event generators) with a recorder on the same
@@ -68,7 +69,7 @@ def recorder_backlog(path: Path) -> tuple[int, float, int]:
     """The recorder's worst backlog (events), its p99 lag (s) and the events it recorded, from the file."""
     by_robot: dict[str, list[tuple[float, int, int]]] = {}
     for entry in Recording.open(path).entries(kinds=["event"]):
-        by_robot.setdefault(entry.robot, []).append((entry.fields["t"], entry.fields["seq"], entry.log_time_ns))
+        by_robot.setdefault(entry.robot, []).append((entry.fields["t"], entry.fields["seq"], entry.received_ns))
     worst, lags, total = 0, [], 0
     for rows in by_robot.values():
         published = np.sort(np.array([t for t, _, _ in rows]))

@@ -57,6 +57,8 @@ def test_recorder_fills_holes_from_the_log_thins_estimates_and_attaches_plants(t
     # in the order they happened (their own t), the history fetched from the log after 21..30 included
     assert [e.fields["seq"] for e in recorded] == list(range(1, 31))
     assert all(e.log_time_ns == int(e.fields["t"] * 1e9) for e in recorded)
+    received = {e.fields["seq"]: e.received_ns for e in recorded}  # and when the recorder got each one
+    assert min(received[s] for s in range(11, 21)) > max(received[s] for s in range(21, 31))
     assert [e.fields["n_events"] for e in recording.entries(["r1"], ["mu"])] == [1, 5]
     assert plant_to_mapping(recording.plants["r1"]) == plant_to_mapping(pioneer)
     assert recorder.refused["not_msgpack"] == 1
