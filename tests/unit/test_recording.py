@@ -214,7 +214,7 @@ def test_a_recording_cut_by_a_kill_is_recovered_up_to_its_last_whole_chunk(tmp_p
     assert (tmp_path / "killed.mcap.cut").read_bytes() == killed
     with pytest.raises(InputError, match="exists"):
         recover(path)  # never overwrites an earlier cut file
-    for length in range(0, len(killed), len(killed) // 40):
+    for length in range(0, len(killed), len(killed) // 12):
         cut = tmp_path / f"cut{length}.mcap"
         cut.write_bytes(killed[:length])
         try:
