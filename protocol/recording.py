@@ -48,6 +48,7 @@ PROFILE = "lmid"
 ENCODING = "json"
 GAP_KIND = "gap"
 PLANT_PREFIX = "plants/"
+CHUNK_BYTES = 1024 * 1024  # a chunk is written when it holds this much: what a killed recorder loses at most
 
 _JSON_TYPES = {int: "integer", float: "number", str: "string", list: "array", dict: "object"}
 
@@ -131,13 +132,13 @@ class Entry:
 class RecordingWriter:
     """Writes a recording; `close` finishes the file (its index and summary), which makes it readable."""
 
-    def __init__(self, path: Path, library: str) -> None:
+    def __init__(self, path: Path, library: str, chunk_bytes: int = CHUNK_BYTES) -> None:
         try:
             self._file: IO[bytes] = open(path, "wb")  # noqa: SIM115 - open until close()
         except OSError as exc:
             raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
         self.path = path
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer = Writer(self._file, chunk_size=chunk_bytes, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library=library)
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

@@ -197,9 +197,9 @@ def test_a_recording_cut_by_a_kill_is_recovered_up_to_its_last_whole_chunk(tmp_p
     from agents.interop.record import recover
 
     path = tmp_path / "killed.mcap"
-    writer = RecordingWriter(path, "test")
+    writer = RecordingWriter(path, "test", chunk_bytes=32 * 1024)
     writer.attach_plant("r1", pioneer, 1)
-    events = events_from(pioneer, "r1", np.random.default_rng(9), 30_000)  # several 1 MB chunks
+    events = events_from(pioneer, "r1", np.random.default_rng(9), 3000)  # about 15 chunks of 32 kB
     for e in events:
         writer.log_item("r1", {"v": 2, **e}, e["seq"])
     writer._file.flush()  # what a SIGKILL leaves: the chunks written so far, no summary
@@ -208,13 +208,13 @@ def test_a_recording_cut_by_a_kill_is_recovered_up_to_its_last_whole_chunk(tmp_p
         Recording.open(path)
     line = recover(path)
     kept = [e.fields for e in Recording.open(path).entries(["r1"], ["event"])]
-    assert 20_000 <= len(kept) < 30_000 and f"recovered {len(kept)} messages" in line
+    assert 2500 <= len(kept) < 3000 and f"recovered {len(kept)} messages" in line
     assert [{k: v for k, v in e.items() if k != "v"} for e in kept] == events[: len(kept)]
     assert Recording.open(path).plants["r1"].name == pioneer.name
     assert (tmp_path / "killed.mcap.cut").read_bytes() == killed
     with pytest.raises(InputError, match="exists"):
         recover(path)  # never overwrites an earlier cut file
-    for length in range(0, len(killed), len(killed) // 12):
+    for length in range(0, len(killed), len(killed) // 40):
         cut = tmp_path / f"cut{length}.mcap"
         cut.write_bytes(killed[:length])
         try:
