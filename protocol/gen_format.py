@@ -325,9 +325,13 @@ def load_gen_plant(gen_file: Path, chi_file: Path | None = None, pi_file: Path |
     except (OSError, UnicodeDecodeError) as exc:
         raise PlantError(f"cannot read {gen_file}: {exc}") from None
     generator = read_gen(text, str(gen_file))
+    if chi_file is not None and not chi_file.is_file():
+        raise PlantError(f"--chi {chi_file}: no such file")
     chi_file = chi_file or sidecar_path(gen_file)
     if not chi_file.is_file():
         raise PlantError(f"{gen_file} has no chi or theta: pass --chi FILE (no {chi_file.name} beside it)")
+    if pi_file is not None and not pi_file.is_file():
+        raise PlantError(f"--pi {pi_file}: no such file")
     values = read_values(chi_file)
     pi = read_values(pi_file).get("pi") if pi_file else values.get("pi")
     if pi_file and pi is None:

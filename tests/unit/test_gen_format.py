@@ -117,6 +117,16 @@ def test_separate_chi_and_pi_files(capsys, tmp_path, pioneer):
     assert code == 0 and "pi" not in yaml.safe_load(out)["transitions"][0]
 
 
+def test_a_chi_or_pi_file_that_is_not_there_is_named(capsys, tmp_path, pioneer):
+    gen = tmp_path / "p.gen"
+    gen.write_text(gen_text(pioneer))
+    (tmp_path / "p.lmid.yaml").write_text(yaml.safe_dump(sidecar(pioneer)))  # a sidecar that --chi overrides
+    code, _, err = run(capsys, "plant", "import", gen, "--chi", tmp_path / "nonexistent.yaml")
+    assert code == 2 and f"--chi {tmp_path / 'nonexistent.yaml'}: no such file" in err
+    code, _, err = run(capsys, "plant", "import", gen, "--pi", tmp_path / "none.json")
+    assert code == 2 and f"--pi {tmp_path / 'none.json'}: no such file" in err
+
+
 def test_export_refuses_names_libfaudes_cannot_hold(tmp_path, pioneer):
     mapping = plant_to_mapping(pioneer)
     mapping["states"][3]["name"] = "has space"
