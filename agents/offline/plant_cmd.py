@@ -6,13 +6,18 @@
 - `lmid plant import FILE.gen [--chi FILE] [--pi FILE] [--output PLANT.yaml]`: a plant file from a
   `.gen` file, χ and θ from `--chi` (default: the sidecar beside it), π̃ from `--pi` (default: the χ
   file's own); validated as plant files are. It prints the plant file unless `--output` is given.
-- `lmid plant draw PLANT [--policy FILE] [--color-by chi|mu] OUT.svg|OUT.png|OUT.dot`: the DFSA
-  drawn with graphviz (its `dot` program: `apt install graphviz`); `.dot` writes the graph's source
-  and needs no program, for any graphviz tool or viewer. States are coloured by χ or by μ (red
-  negative, white 0, green positive), the initial state has an arrow from "start"; controllable
-  events are solid arrows with a bar at their tail, uncontrollable ones dashed; events the policy
-  disables are red and struck out. `--policy` takes `lmid solve --json`'s output, a policy message
-  (`{"disabled": [[state, event], ...]}`), or `lmid/<robot>/policy` as `lmid watch --json` prints it.
+- `lmid plant draw PLANT [--policy FILE] [--spec SPEC.gen] [--color-by chi|mu] [--label event|pi]
+  OUT.svg|OUT.png|OUT.dot`: the DFSA drawn with graphviz (its `dot` program: `apt install graphviz`);
+  `.dot` writes the graph's source and needs no program, for any graphviz tool or viewer. States are
+  coloured by χ or by μ (red negative, white 0, green positive), the initial state has an arrow from
+  "start"; controllable events are thick blue arrows with a bar at their tail and their names in
+  bold, uncontrollable ones thin, dashed and grey; events the policy disables are red and struck
+  out. `--label pi` writes each event's π̃ beside its name (the nominal, or `--pi-tilde FILE`).
+  `--policy` takes `lmid solve --json`'s output, a policy message (`{"disabled": [[state, event],
+  ...]}`), or `lmid/<robot>/policy` as `lmid watch --json` prints it. With `--spec SPEC.gen` it draws
+  what `lmid solve PLANT --spec SPEC.gen` supervises: the product of the plant with the spec's
+  supremal controllable sublanguage, states `q|s` (the title counts the events the spec removes), and
+  `--policy` then takes that command's `--json` output (its `optimal.disabled` triples).
 """
 
 from __future__ import annotations
@@ -59,8 +64,12 @@ def add_parser(sub: Any, plant_help: str) -> None:
         "file", type=Path, help="OUT.svg, OUT.png or OUT.dot (the graph's source: no graphviz program needed)"
     )
     draw.add_argument("--policy", type=Path, metavar="FILE", help="strike out the events this policy disables")
+    draw.add_argument(
+        "--spec", type=Path, metavar="SPEC.gen", help="draw the product with this spec, as `lmid solve --spec` solves"
+    )
     draw.add_argument("--color-by", choices=("chi", "mu"), default="chi", help="colour states by χ (default) or μ")
-    draw.add_argument("--pi-tilde", type=Path, metavar="FILE", help="with --color-by mu: π̃ instead of the nominal")
+    draw.add_argument("--label", choices=("event", "pi"), default="event", help="edges: event names, or with π̃")
+    draw.add_argument("--pi-tilde", type=Path, metavar="FILE", help="π̃ instead of the nominal (for μ and --label pi)")
     draw.set_defaults(handler=draw_plant)
 
 
@@ -96,22 +105,50 @@ def draw_plant(args: argparse.Namespace) -> int:
     fmt = args.file.suffix.lower().lstrip(".")
     if fmt not in FORMATS:
         raise InputError(f"{args.file}: draw writes {' or '.join(f'.{f}' for f in FORMATS)}")
-    disabled = read_policy(args.policy, plant) if args.policy else np.zeros(plant.delta.shape, dtype=bool)
+    pi = load_pi_tilde(args.pi_tilde, plant) if args.pi_tilde else plant.nominal_pi_tilde()
+    removed = np.zeros(plant.delta.shape, dtype=bool)
+    if args.spec:
+        plant, pi, removed = spec_product(plant, pi, args.spec)
+    disabled = read_policy(args.policy, plant, bool(args.spec)) if args.policy else np.zeros(plant.delta.shape, bool)
     if args.color_by == "mu":
-        pi = load_pi_tilde(args.pi_tilde, plant) if args.pi_tilde else plant.nominal_pi_tilde()
-        values = language_measure(transition_cost_matrix(plant, pi, ~disabled), plant.chi)
+        values = language_measure(transition_cost_matrix(plant, pi, ~(disabled | removed)), plant.chi)
     else:
         values = plant.chi
-    source = dot_source(plant, disabled, values, "μ" if args.color_by == "mu" else "χ")
+    edge_pi = pi if args.label == "pi" else None
+    source = dot_source(plant, disabled, values, "μ" if args.color_by == "mu" else "χ", removed, edge_pi)
     _write_bytes(args.file, source.encode() if fmt == "dot" else render(source, fmt))
     print(f"lmid plant: drew {args.file} ({plant.n_states} states, {int(disabled.sum())} events disabled)")
     return 0
 
 
-def read_policy(path: Path, plant: Plant) -> np.ndarray:
-    """The n×m disabled mask of a policy file; every pair must be a controllable transition."""
+def spec_product(plant: Plant, pi_tilde: np.ndarray, spec_file: Path) -> tuple[Plant, np.ndarray, np.ndarray]:
+    """The product `lmid solve --spec` supervises (its DFSA, π̃, and the events the spec removes)."""
+    from protocol.gen_format import read_gen
+    from supervisor.spec import solve_with_spec, spec_from_generator  # libFAUDES, only with --spec
+
+    try:
+        text = spec_file.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(f"--spec: cannot read {spec_file}: {exc}") from None
+    solution = solve_with_spec(
+        plant, pi_tilde, spec_from_generator(read_gen(text, str(spec_file)), plant, str(spec_file))
+    )
+    return solution.product, solution.pi_tilde, solution.spec_disabled
+
+
+def read_policy(path: Path, plant: Plant, product: bool = False) -> np.ndarray:
+    """The n×m disabled mask of a policy file; every pair must be a controllable transition. A
+    product's policy (`lmid solve --spec --json`: [plant state, spec state, event] triples) names
+    the product's states `q|s`, and needs `product` (the drawing's --spec)."""
     data = read_structured_file(path)
-    if isinstance(data, dict) and isinstance(data.get("policy"), dict):
+    if isinstance(data, dict) and isinstance(data.get("optimal"), dict) and "spec" in data:
+        if not product:
+            raise InputError(f"{path}: a policy of the product with spec {data['spec']!r}: pass --spec SPEC.gen")
+        triples = data["optimal"].get("disabled")
+        if not isinstance(triples, list) or not all(isinstance(x, list) and len(x) == 3 for x in triples):
+            raise InputError(f"{path}: expected 'optimal': {{'disabled': [[state, spec state, event], ...]}}")
+        data = {"disabled": [[f"{q}|{s}", e] for q, s, e in triples]}
+    elif isinstance(data, dict) and isinstance(data.get("policy"), dict):
         data = data["policy"]
     pairs = data.get("disabled") if isinstance(data, dict) else None
     if not isinstance(pairs, list):
@@ -137,14 +174,27 @@ def colour(value: float, scale: float) -> str:
     return "#" + "".join(f"{c:02x}" for c in rgb)
 
 
-def dot_source(plant: Plant, disabled: np.ndarray, values: np.ndarray, label: str) -> str:
-    """The plant as a graphviz digraph: one node per state, one edge per (from, to, kind) of event."""
+def dot_source(
+    plant: Plant,
+    disabled: np.ndarray,
+    values: np.ndarray,
+    label: str,
+    removed: np.ndarray | None = None,
+    pi_tilde: np.ndarray | None = None,
+) -> str:
+    """The plant as a graphviz digraph: one node per state, one edge per (from, to, kind) of event;
+    `removed`: events a spec removes (they lead nowhere in a product: counted in the title, not drawn);
+    `pi_tilde`: written beside each event's name."""
     scale = float(np.abs(values).max()) if label == "μ" else 1.0
+    removed = np.zeros(plant.delta.shape, dtype=bool) if removed is None else removed
+    legend = (
+        "controllable events thick and blue with a bar, uncontrollable thin and dashed, disabled red and struck out"
+    )
     lines = [
         f'digraph "{_quote(plant.name)}" {{',
         "  rankdir=LR; node [shape=circle, style=filled, fontname=Helvetica]; edge [fontname=Helvetica];",
-        f'  labelloc=t; label="{_quote(plant.name)}: states coloured by {label} (red < 0 < green); '
-        'controllable events solid with a bar, uncontrollable dashed, disabled red and struck out";',
+        f'  labelloc=t; label="{_quote(plant.name)}: states coloured by {label} (red < 0 < green); {legend}'
+        + (f'; the {int(removed.sum())} events the spec removes are not drawn";' if removed.any() else '";'),
         "  start [shape=point, width=0.1];",
     ]
     for i, state in enumerate(plant.states):
@@ -154,18 +204,25 @@ def dot_source(plant: Plant, disabled: np.ndarray, values: np.ndarray, label: st
     groups: dict[tuple[int, int, str], list[str]] = {}
     for i, j in np.argwhere(plant.defined).tolist():
         kind = "disabled" if disabled[i, j] else "controllable" if plant.controllable[j] else "uncontrollable"
-        groups.setdefault((i, int(plant.delta[i, j]), kind), []).append(plant.event_names[j])
+        name = html.escape(_struck(plant.event_names[j]) if kind == "disabled" else plant.event_names[j])
+        if kind == "controllable":
+            name = f"<B>{name}</B>"
+        if pi_tilde is not None:
+            name += f" {pi_tilde[i, j]:.3g}"
+        groups.setdefault((i, int(plant.delta[i, j]), kind), []).append(name)
     for (i, k, kind), names in groups.items():
-        words = "<BR/>".join(html.escape(_struck(n) if kind == "disabled" else n) for n in names)
-        if kind == "disabled":
-            style = "color=red, fontcolor=red, style=dotted, dir=both, arrowtail=tee"
-            lines.append(f"  s{i} -> s{k} [label=<<S>{words}</S>>, {style}];")
-        elif kind == "controllable":
-            lines.append(f"  s{i} -> s{k} [label=<{words}>, dir=both, arrowtail=tee];")
-        else:
-            lines.append(f"  s{i} -> s{k} [label=<{words}>, style=dashed, color=gray40, fontcolor=gray25];")
+        words = "<BR/>".join(names)
+        text = f"<S>{words}</S>" if kind == "disabled" else words
+        lines.append(f"  s{i} -> s{k} [label=<{text}>, {EDGE_STYLES[kind]}];")
     lines.append("}")
     return "\n".join(lines) + "\n"
+
+
+EDGE_STYLES = {  # legible at the default size: the controllable mark is a thick bar on a thick blue arrow
+    "controllable": "color=royalblue3, fontcolor=royalblue4, penwidth=2.2, dir=both, arrowtail=tee, arrowsize=1.1",
+    "uncontrollable": "style=dashed, color=gray45, fontcolor=gray25",
+    "disabled": "color=red, fontcolor=red, style=dotted, penwidth=2.2, dir=both, arrowtail=tee",
+}
 
 
 def render(source: str, fmt: str) -> bytes:

@@ -186,3 +186,36 @@ def test_solve_with_a_spec(capsys, tmp_path):
     bad.write_text(spec.read_text().replace("i +C+", "zz +C+").replace("before i after", "before zz after"))
     code, _, err = run(capsys, "solve", "pioneer-2at", "--spec", bad)
     assert code == 2 and "not events of plant" in err
+
+
+def test_draw_takes_the_policy_of_solve_with_a_spec_on_the_products_states(capsys, tmp_path):
+    spec = tmp_path / "once.gen"
+    spec.write_text(
+        '<Generator name="once"> <Alphabet> i +C+ </Alphabet> <States> before after </States>'
+        "<TransRel> before i after </TransRel> <InitStates> before </InitStates>"
+        "<MarkedStates> before after </MarkedStates> </Generator>"
+    )
+    code, out, _ = run(capsys, "solve", "pioneer-2at", "--spec", spec, "--json")
+    report = json.loads(out)
+    report["optimal"]["disabled"] = [["q2", "before", "i"], ["q17", "before", "a"]]  # a product policy
+    policy = tmp_path / "spec-policy.json"
+    policy.write_text(json.dumps(report))
+    drawn = tmp_path / "product.dot"
+    code, out, err = run(capsys, "plant", "draw", "pioneer-2at", "--spec", spec, "--policy", policy, drawn)
+    assert code == 0 and "33 states, 2 events disabled" in out, err
+    text = drawn.read_text()
+    assert '"q2|before\\n' in text and '"q16|after\\n' in text and "the 4 events the spec removes" in text
+    assert text.count("<S>") == 2
+    code, _, err = run(capsys, "plant", "draw", "pioneer-2at", "--policy", policy, drawn)
+    assert code == 2 and "pass --spec SPEC.gen" in err  # a product's policy needs the product
+
+
+def test_draw_labels_edges_with_pi_and_marks_controllable_events_boldly(capsys, tmp_path, pioneer):
+    drawn = tmp_path / "pi.dot"
+    assert run(capsys, "plant", "draw", "pioneer-2at", "--label", "pi", drawn)[0] == 0
+    text = drawn.read_text()
+    pi = pioneer.nominal_pi_tilde()
+    assert f"<B>s</B> {pi[0, pioneer.event_index['s']]:.3g}" in text  # q0 --s--> q1, controllable
+    assert f"X {pi[pioneer.state_index['q16'], pioneer.event_index['X']]:.3g}" in text
+    assert any("<B>s</B>" in line and "arrowtail=tee" in line and "penwidth=2.2" in line for line in text.splitlines())
+    assert "<B>" not in next(line for line in text.splitlines() if "style=dashed" in line)
