@@ -172,7 +172,8 @@ def render(source: str, fmt: str) -> bytes:
     import graphviz  # only to draw
 
     try:
-        return graphviz.Source(source).pipe(format=fmt)
+        image: bytes = graphviz.Source(source).pipe(format=fmt)  # graphviz has no type hints
+        return image
     except graphviz.ExecutableNotFound:
         raise InputError("drawing needs graphviz's dot program: apt install graphviz") from None
     except graphviz.CalledProcessError as exc:

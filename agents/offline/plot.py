@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
 matplotlib.use("Agg")  # files only, no display
 import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.figure import Figure
 from matplotlib.patches import Circle, Rectangle
 
 from agents.common.parsing import Parser, seconds, seed_value
@@ -166,7 +168,11 @@ def draw_world(mission: Mission, record: MissionRecord, grabs: list[tuple[str, f
 
 
 def convergence_curves(
-    plant: Plant, events: list[dict], elements: list[tuple[str, str]], points: int = POINTS, log_x: bool = False
+    plant: Plant,
+    events: list[dict[str, Any]],
+    elements: list[tuple[str, str]],
+    points: int = POINTS,
+    log_x: bool = False,
 ) -> tuple[np.ndarray, dict[tuple[str, str], tuple[np.ndarray, np.ndarray, np.ndarray]]]:
     """The estimate and its 90 % interval of each element, at up to `points` event counts (evenly or
     log-spaced); NaN before the element's state is first visited."""
@@ -227,9 +233,9 @@ def draw_convergence(plant: Plant, log: Path, elements: list[tuple[str, str]], f
     return len(records)
 
 
-def _save(fig: plt.Figure, file: Path, **options: str) -> None:
+def _save(fig: Figure, file: Path, bbox_inches: str | None = None) -> None:
     try:
-        fig.savefig(file, dpi=120, **options)
+        fig.savefig(file, dpi=120, bbox_inches=bbox_inches)  # None: matplotlib's default
     except OSError as exc:
         raise InputError(f"cannot write {file}: {exc.strerror or exc}") from None
     except RuntimeError as exc:  # a format whose backend needs a program this machine lacks (.pgf: xelatex)

@@ -136,11 +136,11 @@ class CDGenerator:
             raise Rejected(Reason.UNKNOWN_EVENT, f"{event[:64]!r} in a command")
         e = plant.event_index[event]
         if not plant.events[e].controllable:
-            raise Rejected("uncontrollable", f"{event!r} is not a command")
+            raise Rejected(Reason.UNCONTROLLABLE, f"{event!r} is not a command")
         if plant.state_index[state] != self.state:
-            raise Rejected("stale_command", f"{event!r} decided in {state}, but the robot is in {self.state_name}")
+            raise Rejected(Reason.STALE_COMMAND, f"{event!r} decided in {state}, but the robot is in {self.state_name}")
         if plant.delta[self.state, e] < 0:
-            raise Rejected("no_transition", f"{state} --{event}--> is not in the plant")
+            raise Rejected(Reason.NO_TRANSITION, f"{state} --{event}--> is not in the plant")
         if event == "i":
             until = self.now + self.config.ignore_memory_s
             self.ignored += [(k, *self._place(k), until) for k in TRACKED if self.tracker.confirmed[k]]

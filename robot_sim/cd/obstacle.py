@@ -76,7 +76,7 @@ class ObstacleFilter:
 @functools.lru_cache(maxsize=16)
 def _within(angles_rad: tuple[float, ...], half_rad: float) -> np.ndarray:
     """Which beams lie within ±`half_rad` (read-only): a scanner's beams are the same every scan."""
-    mask = np.abs(np.array(angles_rad)) <= half_rad
+    mask: np.ndarray = np.abs(np.array(angles_rad)) <= half_rad
     mask.flags.writeable = False
     return mask
 

@@ -169,7 +169,8 @@ class TargetTracker:
         """Which particles lie in the field of view: |bearing| ≤ half the view ⇔ x·sin(half) ≥ |y|·cos(half)."""
         cfg = self.config
         half = math.radians(cfg.fov_deg) / 2
-        return (xy[0] * math.sin(half) >= np.abs(xy[1]) * math.cos(half)) & (range_sq <= cfg.max_range_m**2)
+        seen: np.ndarray = (xy[0] * math.sin(half) >= np.abs(xy[1]) * math.cos(half)) & (range_sq <= cfg.max_range_m**2)
+        return seen
 
     def _likelihood_ratio(self, rng_m: np.ndarray, detections: Detections) -> np.ndarray:
         """Σ over this frame's detections of its kind of g(z | x) / κ, per particle."""
@@ -186,7 +187,8 @@ class TargetTracker:
         db = (z[:, :, 0] - bearing + math.pi) % (2 * math.pi) - math.pi
         g = np.exp(-0.5 * ((db / sigma_b) ** 2 + ((z[:, :, 1] - rng_m) / sigma_r) ** 2))
         g /= 2 * math.pi * sigma_b * sigma_r * cfg.clutter_density
-        return g.sum(axis=1).ravel()
+        ratio: np.ndarray = g.sum(axis=1).ravel()
+        return ratio
 
     def _born(self, n_born: list[int]) -> np.ndarray:
         """n_born[k] new particles of kind k, one kind after the other: around the kind's recent detections,
@@ -211,14 +213,16 @@ class TargetTracker:
 
 def _range_sq(xy: np.ndarray) -> np.ndarray:
     """Squared range of points (x, y) stacked on the first axis."""
-    return xy[0] * xy[0] + xy[1] * xy[1]
+    squared: np.ndarray = xy[0] * xy[0] + xy[1] * xy[1]
+    return squared
 
 
 def _moved(xy: np.ndarray, motion: Motion) -> np.ndarray:
     """Points (x, y) of the robot's previous frame, stacked on the first axis, seen from its frame after `motion`."""
     dx_m, dy_m, dtheta_rad = motion
     c, s = math.cos(dtheta_rad), math.sin(dtheta_rad)
-    return np.array([[c, s], [-s, c]]) @ (xy - np.array([[dx_m], [dy_m]]))
+    seen: np.ndarray = np.array([[c, s], [-s, c]]) @ (xy - np.array([[dx_m], [dy_m]]))
+    return seen
 
 
 def systematic_resample(cumulative: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -232,7 +236,8 @@ def systematic_resample(cumulative: np.ndarray, rng: np.random.Generator) -> np.
     shift, grid, last = _grid(rows, n)
     positions = grid + rng.random((rows, 1)) / n
     index = np.searchsorted((cumulative / cumulative[:, -1:] + shift).ravel(), positions.ravel(), side="right")
-    return np.minimum(index, last)
+    picked: np.ndarray = np.minimum(index, last)
+    return picked
 
 
 @functools.lru_cache(maxsize=8)

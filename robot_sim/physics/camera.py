@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -74,7 +75,7 @@ class Camera:
                 out.append((kind, angle, r))
         return out
 
-    def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
+    def read(self, world: World, now: float, rng: np.random.Generator) -> dict[str, Any]:
         cfg = self.config
         light = self.lighting(world.pose[0], now, world.config.width_m)
         detections = []

@@ -60,7 +60,8 @@ class PhysicsConfig:
 
     def every(self, name: str) -> int:
         """Steps between two readings of sensor `name`."""
-        return round(1.0 / (getattr(self, name).rate_hz * DT_S))
+        rate_hz: float = getattr(self, name).rate_hz
+        return round(1.0 / (rate_hz * DT_S))
 
 
 class PhysicsRobot:

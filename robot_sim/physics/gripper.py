@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -71,5 +72,5 @@ class Gripper:
             self.result = "dropped" if ok else "drop_failed"
         self.results += 1
 
-    def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
+    def read(self, world: World, now: float, rng: np.random.Generator) -> dict[str, Any]:
         return {"t": now, "holding": self.holding, "result": self.result, "results": self.results}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -34,7 +35,7 @@ class Laser:
         count = round(180 / config.resolution_deg) + 1
         self.angles_rad = np.linspace(-math.pi / 2, math.pi / 2, count)
 
-    def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
+    def read(self, world: World, now: float, rng: np.random.Generator) -> dict[str, Any]:
         cfg = self.config
         x, y, heading = world.pose
         true = world.ranges(x, y, heading + self.angles_rad, cfg.max_range_m)

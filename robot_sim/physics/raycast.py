@@ -69,7 +69,10 @@ class StaticGeometry:
     def ranges(self, x: float, y: float, angles_rad: np.ndarray, max_range_m: float) -> np.ndarray:
         """Distance along each ray from (x, y) at `angles_rad` to the first shape, or `max_range_m`."""
         ux, uy = np.cos(angles_rad), np.sin(angles_rad)
-        return np.minimum(np.minimum(self._box_hit(x, y, ux, uy), self._circle_hit(x, y, ux, uy)), max_range_m)
+        ranges: np.ndarray = np.minimum(
+            np.minimum(self._box_hit(x, y, ux, uy), self._circle_hit(x, y, ux, uy)), max_range_m
+        )
+        return ranges
 
     def _box_hit(self, x: float, y: float, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
         """Per unit ray: the distance at which it first meets a box (0 from inside one), or ∞."""
@@ -78,7 +81,8 @@ class StaticGeometry:
         ty = (self.ys - y) / np.where(uy == 0, TINY, uy)
         enter = np.maximum(np.maximum(np.minimum(tx[:n], tx[n:]), np.minimum(ty[:n], ty[n:])), 0.0)
         leave = np.minimum(np.maximum(tx[:n], tx[n:]), np.maximum(ty[:n], ty[n:]))
-        return np.where(enter <= leave, enter, math.inf).min(axis=0, initial=math.inf)
+        hit: np.ndarray = np.where(enter <= leave, enter, math.inf).min(axis=0, initial=math.inf)
+        return hit
 
     def _circle_hit(self, x: float, y: float, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
         """Per unit ray: the distance at which it first meets a circle (0 from inside one), or ∞."""

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -43,7 +44,7 @@ class SonarRing:
         self.angles_rad = np.radians(PIONEER_ANGLES_DEG)
         self.fans = (self.angles_rad[:, None] + spread).ravel()  # every ray of every cone, cone by cone
 
-    def read(self, world: World, now: float, rng: np.random.Generator) -> dict:
+    def read(self, world: World, now: float, rng: np.random.Generator) -> dict[str, Any]:
         cfg = self.config
         x, y, heading = world.pose
         rays = world.ranges(x, y, heading + self.fans, cfg.max_range_m)
