@@ -1,4 +1,12 @@
-"""Helpers for real multi-process tests: free loopback ports, agents as subprocesses, waiting on conditions."""
+"""Helpers for real multi-process tests: free loopback ports, agents as subprocesses, waiting on conditions.
+
+No process a test starts outlives the test process, however that dies (a CI timeout's SIGKILL
+included): start each with `child_env()`, which names this process in $LMID_PARENT_PID. Every `lmid`
+command follows it (`agents.common.runtime.follow_parent`): the kernel sends the command SIGTERM
+when its parent dies (PR_SET_PDEATHSIG), and `lmid up` and `lmid launch` pass their own pid on to
+their children in the same way. The parent is the *thread* that started the child, so start
+processes from the test's own thread, never from a thread that ends before the test does.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +19,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from agents.common.runtime import PARENT_ENV
+
 LMID = (sys.executable, "-m", "agents.cli")
 
 
@@ -18,6 +28,11 @@ def free_endpoint() -> str:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    """The environment of a process this test process starts: ours, with $LMID_PARENT_PID naming us."""
+    return {**os.environ, PARENT_ENV: str(os.getpid()), **extra}
 
 
 def wait_until(
@@ -48,7 +63,9 @@ class Agents:
 
     def start(self, name: str, *args: str) -> subprocess.Popen[bytes]:
         with open(self.log_dir / f"{name}.log", "ab") as log:
-            process = subprocess.Popen((*LMID, *args), stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
+            process = subprocess.Popen(
+                (*LMID, *args), stdout=log, stderr=subprocess.STDOUT, start_new_session=True, env=child_env()
+            )
         self.processes[name] = process
         return process
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.integration.processes import LMID, Agents, free_endpoint, wait_until
+from tests.integration.processes import LMID, Agents, child_env, free_endpoint, wait_until
 from tests.integration.test_processes import children_of
 
 
@@ -59,7 +59,7 @@ HANG_S = 90.0
 
 def run(*args: str, timeout_s: float = 2 * HANG_S, cwd: Path | None = None) -> tuple[int, str, float]:
     started = time.monotonic()
-    done = subprocess.run((*LMID, *args), capture_output=True, text=True, timeout=timeout_s, cwd=cwd)
+    done = subprocess.run((*LMID, *args), capture_output=True, text=True, timeout=timeout_s, cwd=cwd, env=child_env())
     return done.returncode, done.stderr, time.monotonic() - started
 
 
@@ -163,7 +163,7 @@ def test_a_users_mistake_is_one_line_and_exit_code_2(name, tmp_path, silent_serv
 def test_a_signal_stops_a_process_that_is_still_connecting(sig, silent_server):
     argv = (*LMID, "watch", "--connect", silent_server, "--connect-timeout-s", "300")
     accepted = len(silent_server.held)
-    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=child_env())
     wait_until(lambda: len(silent_server.held) > accepted, 60, "the process to be connecting")
     process.send_signal(sig)
     _, stderr = process.communicate(timeout=HANG_S)  # its connect timeout is 300 s: the signal ended it
@@ -194,7 +194,7 @@ def test_a_sigint_while_the_command_still_imports_is_exit_130_and_no_traceback(m
     The signal comes exactly when `module` is first imported, for a command and for an agent."""
     command = ["estimator", "--robots", "r1", "--connect", free_endpoint()] if module == "zenoh" else ["plants"]
     argv = (LMID[0], "-c", SIGINT_AT_IMPORT, module, *command)
-    done = subprocess.run(argv, capture_output=True, text=True, timeout=HANG_S, cwd=tmp_path)
+    done = subprocess.run(argv, capture_output=True, text=True, timeout=HANG_S, cwd=tmp_path, env=child_env())
     assert done.returncode == 130 and "Traceback" not in done.stderr, done.stderr
 
 
@@ -228,7 +228,7 @@ def test_a_second_copy_of_each_process_refuses_to_start(tmp_path):
         agents.stop_all()
     up_dir = tmp_path / "up"
     first = subprocess.Popen((*LMID, "up", "--listen", free_endpoint(), "--state-dir", str(up_dir)), text=True,
-                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL)  # fmt: skip
+                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, env=child_env())  # fmt: skip
     said: list[str] = []  # its output, read all along so that it never blocks on a full pipe
     threading.Thread(target=lambda: said.extend(first.stdout), daemon=True).start()
     try:  # it says "router on" once every process is started (before, a log could still be on its way)
@@ -245,7 +245,7 @@ def test_a_second_copy_of_each_process_refuses_to_start(tmp_path):
 def test_children_die_with_up_even_when_up_is_killed(tmp_path):
     endpoint = free_endpoint()
     up = subprocess.Popen((*LMID, "up", "--listen", endpoint, "--state-dir", str(tmp_path)),
-                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+                          stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env())  # fmt: skip
     wait_until(lambda: len(children_of(up.pid)) >= 5, 60, "every child of up to run")
     os.kill(up.pid, signal.SIGKILL)
     up.wait(10)

@@ -35,7 +35,7 @@ from agents.deployment.deploy import make_certs, render
 from protocol.fleet import load_fleet
 from protocol.plant_io import load_plant
 from robot_sim.eventlog import scan
-from tests.integration.processes import wait_until
+from tests.integration.processes import child_env, wait_until
 
 ROOT = Path(__file__).resolve().parents[2]
 PLANT = load_plant("pioneer-2at")
@@ -88,7 +88,8 @@ class Hosts:
         self.ip("-n", self.ns["edge"], "link", "set", self.veth["edge"], "up")
 
     def run(self, host: str, *argv: str, **kwargs) -> subprocess.Popen:
-        return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *argv], cwd=ROOT, **kwargs)
+        """`ip netns exec` runs the command in its own process (an exec, no fork): it dies with this test."""
+        return subprocess.Popen(["ip", "netns", "exec", self.ns[host], *argv], cwd=ROOT, env=child_env(), **kwargs)
 
 
 @pytest.fixture(scope="module")

@@ -13,7 +13,7 @@ from estimator import checkpoint
 from protocol import keys, messages
 from protocol.plant_io import load_plant, plant_fingerprint
 from robot_sim.eventlog import scan
-from tests.integration.processes import LMID, free_endpoint, wait_until
+from tests.integration.processes import LMID, child_env, free_endpoint, wait_until
 
 
 class Client:
@@ -104,7 +104,7 @@ def test_up_runs_everything_and_stops_cleanly_leaving_no_process_behind(tmp_path
     """Every agent for 3 robots counts and supervises; SIGTERM stops them all, agents first, exit 0."""
     endpoint = free_endpoint()
     argv = (*LMID, "up", "--robots", "3", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
-    up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=child_env())
     with open_bus(ZenohSettings((endpoint,), connect_timeout_s=60)) as bus:
         client = Client(bus)
         bus.subscribe("lmid/*/estimate/mu")
@@ -148,6 +148,7 @@ def test_up_runs_the_physics_robot_end_to_end(tmp_path, pioneer):
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
         text=True,
+        env=child_env(),
     )
     try:
         with open_bus(
