@@ -9,7 +9,7 @@ from collections.abc import Callable
 from rich.console import Console
 
 from tests.benchmarks import decisions, distributed, ecosystem, faults, numerics, physics, routing, shard, tracking
-from tests.benchmarks.harness import Row, print_table
+from tests.benchmarks.harness import Row, exit_code, print_table, run_section
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "solve": numerics.solve_rows,
@@ -48,9 +48,9 @@ def main(argv: list[str] | None = None) -> int:
     rows: list[Row] = []
     for name in args.only or SECTIONS:
         with console.status(f"benchmark: {name}"):
-            rows += SECTIONS[name]()
+            rows += run_section(name, SECTIONS[name])
     print_table(rows, console)
-    return 0
+    return exit_code(rows)
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ from protocol.keys import Robot
 from protocol.plant_io import load_plant
 from robot_sim import MarkovRobot
 from tests.benchmarks.harness import Measured, Row, p50_p99
-from tests.integration.processes import LMID, free_endpoint, wait_until
+from tests.integration.processes import LMID, TimedOut, free_endpoint, wait_until
 from tests.support.events import events_from
 
 INGEST_EVENTS = 100_000
@@ -80,10 +80,12 @@ def raw_rate(endpoint: str, payloads: list[bytes]) -> float:
         wait_until(lambda: publisher.matching_status.matching, 10, "the raw subscriber")
         started = time.perf_counter()
         put_all(publisher, payloads)
-        received.wait(60)
+        arrived = received.wait(60)
         elapsed = time.perf_counter() - started
         subscriber.undeclare()
         publisher.undeclare()
+    if not arrived:
+        raise TimedOut(f"raw pub/sub delivered {count[0]} of {len(payloads)} messages in 60 s")
     return count[0] / elapsed
 
 
@@ -134,6 +136,8 @@ def estimator_rate(endpoint: str, robot: str, payloads: list[bytes], total: int)
                 counted = max(counted, messages.decode("mu", sample.payload)["n_events"])
         elapsed = time.perf_counter() - started
         publisher.undeclare()
+    if counted < total:
+        raise TimedOut(f"the estimator counted {counted} of {robot}'s {total} events in 120 s")
     return (counted - per_payload) / elapsed
 
 
@@ -171,8 +175,8 @@ def ingest_rows() -> list[Row]:
             Measured(single_rate, "ev/s", spread(single)),
             "raw zenoh pub/sub, same message",
             Measured(raw_median, "msg/s", spread(raw)),
-            "≥ 0.5×",
-            single_rate >= 0.5 * raw_median,
+            "≥ 0.9×",
+            single_rate >= 0.9 * raw_median,
             higher_is_better=True,
         ),
         Row(
@@ -216,10 +220,12 @@ def latency_rows() -> list[Row]:
         deadline = time.perf_counter() + 2
         while time.perf_counter() < deadline and sent:  # the last events' estimates, still on their way
             _collect(bus, sent, latencies, 0.01)
+        if sent:  # a percentile of the events that did come would leave out the slowest
+            raise TimedOut(f"{len(sent)} of {len(events) - 1} events never counted in a μ within 2 s of the last")
         echo_p50, echo_p99 = echo_round_trip(endpoint)
     pauses, longest = machine_pauses()
     p50, p99 = p50_p99(latencies)
-    note = f"p50 {p50 * 1e3:.2f} ms, {len(latencies)} of {len(events) - 1} events"
+    note = f"p50 {p50 * 1e3:.2f} ms, {len(latencies)} events"
     machine = f"p50 {echo_p50 * 1e3:.2f} ms; a bare loop paused {pauses}× > 2 ms in 5 s, longest {longest * 1e3:.0f} ms"
     return [
         Row(
@@ -266,7 +272,7 @@ def echo_round_trip(endpoint: str, n: int = 600, interval_s: float = 0.01) -> tu
             try:
                 latencies.append(replies.get(timeout=1.0) - sent)
             except queue.Empty:
-                latencies.append(1.0)
+                raise TimedOut(f"the echo's reply {len(latencies) + 1} of {n} did not come within 1 s") from None
             time.sleep(max(0.0, interval_s - (time.perf_counter() - sent)))
         publisher.put(b"stop")
         subscriber.undeclare()
@@ -328,8 +334,8 @@ def policy_swap_rows(swaps: int = 1000) -> list[Row]:
             bus.publish(keys.estimate("p1", "pi_tilde"), messages.encode("pi_tilde", estimate))
             while True:
                 sample = bus.poll(2.0)
-                if sample is None:
-                    break
+                if sample is None:  # a p99 of the swaps that did come would leave out the slowest
+                    raise TimedOut(f"estimate {k} of {swaps}: no new policy acknowledged by the robot within 2 s")
                 version = messages.decode("policy_active", sample.payload)["version"]
                 if version > acked:
                     acked = version
@@ -337,10 +343,6 @@ def policy_swap_rows(swaps: int = 1000) -> list[Row]:
                         latencies.append(time.perf_counter() - started)
                     break
         echo_p50, echo_p99 = echo_round_trip(endpoint)
-    if not latencies:
-        return [Row("policy swap, optimum-changing estimate → robot ack, p99",
-                    Measured(None, "", f"not measured: no swap acknowledged in {swaps} estimates"),
-                    "raw zenoh round trip, p99", Measured(echo_p99, "s"), "p99 ≤ 20 ms", False)]  # fmt: skip
     p50, p99 = p50_p99(latencies)
     return [
         Row(
@@ -349,7 +351,7 @@ def policy_swap_rows(swaps: int = 1000) -> list[Row]:
             "raw zenoh round trip, p99",
             Measured(echo_p99, "s", f"p50 {echo_p50 * 1e3:.2f} ms"),
             "p99 ≤ 20 ms",
-            p99 <= 0.020 and len(latencies) == swaps,
+            p99 <= 0.020,
         )
     ]
 

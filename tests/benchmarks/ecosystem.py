@@ -34,7 +34,7 @@ from supervisor.optimal import synthesize
 from supervisor.spec import Spec, solve_with_spec
 from tests.benchmarks.distributed import processes, router_and_estimator, watch_fleet
 from tests.benchmarks.harness import Measured, Row
-from tests.integration.processes import LMID, free_endpoint, wait_until
+from tests.integration.processes import LMID, TimedOut, free_endpoint, wait_until
 
 ROBOTS, RATE_HZ, SECONDS = 16, 200.0, 20.0
 STARTUP_S = 5.0  # backlogs are taken after start-up, as the fleet row does
@@ -188,7 +188,7 @@ def _count_until(bus, total: int, timeout_s: float = 300.0) -> float:
         if first is None:
             first = (time.monotonic(), sum(counted.values()))
     if first is None or sum(counted.values()) < total:
-        return 0.0
+        raise TimedOut(f"the estimator counted {sum(counted.values())} of {total} replayed events in {timeout_s:g} s")
     return (total - first[1]) / max(time.monotonic() - first[0], 1e-9)
 
 

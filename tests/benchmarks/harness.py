@@ -3,6 +3,11 @@
 A row's `ratio` says how many times better lmid is than its baseline (a speed-up for times, a
 quotient for rates); a baseline that cannot finish is run under a time limit in a spawned child
 and reported as such, never guessed.
+
+A section that waits for what it measures (events counted, replies, acknowledgements) and passes its
+deadline raises `TimedOut`: a rate or a percentile of whatever had arrived by then would be the
+figure of another, unstated experiment. `run_section` turns it into one failing row, printed as
+TIMED OUT, and `exit_code` makes `python -m tests.benchmarks` exit 1 after printing the table.
 """
 
 from __future__ import annotations
@@ -17,6 +22,8 @@ from typing import Any
 
 from rich.console import Console
 from rich.table import Table
+
+from tests.integration.processes import TimedOut
 
 
 def p50_p99(samples: list[float]) -> tuple[float, float]:
@@ -49,6 +56,7 @@ class Row:
     target: str = ""
     met: bool | None = None
     higher_is_better: bool = False
+    timed_out: bool = False
 
     @property
     def ratio(self) -> str:
@@ -82,12 +90,26 @@ def time_with_limit(target: Callable[..., float], args: tuple[Any, ...], limit_s
             return Measured(None, "s", f"stopped after {limit_s:g} s")
 
 
+def run_section(name: str, rows: Callable[[], list[Row]]) -> list[Row]:
+    """The rows of one section; a section that timed out gives one failing row that says what it waited for."""
+    try:
+        return rows()
+    except TimedOut as exc:
+        return [Row(f"{name}: timed out", Measured(None, "", str(exc)), "—", Measured(None, "", "—"), "", False,
+                    timed_out=True)]  # fmt: skip
+
+
+def exit_code(rows: list[Row]) -> int:
+    """1 when a row timed out, else 0 (a target missed is a measured result, printed as NO)."""
+    return 1 if any(row.timed_out for row in rows) else 0
+
+
 def print_table(rows: list[Row], console: Console) -> None:
     table = Table(title="lmid benchmarks (each baseline measured in this run)")
     for column in ("figure", "lmid", "baseline", "baseline value", "ratio", "target", "met"):
         table.add_column(column, justify="right" if column in ("lmid", "baseline value", "ratio") else "left")
     for row in rows:
-        met = "—" if row.met is None else ("yes" if row.met else "NO")
+        met = "TIMED OUT" if row.timed_out else "—" if row.met is None else ("yes" if row.met else "NO")
         table.add_row(row.figure, row.lmid.text(), row.baseline_name, row.baseline.text(), row.ratio, row.target, met)
     console.print(table)
 

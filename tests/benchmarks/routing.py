@@ -31,7 +31,7 @@ from agents.deployment.children import Children, ProcessSpec
 from protocol import keys, messages
 from tests.benchmarks.harness import Measured, Row
 from tests.benchmarks.shard import PLANT, cpu_s
-from tests.integration.processes import LMID, free_endpoint
+from tests.integration.processes import LMID, TimedOut, free_endpoint
 from tests.support.events import events_from
 
 ROBOTS = 1000
@@ -95,9 +95,12 @@ def _round(endpoint: str, mode: str) -> dict:
         if receiver.stdout.readline().strip() != "ready":
             raise RuntimeError(f"the receiving session did not start ({mode})")
         subprocess.run([*module, "send", endpoint], check=True, env=env, timeout=600)
-        return json.loads(receiver.stdout.readline())
+        result: dict = json.loads(receiver.stdout.readline())
     finally:
         receiver.wait(60)
+    if result["got"] < EVENTS:  # a cost per event of the events that came would hide the loss
+        raise TimedOut(f"{mode}: the receiver got {result['got']} of {EVENTS} events, then none for {QUIET_S:g} s")
+    return result
 
 
 def routing_rows() -> list[Row]:
@@ -111,8 +114,7 @@ def routing_rows() -> list[Row]:
             children.stop()
 
     def per_event(result: dict) -> Measured:
-        share = f"{result['got']} of {EVENTS} delivered"
-        return Measured(result["cpu_s"] / max(result["got"], 1), "s", share)
+        return Measured(result["cpu_s"] / result["got"], "s", f"{result['got']} events")
 
     return [
         Row(

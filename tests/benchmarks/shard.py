@@ -47,7 +47,7 @@ from protocol.fleet import load_fleet
 from protocol.keys import Robot
 from protocol.plant_io import load_plant, plant_to_mapping
 from tests.benchmarks.harness import Measured, Row, p50_p99
-from tests.integration.processes import LMID, free_endpoint
+from tests.integration.processes import LMID, TimedOut, free_endpoint
 from tests.support.events import events_from
 
 PLANT = load_plant("pioneer-2at")
@@ -282,7 +282,7 @@ def _send(publishers: dict, payloads: dict, sent: dict, start: float, rate: floa
 # -- measuring ------------------------------------------------------------------------------------------------
 
 
-class NotAdmitted(RuntimeError):
+class NotAdmitted(TimedOut):
     """The shard did not admit every robot of a round in time."""
 
 
@@ -397,6 +397,8 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
                 "observer": time.process_time() - observer_before,
             }
             counted.subscriber.undeclare()
+        if counted.total() < total:  # a rate or a percentile of the events that came would leave out the rest
+            raise TimedOut(f"the shard counted {counted.total()} of {total} events by {deadline - start:.0f} s")
         reached = counted.reached(total)
         elapsed = (reached if reached is not None else finished) - start
         return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog, "cpu_s": cpu,
@@ -488,7 +490,7 @@ def _shard_rows(relay: bool) -> list[Row]:
         except NotAdmitted as exc:
             return [Row(f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s", Measured(None, "", str(exc)),
                         "one second of events", Measured(len(robots) * SHARD_RATE_HZ, " ev"), "no growing backlog",
-                        False)]  # fmt: skip
+                        False, timed_out=True)]  # fmt: skip
         used = {name: cpu_s(pid) - before[name] for name, pid in setup.pids.items()}
         threads = {k: v - threads_before.get(k, 0.0) for k, v in thread_cpu_s(setup.pids["estimator"]).items()}
     backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
@@ -526,6 +528,14 @@ def _shard_rows(relay: bool) -> list[Row]:
             Measured(base_p99, "s", f"p50 {base_p50 * 1e3:.1f} ms"),
             "p99 ≤ 50 ms",
             p99 <= 0.050,
+        ),
+        Row(
+            f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: the {shard}'s CPU per event",
+            Measured(per_event["estimator"] * 1e-6, "s", "the split is in the backlog row's note"),
+            f"what {cores} cores give per event at {second:.0f} ev/s",
+            Measured(budget * 1e-6, "s"),
+            "cost reported" if relay else "≤ 40 µs",
+            None if relay else per_event["estimator"] <= 40,
         ),
     ]
 

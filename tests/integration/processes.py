@@ -30,6 +30,11 @@ def free_endpoint() -> str:
         return f"tcp/127.0.0.1:{s.getsockname()[1]}"
 
 
+class TimedOut(AssertionError):
+    """A wait passed its deadline. In a test it fails the test; in a benchmark it fails the row
+    (`tests.benchmarks.harness.run_section`), never a figure made of what had arrived by then."""
+
+
 def child_env(**extra: str) -> dict[str, str]:
     """The environment of a process this test process starts: ours, with $LMID_PARENT_PID naming us."""
     return {**os.environ, PARENT_ENV: str(os.getpid()), **extra}
@@ -51,7 +56,7 @@ def wait_until(
             return value
         time.sleep(poll_s)
     detail = f": {explain()}" if explain is not None else ""
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}{detail}")
+    raise TimedOut(f"timed out after {timeout_s} s waiting for {what}{detail}")
 
 
 class Agents:
