@@ -398,7 +398,7 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
             }
             counted.subscriber.undeclare()
         if counted.total() < total:  # a rate or a percentile of the events that came would leave out the rest
-            raise TimedOut(f"the shard counted {counted.total()} of {total} events by {deadline - start:.0f} s")
+            raise TimedOut(f"the shard counted {counted.total()} of {total} events in {deadline - start:.0f} s")
         reached = counted.reached(total)
         elapsed = (reached if reached is not None else finished) - start
         return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog, "cpu_s": cpu,
