@@ -25,6 +25,7 @@ INNER = """
 import os, subprocess, threading
 from pathlib import Path
 
+from agents.common.runtime import follow_parent
 from tests.integration.processes import LMID, Agents, child_env, free_endpoint, wait_until
 
 
@@ -41,6 +42,7 @@ def up_children(pid):
 
 
 def test_agents_run_until_killed(tmp_path):
+    follow_parent()  # this run, too, dies with the test that started it (it was given child_env())
     agents, endpoint = Agents(tmp_path), free_endpoint()
     agents.start("router", "router", "--listen", endpoint)
     agents.start("eventgen", "eventgen", "--id", "r1", "--log-dir", str(tmp_path / "events"), "--connect", endpoint)
