@@ -15,7 +15,8 @@ they are merged, changes no count.
 
 A package missing from the baseline has a baseline of 0: a new package starts clean. The baseline
 also records the mypy version it was measured with, since a new mypy finds other errors; a check run
-with another version says so beside any package that went up.
+with another version says so beside any package that went up. Moving to a mypy that finds more is a
+reviewed hand edit of the baseline, never `--update`.
 """
 
 from __future__ import annotations
@@ -99,7 +100,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python .ci/mypy_ratchet.py", description=__doc__.split("\n\n")[0])
     parser.add_argument("--update", action="store_true", help="write the counts that fell into the baseline")
     parser.add_argument("--output", type=Path, help="a saved `mypy --strict` report to read instead of running mypy")
-    parser.add_argument("--baseline", type=Path, default=BASELINE)
+    parser.add_argument("--baseline", type=Path, default=BASELINE, help="the counts to check against")
     args = parser.parse_args(argv)
     try:
         baseline = Baseline.load(args.baseline)
