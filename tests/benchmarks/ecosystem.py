@@ -34,7 +34,7 @@ from supervisor.optimal import synthesize
 from supervisor.spec import Spec, solve_with_spec
 from tests.benchmarks.distributed import processes, router_and_estimator, watch_fleet
 from tests.benchmarks.harness import Measured, Row
-from tests.integration.processes import LMID, TimedOut, free_endpoint, wait_until
+from tests.integration.processes import LMID, TimedOut, child_env, free_endpoint, wait_until
 
 ROBOTS, RATE_HZ, SECONDS = 16, 200.0, 20.0
 STARTUP_S = 5.0  # backlogs are taken after start-up, as the fleet row does
@@ -134,7 +134,7 @@ def replay_speed(path: Path) -> tuple[float, float, float]:
         wait_until(lambda: "listening" in (logs / "router.log").read_text(), 60, "the router")
         result = subprocess.run(
             (*LMID, "replay", str(path), "--speed", "inf", "--linger-s", "0", "--connect", endpoint),
-            capture_output=True, text=True, timeout=600, check=True,
+            capture_output=True, text=True, timeout=600, check=True, env=child_env(),
         )  # fmt: skip
     found = re.search(r"\((\d+) events of .*?([\d.]+) s of recording in ([\d.]+) s", result.stderr)
     if found is None:
@@ -163,7 +163,9 @@ def ingest_with_recorder(path: Path, total: int, folder: Path) -> tuple[float, f
                     )
                 bus.subscribe("lmid/*/estimate/mu")
                 replay = (*LMID, "replay", str(path), "--speed", "inf", "--linger-s", "30", "--connect", endpoint)
-                with subprocess.Popen(replay, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) as process:
+                with subprocess.Popen(
+                    replay, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env()
+                ) as process:
                     rates.append(_count_until(bus, total))
                     process.terminate()
     return rates[0], rates[1]
