@@ -9,7 +9,7 @@ from collections.abc import Callable
 from rich.console import Console
 
 from tests.benchmarks import decisions, distributed, ecosystem, faults, numerics, physics, routing, shard, tracking
-from tests.benchmarks.harness import Row, exit_code, print_table, run_section
+from tests.benchmarks.harness import Row, run_sections
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "solve": numerics.solve_rows,
@@ -45,12 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", nargs="+", choices=sorted(SECTIONS), help="run only these sections")
     args = parser.parse_args(argv)
     console = Console(width=160) if not sys.stdout.isatty() else Console()
-    rows: list[Row] = []
-    for name in args.only or SECTIONS:
-        with console.status(f"benchmark: {name}"):
-            rows += run_section(name, SECTIONS[name])
-    print_table(rows, console)
-    return exit_code(rows)
+    return run_sections(SECTIONS, args.only or SECTIONS, console)
 
 
 if __name__ == "__main__":

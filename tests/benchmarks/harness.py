@@ -7,7 +7,7 @@ and reported as such, never guessed.
 A section that waits for what it measures (events counted, replies, acknowledgements) and passes its
 deadline raises `TimedOut`: a rate or a percentile of whatever had arrived by then would be the
 figure of another, unstated experiment. `run_section` turns it into one failing row, printed as
-TIMED OUT, and `exit_code` makes `python -m tests.benchmarks` exit 1 after printing the table.
+TIMED OUT, and `run_sections` then has `python -m tests.benchmarks` exit 1 after printing the table.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ import math
 import multiprocessing
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
@@ -97,6 +97,16 @@ def run_section(name: str, rows: Callable[[], list[Row]]) -> list[Row]:
     except TimedOut as exc:
         return [Row(f"{name}: timed out", Measured(None, "", str(exc)), "—", Measured(None, "", "—"), "", False,
                     timed_out=True)]  # fmt: skip
+
+
+def run_sections(sections: dict[str, Callable[[], list[Row]]], names: Iterable[str], console: Console) -> int:
+    """Run the sections `names` in order and print their table; the exit code of `python -m tests.benchmarks`."""
+    rows: list[Row] = []
+    for name in names:
+        with console.status(f"benchmark: {name}"):
+            rows += run_section(name, sections[name])
+    print_table(rows, console)
+    return exit_code(rows)
 
 
 def exit_code(rows: list[Row]) -> int:

@@ -3,7 +3,7 @@
 import pytest
 from rich.console import Console
 
-from tests.benchmarks.harness import Measured, Row, exit_code, p50_p99, print_table, run_section
+from tests.benchmarks.harness import Measured, Row, exit_code, p50_p99, print_table, run_section, run_sections
 from tests.integration.processes import TimedOut, wait_until
 
 
@@ -49,12 +49,11 @@ def test_a_timed_out_row_is_printed_as_such():
     assert "TIMED OUT" in text and "raw pub/sub delivered 9 of 10 messages in 60 s" in text
 
 
-def test_python_m_tests_benchmarks_exits_non_zero_when_a_section_times_out(monkeypatch, capsys):
-    from tests.benchmarks import __main__ as benchmarks
-
+def test_the_benchmarks_exit_non_zero_when_a_section_times_out():
+    """What `python -m tests.benchmarks` returns (its main is `run_sections` over every section)."""
     solved = Row("solve", Measured(1.0, "s"), "b", Measured(2.0, "s"), "≤ 0.5 s", False)  # missed: still exit 0
-    monkeypatch.setitem(benchmarks.SECTIONS, "ingest", times_out)
-    monkeypatch.setitem(benchmarks.SECTIONS, "solve", lambda: [solved])
-    assert benchmarks.main(["--only", "solve"]) == 0
-    assert benchmarks.main(["--only", "solve", "ingest"]) == 1
-    assert "raw pub/sub delivered 9 of 10 messages" in capsys.readouterr().out
+    sections = {"solve": lambda: [solved], "ingest": times_out}
+    console = Console(width=200, record=True)
+    assert run_sections(sections, ["solve"], console) == 0
+    assert run_sections(sections, ["solve", "ingest"], console) == 1
+    assert "raw pub/sub delivered 9 of 10 messages" in console.export_text()
