@@ -27,18 +27,7 @@ from pathlib import Path
 
 from agents.common.runtime import follow_parent
 from tests.integration.processes import LMID, Agents, child_env, free_endpoint, wait_until
-
-
-def up_children(pid):
-    marker = f"LMID_PARENT_PID={pid}".encode()
-    found = []
-    for entry in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            if marker in Path(f"/proc/{entry}/environ").read_bytes().split(b"\\0"):
-                found.append(int(entry))
-        except OSError:
-            continue
-    return found
+from tests.integration.test_processes import children_of
 
 
 def test_agents_run_until_killed(tmp_path):
@@ -49,7 +38,7 @@ def test_agents_run_until_killed(tmp_path):
     up = subprocess.Popen([*LMID, "up", "--robots", "1", "--listen", free_endpoint(), "--state-dir",
                            str(tmp_path / "up")], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=child_env())
     wait_until(lambda: "ready" in agents.log("eventgen"), 120, "the event generator")
-    wait_until(lambda: len(up_children(up.pid)) >= 5, 120, "every child of lmid up")
+    wait_until(lambda: len(children_of(up.pid)) >= 5, 120, "every child of lmid up")
     Path(os.environ["LEAK_READY"]).write_text("up")
     threading.Event().wait()  # until this run is killed
 """
