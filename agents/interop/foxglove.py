@@ -34,6 +34,7 @@ decoded through `protocol.inbound` first: what an lmid agent would refuse is not
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import time
 from collections import deque
@@ -254,7 +255,7 @@ class FoxgloveBridge:
             self._json(f"/{where}/diagnostics", DIAGNOSTICS_SCHEMA, diagnostic_view(value))
         if isinstance(route.target, keys.Robot) and where not in self.plants_asked:
             self.plants_asked.add(where)
-            self.bus.request(keys.plant(where), lambda replies, r=where: self._plant(r, replies))
+            self.bus.request(keys.plant(where), functools.partial(self._plant, where))
 
     def _plant(self, robot: str, replies: list[Sample]) -> None:
         for sample in replies:

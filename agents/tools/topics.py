@@ -42,7 +42,9 @@ def listen(bus: Bus, traffic: Traffic, stop: StopFlag, duration_s: float, clock:
             sample = bus.poll(0)
 
 
-def run(config: TopicsConfig, bus: Bus, stop: StopFlag, clock: Callable[[], float] = time.monotonic) -> list[dict]:
+def run(
+    config: TopicsConfig, bus: Bus, stop: StopFlag, clock: Callable[[], float] = time.monotonic
+) -> list[dict[str, Any]]:
     """Listen, then the rows `lmid topics` prints."""
     traffic = Traffic()
     tokens: list[list[str]] = []
