@@ -5,13 +5,16 @@ and replaces the file atomically, through a temporary file unique to this proces
 state back only if the seal holds, the plant fingerprint is this estimator's, and the state keeps
 its own invariants (`check_state`): per robot, shapes that fit the plant, counts only on
 transitions the plant has, the counts summing to `last_seq` less the seqs its declared gaps left
-uncounted, the stopping-rule monitor agreeing with the counts, policies naming controllable pairs.
-Anything else is `CheckpointError`, and the agent recounts from the durable logs instead: a bad
-checkpoint is never used, not even in part. `CheckpointWriter` does the writing on a thread of its
-own, so an fsync never stalls the agent's loop. Taking the state is the loop's own work, tens of
-milliseconds for a thousand robots: `next_checkpoint_in` spaces checkpoints so that it takes at most
-CHECKPOINT_SHARE of the time. Nothing is lost by a later checkpoint: after a crash the logs give
-whatever came after it.
+uncounted, the stopping-rule monitor agreeing with the counts, the drift detector's segments fitting
+them (`_check_segments`), policies naming controllable pairs. Anything else is `CheckpointError`,
+and the agent recounts from the durable logs instead: a bad checkpoint is never used, not even in
+part. A checkpoint of format 2, from before the segments were kept, is refused the same way, by its
+format number: restoring its counts without their segments would put the old plant's visits back
+into the evidence at segment 1's budget, while the recount gives the segments of the whole log.
+`CheckpointWriter` does the writing on a thread of its own, so an fsync never stalls the agent's loop.
+Taking the state is the loop's own work, tens of milliseconds for a thousand robots:
+`next_checkpoint_in` spaces checkpoints so that it takes at most CHECKPOINT_SHARE of the time.
+Nothing is lost by a later checkpoint: after a crash the logs give whatever came after it.
 """
 
 from __future__ import annotations
@@ -29,7 +32,7 @@ from protocol.durable import Damaged, seal, unseal, write_atomic
 from protocol.errors import LmidError
 from protocol.plant import Plant
 
-CHECKPOINT_VERSION = 2
+CHECKPOINT_VERSION = 3  # 3: with the drift detector's segments
 CHECKPOINT_SHARE = 0.02  # of the time, at most, spent taking the state for checkpoints
 _TAG = b"lmidckpt"
 
@@ -98,6 +101,7 @@ def check_state(plant: Plant, state: Any) -> None:
             raise ValueError(f"{robot}: the stopping-rule monitor disagrees with the counts")
         if len(monitor["imbalance"]) != n or len(monitor["gaussian_met_at"]) != n:
             raise ValueError(f"{robot}: the stopping-rule monitor does not fit the plant")
+        _check_segments(plant, robot, track["drift"], total)
     allowed = plant.defined & plant.controllable[None, :]
     for robot, versions in state["policies"].items():
         for version, pairs in versions.items():
@@ -105,6 +109,24 @@ def check_state(plant: Plant, state: Any) -> None:
             for i, j in pairs:
                 if not (0 <= i < n and 0 <= j < m and allowed[i, j]):
                     raise ValueError(f"{robot}: policy {version} disables ({i}, {j}), not a controllable pair")
+
+
+def _check_segments(plant: Plant, robot: str, drift: Any, total: np.ndarray) -> None:
+    """Raise ValueError unless the detector's segments fit the counts: a number from 1 per row, each
+    row's segment starting within its counts (at 0 in segment 1), pending starts only after an alarm."""
+    n, m = plant.delta.shape
+    if not isinstance(drift, dict) or set(drift) != {"segments", "starts", "pending"}:
+        raise ValueError(f"{robot}: not the drift detector's segments")
+    segments = [_whole(number) for number in drift["segments"]]
+    starts = np.array([_whole(count) for count in drift["starts"]], dtype=np.int64)
+    if len(segments) != n or min(segments, default=1) < 1 or starts.shape != (n * m,):
+        raise ValueError(f"{robot}: the drift segments do not fit the plant")
+    starts = starts.reshape(n, m)
+    if (starts > total).any() or (starts[np.array(segments) == 1] != 0).any():
+        raise ValueError(f"{robot}: a drift segment starts beyond its row's counts, or segment 1 after 0")
+    pending = [_whole(row) for row in drift["pending"]]
+    if len(set(pending)) != len(pending) or any(row >= n or segments[row] < 2 for row in pending):
+        raise ValueError(f"{robot}: a pending drift segment that no alarm began")
 
 
 def _whole(value: Any) -> int:

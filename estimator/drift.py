@@ -28,8 +28,16 @@ The detector also cuts each row's history into **segments**, numbered 1, 2, … 
 one after every alarm. `evidence(counts)` turns a row's uncensored counts so far into the counts of
 its current segment: it remembers the counts at the first call after each alarm. The anytime-valid
 supervisor rests its decisions on them (`estimator.anytime`): within a segment the visits are
-independent draws of one row, if the detector is right that nothing changed. The segments are not
-in a checkpoint: a restarted estimator starts again from segment 1 and all its counts.
+independent draws of one row, if the detector is right that nothing changed.
+
+`state()`/`restore()` carry the segments through a checkpoint: each row's number, the counts where
+its current segment starts, and the rows whose new segment has not been given its start yet. So a
+restarted estimator gives the same evidence, under the same segment numbers, as one that never
+stopped (without them it would start again from segment 1 and all its counts: the old plant's
+visits back, at segment 1's looser budget, and each lifetime's α added to the last). The test
+windows are not kept: after a restore a row's next test comes once a fresh reference and window
+are full, as after an alarm: a change may be seen later than without the restart, and every
+test keeps its false-alarm bound.
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ import itertools
 import math
 from collections import deque
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from scipy.special import gammaln, ndtri
@@ -100,6 +109,20 @@ class DriftDetector:
             self.segment_start[state] = counts[state]
         self.restarted.clear()
         return counts - self.segment_start
+
+    def state(self) -> dict[str, Any]:
+        """The segments, as a checkpoint keeps them (see the module's docstring)."""
+        return {
+            "segments": list(self.segments),
+            "starts": self.segment_start.ravel().tolist(),
+            "pending": sorted(self.restarted),
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Take the segments of `state()` back (checked by `estimator.checkpoint.check_state`)."""
+        self.segments = [int(number) for number in state["segments"]]
+        self.segment_start = np.array(state["starts"], dtype=np.int64).reshape(self.segment_start.shape)
+        self.restarted = {int(row) for row in state["pending"]}
 
     def observe(self, state: int, event: int) -> Alarm | None:
         """Take one event; return an alarm if this state's recent behaviour left its reference (the

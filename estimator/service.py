@@ -10,9 +10,11 @@ has checked each against the plant), and counts them with numpy:
 - a state never visited has no data: its row carries the prior, the plant's nominal π̃ (or π̃
   spread evenly over its events), never zeros, since a zero row would tell the supervisor that
   the state ends every string. Such rows are listed in the status as `prior_rows`.
-`state()`/`restore()` give everything a checkpoint needs, and `restore` checks it first
-(`estimator.checkpoint.check_state`); held-back events are not in it, since they are fetched again
-from the log. Estimates are about a `Target`: a `Robot`, or the `Fleet` of every robot of the plant.
+`state()`/`restore()` give everything a checkpoint needs, checked when it is read
+(`estimator.checkpoint.check_state`): counts, seq position, policies, and the drift detector's
+segments, so that the evidence and its segment numbers go on across a restart. Held-back events
+are not in it, since they are fetched again from the log, nor are the detector's test windows.
+Estimates are about a `Target`: a `Robot`, or the `Fleet` of every robot of the plant.
 
 Modes (`estimator.modes`): "cumulative" (default) publishes the exact censored MLE above; "forgetting"
 and "pf" track drifting plants, fed every counted event in seq order with the enabled events of its
@@ -114,6 +116,7 @@ class RobotTrack:
             **self.sequence.state(),
             "by_version": {str(k): v.ravel().tolist() for k, v in self.by_version.items()},
             "monitor": self.monitor.state(),
+            "drift": self.drift.state(),
         }
 
     def restore(self, state: dict[str, Any]) -> None:
@@ -122,6 +125,7 @@ class RobotTrack:
         self.by_version = {int(k): np.array(v, dtype=np.int64).reshape(shape) for k, v in state["by_version"].items()}
         self.total = sum(self.by_version.values(), np.zeros(shape, dtype=np.int64))
         self.monitor.restore(state["monitor"])
+        self.drift.restore(state["drift"])
 
 
 class EstimatorCore:

@@ -4,12 +4,16 @@ import multiprocessing
 from pathlib import Path
 
 import msgpack
+import numpy as np
 import pytest
 
 from estimator import checkpoint
 from estimator.service import EstimatorCore
 from protocol.durable import seal
+from protocol.event_columns import EventColumns
+from protocol.keys import Robot
 from protocol.plant_io import plant_fingerprint
+from robot_sim import MarkovRobot
 from tests.support.events import events_from, ingest
 
 
@@ -93,3 +97,60 @@ def test_checkpoints_are_spaced_so_that_taking_them_costs_at_most_their_share():
     for cost_s in (0.02, 0.08, 0.5, 5.0):  # a thousand robots and more
         spaced = checkpoint.next_checkpoint_in(1.0, cost_s)
         assert spaced >= 1.0 and cost_s / spaced <= checkpoint.CHECKPOINT_SHARE + 1e-12
+
+
+def test_a_checkpoint_of_the_format_before_segments_is_refused_by_its_format(pioneer, saved):
+    """Format 2 kept the counts without the drift segments: restoring it would put the old plant's
+    visits back into the evidence at segment 1's budget, so it is refused and recounted from the log."""
+    path, state = saved
+    del state["robots"]["r1"]["drift"], state["robots"]["r2"]["drift"]
+    payload = msgpack.packb({"plant": plant_fingerprint(pioneer), "state": state}, use_bin_type=True)
+    path.write_bytes(seal(b"lmidckpt", 2, payload))
+    with pytest.raises(checkpoint.CheckpointError, match="has format 2, this lmid reads 3"):
+        checkpoint.load(path, pioneer, plant_fingerprint(pioneer))
+
+
+def _evidence(core):
+    message = core.messages(Robot("r1"), 1, 0.0, status=False)["pi_tilde"]
+    return message["evidence"], message["segments"]
+
+
+def test_a_restart_keeps_the_drift_segments_so_the_evidence_goes_on_as_if_it_never_stopped(pioneer, tmp_path):
+    """Issue 24's restart: q16's self-loop steps from 0.60 to 0.70, the detector fires on q16, and the
+    estimator is checkpointed and restarted, once straight after the alarm (its segment's start still
+    pending) and once later. Before, the restored q16 was back in segment 1 with every visit of the old
+    plant. Now it keeps its segment number and evidence, and fed the same events goes on exactly as the
+    estimator that never stopped."""
+    q16 = pioneer.state_index["q16"]
+    rising = pioneer.nominal_pi_tilde().copy()
+    rising[q16, pioneer.event_index["X"]], rising[q16, pioneer.event_index["s"]] = 0.70, 0.25
+    robot = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), np.random.default_rng(11))
+    chunks = [robot.run(1000) for _ in range(20)]
+    robot.set_pi_tilde(rising)
+    chunks += [robot.run(1000) for _ in range(30)]
+    path, fingerprint = tmp_path / "estimator.ckpt", plant_fingerprint(pioneer)
+
+    def restarted(core):
+        checkpoint.save(path, fingerprint, core.state())
+        again = EstimatorCore(pioneer)
+        again.restore(checkpoint.load(path, pioneer, fingerprint))
+        return again
+
+    core, restored, seq, alarmed = EstimatorCore(pioneer), None, 1, False
+    for k, (states, events) in enumerate(chunks):
+        columns = EventColumns(np.arange(seq, seq + states.size), states, events, np.zeros(states.size, np.int64))
+        seq += states.size
+        alarms = core.ingest("r1", columns).alarms
+        if restored is not None:
+            restored.ingest("r1", columns)
+            assert _evidence(restored) == _evidence(core)
+        if not alarmed and any(a.state == q16 for a in alarms):
+            alarmed, restored = True, restarted(core)  # no evidence taken since the alarm: its start is pending
+            evidence, segments = _evidence(core)
+            assert _evidence(restored) == (evidence, segments) and segments[q16] >= 2
+            assert sum(evidence[q16]) < core.robots["r1"].counts[q16].sum() / 2  # the old plant's visits left out
+        if k == 40:
+            assert restored is not None, "the detector never fired on q16"
+            restored = restarted(restored)  # a second lifetime goes on numbering from the first's
+            assert _evidence(restored) == _evidence(core)
+    assert restored is not None and _evidence(restored)[1][q16] >= 2
