@@ -16,6 +16,8 @@ from protocol.plant_io import plant_fingerprint
 from robot_sim import MarkovRobot
 from tests.support.events import events_from, ingest
 
+Q0_S = 15  # (q0, s) in the Pioneer's counts flattened: the first visit's transition
+
 
 @pytest.fixture
 def saved(pioneer, rng, tmp_path):
@@ -57,6 +59,13 @@ def test_every_bit_flip_and_every_truncation_is_refused(pioneer, saved):
         lambda s: s["robots"]["r1"].update(head_seq=0),
         lambda s: s["policies"]["r1"]["1"].append([0, 1]),  # (q0, A): A cannot be disabled
         lambda s: s.update(extra=1),
+        lambda s: s["robots"]["r1"].pop("drift"),
+        lambda s: s["robots"]["r1"]["drift"]["segments"].__setitem__(4, 0),  # segments number from 1
+        lambda s: s["robots"]["r1"]["drift"]["segments"].pop(),
+        lambda s: s["robots"]["r1"]["drift"]["starts"].__setitem__(Q0_S, 1),  # segment 1 starts at 0
+        lambda s: s["robots"]["r1"]["drift"]["segments"].__setitem__(0, 2)  # segment 2 begun after every visit
+        or s["robots"]["r1"]["drift"]["starts"].__setitem__(Q0_S, 10**6),
+        lambda s: s["robots"]["r1"]["drift"]["pending"].append(3),  # a start pending in segment 1: no alarm began it
     ],
 )
 def test_a_resealed_hand_edit_fails_the_invariants(pioneer, saved, edit):
