@@ -18,7 +18,7 @@ estimators:
   - {name: site-a, host: site-a, robots: [a1, a2]}
   - {name: site-b, host: site-b, robots: [b1, b2]}
   - {name: site-c, host: site-c, robots: [c1]}
-supervisor: {host: central, confidence: 0.95}
+supervisor: {host: central}
 pool: {host: central}
 observers:
   - {name: dashboard, host: central}

@@ -17,7 +17,7 @@ entry) describes a deployment over several machines:
       - {id: r1, host: robots, plant: pioneer-2at, sim: markov, rate_hz: 100}
     estimators:                      # shards: every robot in exactly one, one plant per shard
       - {name: a, host: edge, robots: [r1]}
-    supervisor: {host: edge}         # optional: min_events, confidence
+    supervisor: {host: edge}         # optional: min_events, confidence (else the supervisor's own)
     pool: {host: edge}               # optional: the fleet estimate per plant (`lmid pool`)
     observers:                       # read-only identities (`lmid watch`, dashboards)
       - {name: ops, host: edge}
@@ -102,8 +102,8 @@ class Shard:
 @dataclass(frozen=True)
 class SupervisorSpec:
     host: str
-    min_events: int | None = None
-    confidence: float = 0.95
+    min_events: int | None = None  # None: the supervisor's own defaults (`lmid supervisor --help`)
+    confidence: float | None = None
 
 
 @dataclass(frozen=True)
@@ -327,8 +327,9 @@ def fleet_from_mapping(data: Any, source: str = "fleet", base: Path | None = Non
         min_events = s.get("min_events")
         if min_events is not None and (not _is_int(min_events) or min_events < 0):
             raise FleetError(f"{source}: supervisor: min_events must be a whole number >= 0, got {min_events!r}")
-        confidence = _number(s.get("confidence", 0.95), f"{source}: supervisor: confidence")
-        if not 0.0 <= confidence < 1.0:
+        confidence = s.get("confidence")
+        confidence = None if confidence is None else _number(confidence, f"{source}: supervisor: confidence")
+        if confidence is not None and not 0.0 <= confidence < 1.0:
             raise FleetError(f"{source}: supervisor: confidence must lie in [0, 1), got {confidence}")
         supervisor = SupervisorSpec(_str(s["host"], f"{source}: supervisor: host"), min_events, confidence)
     pool = None

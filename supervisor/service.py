@@ -35,6 +35,7 @@ from supervisor.anytime import decide
 from supervisor.explore import ExploreConfig, Explorer
 from supervisor.optimal import synthesize
 
+DEFAULT_CONFIDENCE = 0.99  # the whole run's, unless told otherwise: `lmid supervisor`, `lmid up`, a fleet file
 RESEND_S = 2.0  # a policy the robot has not acknowledged within this long is published again
 RESEND_MOST = 100  # policies published again at one look, at most
 
@@ -58,7 +59,7 @@ class SupervisorCore:
         self,
         plant: Plant,
         min_events: int | None = None,
-        confidence: float = 0.99,
+        confidence: float = DEFAULT_CONFIDENCE,
         seed: int = 0,
         explore: ExploreConfig | None = None,
     ) -> None:

@@ -334,7 +334,8 @@ def process_argv(fleet: Fleet, process: Process, config: Path) -> list[str]:
         argv = ["pool", "--robots", robots, "--plant", plant]
     elif role == "supervisor":
         argv = ["supervisor", "--robots", robots, "--plant", plant]
-        argv += ["--confidence", f"{process.option('confidence'):g}"]
+        if process.option("confidence") is not None:
+            argv += ["--confidence", f"{process.option('confidence'):g}"]
         if process.option("min_events") is not None:
             argv += ["--min-events", str(process.option("min_events"))]
     else:

@@ -1,17 +1,18 @@
 """`lmid up`: the main job. An embedded router and every agent for N robots, as separate processes.
 
-The plan (`plan_processes`) is data: one router; robot and event-generator processes hosting up
-to `--robots-per-process` robots each (every robot keeps its own keys); one estimator; one
-supervisor. Before anything starts, every child's arguments are checked by that agent's own parser
-and config, the state dir is locked (one `lmid up` per state dir), and the listen endpoint must be
-free: `up` never attaches to a router that is already running there unless asked to with
-`--connect ENDPOINT` (then it starts no router of its own). Each child is started with `subprocess`
-in a session of its own, with its output in `<state-dir>/logs/`, and dies with `up` however `up`
-dies (the kernel's parent-death signal, see `agents.common.runtime`). Live progress shows events and
-policies per robot. Ctrl-C, SIGTERM or `--duration-s` stop the agents first (so they write their
-checkpoints), then the router, waiting on each and killing what does not stop; a summary follows. A
-child that fails is named with the last line of its log. State (event logs, checkpoints) persists
-in `--state-dir` across runs, unless `--fresh`.
+The plan (`plan_processes`) is data: one router; robot and event-generator processes hosting up to
+`--robots-per-process` robots each (every robot keeps its own keys); one estimator; one supervisor
+(with `--explore`, its probes, within `--explore-budget`). Before anything starts, every child's
+arguments are checked by that agent's own parser and config, the state dir is locked (one `lmid up`
+per state dir), and the listen endpoint must be free: `up` never attaches to a router that is
+already running there unless asked to with `--connect ENDPOINT` (then it starts no router of its
+own). Each child is started with `subprocess` in a session of its own, with its output in
+`<state-dir>/logs/`, and dies with `up` however `up` dies (the kernel's parent-death signal, see
+`agents.common.runtime`). Live progress shows events and policies per robot. Ctrl-C, SIGTERM or
+`--duration-s` stop the agents first (so they write their checkpoints), then the router, waiting on
+each and killing what does not stop; a summary follows. A child that fails is named with the last
+line of its log. State (event logs, checkpoints) persists in `--state-dir` across runs, unless
+`--fresh`.
 """
 
 from __future__ import annotations
@@ -37,6 +38,7 @@ from protocol.errors import InputError, LmidError
 from protocol.plant_io import load_plant
 from robot_sim.cd.generator import check_plant
 from robot_sim.scenario import Scenario
+from supervisor.explore import ExploreConfig
 
 
 @dataclass(frozen=True)
@@ -56,6 +58,7 @@ class UpConfig:
     scenario: Path | None = None
     speed: float = 20.0
     connect: str | None = None  # attach to this running router instead of starting one
+    explore: ExploreConfig | None = None  # the supervisor's probes (`lmid supervisor --explore`), or none
 
     def __post_init__(self) -> None:
         if not 1 <= self.robots <= 1000:
@@ -104,7 +107,9 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
         "--publish-interval-s", str(config.publish_interval_s), "--mode", config.mode,
     )  # fmt: skip
     specs.append(ProcessSpec("estimator", (*lmid, *estimator, *connect)))
-    specs.append(ProcessSpec("supervisor", (*lmid, "supervisor", "--robots", ",".join(ids), *plant, *connect)))
+    explore = ("--explore", "--explore-budget", str(config.explore.budget)) if config.explore else ()
+    supervisor = ("supervisor", "--robots", ",".join(ids), *plant, *explore)
+    specs.append(ProcessSpec("supervisor", (*lmid, *supervisor, *connect)))
     specs.append(ProcessSpec("pool", (*lmid, "pool", "--robots", ",".join(ids), *plant, *connect)))
     return specs
 
@@ -166,6 +171,18 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--robots-per-process", type=int, default=8)
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="estimator publish interval")
     parser.add_argument("--seed", type=seed_value, default=0)
+    parser.add_argument(
+        "--explore",
+        action="store_true",
+        help="the supervisor now and then re-enables a disabled event, so that a state the policy froze is "
+        "seen again (off by default; `lmid supervisor --explore`)",
+    )
+    parser.add_argument(
+        "--explore-budget",
+        type=float,
+        default=ExploreConfig.budget,
+        help="with --explore: the largest share of events spent with a disabled event enabled again",
+    )
     return parser
 
 
@@ -186,6 +203,7 @@ def config_from(args: argparse.Namespace) -> UpConfig:
         args.scenario,
         args.speed,
         args.connect,
+        ExploreConfig(budget=args.explore_budget) if args.explore else None,
     )
 
 

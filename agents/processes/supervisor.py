@@ -20,7 +20,7 @@ from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
 from supervisor.explore import ExploreConfig
-from supervisor.service import SupervisorCore
+from supervisor.service import DEFAULT_CONFIDENCE, SupervisorCore
 
 MAX_ROBOTS = 10_000  # robots one supervisor serves
 FUTURE_TOLERANCE_MS = 60_000  # estimates' seqs are the estimator's clock in ms; clocks may differ this much
@@ -31,7 +31,7 @@ class SupervisorConfig:
     robots: tuple[str, ...] | None
     plant: str = "pioneer-2at"
     min_events: int | None = None
-    confidence: float = 0.99
+    confidence: float = DEFAULT_CONFIDENCE
     duration_s: float | None = None
     explore: ExploreConfig | None = None
 
@@ -139,9 +139,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--confidence",
         type=float,
-        default=0.99,
+        default=DEFAULT_CONFIDENCE,
         help="the probability that no decision of the whole run is wrong, however often it is checked "
-        "(0: act on the point estimate, with no guarantee)",
+        "(default %(default)s; 0: act on the point estimate, with no guarantee)",
     )
     parser.add_argument(
         "--explore",

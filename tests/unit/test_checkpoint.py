@@ -63,8 +63,10 @@ def test_every_bit_flip_and_every_truncation_is_refused(pioneer, saved):
         lambda s: s["robots"]["r1"]["drift"]["segments"].__setitem__(4, 0),  # segments number from 1
         lambda s: s["robots"]["r1"]["drift"]["segments"].pop(),
         lambda s: s["robots"]["r1"]["drift"]["starts"].__setitem__(Q0_S, 1),  # segment 1 starts at 0
-        lambda s: s["robots"]["r1"]["drift"]["segments"].__setitem__(0, 2)  # segment 2 begun after every visit
-        or s["robots"]["r1"]["drift"]["starts"].__setitem__(Q0_S, 10**6),
+        lambda s: (
+            s["robots"]["r1"]["drift"]["segments"].__setitem__(0, 2)  # segment 2 begun after every visit
+            or s["robots"]["r1"]["drift"]["starts"].__setitem__(Q0_S, 10**6)
+        ),
         lambda s: s["robots"]["r1"]["drift"]["pending"].append(3),  # a start pending in segment 1: no alarm began it
     ],
 )
