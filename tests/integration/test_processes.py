@@ -101,9 +101,10 @@ def test_nothing_lost_through_kill9_late_start_and_router_restart(agents, tmp_pa
 
 
 def test_up_runs_everything_and_stops_cleanly_leaving_no_process_behind(tmp_path):
-    """Every agent for 3 robots counts and supervises; SIGTERM stops them all, agents first, exit 0."""
+    """Every agent for 3 robots counts and supervises, the supervisor with `--explore` as `up` was asked;
+    SIGTERM stops them all, agents first, exit 0."""
     endpoint = free_endpoint()
-    argv = (*LMID, "up", "--robots", "3", "--listen", endpoint, "--state-dir", str(tmp_path / "s"))
+    argv = (*LMID, "up", "--robots", "3", "--listen", endpoint, "--state-dir", str(tmp_path / "s"), "--explore")
     up = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     with open_bus(ZenohSettings((endpoint,), connect_timeout_s=60)) as bus:
         client = Client(bus)
@@ -116,6 +117,12 @@ def test_up_runs_everything_and_stops_cleanly_leaving_no_process_behind(tmp_path
             return all(m and m["n_events"] > 100 for m in mus) and all(acks)
 
         wait_until(counting_and_supervised, 120, "every robot to be counted and under a policy")
+    commands = [Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0") for pid in children_of(up.pid)]
+    supervisor = next(c for c in commands if b"supervisor" in c)
+    assert supervisor[supervisor.index(b"--explore") + 1 : supervisor.index(b"--explore") + 3] == [
+        b"--explore-budget",
+        b"0.05",
+    ]
     up.terminate()
     output, _ = up.communicate(timeout=60)
     assert up.returncode == 0, output
