@@ -22,7 +22,10 @@ Which state, and when:
   the visits a probe brings count in full. The disabled state most likely wrong is probed with
   that probability: a fresh, sure disable is almost never probed, a stale one more and more often,
   and one whose probe disagreed with it again soon.
-Seeded: the draws and the coin come from the `Generator` it is given.
+A probe ends at its length, or as soon as the rule enables its events itself (the probe has become
+the decision); `supervisor.service` publishes each start and each end as a policy version, so that
+the message's `exploring` lists only the probes in force. Seeded: the draws and the coin come from
+the `Generator` it is given.
 """
 
 from __future__ import annotations

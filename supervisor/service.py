@@ -1,7 +1,8 @@
 """The supervisor as a service: from each robot's Π̃ estimate to a versioned policy.
 
 `on_estimate` decides the policy for each new estimate and returns a new policy message only when
-the disabled set changes; versions rise by one per robot from 1 (0 means "no policy").
+the disabled set or the probes in force change; versions rise by one per robot from 1 (0 means
+"no policy").
 
 Identify first, then supervise: until an estimate rests on `min_events` events (by default the
 paper's N_stop = Integer(n/η) of stopping rule 2), the policy disables nothing.
@@ -15,7 +16,10 @@ The rule, named in every policy message (`rule`, `confidence`, `unidentified`):
   than lmid's estimator): the plain Fu–Ray–Lagoa optimum of the point estimate, which fills an
   unidentified split with the plant's nominal π̃ ("nominal_prior"). It carries no guarantee.
 With an `ExploreConfig`, the anytime rule also probes its disabled states now and then
-(`supervisor.explore`); the events a probe enables again are listed in `exploring`.
+(`supervisor.explore`); the events a probe enables again are listed in `exploring`, which lists
+only the probes in force. A probe that ends, or whose events the rule itself enables again (the
+probe has become the decision), goes out as a new version with an empty `exploring`: otherwise the
+last message would go on saying "probing" for a decision, and an observer could not tell them apart.
 A restarted supervisor continues from the latest version it is told of (`resume`).
 """
 
@@ -44,6 +48,7 @@ RESEND_MOST = 100  # policies published again at one look, at most
 class RobotPolicy:
     version: int = 0
     disabled: frozenset[tuple[str, str]] = frozenset()  # as published
+    exploring: frozenset[tuple[str, str]] = frozenset()  # the probes in force, as published
     message: dict[str, Any] | None = field(default=None, repr=False)  # the latest policy published
     sent_at: float = 0.0  # when it was last published
     acknowledged: int = 0  # the latest version the robot says it runs
@@ -116,10 +121,10 @@ class SupervisorCore:
             decided = self._anytime(current, *evidence)
         current.decided = decided
         probing = none if evidence is None else self._probe(robot, current, estimate.n_events, decided, evidence[0])
-        disabled = self._pairs(decided & ~probing)
-        if disabled == current.disabled and current.version > 0:
+        disabled, exploring = self._pairs(decided & ~probing), self._pairs(probing)
+        if (disabled, exploring) == (current.disabled, current.exploring) and current.version > 0:
             return None
-        current.version, current.disabled = current.version + 1, disabled
+        current.version, current.disabled, current.exploring = current.version + 1, disabled, exploring
         current.sent_at = now
         current.message = {
             "robot": robot,
@@ -130,7 +135,7 @@ class SupervisorCore:
             "rule": rule,
             "confidence": self.confidence if rule == "anytime" else 0.0,
             "unidentified": "worst_case" if rule == "anytime" else "nominal_prior",
-            "exploring": [list(pair) for pair in sorted(self._pairs(probing))],
+            "exploring": [list(pair) for pair in sorted(exploring)],
         }
         return current.message
 

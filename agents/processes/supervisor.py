@@ -2,9 +2,9 @@
 
 It subscribes to `lmid/<robot>/estimate/pi_tilde`, synthesises the optimal policy for each new
 estimate (`supervisor.service`), and publishes a new version on `lmid/<robot>/policy` only when
-the disabled set changes, and again every 2 s until the robot acknowledges it on `policy/active`
-(a put that falls in a network partition is lost for good). On start it reads those
-acknowledgements, so a restarted supervisor continues their version numbers.
+the disabled set or the probes in force change, and again every 2 s until the robot acknowledges
+it on `policy/active` (a put that falls in a network partition is lost for good). On start it reads
+those acknowledgements, so a restarted supervisor continues their version numbers.
 """
 
 from __future__ import annotations

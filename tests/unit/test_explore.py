@@ -10,12 +10,17 @@ import numpy as np
 import pytest
 
 from estimator.measure import measure_of
+from estimator.service import EstimatorCore
+from protocol.keys import Robot
 from protocol.plant_io import load_plant
 from robot_sim import MarkovRobot
 from robot_sim.scenario import Scenario
 from supervisor.explore import ExploreConfig, Explorer
 from supervisor.optimal import synthesize
+from supervisor.service import SupervisorCore
 from tests.support.closed_loop import Anytime, closed_loop
+from tests.support.events import columns_of, events_from
+from tests.support.wire import received_estimate
 
 ROOT = Path(__file__).resolve().parents[2]
 INTO_Q16 = {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}
@@ -111,3 +116,61 @@ def test_the_chi_collected_per_event_after_recovery_is_the_optimums(there_and_ba
         events = (len(with_probes.chi) - since) * EVERY
         assert np.sum(with_probes.chi[since:]) / events == pytest.approx(oracle, rel=0.15)
         assert np.sum(without.chi[since:]) / events > 2 * oracle
+
+
+def _estimate(template, counts, evidence, segments):
+    """A pi_tilde estimate of r1 with these counts and evidence, read as the supervisor agent reads it."""
+    fields = {"counts": counts.tolist(), "n_events": int(counts.sum()), "evidence": evidence.tolist()}
+    return received_estimate({**template, **fields, "segments": segments.tolist()})
+
+
+def _visits(plant, row, pi_tilde, visits):
+    """Whole counts of `visits` draws of `row` in the proportions of `pi_tilde`'s row."""
+    share = pi_tilde[row] / pi_tilde[row].sum()
+    return np.round(share * visits).astype(np.int64)
+
+
+def test_exploring_lists_only_the_probes_in_force_and_a_probe_that_becomes_the_decision_is_announced(pioneer):
+    """A whole run through `SupervisorCore`, an estimate every 50 events: q16 is sure to be bad (self-loop
+    0.80), so `i` is disabled; the evidence goes stale and the explorer probes. The first probe runs to
+    its end; during the second, a drift alarm renews q16 with evidence that it is good (self-loop 0.40),
+    and the rule enables `i` itself. At every look, the latest policy published says exactly what is in
+    force: `exploring` the probe's events, `disabled` the rest of the decision. Before, the probe that
+    became the decision was never announced: its last message said `exploring` for the rest of the run."""
+    q16, q2, a = pioneer.state_index["q16"], pioneer.state_index["q2"], pioneer.event_index["a"]
+    bad, good = pioneer.nominal_pi_tilde().copy(), pioneer.nominal_pi_tilde().copy()
+    bad[q16, pioneer.event_index["X"]], bad[q16, pioneer.event_index["s"]] = 0.80, 0.15
+    good[q16, pioneer.event_index["X"]], good[q16, pioneer.event_index["s"]] = 0.40, 0.55
+    evidence = np.stack([_visits(pioneer, i, bad, 20_000) for i in range(pioneer.n_states)])
+    counts, segments = evidence.copy(), np.ones(pioneer.n_states, dtype=np.int64)
+    estimator = EstimatorCore(pioneer)
+    estimator.ingest("r1", columns_of(pioneer, events_from(pioneer, "r1", np.random.default_rng(1), 100)))
+    template = estimator.messages(Robot("r1"), 1, 0.0, status=False)["pi_tilde"]
+    config = ExploreConfig(budget=0.05, probe_events=400, memory_events=1000)
+    supervisor = SupervisorCore(pioneer, min_events=0, seed=5, explore=config)
+    published, probes_seen, renewed = [], 0, False
+    for look in range(600):
+        counts[q2, a] += 50  # censored visits: q2 under a policy that disables its `i`
+        policy = supervisor.on_estimate(_estimate(template, counts, evidence, segments), float(look))
+        if policy is not None:
+            published.append(policy)
+        current = supervisor.robots["r1"]
+        probe = current.explorer.probe
+        probing = set() if probe is None else supervisor._pairs(current.decided & probe.pairs)
+        latest = published[-1]
+        assert {tuple(p) for p in latest["exploring"]} == probing  # only the probes in force
+        assert {tuple(p) for p in latest["disabled"]} == supervisor._pairs(current.decided) - probing
+        assert latest["version"] == len(published)
+        if policy is not None and policy["exploring"] and not (published[-2:-1] and published[-2]["exploring"]):
+            probes_seen += 1  # a probe began
+        if probes_seen == 2 and not renewed:  # during the second probe, the detector fires on q16
+            renewed, segments[q16] = True, 2
+            fresh = _visits(pioneer, q16, good, 20_000)
+            evidence[q16], counts[q16] = fresh, counts[q16] + fresh
+    assert renewed, "the explorer never probed twice"
+    kinds = [(bool(p["disabled"]), bool(p["exploring"])) for p in published]
+    ended = [k for k in range(1, len(kinds)) if kinds[k - 1] == (False, True) and kinds[k] == (True, False)]
+    decision = [k for k in range(1, len(kinds)) if kinds[k - 1] == (False, True) and kinds[k] == (False, False)]
+    assert ended and decision == [len(published) - 1]  # a probe's end, then the probe that became the decision
+    assert published[-1]["rule"] == "anytime" and published[-1]["disabled"] == published[-1]["exploring"] == []
+    assert published[0]["disabled"] == [["q14", "i"], ["q17", "i"], ["q2", "i"], ["q3", "i"]]
