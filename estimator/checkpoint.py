@@ -112,18 +112,21 @@ def check_state(plant: Plant, state: Any) -> None:
 
 
 def _check_segments(plant: Plant, robot: str, drift: Any, total: np.ndarray) -> None:
-    """Raise ValueError unless the detector's segments fit the counts: a number from 1 per row, each
-    row's segment starting within its counts (at 0 in segment 1), pending starts only after an alarm."""
+    """Raise ValueError unless the detector's segments fit the counts: a number from 1 per row; a start,
+    within the row's counts, for each row past segment 1 and no other; pending starts only after an alarm."""
     n, m = plant.delta.shape
     if not isinstance(drift, dict) or set(drift) != {"segments", "starts", "pending"}:
         raise ValueError(f"{robot}: not the drift detector's segments")
     segments = [_whole(number) for number in drift["segments"]]
-    starts = np.array([_whole(count) for count in drift["starts"]], dtype=np.int64)
-    if len(segments) != n or min(segments, default=1) < 1 or starts.shape != (n * m,):
+    if len(segments) != n or min(segments, default=1) < 1:
         raise ValueError(f"{robot}: the drift segments do not fit the plant")
-    starts = starts.reshape(n, m)
-    if (starts > total).any() or (starts[np.array(segments) == 1] != 0).any():
-        raise ValueError(f"{robot}: a drift segment starts beyond its row's counts, or segment 1 after 0")
+    rows = [_whole(row) for row, _ in drift["starts"]]
+    if rows != [row for row in range(n) if segments[row] > 1]:
+        raise ValueError(f"{robot}: drift segment starts {rows[:8]} are not those of the rows past segment 1")
+    for row, start in drift["starts"]:
+        counts = [_whole(count) for count in start]
+        if len(counts) != m or (np.array(counts) > total[row]).any():
+            raise ValueError(f"{robot}: the drift segment of row {row} starts beyond its counts")
     pending = [_whole(row) for row in drift["pending"]]
     if len(set(pending)) != len(pending) or any(row >= n or segments[row] < 2 for row in pending):
         raise ValueError(f"{robot}: a pending drift segment that no alarm began")

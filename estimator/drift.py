@@ -111,17 +111,21 @@ class DriftDetector:
         return counts - self.segment_start
 
     def state(self) -> dict[str, Any]:
-        """The segments, as a checkpoint keeps them (see the module's docstring)."""
+        """The segments, as a checkpoint keeps them (see the module's docstring); a row still in segment 1
+        starts at 0, so only the others' starts are listed, as [row, counts]."""
+        later = [row for row, number in enumerate(self.segments) if number > 1]
         return {
             "segments": list(self.segments),
-            "starts": self.segment_start.ravel().tolist(),
+            "starts": [[row, self.segment_start[row].tolist()] for row in later],
             "pending": sorted(self.restarted),
         }
 
     def restore(self, state: dict[str, Any]) -> None:
         """Take the segments of `state()` back (checked by `estimator.checkpoint.check_state`)."""
         self.segments = [int(number) for number in state["segments"]]
-        self.segment_start = np.array(state["starts"], dtype=np.int64).reshape(self.segment_start.shape)
+        self.segment_start = np.zeros_like(self.segment_start)
+        for row, start in state["starts"]:
+            self.segment_start[row] = start
         self.restarted = {int(row) for row in state["pending"]}
 
     def observe(self, state: int, event: int) -> Alarm | None:

@@ -16,7 +16,14 @@ from protocol.plant_io import plant_fingerprint
 from robot_sim import MarkovRobot
 from tests.support.events import events_from, ingest
 
-Q0_S = 15  # (q0, s) in the Pioneer's counts flattened: the first visit's transition
+Q0_S = 15  # (q0, s): the Pioneer's q0 has this one event, its index
+
+
+def _in_segment_2(state, start):
+    """r1's q0 put in segment 2, starting at `start`."""
+    drift = state["robots"]["r1"]["drift"]
+    drift["segments"][0] = 2
+    drift["starts"].append([0, start])
 
 
 @pytest.fixture
@@ -62,11 +69,10 @@ def test_every_bit_flip_and_every_truncation_is_refused(pioneer, saved):
         lambda s: s["robots"]["r1"].pop("drift"),
         lambda s: s["robots"]["r1"]["drift"]["segments"].__setitem__(4, 0),  # segments number from 1
         lambda s: s["robots"]["r1"]["drift"]["segments"].pop(),
-        lambda s: s["robots"]["r1"]["drift"]["starts"].__setitem__(Q0_S, 1),  # segment 1 starts at 0
-        lambda s: (
-            s["robots"]["r1"]["drift"]["segments"].__setitem__(0, 2)  # segment 2 begun after every visit
-            or s["robots"]["r1"]["drift"]["starts"].__setitem__(Q0_S, 10**6)
-        ),
+        lambda s: s["robots"]["r1"]["drift"]["starts"].append([0, [0] * 22]),  # segment 1 starts at 0
+        lambda s: s["robots"]["r1"]["drift"]["segments"].__setitem__(0, 2),  # segment 2 with no start
+        lambda s: _in_segment_2(s, [0] * Q0_S + [10**6] + [0] * 6),  # begun after more visits than there were
+        lambda s: _in_segment_2(s, [0] * 21),  # a start of the wrong length
         lambda s: s["robots"]["r1"]["drift"]["pending"].append(3),  # a start pending in segment 1: no alarm began it
     ],
 )
