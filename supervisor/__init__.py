@@ -6,7 +6,6 @@
 - `anytime`: the rule the service runs, which disables only what every plant of the estimator's
   anytime-valid box makes bad, so that no decision of a run is wrong with probability 1 − α;
 - `explore`: probes that re-enable a disabled event now and then, within a budget;
-- `confident`: the per-look rule of before (P(μ_j < 0) ≥ c at each look), kept for the physics loop;
 - `service`: the core the agent runs, one policy per robot.
 """
 

@@ -49,7 +49,7 @@ def synthesize(
 ) -> Policy:
     """The optimal state-based supervisor for π̃ (which must respect the plant's θ).
 
-    For decisions that must not flap under estimation noise, see `supervisor.confident`.
+    For decisions on estimates, which must not act on estimation noise, see `supervisor.anytime`.
     """
     candidates = plant.defined & plant.controllable[None, :]
     targets = np.where(plant.defined, plant.delta, 0)

@@ -6,9 +6,9 @@ prints today's figure beside the old one from the same run, on the same events:
   frequencies taken as exact, re-armed with the window that fired as the new reference, quiet for
   four windows' worth of events;
 - `PerLook`: the confident supervisor, P(μ_j < 0) ≥ 0.95 under the proposal at every look (every
-  50 events), on the mode's posterior (`confident_policy` is still lmid's `supervisor.confident`,
-  which the physics loop uses); in the cumulative mode on the censored MLE with Σα = N + ½m, as the
-  service deployed it (the old swap benchmark used the naive frequency instead);
+  50 events), on the mode's posterior (`confident_policy`, which was lmid's `supervisor.confident`
+  until the physics loop too ran the anytime rule); in the cumulative mode on the censored MLE with
+  Σα = N + ½m, as the service deployed it (the old swap benchmark used the naive frequency instead);
 - `old_forget_and_add`: stabilised forgetting under censoring that keeps only the enabled/disabled
   split, so the disabled events relax towards the prior's even split;
 - `old_concentration` and `old_intervals`: the posterior's Σα (moment-matched; the pf's particles'
@@ -29,11 +29,11 @@ from scipy.stats import chi2
 
 from estimator.censored import open_loop_row
 from estimator.drift import DriftDetector
+from estimator.measure import measures
 from estimator.modes import PRIOR, Mode, make_mode
 from estimator.uncertainty import dirichlet_draws
 from protocol.errors import InputError
 from protocol.plant import Plant
-from supervisor.confident import confident_policy
 from supervisor.optimal import synthesize
 
 
@@ -188,6 +188,28 @@ def old_intervals(
     lo[rows, cols] = betaincinv(a, b, (1 - level) / 2) * scale[rows, 0]
     hi[rows, cols] = betaincinv(a, b, (1 + level) / 2) * scale[rows, 0]
     return lo, hi
+
+
+def confident_policy(
+    plant: Plant, mean_pi_tilde: np.ndarray, draws: np.ndarray, previous: np.ndarray, confidence: float = 0.95
+) -> tuple[np.ndarray, np.ndarray]:
+    """(disabled mask, P(μ < 0) per state under the proposal) from the posterior mean and draws (S×n×m).
+
+    `synthesize` on the posterior mean proposes a policy; each decision that differs from the one in
+    force is then checked against the posterior: with μ computed under the proposal for each draw,
+    disabling an event into q_j needs P(μ_j < 0) ≥ `confidence`, re-enabling one P(μ_j ≥ 0) ≥
+    `confidence`; unsure decisions keep their value. It bounds each look's error, not the run's."""
+    proposal = synthesize(plant, mean_pi_tilde).disabled
+    changed = proposal != previous
+    if not changed.any():
+        return previous, np.zeros(plant.n_states)
+    mus = measures(plant, draws, ~proposal)
+    p_negative = (mus < 0).mean(axis=0)
+    targets = np.where(plant.defined, plant.delta, 0)
+    disabled = previous.copy()
+    disabled[changed & proposal & (p_negative[targets] >= confidence)] = True
+    disabled[changed & ~proposal & (1.0 - p_negative[targets] >= confidence)] = False
+    return disabled, p_negative
 
 
 class PerLook:

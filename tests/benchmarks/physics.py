@@ -6,9 +6,9 @@
   thresholding that waits for 2 frames in a row (whose detection delay is no shorter than the
   filter's), on the same frames (target ≥ 5× fewer), with each one's delay and spells found;
 - mission: deliveries per simulated hour and χ per event, with the supervisor running live and
-  without it, on the Pioneer DFSA with χ(q16) = −0.2 (so that the optimum forbids ignoring). The
-  supervisor acts once `MIN_EVENTS` are in, its default, so about the last third of each run is
-  supervised.
+  without it, on the Pioneer DFSA with χ(q16) = −1 (`tests.support.physics_loop.CHI_Q16`, so that the
+  optimum forbids ignoring by a margin the anytime rule can see). The supervisor acts once `MIN_EVENTS`
+  are in, its default, so at most the last third of each run is supervised.
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from robot_sim.mission import Mission
 from robot_sim.pilot import MissionConfig
 from robot_sim.tracking_trial import summary, tracking_trial
 from tests.benchmarks.harness import Measured, Row
-from tests.support.physics_loop import SNAPSHOTS, PhysicsResult, pioneer_with_chi_q16, run_physics
+from tests.support.physics_loop import CHI_Q16, SNAPSHOTS, PhysicsResult, pioneer_with_chi_q16, run_physics
 
 SPEED_SIM_S = 600.0
 TRACKING_SEEDS = (1, 2, 3)
@@ -124,7 +124,7 @@ def mission_rows() -> list[Row]:
 def _convergence_row(runs: list[PhysicsResult]) -> Row:
     """Mean |π̃ − π̃(long run)| over the rows each run visits ≥ 50 times, after N events; the long run
     pools every unsupervised run."""
-    plant = pioneer_with_chi_q16(-0.2)
+    plant = pioneer_with_chi_q16(CHI_Q16)
     estimator = FrequencyEstimator(plant)
 
     def pi_tilde(counts: np.ndarray) -> np.ndarray:

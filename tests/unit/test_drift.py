@@ -1,15 +1,14 @@
-"""Slowly varying plants: estimator modes, resampling, intervals, drift alarms, scenarios, no-flap supervision."""
+"""Slowly varying plants: estimator modes, resampling, intervals, drift alarms, scenarios, censored forgetting."""
 
 import numpy as np
 import pytest
 
 from estimator.drift import DriftDetector
 from estimator.modes import MODES, Forgetting, make_mode
-from estimator.uncertainty import dirichlet_draws, pi_tilde_intervals
+from estimator.uncertainty import pi_tilde_intervals
 from protocol.errors import InputError
 from robot_sim import MarkovRobot
 from robot_sim.scenario import Scenario
-from supervisor.confident import confident_policy
 from tests.support.plants import split_plant
 
 
@@ -278,26 +277,6 @@ def test_scenarios_move_pi_and_keep_rows(pioneer):
 def test_bad_scenarios_are_refused(pioneer, change, message):
     with pytest.raises(InputError, match=message):
         Scenario.from_mapping(pioneer, {"changes": [change]})
-
-
-def drifted(pioneer, self_loop):
-    pi = pioneer.nominal_pi_tilde().copy()
-    q16 = pioneer.state_index["q16"]
-    pi[q16, pioneer.event_index["X"]], pi[q16, pioneer.event_index["s"]] = self_loop, 0.95 - self_loop
-    return pi
-
-
-def test_the_confident_rule_waits_near_the_boundary_and_acts_when_sure(pioneer):
-    rng = np.random.default_rng(3)
-    none = np.zeros(pioneer.delta.shape, dtype=bool)
-    near = drifted(pioneer, 0.635)  # the point estimate says swap, barely
-    few = np.full(pioneer.n_states, 200.0)
-    unsure, _ = confident_policy(pioneer, near, dirichlet_draws(pioneer, near, few, rng, 64), none)
-    assert not unsure.any()
-    far = drifted(pioneer, 0.70)
-    many = np.full(pioneer.n_states, 5000.0)
-    sure, p_negative = confident_policy(pioneer, far, dirichlet_draws(pioneer, far, many, rng, 64), none)
-    assert sure.sum() == 4 and p_negative[pioneer.state_index["q16"]] > 0.95
 
 
 @pytest.mark.parametrize(("name", "visits", "tolerance"), [("forgetting", 20_000, 1e-9), ("pf", 3000, 0.02)])

@@ -21,7 +21,7 @@ from robot_sim.physics.velocity_model import VelocityModel, VelocityModelConfig
 from robot_sim.physics.world import World, WorldConfig
 from robot_sim.pilot import MissionConfig
 from robot_sim.tracking_trial import summary, tracking_trial
-from tests.support.physics_loop import LiveSupervisor, pioneer_with_chi_q16, unsupervised_record
+from tests.support.physics_loop import CHI_Q16, LiveSupervisor, pioneer_with_chi_q16, unsupervised_record
 
 PRINTED_A = [0.8579, 0.0958, 0.3488, 0.0118, 0.0012, 0.6882, 0.1532, 0.0540,
              0.1415, 0.3104, 0.6644, 0.5791, 0.0893, 0.2350, 0.3603, 0.6374]  # fmt: skip
@@ -186,15 +186,16 @@ def test_a_plant_without_the_missions_transitions_is_refused(pioneer):
 
 # -- whole missions ------------------------------------------------------------------------------------
 # Two unsupervised missions of 1800 simulated s (seeds 34 and 31) serve every claim about whole missions;
-# then the robot of seed 34 goes on under the live supervisor, which serves the claims about policies.
-# Seed 31 and the tracking trial run in a second process meanwhile: pytest keeps to one core and the
-# machine has two; each is a pure function of its seed, so where it runs changes nothing.
+# then the robot of seed 34 goes on under the live supervisor, which serves the claims about policies,
+# until they are shown. Seed 31 and the tracking trial run in a second process meanwhile: pytest keeps to
+# one core and the machine has two; each is a pure function of its seed, so where it runs changes nothing.
 LONG_S = 1800.0
-SUPERVISED_S = 900.0
-NEVER_IGNORE = frozenset({("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")})  # optimal with χ(q16) = −0.2
+SUPERVISED_S = 4800.0  # at most: the run stops once the policy claims are shown (here at 3300 s, see `supervised`)
+SUPERVISED_STEP_S = 150.0
+NEVER_IGNORE = frozenset({("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")})  # optimal with χ(q16) = −1
 DECISION_STATES = ("q2", "q3", "q14", "q17")  # where the robot chooses to approach or ignore
 MIN_DECISIONS = 45  # under the policy: the earlier tests had 45 (supervised, 2400 s) and 37 (fixed, 900 s)
-MISSION_TIMEOUT = pytest.mark.timeout(300)  # for tests that wait on missions of up to 2700 simulated s
+MISSION_TIMEOUT = pytest.mark.timeout(600)  # for tests that wait on missions of up to 5100 simulated s
 
 
 @pytest.fixture(scope="module")
@@ -242,23 +243,32 @@ def long_mission(long_run) -> MissionRecord:
 def supervised(long_run, long_mission) -> tuple[LiveSupervisor, list[tuple[float, str, str, str]]]:
     """The supervisor and the events after its first change of policy.
 
-    The long run's robot goes on for `SUPERVISED_S` under the live supervisor, on the plant with
-    χ(q16) = −0.2. Its estimator first counts the mission's own events of the first `LONG_S` (about
-    520, censored by no policy; it waits, as before, for 300 before it decides), so it decides in the
-    first minutes of supervision (at event 525, 33 s in), and the rest shows the robot obeying: 56
-    decisions in the four states and 10 deliveries. The earlier version of this test ran 2400 s from
-    scratch, most of it before the supervisor had decided anything.
+    The long run's robot goes on under the live supervisor, lmid's estimator and supervisor cores with
+    the anytime rule at the default confidence, on the plant with χ(q16) = −1, until the events after
+    the change hold `MIN_DECISIONS` decisions in the four states, a delivery and an approach in q14,
+    or for `SUPERVISED_S` at most. Its estimator first counts the mission's own events of the first
+    `LONG_S` (519, censored by no policy); the rule is sure once the evidence makes every plant of its
+    box forbid ignoring, at event 1145, about 2630 s into supervision, and the run stops 3300 s in, with
+    51 decisions and 8 deliveries after the change. (The per-look rule this test ran before decided at
+    event 525, with χ(q16) = −0.2; at −0.5 the anytime rule was not sure within the first 1307 events.)
     """
-    supervisor = LiveSupervisor(pioneer_with_chi_q16(-0.2), seed=34, min_events=300)
-    record = long_run.run(SUPERVISED_S, policy_for=supervisor)
-    return supervisor, record.events[supervisor.changes[0] :] if supervisor.changes else []
+    supervisor = LiveSupervisor(pioneer_with_chi_q16(CHI_Q16), seed=34, min_events=300)
+    after: list[tuple[float, str, str, str]] = []
+    for _ in range(int(SUPERVISED_S / SUPERVISED_STEP_S)):
+        record = long_run.run(SUPERVISED_STEP_S, policy_for=supervisor)
+        after = record.events[supervisor.changes[0] :] if supervisor.changes else []
+        executed = {(s, e) for _, s, e, _ in after}
+        decisions = sum(s in DECISION_STATES for _, s, _, _ in after)
+        if decisions >= MIN_DECISIONS and ("q14", "a") in executed and any(e == "p" for _, e in executed):
+            break
+    return supervisor, after
 
 
 @MISSION_TIMEOUT
 def test_the_supervisor_swaps_the_policy_live_and_the_robot_obeys_it(long_mission, supervised):
     supervisor, after = supervised
     assert supervisor.changes and supervisor.changes[0] > len(long_mission.events)  # decided live, while supervising
-    assert supervisor.in_force == NEVER_IGNORE  # χ(q16) = −0.2: never ignore, and forbid nothing else
+    assert supervisor.in_force == NEVER_IGNORE  # χ(q16) = −1: never ignore, and forbid nothing else
     assert supervisor.violations == 0
     decisions = [e for _, s, e, _ in after if s in DECISION_STATES]
     assert len(decisions) >= MIN_DECISIONS and "i" not in decisions  # obeyed at every chance it had
