@@ -124,6 +124,11 @@ def _estimate(template, counts, evidence, segments):
     return received_estimate({**template, **fields, "segments": segments.tolist()})
 
 
+def _named(plant, mask):
+    """The (state, event) names of a mask's pairs."""
+    return {(plant.state_names[i], plant.event_names[j]) for i, j in np.argwhere(mask).tolist()}
+
+
 def _visits(plant, row, pi_tilde, visits):
     """Whole counts of `visits` draws of `row` in the proportions of `pi_tilde`'s row."""
     share = pi_tilde[row] / pi_tilde[row].sum()
@@ -156,10 +161,10 @@ def test_exploring_lists_only_the_probes_in_force_and_a_probe_that_becomes_the_d
             published.append(policy)
         current = supervisor.robots["r1"]
         probe = current.explorer.probe
-        probing = set() if probe is None else supervisor._pairs(current.decided & probe.pairs)
+        probing = set() if probe is None else _named(pioneer, current.decided & probe.pairs)
         latest = published[-1]
         assert {tuple(p) for p in latest["exploring"]} == probing  # only the probes in force
-        assert {tuple(p) for p in latest["disabled"]} == supervisor._pairs(current.decided) - probing
+        assert {tuple(p) for p in latest["disabled"]} == _named(pioneer, current.decided) - probing
         assert latest["version"] == len(published)
         if policy is not None and policy["exploring"] and not (published[-2:-1] and published[-2]["exploring"]):
             probes_seen += 1  # a probe began
