@@ -154,7 +154,7 @@ def test_exploring_lists_only_the_probes_in_force_and_a_probe_that_becomes_the_d
     config = ExploreConfig(budget=0.05, probe_events=400, memory_events=1000)
     supervisor = SupervisorCore(pioneer, min_events=0, seed=5, explore=config)
     published, probes_seen, renewed = [], 0, False
-    for look in range(600):
+    for look in range(450):  # the probe becomes the decision at look 353
         counts[q2, a] += 50  # censored visits: q2 under a policy that disables its `i`
         policy = supervisor.on_estimate(_estimate(template, counts, evidence, segments), float(look))
         if policy is not None:
