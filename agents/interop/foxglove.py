@@ -54,6 +54,7 @@ PATH_POSES = 2000
 POSE_HZ = 30.0
 PATH_HZ = 2.0
 DEFAULT_PORT = 8765
+PLANT_RETRY_S = 5.0  # a plant query that got no answer (a busy robot, a slow link) is asked again this much later
 LATE_VIEWER_S = 0.05  # how soon a viewer that subscribes gets the latest message of a channel
 
 PI_TILDE_SCHEMA = {
@@ -217,7 +218,8 @@ class FoxgloveBridge:
         self.latest: dict[str, dict[str, Any]] = {}  # per latest-value topic, its last message
         self.paths: dict[str, deque[Any]] = {}
         self.sent_at: dict[str, float] = {}
-        self.plants_asked: set[str] = set()
+        self.plants: set[str] = set()  # robots whose plant is on its channel
+        self.plant_asked: dict[str, float] = {}  # per robot without one, when its plant may be asked again
         self.refused = 0
         robots = list(config.robots) if config.robots else None
         for chunks, history in ((("sensors", "odometry"), False), (("sensors", "laser"), False),
@@ -253,8 +255,12 @@ class FoxgloveBridge:
                 self._json(f"/{where}/events", EVENT_SCHEMA, event_view(event))
         elif isinstance(value, inbound.Diagnostic):
             self._json(f"/{where}/diagnostics", DIAGNOSTICS_SCHEMA, diagnostic_view(value))
-        if isinstance(route.target, keys.Robot) and where not in self.plants_asked:
-            self.plants_asked.add(where)
+        if (
+            isinstance(route.target, keys.Robot)
+            and where not in self.plants
+            and now >= self.plant_asked.get(where, -1e18)
+        ):
+            self.plant_asked[where] = now + PLANT_RETRY_S  # asked again then, until the robot's plant answers
             self.bus.request(keys.plant(where), functools.partial(self._plant, where))
 
     def _plant(self, robot: str, replies: list[Sample]) -> None:
@@ -265,6 +271,7 @@ class FoxgloveBridge:
                 self.refused += 1
                 continue
             if isinstance(reply, inbound.PlantReply):
+                self.plants.add(robot)
                 self._json(f"/{robot}/plant", PLANT_SCHEMA, plant_to_mapping(reply.plant))
                 return
 
