@@ -1,7 +1,15 @@
-"""When the costly part of a robot's estimate goes out: Π̃ and the status, on a budget.
+"""When each part of a robot's estimate goes out.
 
-A shard publishes μ for every robot with news at every tick: it is cheap (`estimator.batch`) and it
-is what the supervisor and the latency target wait on. The rest of an estimate, Π̃ and the status
+A shard publishes one batch per tick (`protocol.batches`) carrying μ of every robot with news: it
+is cheap (`estimator.batch`) and it is what the latency target waits on. Two `NewsCadence`s pick,
+among the robots with news, those whose batch entry also carries the supervisor's rule input (at
+most every DECIDE_INTERVAL_S per robot, so every robot's decision input reaches the supervisor at
+least once a second however many robots the shard holds) and those whose own `estimate/mu` goes out
+on its per-robot key (`robot_mu_interval_s`: every tick for a few robots, at most ROBOT_MU_PER_S
+messages a second over the shard: a message per robot costs a put, a router hop and a delivery,
+which the batch pays once for all).
+
+The rest of an estimate, Π̃ and the status
 (stopping rules, intervals), costs a millisecond or more per robot, so at 10 events/s × 1000 robots
 it cannot follow every μ. `RestCadence` decides whose rest goes out:
 - a robot's rest goes out at most every `interval_s` (its first one at once), 0.1 s by default, as
@@ -27,6 +35,51 @@ REST_BURST = 20
 REST_SHARE = 0.1  # of the time, at most, spent on rests
 REST_CREDIT_S = 0.01  # the most CPU time rests may spend in one burst: a burst holds back the μ behind it
 REST_POLL_S = 0.05  # how soon to look again while rests wait for their turn
+DECIDE_INTERVAL_S = 0.5  # a robot's rule input rides in the batch at most this often (twice per target second)
+DECIDE_MOST = 1000  # robots whose rule input one tick carries, at most (about 0.4 KB each)
+ROBOT_MU_PER_S = 500.0  # per-robot μ messages a shard publishes a second, at most, beside its batches
+
+
+def robot_mu_interval_s(robots: int, floor_s: float) -> float:
+    """How often each of `robots` gets its own μ message: at most ROBOT_MU_PER_S over the shard, and
+    never more often than `floor_s` (the shard's publish interval). 5 ms for a few robots, 0.2 s at
+    100 and 2 s at 1000."""
+    return max(floor_s, robots / ROBOT_MU_PER_S)
+
+
+class NewsCadence:
+    """Robots with news for one channel, each sent at most every `interval_s` (its first at once), in
+    the order their news came: news a robot gets while it waits goes out with it, none is dropped."""
+
+    def __init__(self) -> None:
+        self.waiting: dict[str, None] = {}  # robots with news not sent on this channel yet
+        self.sent_at: dict[str, float] = {}
+
+    def news(self, robots: list[str]) -> None:
+        for robot in robots:
+            self.waiting.setdefault(robot, None)
+
+    def due(self, now: float, interval_s: float, most: int | None = None) -> list[str]:
+        """The waiting robots whose turn it is (at most `most`), taken from the queue."""
+        sent_at = self.sent_at
+        out = [r for r in self.waiting if now - sent_at.get(r, -1e18) >= interval_s]
+        out = out if most is None else out[:most]
+        for robot in out:
+            del self.waiting[robot]
+            sent_at[robot] = now
+        return out
+
+    def next_due_s(self, now: float, interval_s: float) -> float | None:
+        """Seconds until `due` gives a robot that waits now; None when none waits."""
+        if not self.waiting:
+            return None
+        sent_at = self.sent_at
+        return max(0.0, min(sent_at.get(r, -1e18) for r in self.waiting) + interval_s - now)
+
+    def take_all(self) -> list[str]:
+        """Every waiting robot, whatever the interval (on exit: nothing is left unsent)."""
+        out, self.waiting = list(self.waiting), {}
+        return out
 
 
 class RestCadence:

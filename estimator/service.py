@@ -39,12 +39,14 @@ from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
 from estimator.uncertainty import dirichlet_draws, mu_intervals, pi_tilde_intervals
 from protocol.errors import Reason, Rejected, SolverError
 from protocol.event_columns import EventColumns
+from protocol.inbound import EstimateBatch
 from protocol.keys import Fleet, Robot, Target
 from protocol.plant import Plant
 
 INTERVAL_LEVEL = 0.9
 INTERVAL_DRAWS = 64
 INTERVAL_REFRESH_S = 1.0  # μ intervals take 64 solves: refresh them at most this often per robot
+BATCH_ROBOTS = 2000  # robots in one estimate batch: about 1 KB each at most, well below the payload bound
 
 
 @dataclass
@@ -360,27 +362,64 @@ class EstimatorCore:
         yield from self.rest_stream(target, seq, now, status)
 
     def mu_messages(self, robots: list[str], seqs: list[int], now: float) -> list[dict[str, Any]]:
-        """The μ messages of these robots (with these seqs), computed together: π̃ of the rows never
-        censored as one stack, the others by `_estimate`, and every μ in one stacked solve
-        (`estimator.batch`). The same values as `message_stream`'s μ of each robot, bit for bit."""
-        plant = self.plant
-        counts = np.stack([self.robots[r].total for r in robots])
-        plain = [k for k, r in enumerate(robots) if self._uncensored(r)]
-        if len(plain) == len(robots):  # the usual case: no fancy indexing
-            pi_tildes = plain_pi_tilde(plant, counts, self.prior)
-        else:
-            pi_tildes = np.empty(counts.shape)
-            if plain:
-                pi_tildes[plain] = plain_pi_tilde(plant, counts[plain], self.prior)
-            for k in sorted(set(range(len(robots))) - set(plain)):
-                pi_tildes[k] = self._estimate([robots[k]])[0]
+        """The μ messages of these robots (with these seqs), computed together (`_stack`, then one
+        stacked solve, `estimator.batch`). The same values as `message_stream`'s μ of each robot, bit for bit."""
+        counts, pi_tildes, _ = self._stack(robots)
         n_events = counts.sum(axis=(1, 2)).tolist()
         return self._mu_fields([Robot(r) for r in robots], seqs, now, pi_tildes, n_events)
 
-    def _mu_fields(
-        self, targets: list[Target], seqs: list[int], now: float, pi_tildes: np.ndarray, n_events: list[int]
-    ) -> list[dict[str, Any]]:
-        """The μ message of each target from its π̃ (a stack): μ and, under a policy, μ supervised.
+    def estimate_batches(
+        self, shard: str, robots: list[str], seqs: list[int], decide: set[str], now: float
+    ) -> list[EstimateBatch]:
+        """One tick of a shard as typed batches (`protocol.batches` encodes them), at most BATCH_ROBOTS
+        robots each: μ of `robots` (with these seqs; the same values as `mu_messages`), and for those in
+        `decide` what the supervisor's rule reads, as their `estimate/pi_tilde` would carry it."""
+        return [
+            self._estimate_batch(shard, robots[k : k + BATCH_ROBOTS], seqs[k : k + BATCH_ROBOTS], decide, now)
+            for k in range(0, len(robots), BATCH_ROBOTS)
+        ]
+
+    def _estimate_batch(
+        self, shard: str, robots: list[str], seqs: list[int], decide: set[str], now: float
+    ) -> EstimateBatch:
+        plant = self.plant
+        counts, pi_tildes, uncensored = self._stack(robots)
+        mus, supervised = self._measures([Robot(r) for r in robots], pi_tildes)
+        picks = [k for k, r in enumerate(robots) if r in decide]
+        n = plant.n_states
+        evidence = np.zeros((len(picks), *plant.delta.shape), dtype=np.int64)
+        segments = np.ones((len(picks), n), dtype=np.int64)
+        concentration = np.zeros((len(picks), n))
+        for j, k in enumerate(picks):  # the rule's input of a few robots a tick (each at most every 0.5 s)
+            seen = uncensored.get(k, counts[k])  # a robot never censored: every count is uncensored
+            drift = self.robots[robots[k]].drift
+            evidence[j], segments[j] = drift.evidence(seen), drift.segments
+            concentration[j] = self.concentration([robots[k]], counts[k], seen)
+        policy = self.active_policy
+        return EstimateBatch(
+            shard, plant.name, now, plant.state_names, plant.event_names, plant.theta, self.mode,
+            np.argwhere(plant.defined), tuple(robots), np.array(seqs, dtype=np.int64), counts.sum(axis=(1, 2)),
+            np.array([policy.get(r, 0) for r in robots], dtype=np.int64), mus, supervised,
+            np.array(picks, dtype=np.int64), pi_tildes[picks], counts[picks], evidence, segments, concentration,
+        )  # fmt: skip
+
+    def _stack(self, robots: list[str]) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
+        """(counts R×n×m, π̃ R×n×m, the uncensored counts of the robots that are not plain, by index):
+        π̃ of the rows never censored as one stack (`plain_pi_tilde`), the others by `_estimate`."""
+        counts = np.stack([self.robots[r].total for r in robots])
+        plain = [k for k, r in enumerate(robots) if self._uncensored(r)]
+        uncensored: dict[int, np.ndarray] = {}
+        if len(plain) == len(robots):  # the usual case: no fancy indexing
+            return counts, plain_pi_tilde(self.plant, counts, self.prior), uncensored
+        pi_tildes = np.empty(counts.shape)
+        if plain:
+            pi_tildes[plain] = plain_pi_tilde(self.plant, counts[plain], self.prior)
+        for k in sorted(set(range(len(robots))) - set(plain)):
+            pi_tildes[k], _, uncensored[k] = self._estimate([robots[k]])
+        return counts, pi_tildes, uncensored
+
+    def _measures(self, targets: list[Target], pi_tildes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """μ of each target from its π̃ (a stack), and μ under its policy (μ itself without one).
         `SolverError` if a μ is not finite, so that the messages need no check value by value."""
         mus = stacked_measures(self.plant, pi_tildes)
         supervised = mus.copy()
@@ -390,6 +429,13 @@ class EstimatorCore:
             supervised[picks] = stacked_measures(self.plant, pi_tildes[picks], ~np.stack([d for _, d in policed]))
         if not (np.isfinite(mus).all() and np.isfinite(supervised).all()):
             raise SolverError("a language measure is not finite")
+        return mus, supervised
+
+    def _mu_fields(
+        self, targets: list[Target], seqs: list[int], now: float, pi_tildes: np.ndarray, n_events: list[int]
+    ) -> list[dict[str, Any]]:
+        """The μ message of each target from its π̃ (a stack): μ and, under a policy, μ supervised."""
+        mus, supervised = self._measures(targets, pi_tildes)
         states, name = list(self.plant.state_names), self.plant.name
         policy = self.active_policy
         return [

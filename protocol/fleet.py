@@ -186,7 +186,7 @@ class Fleet:
                 found.append(Process(f"robots-{k}", "robot", host.name, group, plant, options))
         for shard in self.estimators:
             plant = self.robot(shard.robots[0]).plant
-            mode = (("mode", shard.mode),)
+            mode = (("mode", shard.mode), ("shard", shard.name))
             found.append(Process(f"estimator-{shard.name}", "estimator", shard.host, shard.robots, plant, mode))
         for plant in self.plants:
             robots = self.robots_of(plant)
@@ -194,6 +194,7 @@ class Fleet:
                 found.append(Process(f"pool-{plant}", "pool", self.pool, robots, plant))
             if self.supervisor is not None:
                 options = (("min_events", self.supervisor.min_events), ("confidence", self.supervisor.confidence))
+                options += (("shards", tuple((s.name, s.robots) for s in self.estimators if s.robots[0] in robots)),)
                 found.append(Process(f"supervisor-{plant}", "supervisor", self.supervisor.host, robots, plant, options))
         found += [Process(f"observer-{o.name}", "observer", o.host) for o in self.observers]
         return tuple(found)
@@ -245,6 +246,11 @@ def _per_robot(robots: Iterable[str], *suffixes: str) -> tuple[str, ...]:
     return tuple(f"{keys.ROOT}/{keys.check_id(r)}/{s}" for r in robots for s in suffixes)
 
 
+def _shards(names: Iterable[str | None]) -> tuple[str, ...]:
+    """The batch keys of these shards (a process with no shard option has none)."""
+    return tuple(keys.shard_batch(name) for name in names if name is not None)
+
+
 def rights(process: Process) -> Rights:
     """The access table: what each role may do, for its own robots only.
 
@@ -252,9 +258,9 @@ def rights(process: Process) -> Rights:
     |---|---|---|
     | robot R | raw, raw/outbox, sensors/*, policy/active, diagnostics/robot; serves plant | lmid/R/** |
     | event generator of R | events, events/head, raw/ack, diagnostics/eventgen; serves events/log, plant | lmid/R/** |
-    | estimator shard | estimate/* and diagnostics/estimator of its robots | its robots' lmid/R/** |
+    | estimator shard S | estimate/*, diagnostics/estimator of its robots; lmid/shard/S/estimate/batch | lmid/R/** |
     | pool of plant P | lmid/fleet/estimate/P/*, diagnostics/pool of its robots | its robots' estimate/* |
-    | supervisor | lmid/R/policy, diagnostics/supervisor | its robots' estimate/*, policy/active |
+    | supervisor | lmid/R/policy, diagnostics/supervisor | estimate/*, policy/active; its shards' batches |
     | observer | nothing | lmid/** |
 
     Each agent also declares `lmid/R/alive/<role>` for its robots, and the ones that wait on an
@@ -270,7 +276,7 @@ def rights(process: Process) -> Rights:
         serve = _per_robot(r, "events/log", "plant")
         return Rights(put, serve, own, _per_robot(r, "alive/eventgen"), _per_robot(r, "alive/*"))
     if role == "estimator":
-        put = _per_robot(r, "estimate/*", "diagnostics/estimator")
+        put = _per_robot(r, "estimate/*", "diagnostics/estimator") + _shards([process.option("shard")])
         return Rights(put, (), own, _per_robot(r, "alive/estimator"), _per_robot(r, "alive/*"))
     if role == "pool":
         put = (f"{keys.ROOT}/{keys.FLEET}/estimate/{keys.check_name(process.plant)}/*",)
@@ -278,7 +284,7 @@ def rights(process: Process) -> Rights:
         return Rights(put, (), _per_robot(r, "estimate/*"))
     if role == "supervisor":
         put = _per_robot(r, "policy", "diagnostics/supervisor")
-        read = _per_robot(r, "estimate/*", "policy/active")
+        read = _per_robot(r, "estimate/*", "policy/active") + _shards(s for s, _ in process.option("shards", ()))
         return Rights(put, (), read, _per_robot(r, "alive/supervisor"))
     if role == "observer":
         return Rights(read=(f"{keys.ROOT}/**",), watch=(f"{keys.ROOT}/**",))

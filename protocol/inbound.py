@@ -11,12 +11,17 @@ A refusal is `Rejected(reason, detail)`; agents catch it once per input. Events 
 on the hot path: the estimator turns event payloads into columns with `protocol.event_columns`,
 which makes the same checks; `read` on an events key gives their maps, for everything else.
 
+A shard's batch (`lmid/shard/<shard>/estimate/batch`) becomes an `EstimateBatch`, columns across its
+robots; an entry with a bad robot id or seq is refused on its own (`EstimateBatch.refused`), the
+rest of the batch stands; a batch whose columns do not fit together is refused whole.
+`protocol.batches` encodes the same value, so what a shard builds is what a supervisor reads.
+
 Queryables take their parameters through `replay_query`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -196,8 +201,73 @@ class ReplayQuery:
     limit: int
 
 
+@dataclass(frozen=True)
+class EstimateBatch:
+    """One tick of an estimator shard, as columns across the robots it carries.
+
+    Per robot with news (R of them, `robots`): `seq`, `n_events`, `policy` (R) and μ (R×n). For K of
+    them, the robots at indices `decide`: what the supervisor's rule reads, K×n×m (`pi_tilde`,
+    `counts`, `evidence`) and K×n (`segments`, `concentration`). On the wire those matrices travel
+    on `cells` only, the (state, event) index pairs (C×2) where they may be nonzero: the plant's
+    transitions. `refused` lists the entries refused one by one on decoding, by robot."""
+
+    shard: str
+    plant: str
+    t: float
+    states: tuple[str, ...]
+    events: tuple[str, ...]
+    theta: np.ndarray
+    mode: str
+    cells: np.ndarray
+    robots: tuple[str, ...]
+    seq: np.ndarray
+    n_events: np.ndarray
+    policy: np.ndarray
+    mu: np.ndarray
+    mu_supervised: np.ndarray
+    decide: np.ndarray
+    pi_tilde: np.ndarray
+    counts: np.ndarray
+    evidence: np.ndarray
+    segments: np.ndarray
+    concentration: np.ndarray
+    refused: tuple[tuple[str, Rejected], ...] = ()
+
+    def mu_estimates(self) -> list[MuEstimate]:
+        """Each robot's μ, as its own `estimate/mu` message would read."""
+        head = (self.plant,)
+        return [
+            MuEstimate(Robot(r), *head, int(self.seq[k]), self.t, self.states, self.mu[k], self.mu_supervised[k],
+                       int(self.policy[k]), int(self.n_events[k]))
+            for k, r in enumerate(self.robots)
+        ]  # fmt: skip
+
+    def decisions(self) -> list[PiTildeEstimate]:
+        """The entries that carry the rule's input, as the `PiTildeEstimate` the supervisor decides from
+        (without `groups`, which only the pool reads, from the robot's own `estimate/pi_tilde`)."""
+        return [
+            PiTildeEstimate(
+                Robot(self.robots[k]), self.plant, int(self.seq[k]), self.t, self.theta, self.states, self.events,
+                self.pi_tilde[j], self.counts[j], int(self.n_events[k]), self.concentration[j], self.mode,
+                evidence=self.evidence[j], segments=self.segments[j],
+            )
+            for j, k in enumerate(self.decide.tolist())
+        ]  # fmt: skip
+
+
 Inbound = (
-    EventMaps | Head | RawBatch | RawAck | Gap | Policy | PolicyAck | Estimate | Diagnostic | PlantReply | SensorReading
+    EventMaps
+    | Head
+    | RawBatch
+    | RawAck
+    | Gap
+    | Policy
+    | PolicyAck
+    | Estimate
+    | Diagnostic
+    | PlantReply
+    | SensorReading
+    | EstimateBatch
 )
 
 
@@ -205,6 +275,8 @@ def read(key: str, payload: bytes) -> Inbound:
     """The typed value of a payload received on `key`; `Rejected` if anything about it is wrong."""
     route = keys.route(key)
     kind = route.kind
+    if isinstance(route.target, keys.Shard):
+        return estimate_batch(route.target.name, payload)
     if kind.startswith("estimate/"):
         return _estimate(route.target, kind.removeprefix("estimate/"), payload)
     robot = route.robot
@@ -413,6 +485,8 @@ def _array(value: list[Any], shape: tuple[int, ...], what: str, dtype: type) -> 
         array = np.array(value, dtype=float)
     except (TypeError, ValueError, OverflowError):
         raise Rejected(Reason.BAD_FIELD, f"{what} is not numeric") from None
+    if array.size == 0 and 0 in shape:
+        array = array.reshape(shape)  # none of something: `[]` stands for any empty shape
     if array.shape != shape:
         raise Rejected(Reason.BAD_FIELD, f"{what} has shape {array.shape}, expected {shape}")
     if dtype is int:
@@ -466,6 +540,92 @@ def _groups(value: list[Any], shape: tuple[int, int]) -> tuple[tuple[Pairs, np.n
             raise Rejected(Reason.BAD_FIELD, "pi_tilde.groups holds something other than [pairs, counts]")
         groups.append((_pairs(group[0], "pi_tilde.groups"), _matrix(group[1], shape, "pi_tilde.groups", int)))
     return tuple(groups)
+
+
+def estimate_batch(shard: str, payload: bytes) -> EstimateBatch:
+    """A shard's batch received on its key. The columns must fit together (else the whole batch is
+    `Rejected`); an entry whose robot id is not one, repeats, or whose seq is below 1 is left out and
+    listed in `refused`, with the entries of the rule's input that point at it."""
+    m = messages.decode("estimate_batch", payload)
+    if m["shard"] != shard:
+        raise Rejected(Reason.WRONG_ROBOT, f"batch of shard {m['shard'][:64]!r} on the key of {shard!r}")
+    robots = m["robots"]
+    if len(robots) > messages.MAX_BATCH_ROBOTS:
+        raise Rejected(Reason.OVERSIZED, f"{len(robots)} robots in one batch > {messages.MAX_BATCH_ROBOTS}")
+    states, events = _names(m["states"], "estimate_batch.states"), _names(m["events"], "estimate_batch.events")
+    n, size, decide = len(states), len(robots), m["decide"]
+    cells = _array(m["cells"], (len(m["cells"]), 2), "estimate_batch.cells", int)
+    if len(cells) and ((cells[:, 0] >= n).any() or (cells[:, 1] >= len(events)).any()):
+        raise Rejected(Reason.BAD_FIELD, "estimate_batch.cells names a state or event the batch lacks")
+    if len({(i, j) for i, j in cells.tolist()}) != len(cells):
+        raise Rejected(Reason.BAD_FIELD, "estimate_batch.cells repeats an element")
+    index = _array(decide, (len(decide),), "estimate_batch.decide", int)
+    if (index >= size).any() or len(set(index.tolist())) != len(index):
+        raise Rejected(Reason.BAD_FIELD, "estimate_batch.decide must name distinct robots of the batch")
+    columns = {name: _array(m[name], (size,), f"estimate_batch.{name}", int) for name in ("seq", "n_events", "policy")}
+    per_robot = {name: _array(m[name], (size, n), f"estimate_batch.{name}", float) for name in ("mu", "mu_supervised")}
+    k, c = len(index), len(cells)
+    on_cells = {
+        "pi_tilde": _array(m["pi_tilde"], (k, c), "estimate_batch.pi_tilde", float),
+        "counts": _array(m["counts"], (k, c), "estimate_batch.counts", int),
+        "evidence": _array(m["evidence"], (k, c), "estimate_batch.evidence", int),
+    }
+    dense = {name: _dense(values, (n, len(events)), cells) for name, values in on_cells.items()}
+    batch = EstimateBatch(
+        shard, m["plant"], float(m["t"]), states, events, _vector(m["theta"], n, "estimate_batch.theta"), m["mode"],
+        cells, tuple(robots), columns["seq"], columns["n_events"], columns["policy"], per_robot["mu"],
+        per_robot["mu_supervised"], index, dense["pi_tilde"], dense["counts"], dense["evidence"],
+        _array(m["segments"], (k, n), "estimate_batch.segments", int),
+        _array(m["concentration"], (k, n), "estimate_batch.concentration", float),
+    )  # fmt: skip
+    return _without_bad_entries(batch)
+
+
+def _is_robot_id(robot: object) -> bool:
+    try:
+        keys.check_id(robot)  # type: ignore[arg-type]
+    except keys.KeyExprError:
+        return False
+    return True
+
+
+def _dense(values: np.ndarray, shape: tuple[int, int], cells: np.ndarray) -> np.ndarray:
+    """K×C values on `cells` → K×n×m, zero elsewhere."""
+    dense = np.zeros((len(values), *shape), dtype=values.dtype)
+    dense[:, cells[:, 0], cells[:, 1]] = values
+    return dense
+
+
+def _without_bad_entries(batch: EstimateBatch) -> EstimateBatch:
+    """The batch without its entries whose robot id is not one, repeats an earlier one, or whose seq < 1."""
+    refused: list[tuple[str, Rejected]] = []
+    seen: set[str] = set()
+    keep = np.ones(len(batch.robots), dtype=bool)
+    for k, robot in enumerate(batch.robots):
+        if not _is_robot_id(robot):
+            refused.append((str(robot)[:64], Rejected(Reason.BAD_FIELD, f"batch entry {k}: not a robot id")))
+        elif robot in seen:
+            refused.append((robot, Rejected(Reason.BAD_FIELD, f"robot {robot!r} twice in one batch")))
+        elif batch.seq[k] < 1:
+            refused.append((robot, Rejected(Reason.BAD_FIELD, f"batch entry of {robot!r}: seq < 1")))
+        else:
+            seen.add(robot)
+            continue
+        keep[k] = False
+    if keep.all():
+        return batch
+    kept = keep[batch.decide]
+    renumber = np.cumsum(keep) - 1
+    return replace(
+        batch,
+        robots=tuple(r for r, ok in zip(batch.robots, keep.tolist(), strict=True) if ok),
+        **{name: getattr(batch, name)[keep] for name in ("seq", "n_events", "policy", "mu", "mu_supervised")},
+        decide=renumber[batch.decide[kept]],
+        **{
+            name: getattr(batch, name)[kept] for name in ("pi_tilde", "counts", "evidence", "segments", "concentration")
+        },
+        refused=tuple(refused),
+    )
 
 
 def target_of(key: str) -> Target:

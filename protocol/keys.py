@@ -13,10 +13,14 @@
     lmid/<robot>/plant                   queryable: the robot's plant model
     lmid/<robot>/alive/<agent>           liveliness tokens
     lmid/fleet/estimate/<plant>/{pi_tilde,mu,status}   pooled over robots sharing a plant
+    lmid/shard/<shard>/estimate/batch    one message per tick of an estimator shard: μ of every robot
+                                         with news, and the supervisor's rule input (`protocol.batches`)
 
-A robot id is one key chunk of letters, digits, '_' and '-', and never "fleet". What an estimate is
-about is a `Target`: a `Robot` or a `Fleet`. They are different types, so a robot named like its
-plant can never stand for the fleet estimate of that plant, nor the other way round.
+A robot id is one key chunk of letters, digits, '_' and '-', and never "fleet" or "shard". What an
+estimate is about is a `Target`: a `Robot` or a `Fleet`. They are different types, so a robot named
+like its plant can never stand for the fleet estimate of that plant, nor the other way round. A
+shard's batch is about a `Shard`, the identity that publishes it, so an access table can let
+exactly that shard say it.
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ from protocol.errors import LmidError, Reason, Rejected
 
 ROOT = "lmid"
 FLEET = "fleet"
+SHARD = "shard"
+RESERVED = (FLEET, SHARD)  # key chunks no robot may be called
 ESTIMATES = ("pi_tilde", "mu", "status")
 AGENTS = ("robot", "eventgen", "estimator", "supervisor", "pool")
 _ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -38,8 +44,10 @@ class KeyExprError(LmidError):
 
 
 def check_id(robot: str) -> str:
-    if not isinstance(robot, str) or not _ID.fullmatch(robot) or robot == FLEET:
-        raise KeyExprError(f"invalid robot id {robot!r}: use 1-64 letters, digits, '_' or '-' (not {FLEET!r})")
+    if not isinstance(robot, str) or not _ID.fullmatch(robot) or robot in RESERVED:
+        raise KeyExprError(
+            f"invalid robot id {robot!r}: use 1-64 letters, digits, '_' or '-' (not {FLEET!r} or {SHARD!r})"
+        )
     return robot
 
 
@@ -80,6 +88,16 @@ class Fleet:
 
 
 Target = Robot | Fleet
+
+
+@dataclass(frozen=True, slots=True)
+class Shard:
+    """An estimator shard, as the publisher of its batches (a fleet file's estimator name)."""
+
+    name: str
+
+    def __post_init__(self) -> None:
+        check_name(self.name)
 
 
 def robot_key(robot: str, *rest: str) -> str:
@@ -132,6 +150,18 @@ def fleet_estimate(plant: str, what: str) -> str:
     return estimate(Fleet(plant), what)
 
 
+def shard_batch(shard: str) -> str:
+    """The key of a shard's batch of estimates, one message per tick (named after the shard)."""
+    return "/".join((ROOT, SHARD, check_name(shard), "estimate", "batch"))
+
+
+def shard_pattern(shards: list[str] | tuple[str, ...] | None) -> list[str]:
+    """Subscription keys for the batches of some shards, or of all of them (`None`)."""
+    if shards is None:
+        return ["/".join((ROOT, SHARD, "*", "estimate", "batch"))]
+    return [shard_batch(s) for s in shards]
+
+
 def policy(robot: str) -> str:
     return robot_key(robot, "policy")
 
@@ -165,15 +195,15 @@ def robot_pattern(robots: list[str] | tuple[str, ...] | None, *rest: str) -> lis
 class Route:
     """What a key is about: its target and its kind (the chunks after the target, e.g. "events/head")."""
 
-    target: Target
+    target: Target | Shard
     kind: str
 
     @property
     def robot(self) -> str:
-        """The robot id; a `Rejected` for fleet keys, which no robot owns."""
+        """The robot id; a `Rejected` for fleet and shard keys, which no robot owns."""
         if isinstance(self.target, Robot):
             return self.target.id
-        raise Rejected(Reason.BAD_KEY, f"a fleet key has no robot ({self.kind})")
+        raise Rejected(Reason.BAD_KEY, f"a fleet or shard key has no robot ({self.kind})")
 
 
 def route(key: str) -> Route:
@@ -186,6 +216,10 @@ def route(key: str) -> Route:
             if len(parts) != 5 or parts[2] != "estimate" or parts[4] not in ESTIMATES:
                 raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not a fleet estimate key")
             return Route(Fleet(parts[3]), f"estimate/{parts[4]}")
+        if parts[1] == SHARD:
+            if len(parts) != 5 or parts[3:] != ["estimate", "batch"]:
+                raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not a shard batch key")
+            return Route(Shard(parts[2]), "estimate/batch")
         return Route(Robot(parts[1]), "/".join(parts[2:]))
     except KeyExprError as exc:
         raise Rejected(Reason.BAD_KEY, str(exc)) from None

@@ -16,6 +16,8 @@ that goes back) is checked by the cores that own it.
 Version 2 (this one) added to version 1: `raw` reports carry `epoch`, `rseq` and `floor` (the
 robot's outbox); the generator's receipt `raw_ack`; declared `gap`s of seqs; estimates name their
 `plant`; `policy_active` carries the disabled pairs it acknowledges; `status` carries `gaps`.
+Extended within version 2 by a kind on a key of its own, so that no reader of version 2 loses
+anything: `estimate_batch`, one message per tick of an estimator shard (`protocol.batches`).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from protocol.errors import Reason, Rejected
 SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
 MAX_EVENTS_PER_MESSAGE = 100_000
+MAX_BATCH_ROBOTS = 10_000  # robots in one estimate batch (an estimator counts at most this many)
 
 _NUM = (int, float)
 _INT = (int,)
@@ -82,6 +85,31 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         segments=Field(_LIST, optional=True),
     ),
     "mu": _fields(**_ESTIMATE_HEAD, states=_LIST, mu=_LIST, mu_supervised=_LIST, policy=_INT, n_events=_INT),
+    # one tick of an estimator shard (`protocol.batches`), as columns: per robot with news (R of them),
+    # its seq, n_events, policy and μ (R×n); for K of them (`decide`, their indices) what the supervisor's
+    # rule reads, on the matrix elements `cells` ([state, event] index pairs; every other element is 0)
+    "estimate_batch": _fields(
+        shard=_STR,
+        plant=_STR,
+        t=_NUM,
+        states=_LIST,
+        events=_LIST,
+        theta=_LIST,
+        mode=_STR,
+        cells=_LIST,
+        robots=_LIST,
+        seq=_LIST,
+        n_events=_LIST,
+        policy=_LIST,
+        mu=_LIST,
+        mu_supervised=_LIST,
+        decide=_LIST,
+        pi_tilde=_LIST,
+        counts=_LIST,
+        evidence=_LIST,
+        segments=_LIST,
+        concentration=_LIST,
+    ),
     "status": _fields(
         **_ESTIMATE_HEAD,
         n_events=_INT,

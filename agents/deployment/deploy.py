@@ -329,12 +329,14 @@ def process_argv(fleet: Fleet, process: Process, config: Path) -> list[str]:
             argv += ["--scenario", str(process.option("scenario"))]
     elif role == "estimator":
         argv = ["estimator", "--robots", robots, "--plant", plant, "--mode", process.option("mode")]
+        argv += ["--shard", process.option("shard")]
         argv += ["--state-dir", str(state / process.name)]
     elif role == "pool":
         argv = ["pool", "--robots", robots, "--plant", plant]
     elif role == "supervisor":
         argv = ["supervisor", "--robots", robots, "--plant", plant]
         argv += ["--confidence", f"{process.option('confidence'):g}"]
+        argv += [a for name, owned in process.option("shards", ()) for a in ("--shard", f"{name}={','.join(owned)}")]
         if process.option("min_events") is not None:
             argv += ["--min-events", str(process.option("min_events"))]
     else:

@@ -52,11 +52,11 @@ from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, seconds
 from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import checkpoint
-from estimator.cadence import RestCadence
+from estimator.cadence import DECIDE_INTERVAL_S, DECIDE_MOST, NewsCadence, RestCadence, robot_mu_interval_s
 from estimator.modes import MODES
 from estimator.service import EstimatorCore, Ingested
 from estimator.stopping import StoppingConfig
-from protocol import inbound, keys, messages
+from protocol import batches, inbound, keys, messages
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError, Reason, Rejected
 from protocol.event_columns import EventDecoder, compiled_available, parser_name
@@ -96,10 +96,12 @@ class EstimatorConfig:
     forgetting_rate: float = 0.99
     duration_s: float | None = None
     rebuild: bool = False
+    shard: str = "default"  # the shard's name: its batches' key, `lmid/shard/<shard>/estimate/batch`
 
     def __post_init__(self) -> None:
         for robot in self.robots or ():
             keys.check_id(robot)
+        keys.check_name(self.shard)
         if self.robots is not None and not self.robots:
             raise InputError("--robots names no robot (use '*' for every robot)")
         if not (0.0 <= self.publish_interval_s < float("inf") and 0.0 < self.checkpoint_interval_s < float("inf")):
@@ -215,6 +217,10 @@ class EstimatorAgent:
         self.incoming: dict[str, list[bytes]] = {}  # per robot, event payloads waiting for tick
         self.rest: list[str] = []  # robots whose Π̃ and status go out at the next tick, after their μ
         self.cadence = RestCadence()
+        self.singles = NewsCadence()  # robots whose own estimate/mu is to go out
+        self.decisions = NewsCadence()  # robots whose rule input is to ride in the batch
+        self.batch_key = keys.shard_batch(config.shard)
+        bus.declare(self.batch_key)
         self.routes: dict[str, Route] = {}
         if saved:
             self.core.restore(saved)
@@ -502,9 +508,10 @@ class EstimatorAgent:
             self.frozen_tracks = len(self.core.robots)
 
     def _publish_news(self, now: float) -> float:
-        """μ of every robot with news (at most every `--publish-interval-s` per robot), computed in one
-        batch and published at once; then the robots whose Π̃ and status are due by the cadence
-        (`estimator.cadence`), for the next tick. Returns the seconds until more may be due."""
+        """One batch for every robot with news (each at most every `--publish-interval-s`), computed in
+        one stacked solve; in it, the rule input of the robots the decision cadence picks; beside it, the
+        per-robot μ the single cadence picks (`estimator.cadence`); then the robots whose Π̃ and status
+        are due, for the next tick. Returns the seconds until more may be due."""
         changed, later, ready = self.core.changed, {}, []
         self.core.changed = {}
         wait = 0.1
@@ -518,24 +525,34 @@ class EstimatorAgent:
                 later[robot] = None
                 wait = min(wait, due - now)
         self.core.changed.update(later)
-        if ready:
-            self._publish_mu(ready, now)
+        self.singles.news(ready)
+        self.decisions.news(ready)
+        every = robot_mu_interval_s(len(self.core.robots), self.config.publish_interval_s)
+        single = self.singles.due(now, every)
+        decide = self.decisions.due(now, DECIDE_INTERVAL_S, DECIDE_MOST)
+        robots = list(dict.fromkeys([*ready, *single, *decide]))
+        if robots:
+            self._publish_batch(robots, set(single), set(decide), now)
         self.rest += self.cadence.due(now, skip=later)  # a robot with unpublished news waits for its μ
-        waiting = self.cadence.next_due_s()
+        for waiting in (self.cadence.next_due_s(), self.singles.next_due_s(now, every)):
+            wait = wait if waiting is None else min(wait, waiting)
+        waiting = self.decisions.next_due_s(now, DECIDE_INTERVAL_S)
         return wait if waiting is None else min(wait, waiting)
 
-    def _publish_mu(self, robots: list[str], now: float) -> None:
-        """Publish these robots' μ, one batch. An estimate's seq is the clock in ms (or one more than
-        the last), so it rises across restarts of the estimator."""
+    def _publish_batch(self, robots: list[str], single: set[str], decide: set[str], now: float) -> None:
+        """Publish these robots' batch (one message per BATCH_ROBOTS), and the per-robot μ of those in
+        `single` from it. An estimate's seq is the clock in ms (or one more than the last), so it rises
+        across restarts of the estimator."""
         seqs = [max(self.publish_seq.get(r, 0) + 1, int(now * 1000)) for r in robots]
-        pack, version = msgpack.Packer(use_bin_type=True).pack, messages.SCHEMA_VERSION
-        for robot, seq, fields in zip(robots, seqs, self.core.mu_messages(robots, seqs, now), strict=True):
-            # messages.encode's bytes, without its walk over every value: the core built these fields
-            # itself and checked its μ finite as one array
-            key = self.mu_keys.get(robot)
-            if key is None:
-                key = self.mu_keys[robot] = keys.estimate(Robot(robot), "mu")
-            self.bus.publish(key, pack({"v": version, **fields}), latest=True)
+        for batch in self.core.estimate_batches(self.config.shard, robots, seqs, decide, now):
+            self.bus.publish(self.batch_key, batches.encode(batch))
+            for k, robot in enumerate(batch.robots):
+                if robot in single:
+                    key = self.mu_keys.get(robot)
+                    if key is None:
+                        key = self.mu_keys[robot] = keys.estimate(Robot(robot), "mu")
+                    self.bus.publish(key, messages.encode("mu", batches.mu_fields(batch, k)), latest=True)
+        for robot, seq in zip(robots, seqs, strict=True):
             self.publish_seq[robot] = seq
             self.published_at[robot] = now
             self.cadence.stale(robot)
@@ -560,8 +577,12 @@ class EstimatorAgent:
         self._finish()
         news = [r for r in self.core.changed if not self.core.robots[r].mismatch]
         self.core.changed = {}
-        if news:
-            self._publish_mu(news, now)
+        self.singles.news(news)
+        self.decisions.news(news)
+        single, decide = self.singles.take_all(), self.decisions.take_all()
+        robots = list(dict.fromkeys([*news, *single, *decide]))
+        if robots:
+            self._publish_batch(robots, set(single), set(decide), now)
         self.rest += self.cadence.take_all()
         self._finish()
         self.diagnostics.flush(now + 1.0)
@@ -610,6 +631,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--robots", default="*", help="robot ids separated by commas, or '*' for all (default)")
     parser.add_argument("--plant", default="pioneer-2at", help="plant file or shipped model name")
     parser.add_argument("--state-dir", type=Path, default=Path("lmid-state"), help="checkpoint folder")
+    parser.add_argument(
+        "--shard", default="default", help="this shard's name: its batches go out on lmid/shard/<shard>/estimate/batch"
+    )
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="min time between estimates")
     parser.add_argument(
         "--checkpoint-interval-s", type=float, default=1.0, help="at least this often (at most 2 %% of the CPU)"
@@ -643,6 +667,7 @@ def config_from(args: argparse.Namespace) -> EstimatorConfig:
         forgetting_rate=args.forgetting_rate,
         duration_s=args.duration_s,
         rebuild=args.rebuild,
+        shard=args.shard,
     )
 
 

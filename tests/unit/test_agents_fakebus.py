@@ -32,8 +32,11 @@ class System:
         self.eventgen = self._add(EventGenAgent(EventGenConfig(robots, tmp_path / "events"), self.network.bus(), plant))
         self.robot = self._add(RobotAgent(RobotConfig(robots, rate_hz=rate_hz), self.network.bus(), plant))
         self.estimator = self.start_estimator()
+        shards = (("default", robots),) if named else None  # a deployment names each shard's robots
         self.supervisor = self._add(
-            SupervisorAgent(SupervisorConfig(self.selection, min_events=min_events), self.network.bus(), plant)
+            SupervisorAgent(
+                SupervisorConfig(self.selection, min_events=min_events, shards=shards), self.network.bus(), plant
+            )
         )
         self.pool = self._add(PoolAgent(PoolConfig(self.selection), self.network.bus(), plant))
 
@@ -599,7 +602,8 @@ def test_every_key_an_agent_touches_is_within_its_roles_rights(pioneer, tmp_path
              "SupervisorAgent": "supervisor", "PoolAgent": "pool"}  # fmt: skip
     for agent in system.agents:
         role = roles[type(agent).__name__]
-        allowed = rights(Process(role, role, "h", ("r1", "r2"), "pioneer-2at"))
+        options = {"estimator": (("shard", "default"),), "supervisor": (("shards", (("default", ("r1", "r2")),)),)}
+        allowed = rights(Process(role, role, "h", ("r1", "r2"), "pioneer-2at", options.get(role, ())))
         bus, seen = agent.bus, touched[id(agent.bus)]
         puts = seen["put"] - set(bus.tokens)
         assert puts, role
@@ -632,6 +636,7 @@ def test_the_estimator_declares_the_keys_of_the_robots_it_admits_and_of_no_other
         rogue.publish(keys.events(f"r9x{k}"), fake)
     wanted = {key for r in ("r1", "r2") for key in (keys.events(r), keys.event_head(r))}
     estimates = {keys.estimate(keys.Robot(r), kind) for r in ("r1", "r2") for kind in ("mu", "pi_tilde", "status")}
+    estimates.add(keys.shard_batch("default"))  # the shard's own batch key, declared at start
     assert system.estimator.core.robots["r1"].last_seq > 0 and system.estimator.core.robots["r2"].last_seq > 0
     assert system.estimator.bus.expected == wanted
     assert system.estimator.bus.declared == estimates

@@ -102,6 +102,28 @@ EXAMPLES = {
         "detections": [{"kind": "goal", "bearing_rad": 0.1, "range_m": 3.0}],
     },
     "gripper": {"robot": "r1", "t": 0.1, "holding": "object1", "result": "grabbed", "results": 1},
+    "estimate_batch": {
+        "shard": "a",
+        "plant": "p",
+        "t": 1.0,
+        "states": ["q0", "q1"],
+        "events": ["s"],
+        "theta": [0.1, 0.1],
+        "mode": "cumulative",
+        "cells": [[0, 0], [1, 0]],
+        "robots": ["r1", "r2"],
+        "seq": [5, 6],
+        "n_events": [3, 0],
+        "policy": [0, 1],
+        "mu": [[0.5, -0.2], [0.1, 0.0]],
+        "mu_supervised": [[0.5, -0.2], [0.1, 0.0]],
+        "decide": [0],
+        "pi_tilde": [[0.9, 0.9]],
+        "counts": [[2, 1]],
+        "evidence": [[2, 1]],
+        "segments": [[1, 1]],
+        "concentration": [[3.0, 2.0]],
+    },
 }
 
 
