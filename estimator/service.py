@@ -10,6 +10,9 @@ has checked each against the plant), and counts them with numpy:
 - a state never visited has no data: its row carries the prior, the plant's nominal π̃ (or π̃
   spread evenly over its events), never zeros, since a zero row would tell the supervisor that
   the state ends every string. Such rows are listed in the status as `prior_rows`.
+What goes out is built here: `message_stream` (one robot's or the fleet's estimate, μ first),
+`rest_stream` (its Π̃ and status), and `estimate_batches` (one tick of a shard, the typed
+`protocol.inbound.EstimateBatch` that `protocol.batches` encodes), all from the same π̃ and μ code.
 `state()`/`restore()` give everything a checkpoint needs, and `restore` checks it first
 (`estimator.checkpoint.check_state`); held-back events are not in it, since they are fetched again
 from the log. Estimates are about a `Target`: a `Robot`, or the `Fleet` of every robot of the plant.

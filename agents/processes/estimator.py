@@ -1,10 +1,15 @@
 """`lmid estimator`: identifies Π̃ and μ for many robots and publishes the estimates.
 
 It subscribes to the events of `--robots` (a list, or '*' for every robot), counts each event
-exactly once (`estimator.service`), and publishes `lmid/<robot>/estimate/{mu,pi_tilde,status}` (the
-pooled `lmid/fleet/...` comes from `lmid pool`):
-- μ, which the supervisor waits on, for every robot with news at every tick (at most every
-  `--publish-interval-s` per robot), all robots of a tick in one stacked solve (`estimator.batch`);
+exactly once (`estimator.service`), and publishes one batch per tick on
+`lmid/shard/<--shard>/estimate/batch` and each robot's `lmid/<robot>/estimate/{mu,pi_tilde,status}`
+(the pooled `lmid/fleet/...` comes from `lmid pool`):
+- the batch (`protocol.batches`): μ of every robot with news (at most every `--publish-interval-s`
+  per robot), all robots of a tick in one stacked solve (`estimator.batch`), and for each robot at
+  most every 0.5 s the supervisor's rule input (evidence, segments, counts, π̃): what the supervisor
+  decides from, so it hears every robot at least once a second however large the shard;
+- each robot's own μ, a latest value for people and the client, at most 500 a second over the shard
+  (`estimator.cadence.robot_mu_interval_s`: every tick for a few robots, every 2 s at 1000);
 - Π̃ and the status, which cost a millisecond or more per robot, on the cadence of
   `estimator.cadence`: at most every 0.1 s per robot, at most 50 robots a second over the
   shard, and at most 10 % of the time in CPU. They go out at the next tick after a μ, at most

@@ -7,9 +7,12 @@
   replays pre-made events for all 1000 ids from one process. The generator acts as the robots'
   event generator (over TLS, the identity `eventgen-1` of the benchmark's fleet): it declares their
   liveliness tokens, answers their `plant` and `events/log` gets, and sends each robot's events on a
-  fixed schedule. The backlog is what the schedule has sent minus what the shard's μ messages say is
-  counted, sampled every 0.1 s; the latency of an event runs from its scheduled send time to the first
-  μ that counts it, so a generator that falls behind its schedule makes the figure worse, not better.
+  fixed schedule. The backlog is what the schedule has sent minus what the shard's batches (μ of every
+  robot with news, one message per tick) say is counted, sampled every 0.1 s; the latency of an event
+  runs from its scheduled send time to the first batch that counts it, so a generator that falls
+  behind its schedule makes the figure worse, not better. The observer also records when each robot's
+  rule input (a batch entry with evidence) reaches it, as it would the supervisor: the longest gap per
+  robot is issue 24's "the supervisor hears every robot at least once a second".
 
 - `shard-floor`: the same load through a relay in the shard's place, which estimates nothing and
   answers each event with one μ-sized message: what the transport, the load generator and the
@@ -321,23 +324,58 @@ class Feeder:
 
 
 class Counted:
-    """What the shard's μ messages say is counted per robot, and when each event first was."""
+    """What the shard's messages say is counted per robot, and when each event first was: its batches
+    (`lmid/shard/*/estimate/batch`, μ of every robot with news), or the per-robot μ keys (the relay's);
+    and when each robot's rule input (a batch entry with evidence) reached this observer, subscribed as
+    the supervisor is."""
 
     def __init__(self, session: zenoh.Session, robots: list[str]) -> None:
         self.index = {r: i for i, r in enumerate(robots)}
         self.counted = dict.fromkeys(robots, 0)
         self.arrived: list[tuple[float, str, int]] = []  # (when, robot, n_events) of each μ that counted more
+        self.heard: dict[str, list[float]] = {r: [] for r in robots}  # when each robot's rule input came
         self.lock = threading.Lock()
-        self.subscriber = session.declare_subscriber("lmid/*/estimate/mu", self._on_mu)
+        self.subscribers = [
+            session.declare_subscriber("lmid/*/estimate/mu", self._on_mu),
+            session.declare_subscriber(keys.shard_pattern(None)[0], self._on_batch),
+        ]
 
     def _on_mu(self, sample: zenoh.Sample) -> None:
         now = time.time()
         robot = str(sample.key_expr).split("/")[1]
         n = msgpack.unpackb(sample.payload.to_bytes())["n_events"]
         with self.lock:
-            if n > self.counted.get(robot, n):
-                self.arrived.append((now, robot, n))
-                self.counted[robot] = n
+            self._count(now, robot, n)
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        now = time.time()
+        batch = msgpack.unpackb(sample.payload.to_bytes())
+        robots = batch["robots"]
+        with self.lock:
+            for robot, n in zip(robots, batch["n_events"], strict=True):
+                self._count(now, robot, n)
+            for k in batch["decide"]:
+                if robots[k] in self.heard:
+                    self.heard[robots[k]].append(now)
+
+    def _count(self, now: float, robot: str, n: int) -> None:
+        if n > self.counted.get(robot, n):
+            self.arrived.append((now, robot, n))
+            self.counted[robot] = n
+
+    def gaps(self, start: float, end: float) -> list[float]:
+        """Per robot, the longest it went without its rule input between `start` and `end`."""
+        with self.lock:
+            heard = {r: list(times) for r, times in self.heard.items()}
+        out = []
+        for times in heard.values():
+            inside = [t for t in times if start <= t <= end]
+            out.append(float(np.max(np.diff([start, *inside, end]))))
+        return out
+
+    def close(self) -> None:
+        for subscriber in self.subscribers:
+            subscriber.undeclare()
 
     def reached(self, total: int) -> float | None:
         """When the μ messages first said `total` events were counted, over every robot."""
@@ -396,11 +434,14 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
                 "feeder": cpu_s(feeder.process.pid) - feeder_before,
                 "observer": time.process_time() - observer_before,
             }
-            counted.subscriber.undeclare()
+            counted.close()
         reached = counted.reached(total)
         elapsed = (reached if reached is not None else finished) - start
+        send_end = start + events / rate if rate else finished
+        gaps = counted.gaps(start + skip_s, min(finished, send_end))
         return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog, "cpu_s": cpu,
-                "latencies": counted.latencies(start, rate, skip_s) if rate else [], **report}  # fmt: skip
+                "latencies": counted.latencies(start, rate, skip_s) if rate else [], "gaps": gaps,
+                **report}  # fmt: skip
     finally:
         feeder.close()
 
@@ -527,7 +568,22 @@ def _shard_rows(relay: bool) -> list[Row]:
             "p99 ≤ 50 ms",
             p99 <= 0.050,
         ),
+        *([] if relay else [_heard_row(len(robots), result["gaps"])]),
     ]
+
+
+def _heard_row(robots: int, gaps: list[float]) -> Row:
+    """How often the supervisor hears each robot (issue 24): per robot, the longest it went without its rule
+    input reaching a subscriber of the batches, as the supervisor is one, over the measured round."""
+    worst, median = max(gaps), statistics.median(gaps)
+    return Row(
+        f"one shard, {robots} robots at {SHARD_RATE_HZ:g} ev/s: longest a robot's rule input was not heard",
+        Measured(worst, "s", f"median robot's longest {median:.2f} s"),
+        "the target",
+        Measured(1.0, "s"),
+        "every robot at least once a second",
+        worst <= 1.0,
+    )
 
 
 if __name__ == "__main__":
