@@ -29,6 +29,9 @@ Nothing is lost by waiting: a rest, when it goes out, carries the counts of the 
 
 from __future__ import annotations
 
+import heapq
+import math
+
 REST_INTERVAL_S = 0.1  # the status's old interval: a small shard publishes as often as before
 REST_PER_S = 50.0
 REST_BURST = 20
@@ -48,37 +51,40 @@ def robot_mu_interval_s(robots: int, floor_s: float) -> float:
 
 
 class NewsCadence:
-    """Robots with news for one channel, each sent at most every `interval_s` (its first at once), in
-    the order their news came: news a robot gets while it waits goes out with it, none is dropped."""
+    """Robots with news for one channel, each sent at most every `interval_s` (its first at once): news a
+    robot gets while it waits goes out with it, none is dropped. The waiting robots are a heap by when
+    each was last sent, so a tick costs a few operations per robot it sends, not one per robot waiting."""
 
     def __init__(self) -> None:
-        self.waiting: dict[str, None] = {}  # robots with news not sent on this channel yet
+        self.heap: list[tuple[float, str]] = []  # (when last sent, robot) of each robot with news not sent
+        self.waiting: set[str] = set()
         self.sent_at: dict[str, float] = {}
 
     def news(self, robots: list[str]) -> None:
         for robot in robots:
-            self.waiting.setdefault(robot, None)
+            if robot not in self.waiting:
+                self.waiting.add(robot)
+                heapq.heappush(self.heap, (self.sent_at.get(robot, -math.inf), robot))
 
     def due(self, now: float, interval_s: float, most: int | None = None) -> list[str]:
-        """The waiting robots whose turn it is (at most `most`), taken from the queue."""
-        sent_at = self.sent_at
-        out = [r for r in self.waiting if now - sent_at.get(r, -1e18) >= interval_s]
-        out = out if most is None else out[:most]
-        for robot in out:
-            del self.waiting[robot]
-            sent_at[robot] = now
+        """The waiting robots whose turn it is (at most `most`, the longest unsent first), taken from the queue."""
+        out: list[str] = []
+        heap = self.heap
+        while heap and heap[0][0] + interval_s <= now and (most is None or len(out) < most):
+            robot = heapq.heappop(heap)[1]
+            self.waiting.discard(robot)
+            self.sent_at[robot] = now
+            out.append(robot)
         return out
 
     def next_due_s(self, now: float, interval_s: float) -> float | None:
         """Seconds until `due` gives a robot that waits now; None when none waits."""
-        if not self.waiting:
-            return None
-        sent_at = self.sent_at
-        return max(0.0, min(sent_at.get(r, -1e18) for r in self.waiting) + interval_s - now)
+        return max(0.0, self.heap[0][0] + interval_s - now) if self.heap else None
 
     def take_all(self) -> list[str]:
         """Every waiting robot, whatever the interval (on exit: nothing is left unsent)."""
-        out, self.waiting = list(self.waiting), {}
+        out = [robot for _, robot in sorted(self.heap)]
+        self.heap, self.waiting = [], set()
         return out
 
 

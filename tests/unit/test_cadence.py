@@ -1,7 +1,9 @@
 """The cadence of Π̃ and the status (`estimator.cadence`): at most once per interval per robot, at most
 `per_s` per second over the shard, every robot in its turn."""
 
-from estimator.cadence import RestCadence
+import numpy as np
+
+from estimator.cadence import NewsCadence, RestCadence
 
 
 def test_a_robots_first_rest_goes_at_once_and_the_next_one_interval_later():
@@ -86,3 +88,32 @@ def test_cheap_rests_keep_a_small_shards_interval():
     assert all(
         sent.count(r) >= 85 for r in ("r1", "r2", "r3")
     )  # about every 0.1 s each (ticks of 10 ms): not throttled
+
+
+def test_news_goes_out_at_most_once_per_interval_per_robot_and_none_is_dropped():
+    """A seeded stream of news for 50 robots over 20 s on a 10 ms clock, at most 7 sent a tick: no robot
+    twice within the interval, every robot's news out within the interval plus the waits the cap
+    makes, the longest unsent first; and on exit whatever waits goes out."""
+    rng = np.random.default_rng(3)
+    robots = [f"r{k}" for k in range(50)]
+    cadence, interval, most = NewsCadence(), 0.25, 7
+    sent: dict[str, list[float]] = {r: [] for r in robots}
+    news_at: dict[str, float] = {}
+    worst_wait = 0.0
+    for step in range(2000):
+        now = step * 0.01
+        news = [r for r in robots if rng.random() < 0.3]
+        cadence.news(news)
+        for robot in news:
+            news_at.setdefault(robot, now)
+        out = cadence.due(now, interval, most)
+        assert len(out) <= most
+        for robot in out:
+            sent[robot].append(now)
+            worst_wait = max(worst_wait, now - news_at.pop(robot))
+        wait = cadence.next_due_s(now, interval)
+        assert (wait is None) == (not news_at) and (wait is None or wait >= 0.0)
+    for times in sent.values():
+        assert len(times) > 20 and min(np.diff(times)) >= interval - 1e-9
+    assert worst_wait <= interval + 50 / most * 0.01 + 1e-9  # a turn of the queue at `most` a tick
+    assert sorted(cadence.take_all()) == sorted(news_at) and cadence.take_all() == []
