@@ -62,6 +62,7 @@ SHARD_ROBOTS = 1000
 SHARD_RATE_HZ = 10.0
 SHARD_SECONDS = 30.0
 WARM_UP_S = 3.0
+ADMIT_S = float(os.environ.get("LMID_SHARD_ADMIT_S", 120))  # how long a round waits for every robot's admission
 BURST_S = 0.001  # the load generator sleeps at most once a millisecond: a sleep per event cost it more than the put
 
 
@@ -298,6 +299,7 @@ class Feeder:
             "seed": 7,
             "connect": [setup.endpoint],
             "config": str(setup.deploy / "eventgen-1.json5") if setup.deploy else "",
+            "admit_s": ADMIT_S,
         }
         path = folder / f"feed-{time.monotonic_ns()}.json"
         path.write_text(json.dumps(spec))  # fmt: skip
@@ -308,7 +310,9 @@ class Feeder:
         ready = json.loads(self.process.stdout.readline())
         if ready.get("ready") != len(robots):
             self.close()
-            raise NotAdmitted(f"not measured: the shard admitted {ready.get('ready')} of {len(robots)} robots in 120 s")
+            raise NotAdmitted(
+                f"not measured: the shard admitted {ready.get('ready')} of {len(robots)} robots in {ADMIT_S:g} s"
+            )
 
     def go(self, start: float) -> None:
         self.process.stdin.write(f"{start}\n")
