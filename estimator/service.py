@@ -364,18 +364,11 @@ class EstimatorCore:
         yield "mu", self._mu_fields([target], [seq], now, pi_tilde[None], [n_events])[0]
         yield from self.rest_stream(target, seq, now, status)
 
-    def mu_messages(self, robots: list[str], seqs: list[int], now: float) -> list[dict[str, Any]]:
-        """The μ messages of these robots (with these seqs), computed together (`_stack`, then one
-        stacked solve, `estimator.batch`). The same values as `message_stream`'s μ of each robot, bit for bit."""
-        counts, pi_tildes, _ = self._stack(robots)
-        n_events = counts.sum(axis=(1, 2)).tolist()
-        return self._mu_fields([Robot(r) for r in robots], seqs, now, pi_tildes, n_events)
-
     def estimate_batches(
         self, shard: str, robots: list[str], seqs: list[int], decide: set[str], now: float
     ) -> list[EstimateBatch]:
         """One tick of a shard as typed batches (`protocol.batches` encodes them), at most BATCH_ROBOTS
-        robots each: μ of `robots` (with these seqs; the same values as `mu_messages`), and for those in
+        robots each: μ of `robots` (with these seqs; bit for bit `message_stream`'s μ of each), and for those in
         `decide` what the supervisor's rule reads, as their `estimate/pi_tilde` would carry it."""
         return [
             self._estimate_batch(shard, robots[k : k + BATCH_ROBOTS], seqs[k : k + BATCH_ROBOTS], decide, now)

@@ -533,26 +533,28 @@ class EstimatorAgent:
         self.singles.news(ready)
         self.decisions.news(ready)
         every = robot_mu_interval_s(len(self.core.robots), self.config.publish_interval_s)
-        single = self.singles.due(now, every)
-        decide = self.decisions.due(now, DECIDE_INTERVAL_S, DECIDE_MOST)
-        robots = list(dict.fromkeys([*ready, *single, *decide]))
-        if robots:
-            self._publish_batch(robots, set(single), set(decide), now)
+        self._publish_batch(
+            ready, self.singles.due(now, every), self.decisions.due(now, DECIDE_INTERVAL_S, DECIDE_MOST), now
+        )
         self.rest += self.cadence.due(now, skip=later)  # a robot with unpublished news waits for its μ
         for waiting in (self.cadence.next_due_s(), self.singles.next_due_s(now, every)):
             wait = wait if waiting is None else min(wait, waiting)
         waiting = self.decisions.next_due_s(now, DECIDE_INTERVAL_S)
         return wait if waiting is None else min(wait, waiting)
 
-    def _publish_batch(self, robots: list[str], single: set[str], decide: set[str], now: float) -> None:
-        """Publish these robots' batch (one message per BATCH_ROBOTS), and the per-robot μ of those in
-        `single` from it. An estimate's seq is the clock in ms (or one more than the last), so it rises
-        across restarts of the estimator."""
+    def _publish_batch(self, news: list[str], single: list[str], decide: list[str], now: float) -> None:
+        """Publish the batch of the robots with news and of those due their own μ (`single`) or their rule
+        input (`decide`), one message per BATCH_ROBOTS; and the per-robot μ of those in `single`, from it.
+        An estimate's seq is the clock in ms (or one more than the last), so it rises across restarts."""
+        robots = list(dict.fromkeys([*news, *single, *decide]))
+        if not robots:
+            return
         seqs = [max(self.publish_seq.get(r, 0) + 1, int(now * 1000)) for r in robots]
-        for batch in self.core.estimate_batches(self.config.shard, robots, seqs, decide, now):
+        single_set = set(single)
+        for batch in self.core.estimate_batches(self.config.shard, robots, seqs, set(decide), now):
             self.bus.publish(self.batch_key, batches.encode(batch))
             for k, robot in enumerate(batch.robots):
-                if robot in single:
+                if robot in single_set:
                     key = self.mu_keys.get(robot)
                     if key is None:
                         key = self.mu_keys[robot] = keys.estimate(Robot(robot), "mu")
@@ -584,10 +586,7 @@ class EstimatorAgent:
         self.core.changed = {}
         self.singles.news(news)
         self.decisions.news(news)
-        single, decide = self.singles.take_all(), self.decisions.take_all()
-        robots = list(dict.fromkeys([*news, *single, *decide]))
-        if robots:
-            self._publish_batch(robots, set(single), set(decide), now)
+        self._publish_batch(news, self.singles.take_all(), self.decisions.take_all(), now)
         self.rest += self.cadence.take_all()
         self._finish()
         self.diagnostics.flush(now + 1.0)

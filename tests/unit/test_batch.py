@@ -1,4 +1,4 @@
-"""Batched μ (`estimator.batch`, `EstimatorCore.mu_messages`) against the per-robot computation, bit for
+"""Batched μ (`estimator.batch`, `EstimatorCore.estimate_batches`) against the per-robot computation, bit for
 bit: a replay and a shard publishing a thousand robots at once must give the same numbers."""
 
 import numpy as np
@@ -7,6 +7,7 @@ from estimator.batch import stacked_measures
 from estimator.measure import measure_of
 from estimator.service import EstimatorCore
 from estimator.uncertainty import dirichlet_draws
+from protocol import batches
 from protocol.keys import Robot
 from tests.support.events import events_from, ingest
 
@@ -33,7 +34,7 @@ def _policed(core, plant, robot, rng, n, version=1):
     ingest(core, events_from(plant, robot, rng, n, enabled=~mask, policy=version, start_seq=start))
 
 
-def test_mu_messages_of_many_robots_are_each_robots_own_estimate(pioneer, rng):
+def test_the_mu_of_many_robots_in_one_batch_is_each_robots_own_estimate(pioneer, rng):
     """Plain robots, robots never visiting some rows, robots under a policy (censored rows, the MLE),
     and counts under a policy version never announced: one batch, the same μ as one robot at a time
     (the old `measure_of` path and `message_stream` alike)."""
@@ -45,7 +46,11 @@ def test_mu_messages_of_many_robots_are_each_robots_own_estimate(pioneer, rng):
         _policed(core, pioneer, robot, rng, 300)
     _policed(core, pioneer, robots[11], rng, 50, version=3)  # a version of which nothing is known
     assert not any(core._uncensored(r) for r in robots[8:])  # the slow path is exercised too
-    batch = core.mu_messages(robots, list(range(1, 13)), 5.0)
+    batch = [
+        batches.mu_fields(b, k)
+        for b in core.estimate_batches("a", robots, list(range(1, 13)), set(), 5.0)
+        for k in range(len(b.robots))
+    ]
     for k, (robot, fields) in enumerate(zip(robots, batch, strict=True)):
         pi = core._estimate([robot])[0]
         mu = measure_of(pioneer, pi)
