@@ -14,6 +14,10 @@
   rule input (a batch entry with evidence) reaches it, as it would the supervisor: the longest gap per
   robot is issue 24's "the supervisor hears every robot at least once a second".
 
+  `LMID_SHARD_ADMITTED=1` starts the shard from a checkpoint that holds every robot, as a restarted
+  shard, for when live admission of every robot does not finish on a loaded machine
+  (`LMID_SHARD_ADMIT_S`, 120 s by default, is how long a round waits for it).
+
 - `shard-floor`: the same load through a relay in the shard's place, which estimates nothing and
   answers each event with one μ-sized message: what the transport, the load generator and the
   observer alone cost on this machine, the least any estimator shard could need.
@@ -45,10 +49,13 @@ import zenoh
 from agents.common.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
 from agents.deployment.children import Children, ProcessSpec
 from agents.deployment.deploy import make_certs, render
+from agents.processes.estimator import checkpoint_path
+from estimator import checkpoint
+from estimator.service import EstimatorCore
 from protocol import keys, messages
 from protocol.fleet import load_fleet
 from protocol.keys import Robot
-from protocol.plant_io import load_plant, plant_to_mapping
+from protocol.plant_io import load_plant, plant_fingerprint, plant_to_mapping
 from tests.benchmarks.harness import Measured, Row, p50_p99
 from tests.integration.processes import LMID, free_endpoint
 from tests.support.events import events_from
@@ -63,6 +70,7 @@ SHARD_RATE_HZ = 10.0
 SHARD_SECONDS = 30.0
 WARM_UP_S = 3.0
 ADMIT_S = float(os.environ.get("LMID_SHARD_ADMIT_S", 120))  # how long a round waits for every robot's admission
+ADMITTED = os.environ.get("LMID_SHARD_ADMITTED") == "1"  # the shard starts with every robot (see `deployment`)
 BURST_S = 0.001  # the load generator sleeps at most once a millisecond: a sleep per event cost it more than the put
 
 
@@ -91,11 +99,13 @@ class Setup:
 
 @contextmanager
 def deployment(
-    robots: list[str], secure: bool, folder: Path, listed: bool = True, relay: bool = False
+    robots: list[str], secure: bool, folder: Path, listed: bool = True, relay: bool = False, admitted: bool = False
 ) -> Iterator[Setup]:
     """A router and one estimator shard for `robots`, plain or with the rendered TLS + ACL configs; with
     `listed` false the shard takes every robot ('*'), as one subscription (see `shard_rows`); with
-    `relay` (plain TCP only) the shard is `relay`, which estimates nothing (see `floor_rows`)."""
+    `relay` (plain TCP only) the shard is `relay`, which estimates nothing (see `floor_rows`); with
+    `admitted`, the shard starts from a checkpoint that holds every robot with nothing counted, as a
+    restarted shard does, so it asks every log at once instead of admitting the robots one by one."""
     port = free_endpoint().rsplit(":", 1)[1]
     endpoint = f"tls/127.0.0.1:{port}" if secure else f"tcp/127.0.0.1:{port}"
     setup = Setup(endpoint)
@@ -114,6 +124,12 @@ def deployment(
         render(fleet, folder / "deploy", folder / "deploy", folder / "deploy", "lmid")
         setup = Setup(endpoint, folder / "deploy")
     selection = ",".join(robots) if listed else "*"
+    if admitted:
+        core = EstimatorCore(PLANT)
+        for robot in robots:
+            core.track(robot)
+        (folder / "estimator").mkdir(parents=True, exist_ok=True)
+        checkpoint.save(checkpoint_path(folder / "estimator", PLANT), plant_fingerprint(PLANT), core.state())
     estimator = (*LMID, "estimator", "--robots", selection, "--state-dir", str(folder / "estimator"),
                  *setup.argv("estimator-bench"))  # fmt: skip
     if relay:
@@ -523,7 +539,7 @@ def _shard_rows(relay: bool) -> list[Row]:
     shard = "relay (no estimation)" if relay else "shard"
     with (
         TemporaryDirectory() as folder,
-        deployment(robots + few, False, Path(folder), listed=False, relay=relay) as setup,
+        deployment(robots + few, False, Path(folder), listed=False, relay=relay, admitted=ADMITTED) as setup,
     ):
         baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
         before = {name: cpu_s(pid) for name, pid in setup.pids.items()}

@@ -138,3 +138,27 @@ def test_the_supervisor_refuses_an_entry_of_a_robot_not_the_shards(pioneer, rng)
         assert agent.diagnostics.counts["r1"] == {"wrong_robot": 1}
     assert table.pending == {} and not table.core.robots  # the table's supervisor decided nothing
     assert learning.latest_seen["r1"] == 6000  # the learner kept shard a's entry only
+
+
+def test_a_mixed_fleet_is_decided_from_batches_and_from_robots_own_estimates(pioneer, rng):
+    """r1 comes in a shard's batch, r2 only on its own key from an estimator without evidence (the
+    point-estimate rule, as before); r1's own Π̃ of the same seq after its batch entry is nothing new."""
+    network = FakeNetwork()
+    agent = SupervisorAgent(SupervisorConfig(None, min_events=0), network.bus(), pioneer)
+    sample, _ = _batch_payload(pioneer, rng, "a", ["r1"])
+    core = EstimatorCore(pioneer)
+    ingest(core, events_from(pioneer, "r2", rng, 3000))
+    ingest(core, events_from(pioneer, "r1", rng, 3000))
+    old = {
+        k: v
+        for k, v in core.messages(keys.Robot("r2"), 5000, 5.0)["pi_tilde"].items()
+        if k not in ("evidence", "segments")
+    }
+    same_seq = core.messages(keys.Robot("r1"), 5000, 5.0)["pi_tilde"]
+    agent.handle(sample, 5.0)
+    agent.handle(Sample(keys.estimate("r2", "pi_tilde"), messages.encode("pi_tilde", old)), 5.0)
+    agent.handle(Sample(keys.estimate("r1", "pi_tilde"), messages.encode("pi_tilde", same_seq)), 5.0)
+    assert agent.pending["r1"].groups == ()  # still the batch's entry, which carries no groups
+    agent.tick(5.0)
+    assert [p["rule"] for p in _policies(network, "r1")] == ["anytime"]
+    assert [p["rule"] for p in _policies(network, "r2")] == ["point_estimate"]
