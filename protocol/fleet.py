@@ -193,8 +193,12 @@ class Fleet:
             if self.pool is not None:
                 found.append(Process(f"pool-{plant}", "pool", self.pool, robots, plant))
             if self.supervisor is not None:
-                options = (("min_events", self.supervisor.min_events), ("confidence", self.supervisor.confidence))
-                options += (("shards", tuple((s.name, s.robots) for s in self.estimators if s.robots[0] in robots)),)
+                shards = tuple((s.name, s.robots) for s in self.estimators if s.robots[0] in robots)
+                options = (
+                    ("min_events", self.supervisor.min_events),
+                    ("confidence", self.supervisor.confidence),
+                    ("shards", shards),
+                )
                 found.append(Process(f"supervisor-{plant}", "supervisor", self.supervisor.host, robots, plant, options))
         found += [Process(f"observer-{o.name}", "observer", o.host) for o in self.observers]
         return tuple(found)

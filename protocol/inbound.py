@@ -631,7 +631,7 @@ def _without_bad_entries(batch: EstimateBatch) -> EstimateBatch:
 def target_of(key: str) -> Target:
     """The target of an estimate key (`Rejected` for any other key)."""
     route = keys.route(key)
-    if not route.kind.startswith("estimate/"):
+    if not route.kind.startswith("estimate/") or isinstance(route.target, keys.Shard):
         raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not an estimate key")
     return route.target
 

@@ -131,8 +131,8 @@ class SupervisorAgent:
         except Rejected as exc:
             self.diagnostics.rejected(keys.SHARD, exc, now)
             return
-        for robot, exc in batch.refused:
-            self.diagnostics.rejected(robot, exc, now)
+        for robot, refusal in batch.refused:
+            self.diagnostics.rejected(robot, refusal, now)
         for estimate in batch.decisions():
             robot = estimate.target.label
             try:
