@@ -150,3 +150,29 @@ def test_without_a_table_a_robot_is_its_first_shards_while_that_shard_speaks_for
     owners.check("b", "r1", silent_since + CLAIM_S)  # a silent for CLAIM_S: b takes the robot over
     with pytest.raises(Rejected):
         owners.check("a", "r1", silent_since + CLAIM_S + 0.1)
+
+
+def test_whatever_a_batch_holds_reading_it_gives_a_batch_or_rejected(pioneer, rng):
+    """Every field of a valid batch replaced in turn by values of the wrong shape or type, and random
+    bytes flipped: `inbound.read` returns a batch or raises `Rejected`, nothing else."""
+    robots = ["r0", "r1", "r2"]
+    (batch,) = _core(pioneer, rng, robots).estimate_batches("a", robots, [5, 6, 7], {"r0", "r2"}, 1.0)
+    payload = batches.encode(batch)
+    odd = [None, -1, 2**63, 1.5, "x", [], [[]], [["x"]], {"a": 1}, [1, [2]], [[1, 2, 3]] * 3, [True] * 3]
+    fields = list(msgpack.unpackb(payload))
+    outcomes = set()
+    for name in fields:
+        for value in odd:
+            try:
+                outcomes.add(type(inbound.read(KEY, _wire(payload, **{name: value}))).__name__)
+            except Rejected:
+                outcomes.add("Rejected")
+    for _ in range(300):
+        flipped = bytearray(payload)
+        for k in rng.integers(0, len(flipped), 3):
+            flipped[k] = int(rng.integers(0, 256))
+        try:
+            outcomes.add(type(inbound.read(KEY, bytes(flipped))).__name__)
+        except Rejected:
+            outcomes.add("Rejected")
+    assert outcomes <= {"EstimateBatch", "Rejected"} and "Rejected" in outcomes
