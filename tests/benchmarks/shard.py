@@ -354,6 +354,7 @@ class Counted:
         self.counted = dict.fromkeys(robots, 0)
         self.arrived: list[tuple[float, str, int]] = []  # (when, robot, n_events) of each μ that counted more
         self.heard: dict[str, list[float]] = {r: [] for r in robots}  # when each robot's rule input came
+        self.batches: list[tuple[float, float]] = []  # (the shard's clock at publishing, arrival) per batch
         self.lock = threading.Lock()
         self.subscribers = [
             session.declare_subscriber("lmid/*/estimate/mu", self._on_mu),
@@ -372,6 +373,7 @@ class Counted:
         batch = msgpack.unpackb(sample.payload.to_bytes())
         robots = batch["robots"]
         with self.lock:
+            self.batches.append((batch["t"], now))
             for robot, n in zip(robots, batch["n_events"], strict=True):
                 self._count(now, robot, n)
             for k in batch["decide"]:
@@ -392,6 +394,16 @@ class Counted:
             inside = [t for t in times if start <= t <= end]
             out.append(float(np.max(np.diff([start, *inside, end]))))
         return out
+
+    def ticks(self, start: float, end: float) -> tuple[float, float]:
+        """Between `start` and `end`: the longest time between two batches by the shard's own clock (its
+        longest tick), and the 99th percentile of a batch's delivery (arrival minus publishing)."""
+        with self.lock:
+            inside = [(t, arrived) for t, arrived in self.batches if start <= t <= end]
+        if len(inside) < 2:
+            return float("nan"), float("nan")
+        published = [t for t, _ in inside]
+        return float(np.max(np.diff(published))), float(np.percentile([a - t for t, a in inside], 99))
 
     def close(self) -> None:
         for subscriber in self.subscribers:
@@ -459,8 +471,9 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
         elapsed = (reached if reached is not None else finished) - start
         send_end = start + events / rate if rate else finished
         gaps = counted.gaps(start + skip_s, min(finished, send_end))
+        ticks = counted.ticks(start + skip_s, min(finished, send_end))
         return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog, "cpu_s": cpu,
-                "latencies": counted.latencies(start, rate, skip_s) if rate else [], "gaps": gaps,
+                "latencies": counted.latencies(start, rate, skip_s) if rate else [], "gaps": gaps, "ticks": ticks,
                 **report}  # fmt: skip
     finally:
         feeder.close()
@@ -588,17 +601,21 @@ def _shard_rows(relay: bool) -> list[Row]:
             "p99 ≤ 50 ms",
             p99 <= 0.050,
         ),
-        *([] if relay else [_heard_row(len(robots), result["gaps"])]),
+        *([] if relay else [_heard_row(len(robots), result["gaps"], result["ticks"])]),
     ]
 
 
-def _heard_row(robots: int, gaps: list[float]) -> Row:
+def _heard_row(robots: int, gaps: list[float], ticks: tuple[float, float]) -> Row:
     """How often the supervisor hears each robot (issue 24): per robot, the longest it went without its rule
-    input reaching a subscriber of the batches, as the supervisor is one, over the measured round."""
+    input reaching a subscriber of the batches, as the supervisor is one, over the measured round; beside
+    it the shard's longest time between two batches (by its clock) and the batches' delivery p99."""
     worst, median = max(gaps), statistics.median(gaps)
+    longest_tick, delivery = ticks
+    note = f"median robot's longest {median:.2f} s; batches at most {longest_tick:.2f} s apart"
+    note += f", delivered in {delivery * 1e3:.0f} ms p99"
     return Row(
         f"one shard, {robots} robots at {SHARD_RATE_HZ:g} ev/s: longest a robot's rule input was not heard",
-        Measured(worst, "s", f"median robot's longest {median:.2f} s"),
+        Measured(worst, "s", note),
         "the target",
         Measured(1.0, "s"),
         "every robot at least once a second",
