@@ -24,6 +24,7 @@
 
     python -m tests.benchmarks.shard feed SETTINGS.json     (the load generator, run by the rows)
     python -m tests.benchmarks.shard relay ENDPOINT         (the relay of `shard-floor`)
+    python -m tests.benchmarks.shard backlog                (a backlogged 1000-robot shard in one process)
 """
 
 from __future__ import annotations
@@ -623,8 +624,50 @@ def _heard_row(robots: int, gaps: list[float], ticks: tuple[float, float]) -> Ro
     )
 
 
+def backlog(robots: int = SHARD_ROBOTS, seconds: float = 6.0) -> None:
+    """A backlogged shard in one process, the thread's CPU time as its clock: `seconds` of events of
+    `robots` at 10 ev/s already queued, handed over DRAIN_BEFORE_TICK + 1 a tick as the runtime does, on
+    the in-memory bus. Prints its tick times and, per robot, the longest time between two batch entries
+    with its rule input: what the supervisor would hear from a shard that has a core of its own."""
+    from agents.common.bus import Sample
+    from agents.common.runtime import DRAIN_BEFORE_TICK
+    from agents.processes.estimator import EstimatorAgent, EstimatorConfig
+    from protocol import inbound
+    from tests.support.fakebus import FakeNetwork
+
+    network, ids = FakeNetwork(), [f"r{k}" for k in range(robots)]
+    with TemporaryDirectory() as folder:
+        agent = EstimatorAgent(EstimatorConfig(None, Path(folder), shard="a"), network.bus(), PLANT)
+        for robot in ids:
+            agent.admitted.add(robot)
+            agent.core.track(robot)
+        rng, n = np.random.default_rng(1), int(seconds * SHARD_RATE_HZ)
+        payloads = {r: [msgpack.packb({"v": messages.SCHEMA_VERSION, **e}) for e in events_from(PLANT, r, rng, n)]
+                    for r in ids}  # fmt: skip
+        queue = [(r, payloads[r][k]) for k in range(n) for r in ids]  # in the order they were sent
+        now, ticks, heard = 1000.0, [], {r: [] for r in ids}
+        for k in range(0, len(queue), DRAIN_BEFORE_TICK + 1):
+            started = time.thread_time()
+            for robot, payload in queue[k : k + DRAIN_BEFORE_TICK + 1]:
+                agent.handle(Sample(keys.events(robot), payload), now)
+            agent.tick(now)
+            for sample in network.on(keys.shard_batch("a")):
+                for estimate in inbound.read(sample.key, sample.payload).decisions():
+                    heard[estimate.target.id].append(now)
+            network.published.clear()
+            ticks.append(time.thread_time() - started)
+            now += ticks[-1]
+    gaps = [float(np.max(np.diff(times))) if len(times) > 1 else float("inf") for times in heard.values()]
+    print(f"{len(queue)} events of {robots} robots in {len(ticks)} ticks, {now - 1000:.1f} s of CPU "
+          f"({(now - 1000) / len(queue) * 1e6:.0f} µs per event, decoding the batches included); tick median "
+          f"{np.median(ticks) * 1e3:.1f} ms, longest {max(ticks) * 1e3:.1f} ms; longest gap between a robot's "
+          f"rule inputs {max(gaps):.2f} s (median robot's {np.median(gaps):.2f} s)")  # fmt: skip
+
+
 if __name__ == "__main__":
     if sys.argv[1] == "relay":
         relay(sys.argv[2])
+    elif sys.argv[1] == "backlog":
+        backlog()
     else:
         feed(Path(sys.argv[2]))
