@@ -329,6 +329,7 @@ def process_argv(fleet: Fleet, process: Process, config: Path) -> list[str]:
             argv += ["--scenario", str(process.option("scenario"))]
     elif role == "estimator":
         argv = ["estimator", "--robots", robots, "--plant", plant, "--mode", process.option("mode")]
+        argv += ["--shard", process.option("shard")]
         argv += ["--state-dir", str(state / process.name)]
     elif role == "pool":
         argv = ["pool", "--robots", robots, "--plant", plant]
@@ -336,6 +337,7 @@ def process_argv(fleet: Fleet, process: Process, config: Path) -> list[str]:
         argv = ["supervisor", "--robots", robots, "--plant", plant]
         if process.option("confidence") is not None:
             argv += ["--confidence", f"{process.option('confidence'):g}"]
+        argv += [a for name, owned in process.option("shards", ()) for a in ("--shard", f"{name}={','.join(owned)}")]
         if process.option("min_events") is not None:
             argv += ["--min-events", str(process.option("min_events"))]
     else:

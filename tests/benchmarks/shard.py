@@ -7,9 +7,16 @@
   replays pre-made events for all 1000 ids from one process. The generator acts as the robots'
   event generator (over TLS, the identity `eventgen-1` of the benchmark's fleet): it declares their
   liveliness tokens, answers their `plant` and `events/log` gets, and sends each robot's events on a
-  fixed schedule. The backlog is what the schedule has sent minus what the shard's μ messages say is
-  counted, sampled every 0.1 s; the latency of an event runs from its scheduled send time to the first
-  μ that counts it, so a generator that falls behind its schedule makes the figure worse, not better.
+  fixed schedule. The backlog is what the schedule has sent minus what the shard's batches (μ of every
+  robot with news, one message per tick) say is counted, sampled every 0.1 s; the latency of an event
+  runs from its scheduled send time to the first batch that counts it, so a generator that falls
+  behind its schedule makes the figure worse, not better. The observer also records when each robot's
+  rule input (a batch entry with evidence) reaches it, as it would the supervisor: the longest gap per
+  robot is issue 24's "the supervisor hears every robot at least once a second".
+
+  `LMID_SHARD_ADMITTED=1` starts the shard from a checkpoint that holds every robot, as a restarted
+  shard, for when live admission of every robot does not finish on a loaded machine
+  (`LMID_SHARD_ADMIT_S`, 120 s by default, is how long a round waits for it).
 
 - `shard-floor`: the same load through a relay in the shard's place, which estimates nothing and
   answers each event with one μ-sized message: what the transport, the load generator and the
@@ -17,6 +24,7 @@
 
     python -m tests.benchmarks.shard feed SETTINGS.json     (the load generator, run by the rows)
     python -m tests.benchmarks.shard relay ENDPOINT         (the relay of `shard-floor`)
+    python -m tests.benchmarks.shard backlog                (a backlogged 1000-robot shard in one process)
 """
 
 from __future__ import annotations
@@ -42,10 +50,13 @@ import zenoh
 from agents.common.runtime import PARENT_ENV, ZenohSettings, client_config, follow_parent
 from agents.deployment.children import Children, ProcessSpec
 from agents.deployment.deploy import make_certs, render
+from agents.processes.estimator import checkpoint_path
+from estimator import checkpoint
+from estimator.service import EstimatorCore
 from protocol import keys, messages
 from protocol.fleet import load_fleet
 from protocol.keys import Robot
-from protocol.plant_io import load_plant, plant_to_mapping
+from protocol.plant_io import load_plant, plant_fingerprint, plant_to_mapping
 from tests.benchmarks.harness import Measured, Row, p50_p99
 from tests.integration.processes import LMID, TimedOut, free_endpoint
 from tests.support.events import events_from
@@ -59,6 +70,8 @@ SHARD_ROBOTS = 1000
 SHARD_RATE_HZ = 10.0
 SHARD_SECONDS = 30.0
 WARM_UP_S = 3.0
+ADMIT_S = float(os.environ.get("LMID_SHARD_ADMIT_S", 120))  # how long a round waits for every robot's admission
+ADMITTED = os.environ.get("LMID_SHARD_ADMITTED") == "1"  # the shard starts with every robot (see `deployment`)
 BURST_S = 0.001  # the load generator sleeps at most once a millisecond: a sleep per event cost it more than the put
 
 
@@ -87,11 +100,13 @@ class Setup:
 
 @contextmanager
 def deployment(
-    robots: list[str], secure: bool, folder: Path, listed: bool = True, relay: bool = False
+    robots: list[str], secure: bool, folder: Path, listed: bool = True, relay: bool = False, admitted: bool = False
 ) -> Iterator[Setup]:
     """A router and one estimator shard for `robots`, plain or with the rendered TLS + ACL configs; with
     `listed` false the shard takes every robot ('*'), as one subscription (see `shard_rows`); with
-    `relay` (plain TCP only) the shard is `relay`, which estimates nothing (see `floor_rows`)."""
+    `relay` (plain TCP only) the shard is `relay`, which estimates nothing (see `floor_rows`); with
+    `admitted`, the shard starts from a checkpoint that holds every robot with nothing counted, as a
+    restarted shard does, so it asks every log at once instead of admitting the robots one by one."""
     port = free_endpoint().rsplit(":", 1)[1]
     endpoint = f"tls/127.0.0.1:{port}" if secure else f"tcp/127.0.0.1:{port}"
     setup = Setup(endpoint)
@@ -110,6 +125,12 @@ def deployment(
         render(fleet, folder / "deploy", folder / "deploy", folder / "deploy", "lmid")
         setup = Setup(endpoint, folder / "deploy")
     selection = ",".join(robots) if listed else "*"
+    if admitted:
+        core = EstimatorCore(PLANT)
+        for robot in robots:
+            core.track(robot)
+        (folder / "estimator").mkdir(parents=True, exist_ok=True)
+        checkpoint.save(checkpoint_path(folder / "estimator", PLANT), plant_fingerprint(PLANT), core.state())
     estimator = (*LMID, "estimator", "--robots", selection, "--state-dir", str(folder / "estimator"),
                  *setup.argv("estimator-bench"))  # fmt: skip
     if relay:
@@ -295,6 +316,7 @@ class Feeder:
             "seed": 7,
             "connect": [setup.endpoint],
             "config": str(setup.deploy / "eventgen-1.json5") if setup.deploy else "",
+            "admit_s": ADMIT_S,
         }
         path = folder / f"feed-{time.monotonic_ns()}.json"
         path.write_text(json.dumps(spec))  # fmt: skip
@@ -305,7 +327,9 @@ class Feeder:
         ready = json.loads(self.process.stdout.readline())
         if ready.get("ready") != len(robots):
             self.close()
-            raise NotAdmitted(f"not measured: the shard admitted {ready.get('ready')} of {len(robots)} robots in 120 s")
+            raise NotAdmitted(
+                f"not measured: the shard admitted {ready.get('ready')} of {len(robots)} robots in {ADMIT_S:g} s"
+            )
 
     def go(self, start: float) -> None:
         self.process.stdin.write(f"{start}\n")
@@ -321,23 +345,70 @@ class Feeder:
 
 
 class Counted:
-    """What the shard's μ messages say is counted per robot, and when each event first was."""
+    """What the shard's messages say is counted per robot, and when each event first was: its batches
+    (`lmid/shard/*/estimate/batch`, μ of every robot with news), or the per-robot μ keys (the relay's);
+    and when each robot's rule input (a batch entry with evidence) reached this observer, subscribed as
+    the supervisor is."""
 
     def __init__(self, session: zenoh.Session, robots: list[str]) -> None:
         self.index = {r: i for i, r in enumerate(robots)}
         self.counted = dict.fromkeys(robots, 0)
         self.arrived: list[tuple[float, str, int]] = []  # (when, robot, n_events) of each μ that counted more
+        self.heard: dict[str, list[float]] = {r: [] for r in robots}  # when each robot's rule input came
+        self.batches: list[tuple[float, float]] = []  # (the shard's clock at publishing, arrival) per batch
         self.lock = threading.Lock()
-        self.subscriber = session.declare_subscriber("lmid/*/estimate/mu", self._on_mu)
+        self.subscribers = [
+            session.declare_subscriber("lmid/*/estimate/mu", self._on_mu),
+            session.declare_subscriber(keys.shard_pattern(None)[0], self._on_batch),
+        ]
 
     def _on_mu(self, sample: zenoh.Sample) -> None:
         now = time.time()
         robot = str(sample.key_expr).split("/")[1]
         n = msgpack.unpackb(sample.payload.to_bytes())["n_events"]
         with self.lock:
-            if n > self.counted.get(robot, n):
-                self.arrived.append((now, robot, n))
-                self.counted[robot] = n
+            self._count(now, robot, n)
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        now = time.time()
+        batch = msgpack.unpackb(sample.payload.to_bytes())
+        robots = batch["robots"]
+        with self.lock:
+            self.batches.append((batch["t"], now))
+            for robot, n in zip(robots, batch["n_events"], strict=True):
+                self._count(now, robot, n)
+            for k in batch["decide"]:
+                if robots[k] in self.heard:
+                    self.heard[robots[k]].append(now)
+
+    def _count(self, now: float, robot: str, n: int) -> None:
+        if n > self.counted.get(robot, n):
+            self.arrived.append((now, robot, n))
+            self.counted[robot] = n
+
+    def gaps(self, start: float, end: float) -> list[float]:
+        """Per robot, the longest it went without its rule input between `start` and `end`."""
+        with self.lock:
+            heard = {r: list(times) for r, times in self.heard.items()}
+        out = []
+        for times in heard.values():
+            inside = [t for t in times if start <= t <= end]
+            out.append(float(np.max(np.diff([start, *inside, end]))))
+        return out
+
+    def ticks(self, start: float, end: float) -> tuple[float, float]:
+        """Between `start` and `end`: the longest time between two batches by the shard's own clock (its
+        longest tick), and the 99th percentile of a batch's delivery (arrival minus publishing)."""
+        with self.lock:
+            inside = [(t, arrived) for t, arrived in self.batches if start <= t <= end]
+        if len(inside) < 2:
+            return float("nan"), float("nan")
+        published = [t for t, _ in inside]
+        return float(np.max(np.diff(published))), float(np.percentile([a - t for t, a in inside], 99))
+
+    def close(self) -> None:
+        for subscriber in self.subscribers:
+            subscriber.undeclare()
 
     def reached(self, total: int) -> float | None:
         """When the μ messages first said `total` events were counted, over every robot."""
@@ -396,13 +467,17 @@ def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder:
                 "feeder": cpu_s(feeder.process.pid) - feeder_before,
                 "observer": time.process_time() - observer_before,
             }
-            counted.subscriber.undeclare()
+            counted.close()
         if counted.total() < total:  # a rate or a percentile of the events that came would leave out the rest
             raise TimedOut(f"the shard counted {counted.total()} of {total} events in {deadline - start:.0f} s")
         reached = counted.reached(total)
         elapsed = (reached if reached is not None else finished) - start
+        send_end = start + events / rate if rate else finished
+        gaps = counted.gaps(start + skip_s, min(finished, send_end))
+        ticks = counted.ticks(start + skip_s, min(finished, send_end))
         return {"counted": counted.total(), "total": total, "elapsed": elapsed, "backlog": backlog, "cpu_s": cpu,
-                "latencies": counted.latencies(start, rate, skip_s) if rate else [], **report}  # fmt: skip
+                "latencies": counted.latencies(start, rate, skip_s) if rate else [], "gaps": gaps, "ticks": ticks,
+                **report}  # fmt: skip
     finally:
         feeder.close()
 
@@ -480,7 +555,7 @@ def _shard_rows(relay: bool) -> list[Row]:
     shard = "relay (no estimation)" if relay else "shard"
     with (
         TemporaryDirectory() as folder,
-        deployment(robots + few, False, Path(folder), listed=False, relay=relay) as setup,
+        deployment(robots + few, False, Path(folder), listed=False, relay=relay, admitted=ADMITTED) as setup,
     ):
         baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
         before = {name: cpu_s(pid) for name, pid in setup.pids.items()}
@@ -537,11 +612,72 @@ def _shard_rows(relay: bool) -> list[Row]:
             "cost reported" if relay else "≤ 40 µs",
             None if relay else per_event["estimator"] <= 40,
         ),
+        *([] if relay else [_heard_row(len(robots), result["gaps"], result["ticks"])]),
     ]
+
+
+def _heard_row(robots: int, gaps: list[float], ticks: tuple[float, float]) -> Row:
+    """How often the supervisor hears each robot (issue 24): per robot, the longest it went without its rule
+    input reaching a subscriber of the batches, as the supervisor is one, over the measured round; beside
+    it the shard's longest time between two batches (by its clock) and the batches' delivery p99."""
+    worst, median = max(gaps), statistics.median(gaps)
+    longest_tick, delivery = ticks
+    note = f"median robot's longest {median:.2f} s; batches at most {longest_tick:.2f} s apart"
+    note += f", delivered in {delivery * 1e3:.0f} ms p99"
+    return Row(
+        f"one shard, {robots} robots at {SHARD_RATE_HZ:g} ev/s: longest a robot's rule input was not heard",
+        Measured(worst, "s", note),
+        "the target",
+        Measured(1.0, "s"),
+        "every robot at least once a second",
+        worst <= 1.0,
+    )
+
+
+def backlog(robots: int = SHARD_ROBOTS, seconds: float = 6.0) -> None:
+    """A backlogged shard in one process, the thread's CPU time as its clock: `seconds` of events of
+    `robots` at 10 ev/s already queued, handed over DRAIN_BEFORE_TICK + 1 a tick as the runtime does, on
+    the in-memory bus. Prints its tick times and, per robot, the longest time between two batch entries
+    with its rule input: what the supervisor would hear from a shard that has a core of its own."""
+    from agents.common.bus import Sample
+    from agents.common.runtime import DRAIN_BEFORE_TICK
+    from agents.processes.estimator import EstimatorAgent, EstimatorConfig
+    from protocol import inbound
+    from tests.support.fakebus import FakeNetwork
+
+    network, ids = FakeNetwork(), [f"r{k}" for k in range(robots)]
+    with TemporaryDirectory() as folder:
+        agent = EstimatorAgent(EstimatorConfig(None, Path(folder), shard="a"), network.bus(), PLANT)
+        for robot in ids:
+            agent.admitted.add(robot)
+            agent.core.track(robot)
+        rng, n = np.random.default_rng(1), int(seconds * SHARD_RATE_HZ)
+        payloads = {r: [msgpack.packb({"v": messages.SCHEMA_VERSION, **e}) for e in events_from(PLANT, r, rng, n)]
+                    for r in ids}  # fmt: skip
+        queue = [(r, payloads[r][k]) for k in range(n) for r in ids]  # in the order they were sent
+        now, ticks, heard = 1000.0, [], {r: [] for r in ids}
+        for k in range(0, len(queue), DRAIN_BEFORE_TICK + 1):
+            started = time.thread_time()
+            for robot, payload in queue[k : k + DRAIN_BEFORE_TICK + 1]:
+                agent.handle(Sample(keys.events(robot), payload), now)
+            agent.tick(now)
+            for sample in network.on(keys.shard_batch("a")):
+                for estimate in inbound.read(sample.key, sample.payload).decisions():
+                    heard[estimate.target.id].append(now)
+            network.published.clear()
+            ticks.append(time.thread_time() - started)
+            now += ticks[-1]
+    gaps = [float(np.max(np.diff(times))) if len(times) > 1 else float("inf") for times in heard.values()]
+    print(f"{len(queue)} events of {robots} robots in {len(ticks)} ticks, {now - 1000:.1f} s of CPU "
+          f"({(now - 1000) / len(queue) * 1e6:.0f} µs per event, decoding the batches included); tick median "
+          f"{np.median(ticks) * 1e3:.1f} ms, longest {max(ticks) * 1e3:.1f} ms; longest gap between a robot's "
+          f"rule inputs {max(gaps):.2f} s (median robot's {np.median(gaps):.2f} s)")  # fmt: skip
 
 
 if __name__ == "__main__":
     if sys.argv[1] == "relay":
         relay(sys.argv[2])
+    elif sys.argv[1] == "backlog":
+        backlog()
     else:
         feed(Path(sys.argv[2]))
