@@ -236,6 +236,8 @@ class FoxgloveBridge:
             self.refused += 1
             return
         route = keys.route(sample.key)
+        if isinstance(route.target, keys.Shard):
+            return  # a shard's batches: the bridge shows each robot's own keys
         where = route.target.id if isinstance(route.target, keys.Robot) else f"fleet/{route.target.plant}"
         if isinstance(value, inbound.SensorReading):
             self._sensor(where, value)
