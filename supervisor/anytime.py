@@ -1,57 +1,56 @@
-"""The anytime-valid supervisor: a policy whose every disable is right, at once over the whole run, with
-probability at least the confidence asked for.
+"""The anytime-valid supervisor: a policy whose every act of disabling or re-enabling is right, at once
+over the whole run, with probability at least the confidence asked for (asymptotically; see below).
 
-Its input is the box of `estimator.anytime`: bounds on π̃ that hold at every event of the run
-together with probability 1 − α, read as often as one likes. Over that box, `supervisor.robust`
-gives the range [μ*_lo, μ*_hi] of the optimal measure. The rule, per state q_j and for every
-controllable event into it:
-- **disable** once μ*_hi_j < 0: every plant in the box makes q_j bad;
-- **re-enable** once μ*_lo_j ≥ 0: every plant in the box makes q_j good;
+For each state q_j that a controllable event enters, `supervisor.targeted` tests the sign of the
+optimal measure μ*_j on the estimator's evidence, with a boundary that holds at every look of the
+run. The rule, per such state and for every controllable event into it:
+- **disable** once the test says μ*_j < 0;
+- **re-enable** once it says μ*_j ≥ 0;
 - otherwise keep the decision in force, except when the evidence has been **renewed**: a drift
   alarm restarted q_j's own row, so its old visits no longer describe it. Then a disable into q_j
   stands only while the fresh evidence still makes it sure. (An alarm on another row does not
-  drop it: the rule's bounds take the other row's fresh evidence anyway, and re-enable once
-  they are sure of it.)
+  drop it: the test takes the other row's fresh evidence anyway, and re-enables once it is sure.)
 Nothing is disabled without evidence: like the initial policy, "enabled" is the state of not
-knowing, and an element the data cannot identify (disabled throughout, or a row seen only under
-disjoint enabled sets) enters with its whole range, the worst case.
+knowing, and a row that matters to μ*_j but has no visits in its segment makes the test undecided.
 
-So if the true Π̃ stays in the box, which it does with probability 1 − α over the run, no disable
-is ever wrong, and neither is a re-enable made because μ*_lo_j ≥ 0: the guarantee is for the
-sequence of decisions, not for one look. A disable dropped on renewal returns to not knowing; it
-claims nothing. We chose this over an e-process on the sign of each μ_j and over α-spending across
-looks: μ_j depends on every row, so a test per state would need its own budget and a model of the
-others, and spending α over looks shrinks each look's share as the run grows, where a confidence
-sequence pays only log log of the visits. The box also answers every state's question at once.
+The guarantee, and its scope: if the plant is stationary within each segment of the drift
+detector, then with probability at least 1 − α (in the Gaussian limit the test rests on) no
+disable and no re-enable of the run is wrong. It counts acts, not time: a disable that was right
+when made can stay in force after the plant drifts back until the evidence (or a probe) shows it,
+and a drop on renewal returns to not knowing, claiming nothing. Within a segment that spans a
+drift the visits mix two plants, and the guarantee says nothing there.
+
+`anytime_policy` is the rule from any two verdicts per state; `decide` feeds it the targeted
+test. `supervisor.robust.box_verdicts` gives the verdicts of the finite-sample box of
+`estimator.anytime`, the rule of before, kept as the benchmarks' baseline: on the shipped plant
+it never decided sooner than the targeted test (docs/decisions.md has the figures).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from estimator.anytime import row_bounds
 from protocol.plant import Plant
-from supervisor.optimal import TIE_TOL
-from supervisor.robust import lower_bound, upper_bound
+from supervisor.targeted import from_evidence, log_inverse_alphas, statistic, verdicts
 
 
 def anytime_policy(
-    plant: Plant, lo: np.ndarray, hi: np.ndarray, previous: np.ndarray, renewed: np.ndarray | bool = False
+    plant: Plant,
+    sure_negative: np.ndarray,
+    sure_nonnegative: np.ndarray,
+    previous: np.ndarray,
+    renewed: np.ndarray | bool = False,
 ) -> np.ndarray:
-    """The disabled mask (..., n, m) that the rule above keeps, from the boxes [lo, hi] of π̃ (..., n, m),
-    the mask in force and the states whose rows were renewed since it ((..., n), or one bool for all)."""
+    """The disabled mask (..., n, m) that the rule above keeps, from the states (..., n) proved bad and
+    proved good, the mask in force and the states whose rows were renewed since it ((..., n), or one
+    bool for all)."""
     candidates = plant.defined & plant.controllable[None, :]
     targets = np.where(plant.defined, plant.delta, 0)
-    into = candidates[..., None] & (targets[..., None] == np.arange(plant.n_states))  # (n, m, n): (i, e) leads to j
     previous = np.asarray(previous, dtype=bool) & candidates
-    sure_negative = (upper_bound(plant, lo, hi, watch=into.any(axis=(0, 1))) < -TIE_TOL)[..., targets] & candidates
-    disabled = previous | sure_negative
-    held = (previous[..., None] & into).any(axis=(-3, -2))  # (..., n): states with a disable in force
-    if held.any():
-        sure_good = (lower_bound(plant, lo, hi, watch=held) >= -TIE_TOL)[..., targets]
-        disabled &= ~sure_good
+    bad = np.asarray(sure_negative, dtype=bool)[..., targets] & candidates
+    disabled = (previous | bad) & ~np.asarray(sure_nonnegative, dtype=bool)[..., targets]
     renewed = np.broadcast_to(np.asarray(renewed, dtype=bool), (*previous.shape[:-2], plant.n_states))
-    return np.where(renewed[..., targets] & candidates, disabled & sure_negative, disabled)
+    return np.where(renewed[..., targets] & candidates, disabled & bad, disabled)
 
 
 def decide(
@@ -62,9 +61,10 @@ def decide(
     previous_segments: np.ndarray | None,
     alpha: float,
 ) -> np.ndarray:
-    """The rule from the estimator's evidence (..., n, m) and segment numbers (..., n): the boxes at
-    level 1 − α, then `anytime_policy`, with the rows renewed whose segment number rose since
-    `previous_segments` (those of the decision that gave `previous`)."""
-    lo, hi = row_bounds(plant, evidence, segments, alpha)
+    """The rule from the estimator's evidence (..., n, m) and segment numbers (..., n): the targeted
+    test at level 1 − α, then `anytime_policy`, with the rows renewed whose segment number rose
+    since `previous_segments` (those of the decision that gave `previous`)."""
+    mu, variance = statistic(plant, *from_evidence(plant, evidence))
+    negative, nonnegative = verdicts(mu, variance, log_inverse_alphas(plant, segments, alpha))
     renewed = False if previous_segments is None else np.asarray(segments) > previous_segments
-    return anytime_policy(plant, lo, hi, previous, renewed)
+    return anytime_policy(plant, negative, nonnegative, previous, renewed)

@@ -57,6 +57,11 @@ class Box:
         self.cells = (rows * n + self.targets).ravel()  # where each slot's π̃ lands in the flat Π
         self.total = np.where(plant.defined.any(axis=1), 1.0 - plant.theta, 0.0)  # each row's mass
 
+    @property
+    def entered(self) -> np.ndarray:
+        """(n,) bool: the states that some controllable event enters."""
+        return np.bincount(self.targets[self.controllable], minlength=self.plant.n_states) > 0
+
     def compact(self, full: np.ndarray) -> np.ndarray:
         """(..., n, m) → (..., n, width): the row's defined events only, padding 0."""
         return np.where(
@@ -86,34 +91,62 @@ class Box:
         )
         return point
 
-    def solve(self, pi_tilde: np.ndarray, disabled: np.ndarray) -> np.ndarray:
-        """μ = (I − Π)⁻¹χ for each compact Π̃ of the batch under its disabled set."""
+    def system(self, pi_tilde: np.ndarray, disabled: np.ndarray) -> np.ndarray:
+        """I − Π (..., n, n) for each compact Π̃ of the batch under its disabled set."""
         n = self.plant.n_states
         kept = np.where(disabled, 0.0, pi_tilde).reshape(-1, self.cells.size)
         batch = kept.shape[0]
         cells = (np.arange(batch)[:, None] * (n * n) + self.cells[None, :]).ravel()
         flat = np.bincount(cells, weights=kept.ravel(), minlength=batch * n * n)  # events into one target add
-        system = np.eye(n) - flat.reshape(batch, n, n)
-        chi = np.broadcast_to(self.plant.chi, (kept.shape[0], n))[..., None]
+        return (np.eye(n) - flat.reshape(batch, n, n)).reshape(*pi_tilde.shape[:-2], n, n)
+
+    def solve(self, pi_tilde: np.ndarray, disabled: np.ndarray) -> np.ndarray:
+        """μ = (I − Π)⁻¹χ for each compact Π̃ of the batch under its disabled set."""
+        system = self.system(pi_tilde, disabled)
+        chi = np.broadcast_to(self.plant.chi, system.shape[:-1])[..., None]
         try:
-            mu = np.linalg.solve(system, chi)[..., 0]
+            return np.linalg.solve(system, chi)[..., 0]
         except np.linalg.LinAlgError as exc:
             raise SolverError(f"I − Π is singular for a Π̃ of the box: {exc}") from exc
-        return mu.reshape(*pi_tilde.shape[:-2], n)
 
     def optimal(self, pi_tilde: np.ndarray) -> np.ndarray:
-        """μ* of each compact Π̃ of the batch: the Fu–Ray–Lagoa iteration, from nothing disabled. It
+        """μ* of each compact Π̃ of the batch (see `optimal_with_reach`)."""
+        return self.optimal_with_reach(pi_tilde)[0]
+
+    def optimal_with_reach(self, pi_tilde: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(μ*, R) of each compact Π̃ of the batch, R = (I − Π_π*)⁻¹ (..., n, n) under the optimal
+        policy: the Fu–Ray–Lagoa iteration, from nothing disabled, each round inverting I − Π once
+        and applying it to χ, for the members of the batch whose disabled set still changes. It
         settles in n + 1 rounds, except where a state's μ sits at the tie tolerance and its own
         controllable self-loop flips in and out (μ then moves by less than the tolerance); as
         `synthesize` stops on a repeated set, this stops after 2n + 4 rounds."""
-        disabled = np.zeros(pi_tilde.shape, dtype=bool)
-        for _ in range(2 * self.plant.n_states + 4):
-            mu = self.solve(pi_tilde, disabled)
-            proposal = self.disabled_by(mu)
-            if np.array_equal(proposal, disabled):
+        n = self.plant.n_states
+        flat = pi_tilde.reshape(-1, *pi_tilde.shape[-2:])
+        mu, reach = np.empty((flat.shape[0], n)), np.empty((flat.shape[0], n, n))
+        active, disabled = np.arange(flat.shape[0]), np.zeros(flat.shape, dtype=bool)
+        for _ in range(2 * n + 4):
+            try:
+                reach[active] = np.linalg.inv(self.system(flat[active], disabled))
+            except np.linalg.LinAlgError as exc:
+                raise SolverError(f"I − Π is singular for a Π̃ of the box: {exc}") from exc
+            mu[active] = reach[active] @ self.plant.chi
+            proposal = self.disabled_by(mu[active])
+            moving = (proposal != disabled).any(axis=(1, 2))
+            if not moving.any():
                 break
-            disabled = proposal
-        return mu
+            active, disabled = active[moving], proposal[moving]
+        return mu.reshape(*pi_tilde.shape[:-2], n), reach.reshape(*pi_tilde.shape[:-2], n, n)
+
+    @functools.cached_property
+    def depends(self) -> np.ndarray:
+        """(n, n) bool: [j, i] if q_i can be reached from q_j along defined events (q_j itself too),
+        so that μ_j may depend on row i under some policy."""
+        step = np.zeros((self.plant.n_states,) * 2, dtype=bool)
+        step[np.nonzero(self.used)[0], self.targets[self.used]] = True
+        closure = step | np.eye(self.plant.n_states, dtype=bool)
+        while not np.array_equal(more := closure | (closure.astype(int) @ closure.astype(int) > 0), closure):
+            closure = more
+        return closure
 
 
 @functools.lru_cache(maxsize=16)
@@ -125,6 +158,23 @@ def box_of(plant: Plant) -> Box:
 def measure_bounds(plant: Plant, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(μ*_lo, μ*_hi), each (..., n): the optimal measure's range over the boxes [lo, hi] of π̃ (..., n, m)."""
     return lower_bound(plant, lo, hi), upper_bound(plant, lo, hi)
+
+
+def box_verdicts(
+    plant: Plant, lo: np.ndarray, hi: np.ndarray, held: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """(sure_negative, sure_nonnegative), each (..., n), for `supervisor.anytime.anytime_policy`: the
+    states that a controllable event enters whose μ*_hi < 0 (every plant of the boxes makes them
+    bad), and those whose μ*_lo ≥ 0, asked only of the states `held` (..., n) if given (those with a
+    disable in force; the others' answer changes nothing)."""
+    entered = box_of(plant).entered
+    negative = (upper_bound(plant, lo, hi, watch=entered) < -TIE_TOL) & entered
+    watch = entered if held is None else np.asarray(held, dtype=bool) & entered
+    if not watch.any():
+        return negative, np.zeros_like(negative)
+    return negative, (
+        lower_bound(plant, lo, hi, watch=watch.any(axis=tuple(range(watch.ndim - 1)))) >= -TIE_TOL
+    ) & watch
 
 
 def upper_bound(plant: Plant, lo: np.ndarray, hi: np.ndarray, watch: np.ndarray | None = None) -> np.ndarray:

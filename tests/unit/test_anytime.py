@@ -11,10 +11,10 @@ from protocol.errors import Rejected
 from protocol.plant_io import load_plant
 from protocol.random_plant import random_plant
 from robot_sim.scenario import Scenario
-from supervisor.anytime import anytime_policy
+from supervisor.anytime import anytime_policy, decide
 from supervisor.optimal import synthesize
 from supervisor.robust import box_of, measure_bounds
-from tests.support.closed_loop import Anytime, closed_loop
+from tests.support.closed_loop import Anytime, box_rule, closed_loop, visit_frequencies
 
 INTO_Q16 = {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}
 ALPHA = 0.01  # the supervisor's default: confidence 0.99 over the whole run
@@ -86,20 +86,36 @@ def drifted(plant, self_loop):
 
 def test_the_rule_disables_when_sure_keeps_when_unsure_and_drops_what_the_fresh_evidence_does_not_hold(pioneer):
     none = np.zeros(pioneer.delta.shape, dtype=bool)
-    bad, good = drifted(pioneer, 0.70), pioneer.nominal_pi_tilde()
-    tight, loose = 0.004, 0.2
-    assert set(synthesize(pioneer, bad).disabled_pairs(pioneer)) == INTO_Q16
-
-    def box(pi, width):
-        return np.clip(pi - width, 0, None) * pioneer.defined, np.minimum(pi + width, 0.95) * pioneer.defined
-
-    sure_bad = anytime_policy(pioneer, *box(bad, tight), none)
+    q16 = np.arange(pioneer.n_states) == pioneer.state_index["q16"]
+    unsure = np.zeros(pioneer.n_states, dtype=bool)
+    sure_bad = anytime_policy(pioneer, q16, unsure, none)
     assert {(pioneer.state_names[i], pioneer.event_names[j]) for i, j in np.argwhere(sure_bad)} == INTO_Q16
-    assert not anytime_policy(pioneer, *box(bad, loose), none).any()  # unsure: nothing is disabled
-    assert (anytime_policy(pioneer, *box(good, loose), sure_bad) == sure_bad).all()  # unsure: the disable stays
-    assert not anytime_policy(pioneer, *box(good, tight), sure_bad).any()  # sure it is good: enabled again
-    assert not anytime_policy(pioneer, *box(bad, loose), sure_bad, renewed=True).any()  # renewed, no longer sure
-    assert (anytime_policy(pioneer, *box(bad, tight), sure_bad, renewed=True) == sure_bad).all()
+    assert not anytime_policy(pioneer, unsure, unsure, none).any()  # unsure: nothing is disabled
+    assert (anytime_policy(pioneer, unsure, unsure, sure_bad) == sure_bad).all()  # unsure: the disable stays
+    assert not anytime_policy(pioneer, unsure, q16, sure_bad).any()  # sure it is good: enabled again
+    assert not anytime_policy(pioneer, unsure, unsure, sure_bad, renewed=True).any()  # renewed, no longer sure
+    assert (anytime_policy(pioneer, q16, unsure, sure_bad, renewed=True) == sure_bad).all()
+    other = np.arange(pioneer.n_states) == pioneer.state_index["q1"]
+    assert (anytime_policy(pioneer, unsure, unsure, sure_bad, renewed=other) == sure_bad).all()  # another row's alarm
+
+
+def test_both_tests_read_evidence_as_the_rule_needs_it(pioneer):
+    """The targeted test and the box of before, on the same counts: plenty of evidence of a bad q16
+    disables the i's into it, and sure evidence of a good one enables them again; little evidence
+    changes nothing."""
+    none, ones = np.zeros(pioneer.delta.shape, dtype=bool), np.ones(pioneer.n_states)
+
+    def evidence(pi, events):  # the expected counts of `events` events
+        frequencies, rows = visit_frequencies(pioneer, pi, none)
+        return np.round(frequencies[:, None] * events * rows)
+
+    for rule in (decide, box_rule):
+        bad = rule(pioneer, evidence(drifted(pioneer, 0.72), 3_000_000), ones, none, None, ALPHA)
+        assert {(pioneer.state_names[i], pioneer.event_names[j]) for i, j in np.argwhere(bad)} == INTO_Q16
+        assert not rule(pioneer, evidence(drifted(pioneer, 0.72), 2000), ones, none, None, ALPHA).any()
+        assert not rule(pioneer, evidence(pioneer.nominal_pi_tilde(), 3_000_000), ones, bad, None, ALPHA).any()
+        kept = rule(pioneer, evidence(pioneer.nominal_pi_tilde(), 2000), ones, bad, None, ALPHA)
+        assert (kept == bad).all()
 
 
 @functools.cache
@@ -118,6 +134,17 @@ def test_the_stationary_plant_is_never_falsely_supervised_over_whole_runs():
     decision of a run is wrong, so in 100 runs at most α·100 = 1."""
     runs = stationary_runs()
     assert sum(1 for run in runs if run.changes) <= ALPHA * len(runs)
+
+
+def test_the_near_boundary_plant_is_never_falsely_supervised():
+    """q16's self-loop at 0.62 (μ*(q16) = +0.015, the i's rightly enabled): no false disable in 50
+    runs of 40 000 events, read every 200."""
+    plant = load_plant("pioneer-2at")
+    change = {"from": "q16", "event": "X", "kind": "step", "start": 0, "to": 0.62, "compensate": "s"}
+    scenario = Scenario.from_mapping(plant, {"changes": [change]})
+    assert synthesize(plant, scenario.pi_tilde(0)).mu[plant.state_index["q16"]] > 0.01
+    runs = closed_loop(plant, scenario, Anytime(plant, 50, 1 - ALPHA), range(200, 250), 40_000, every=200)
+    assert not [run.changes for run in runs if run.changes]
 
 
 def test_the_drift_detector_false_alarm_rate_per_test_is_at_most_its_alpha():
