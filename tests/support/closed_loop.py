@@ -6,10 +6,13 @@ detector, as in `EstimatorCore`), so that a run of 100 seeds × 40 000 events ta
 A `Strategy` is the supervisor under test: `Anytime` is lmid's (`supervisor.anytime.decide`,
 batched over the seeds, with the explorer of `supervisor.explore` when asked), or with `box_rule`
 the rule of before; `KnownRows` the same targeted test with every row but the given ones at its
-true value; `Oracle` the true optimum of the plant at each step. Each seed's record (`Run`) lists every change of the policy in
-force, the χ collected per step (the χ of the states entered), the language measure of the policy
-in force on the true plant (μ of the initial state, what the Fu–Ray–Lagoa optimum maximises), the
-detector's tests and alarms, and the probes made.
+true value; `Oracle` the true optimum of the plant at each step. Each seed's record (`Run`) lists
+every change of the policy in force, the χ collected per step (the χ of the states entered), the
+language measure of the policy in force on the true plant (μ of the initial state, what the
+Fu–Ray–Lagoa optimum maximises), the detector's tests and alarms, and the probes made.
+
+`wrong_acts` runs many streams of a stationary plant at once, the visits drawn row by row, for the
+validity tests at boundary plants.
 """
 
 from __future__ import annotations
@@ -20,12 +23,12 @@ from typing import Protocol
 
 import numpy as np
 
+from estimator.anytime import row_bounds
 from estimator.drift import DriftDetector
 from estimator.measure import measures
 from protocol.plant import Plant
 from robot_sim.markov import MarkovRobot
 from robot_sim.scenario import Scenario
-from estimator.anytime import row_bounds
 from supervisor.anytime import anytime_policy, decide
 from supervisor.explore import ExploreConfig, Explorer
 from supervisor.optimal import TIE_TOL, synthesize

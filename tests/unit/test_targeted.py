@@ -10,6 +10,7 @@ from protocol.errors import InputError
 from protocol.plant_io import load_plant
 from supervisor.anytime import decide
 from supervisor.optimal import synthesize
+from supervisor.robust import box_of
 from supervisor.targeted import (
     MIN_VISITS,
     from_evidence,
@@ -18,7 +19,6 @@ from supervisor.targeted import (
     statistic,
     verdicts,
 )
-from supervisor.robust import box_of
 from tests.support.closed_loop import visit_frequencies, wrong_acts
 
 ALPHA = 0.01
