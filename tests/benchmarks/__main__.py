@@ -25,6 +25,8 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "routing": routing.routing_rows,
     "tracking": tracking.tracking_rows,
     "swap-events": decisions.swap_rows,
+    "reach": decisions.reach_rows,
+    "boundary": decisions.validity_rows,
     "decisions": decisions.false_disable_rows,
     "drift-alarms": decisions.drift_alarm_rows,
     "intervals": decisions.interval_rows,

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from estimator.drift import DriftDetector
-from estimator.measure import measure_of
+from estimator.measure import measure_of, measures
 from estimator.modes import MODES, make_mode
 from estimator.stopping import StoppingConfig, StoppingMonitor, conservative_bound, row_bounds, stopping_report
 from protocol.plant_io import load_plant
@@ -28,21 +28,34 @@ from robot_sim.markov import MarkovRobot
 from robot_sim.scenario import Scenario
 from supervisor.explore import ExploreConfig
 from supervisor.optimal import synthesize
+from supervisor.targeted import log_inverse_alphas
 from tests.benchmarks.before import OldDriftDetector, PerLook, old_concentration, old_forget_and_add, old_intervals
 from tests.benchmarks.harness import Measured, Row
 from tests.benchmarks.tracking import drift_scenarios
-from tests.support.closed_loop import Anytime, Oracle, Run, closed_loop
+from tests.support.closed_loop import Anytime, KnownRows, Oracle, Run, box_rule, closed_loop, wrong_acts
 from tests.support.coverage import LEVEL, coverage
 from tests.support.plants import split_plant
 
 ROOT = Path(__file__).resolve().parents[2]
 INTO_Q16 = {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}
 STATIONARY_RUNS, OLD_RUNS, EVENTS = 100, 20, 40_000
-RAMP_SEEDS, RAMP_EVENTS, OLD_RAMP_EVENTS = 20, 120_000, 40_000
+RAMP_SEEDS, RAMP_EVENTS = 20, 120_000
+REVERSED_SEEDS, REVERSED_EVENTS = 10, 140_000
+REACH_RUNS, REACH_EVENTS, REACH_LONG = 50, 40_000, 100_000
+BOUNDARY_STREAMS, BOUNDARY_EVENTS = 1000, 50_000
+# q16's self-loop at which μ*(q16) is 0, +0.01 and −0.01 (brentq on synthesize's μ, as in tests/unit/test_targeted.py)
+BOUNDARY = {0.0: 0.6279359317817805, 0.01: 0.6225769287760747, -0.01: 0.6395448955177385}
 
 
 def _plant():
     return load_plant("pioneer-2at")
+
+
+def _with_self_loop(plant, x: float) -> np.ndarray:
+    pi = plant.nominal_pi_tilde().copy()
+    q16 = plant.state_index["q16"]
+    pi[q16, plant.event_index["X"]], pi[q16, plant.event_index["s"]] = x, 0.95 - x
+    return pi
 
 
 def _q16_ramp(plant) -> Scenario:
@@ -84,27 +97,200 @@ def _swaps(runs: list[Run], k_star: int, events: int) -> tuple[list[int], str]:
     return signed, note + (f", {missing} not by event {events}" if missing else "")
 
 
+def _switch(plant, scenario: Scenario, since: int = 0) -> int:
+    """k*: the first look (every 50 events) from `since` at which the true optimum disables the i's into q16."""
+    return next(
+        k
+        for k in range(since, since + 60_000, 50)
+        if set(synthesize(plant, scenario.pi_tilde(k)).disabled_pairs(plant)) >= INTO_Q16
+    )
+
+
+def _three(plant, scenario: Scenario, seeds: int, events: int) -> dict[str, list[Run]]:
+    """The same seeds under the targeted rule, the box rule of before and the oracle that knows every
+    row but q16's."""
+    strategies = {
+        "targeted": Anytime(plant, seeds),
+        "box": Anytime(plant, seeds, rule=box_rule),
+        "oracle": KnownRows(plant, scenario, seeds, {"q16"}),
+    }
+    return {name: closed_loop(plant, scenario, s, range(seeds), events) for name, s in strategies.items()}
+
+
+def _optimum_steps(plant, scenario: Scenario, events: int, every: int = 50) -> tuple[list[frozenset], np.ndarray]:
+    """Per step of `every` events: the true optimum's disabled set and its measure μ(q0)."""
+    sets, draws = [], []
+    for k in range(0, events, every):
+        truth = scenario.pi_tilde(k)
+        policy = synthesize(plant, truth)
+        sets.append(frozenset(policy.disabled_pairs(plant)))
+        draws.append(np.where(policy.disabled, 0.0, truth))
+    return sets, measures(plant, np.array(draws))[:, plant.initial]
+
+
+def _regret_rows(name: str, plant, scenario: Scenario, runs: dict[str, list[Run]], events: int) -> list[Row]:
+    """The time-average μ(q0) of the policy in force, and the events a policy other than the true
+    optimum's is in force, per rule, beside the box and the oracle."""
+    sets, best = _optimum_steps(plant, scenario, events)
+    average = {k: float(np.mean([np.mean(r.measure) for r in v])) for k, v in runs.items()}
+    wrong = {k: [50 * sum(r.in_force(50 * s) != sets[s] for s in range(len(sets))) for r in v] for k, v in runs.items()}
+    optimum = float(np.mean(best))
+    rows = []
+    for baseline in ("box", "oracle"):
+        label = "box rule (before)" if baseline == "box" else "oracle: only q16's row unknown"
+        rows.append(
+            Row(
+                f"{name}: time-average μ(q0) of the policy in force, {len(runs['targeted'])} seeds × {events}",
+                Measured(
+                    average["targeted"],
+                    "",
+                    f"regret to the optimum's {optimum:.4f}: {optimum - average['targeted']:.4f}",
+                ),
+                label,
+                Measured(average[baseline], "", f"regret {optimum - average[baseline]:.4f}"),
+                higher_is_better=True,
+            )
+        )
+    for baseline in ("box", "oracle"):
+        label = "box rule (before)" if baseline == "box" else "oracle: only q16's row unknown"
+        ours, theirs = wrong["targeted"], wrong[baseline]
+        rows.append(
+            Row(
+                f"{name}: events a policy other than the optimum's is in force (median over seeds)",
+                Measured(float(np.median(ours)), " ev", f"{min(ours)} to {max(ours)}"),
+                label,
+                Measured(float(np.median(theirs)), " ev", f"{min(theirs)} to {max(theirs)}"),
+            )
+        )
+    return rows
+
+
 def swap_rows() -> list[Row]:
     plant = _plant()
     ramp = _q16_ramp(plant)
-    k_star = next(
-        k for k in range(0, 30_000, 50) if set(synthesize(plant, ramp.pi_tilde(k)).disabled_pairs(plant)) >= INTO_Q16
+    k_star = _switch(plant, ramp)
+    runs = _three(plant, ramp, RAMP_SEEDS, RAMP_EVENTS)
+    (ours, our_note), (box, box_note), (oracle, oracle_note) = (
+        _swaps(runs[name], k_star, RAMP_EVENTS) for name in ("targeted", "box", "oracle")
     )
-    ours, our_note = _swaps(
-        closed_loop(plant, ramp, Anytime(plant, RAMP_SEEDS), range(RAMP_SEEDS), RAMP_EVENTS), k_star, RAMP_EVENTS
+    figure = f"q16 ramp (k* = {k_star}): median swap − k* over {RAMP_SEEDS} seeds"
+    rows = [
+        Row(
+            figure,
+            Measured(float(np.median(ours)), " ev", our_note),
+            "box rule (before)",
+            Measured(float(np.median(box)), " ev", box_note),
+            "≤ +18 000, none before k* − 500",
+            float(np.median(ours)) <= 18_000 and min(ours) >= -500,
+        ),
+        Row(
+            figure + ", against the oracle (ratio: ours / oracle's)",
+            Measured(float(np.median(ours)), " ev"),
+            "oracle: only q16's row unknown",
+            Measured(float(np.median(oracle)), " ev", oracle_note),
+            "≤ 1.3×",
+            float(np.median(ours)) <= 1.3 * float(np.median(oracle)),
+            higher_is_better=True,
+        ),
+        Row(
+            "q16 ramp: runs in which the box rule swapped before the targeted test",
+            Measured(float(sum(b < o for b, o in zip(box, ours, strict=True))), "", f"of {RAMP_SEEDS}"),
+            "—",
+            Measured(None, "", "—"),
+        ),
+    ]
+    rows += _regret_rows("q16 ramp", plant, ramp, runs, RAMP_EVENTS)
+    back = Scenario.load(plant, ROOT / "deploy" / "scenarios" / "q16-reversed.yaml")
+    rows += _regret_rows(
+        "reversed q16 ramp, no --explore",
+        plant,
+        back,
+        _three(plant, back, REVERSED_SEEDS, REVERSED_EVENTS),
+        REVERSED_EVENTS,
     )
-    rows = []
-    for mode in MODES:
-        runs = closed_loop(plant, ramp, PerLook(plant, mode, RAMP_SEEDS), range(RAMP_SEEDS), OLD_RAMP_EVENTS)
-        theirs, their_note = _swaps(runs, k_star, OLD_RAMP_EVENTS)
+    return rows
+
+
+def reach_rows() -> list[Row]:
+    """The stationary plant with q16's self-loop at 0.64 (μ*(q16) = −0.0104; the optimum disables the
+    four i's): the share of 50 runs whose policy is the optimum's by 40 000 events, and how long it
+    takes the targeted test and the oracle (to 100 000 events)."""
+    plant = _plant()
+    change = {"from": "q16", "event": "X", "kind": "step", "start": 0, "to": 0.64, "compensate": "s"}
+    scenario = Scenario.from_mapping(plant, {"changes": [change]})
+    strategies = {
+        "targeted": (Anytime(plant, REACH_RUNS), REACH_LONG),
+        "box": (Anytime(plant, REACH_RUNS, rule=box_rule), REACH_EVENTS),
+        "oracle": (KnownRows(plant, scenario, REACH_RUNS, {"q16"}), REACH_LONG),
+    }
+    reached = {}
+    for name, (strategy, events) in strategies.items():
+        runs = closed_loop(plant, scenario, strategy, range(REACH_RUNS), events, every=200)
+        reached[name] = [run.first(INTO_Q16) for run in runs]
+
+    def share(times: list[int | None], by: int) -> float:
+        return 100.0 * sum(1 for t in times if t is not None and t <= by) / len(times)
+
+    def median(times: list[int | None], events: int) -> str:
+        return f"median {np.median([t if t is not None else events for t in times]):.0f}" + (
+            f" ({sum(t is None for t in times)} not by {events})" if any(t is None for t in times) else ""
+        )
+
+    def longer(name: str) -> str:
+        return f"by {REACH_LONG}: {share(reached[name], REACH_LONG):.0f} %, {median(reached[name], REACH_LONG)}"
+
+    return [
+        Row(
+            f"q16 self-loop 0.64, stationary: runs at the optimum by {REACH_EVENTS} events ({REACH_RUNS} runs)",
+            Measured(
+                share(reached["targeted"], REACH_EVENTS),
+                " %",
+                longer("targeted"),
+            ),
+            "box rule (before)",
+            Measured(share(reached["box"], REACH_EVENTS), " %"),
+            "≥ 90 %",
+            share(reached["targeted"], REACH_EVENTS) >= 90,
+            higher_is_better=True,
+        ),
+        Row(
+            f"q16 self-loop 0.64, stationary: runs at the optimum by {REACH_EVENTS} events, against the oracle",
+            Measured(share(reached["targeted"], REACH_EVENTS), " %"),
+            "oracle: only q16's row unknown",
+            Measured(
+                share(reached["oracle"], REACH_EVENTS),
+                " %",
+                longer("oracle"),
+            ),
+            higher_is_better=True,
+        ),
+    ]
+
+
+def validity_rows() -> list[Row]:
+    """P(ever wrong) at the boundary plants, μ*(q16) = 0 and ±0.01: 1000 streams of 50 000 events,
+    the rule read every 50 (`tests.support.closed_loop.wrong_acts`), beside the budget."""
+    plant = _plant()
+    share = float(np.exp(-log_inverse_alphas(plant, np.ones(plant.n_states), 0.01)))
+    rows, size = [], f"{BOUNDARY_STREAMS} × {BOUNDARY_EVENTS} events read every 50"
+    for seed, (target, x) in enumerate(BOUNDARY.items()):
+        streams = wrong_acts(plant, _with_self_loop(plant, x), seed, BOUNDARY_STREAMS, BOUNDARY_EVENTS, 50, 0.01)
+        wrong = int(streams.ever_wrong.sum())
+        rate = wrong / BOUNDARY_STREAMS
+        error = np.sqrt(max(rate, share) * (1 - max(rate, share)) / BOUNDARY_STREAMS)
         rows.append(
             Row(
-                f"q16 ramp (k* = {k_star}), {mode}: median swap − k* over {RAMP_SEEDS} seeds",
-                Measured(float(np.median(ours)), " ev", our_note),
-                "P(μ<0) ≥ 0.95 at every look",
-                Measured(float(np.median(theirs)), " ev", their_note),
-                "no swap before k* − 500",
-                min(ours) >= -500,
+                f"boundary μ*(q16) = {target:+.2f} (self-loop {x:.4f}): streams with a wrong act, {size}",
+                Measured(
+                    rate,
+                    "",
+                    f"{wrong} of {BOUNDARY_STREAMS} ± {error:.4f} (binomial s.e.); streams that disabled "
+                    f"{int((streams.disables > 0).sum())}, re-enabled {int((streams.enables > 0).sum())}",
+                ),
+                "budget α_j of q16 (α = 0.01)",
+                Measured(share, ""),
+                "≤ α = 0.01",
+                rate <= 0.01,
             )
         )
     return rows
