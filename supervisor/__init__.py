@@ -3,8 +3,9 @@
 - `optimal.synthesize(plant, pi_tilde)`: the state-based supervisor whose closed-loop measure μ is
   elementwise the largest of all, with the smallest disabled set among the optimal ones;
 - `robust`: the range of that optimal measure over a box of Π̃;
-- `anytime`: the rule the service runs, which disables only what every plant of the estimator's
-  anytime-valid box makes bad, so that no decision of a run is wrong with probability 1 − α;
+- `targeted`: a time-uniform test of the sign of each state's optimal measure, from the evidence;
+- `anytime`: the rule the service runs on it, so that no act of a run is wrong with probability 1 − α
+  (asymptotically; the box of `robust` is the finite-sample baseline of before);
 - `explore`: probes that re-enable a disabled event now and then, within a budget;
 - `confident`: the per-look rule of before (P(μ_j < 0) ≥ c at each look), kept for the physics loop;
 - `service`: the core the agent runs, one policy per robot.
