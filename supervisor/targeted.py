@@ -113,8 +113,8 @@ def _delta_method(
     p = box.compact(spread)
     spread_i = np.maximum((p * values**2).sum(axis=-1) - (p * values).sum(axis=-1) ** 2, 0.0)
     weight = reach[:, tested, :] ** 2 * (spread_i * (1.0 - plant.theta) ** 2)[:, None, :]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        return mu, np.where(weight > 0, weight / visits[:, None, :], 0.0).sum(axis=-1)
+    # a row with no visits here is either thin (its states are undecided anyway) or of one event (weight 0)
+    return mu, (weight / np.where(visits > 0, visits, np.inf)[:, None, :]).sum(axis=-1)
 
 
 def from_evidence(plant: Plant, evidence: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

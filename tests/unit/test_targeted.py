@@ -1,8 +1,6 @@
 """The targeted test of sign(μ*_j): its variance, its boundary, and its validity at the plants where it
 is hardest, μ*(q16) exactly 0 and ±0.01, over 1000 streams of 50 000 events read every 50."""
 
-import functools
-
 import numpy as np
 import pytest
 
@@ -114,22 +112,15 @@ def test_the_boundary_plants_are_where_they_are_said_to_be(pioneer):
         assert synthesize(pioneer, with_self_loop(pioneer, x), tie_tol=0).mu[q16] == pytest.approx(target, abs=1e-12)
 
 
-@functools.cache
-def boundary_streams():
-    """{μ*(q16): Streams} at the three boundary plants, one seed each."""
-    plant = load_plant("pioneer-2at")
-    return {
-        target: wrong_acts(plant, with_self_loop(plant, x), seed, STREAMS, EVENTS, EVERY, ALPHA)
-        for seed, (target, x) in enumerate(BOUNDARY.items())
-    }
-
-
+@pytest.mark.timeout(900)  # about 50 s of CPU each; minutes on a loaded machine
 @pytest.mark.parametrize("target", sorted(BOUNDARY))
 def test_at_the_boundary_no_act_of_a_run_is_wrong_but_with_probability_alpha(target):
-    """1000 streams of 50 000 events, the rule read every 50: the share of streams with a wrong act
-    is at most α, and at most the share α_j the budget gives q16 (the only state near its boundary),
-    within Monte Carlo error: the Poisson count's mean plus three of its standard deviations."""
+    """1000 streams of 50 000 events, the rule read every 50 (`wrong_acts`: the visits drawn row by
+    row): the share of streams with a wrong act is at most α, and at most the share α_j the budget
+    gives q16 (the only state near its boundary), within Monte Carlo error: the Poisson count's mean
+    plus three of its standard deviations (α_j·1000 = 0.40, so at most 2 of 1000)."""
     plant = load_plant("pioneer-2at")
+    seed = sorted(BOUNDARY).index(target)
+    streams = wrong_acts(plant, with_self_loop(plant, BOUNDARY[target]), seed, STREAMS, EVENTS, EVERY, ALPHA)
     share = np.exp(-log_inverse_alphas(plant, np.ones(plant.n_states), ALPHA))  # α_j, segments all 1
-    wrong = int(boundary_streams()[target].ever_wrong.sum())
-    assert wrong <= STREAMS * share + 3 * np.sqrt(STREAMS * share) <= ALPHA * STREAMS
+    assert int(streams.ever_wrong.sum()) <= STREAMS * share + 3 * np.sqrt(STREAMS * share) <= ALPHA * STREAMS
