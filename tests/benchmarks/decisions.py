@@ -39,9 +39,10 @@ from tests.support.plants import split_plant
 ROOT = Path(__file__).resolve().parents[2]
 INTO_Q16 = {("q2", "i"), ("q3", "i"), ("q14", "i"), ("q17", "i")}
 STATIONARY_RUNS, OLD_RUNS, EVENTS = 100, 20, 40_000
-RAMP_SEEDS, RAMP_EVENTS = 20, 120_000
-REVERSED_SEEDS, REVERSED_EVENTS = 10, 140_000
-REACH_RUNS, REACH_EVENTS, REACH_LONG = 50, 40_000, 100_000
+RAMP_SEEDS, RAMP_EVENTS, RAMP_TARGETED_EVENTS = 20, 120_000, 60_000  # the box swaps up to ~+90 000 after k*
+REVERSED_SEEDS, REVERSED_EVENTS = 5, 120_000  # after the fall at 100 000 nothing changes without --explore
+REACH_RUNS, REACH_EVENTS = 50, 40_000
+DECIDE_EVERY = 200  # events between the closed loops' decisions in swap-events and reach
 BOUNDARY_STREAMS, BOUNDARY_EVENTS = 1000, 50_000
 # q16's self-loop at which μ*(q16) is 0, +0.01 and −0.01 (brentq on synthesize's μ, as in tests/unit/test_targeted.py)
 BOUNDARY = {0.0: 0.6279359317817805, 0.01: 0.6225769287760747, -0.01: 0.6395448955177385}
@@ -106,15 +107,18 @@ def _switch(plant, scenario: Scenario, since: int = 0) -> int:
     )
 
 
-def _three(plant, scenario: Scenario, seeds: int, events: int) -> dict[str, list[Run]]:
-    """The same seeds under the targeted rule, the box rule of before and the oracle that knows every
-    row but q16's."""
+def _three(plant, scenario: Scenario, seeds: int, events: int, box_events: int | None = None) -> dict[str, list[Run]]:
+    """The same seeds under the targeted rule, the box rule of before (to `box_events`, if longer) and
+    the oracle that knows every row but q16's, deciding every `DECIDE_EVERY` events."""
     strategies = {
-        "targeted": Anytime(plant, seeds),
-        "box": Anytime(plant, seeds, rule=box_rule),
-        "oracle": KnownRows(plant, scenario, seeds, {"q16"}),
+        "targeted": (Anytime(plant, seeds), events),
+        "box": (Anytime(plant, seeds, rule=box_rule), box_events or events),
+        "oracle": (KnownRows(plant, scenario, seeds, {"q16"}), events),
     }
-    return {name: closed_loop(plant, scenario, s, range(seeds), events) for name, s in strategies.items()}
+    return {
+        name: closed_loop(plant, scenario, s, range(seeds), n, every=DECIDE_EVERY)
+        for name, (s, n) in strategies.items()
+    }
 
 
 def _optimum_steps(plant, scenario: Scenario, events: int, every: int = 50) -> tuple[list[frozenset], np.ndarray]:
@@ -131,9 +135,13 @@ def _optimum_steps(plant, scenario: Scenario, events: int, every: int = 50) -> t
 def _regret_rows(name: str, plant, scenario: Scenario, runs: dict[str, list[Run]], events: int) -> list[Row]:
     """The time-average μ(q0) of the policy in force, and the events a policy other than the true
     optimum's is in force, per rule, beside the box and the oracle."""
-    sets, best = _optimum_steps(plant, scenario, events)
-    average = {k: float(np.mean([np.mean(r.measure) for r in v])) for k, v in runs.items()}
-    wrong = {k: [50 * sum(r.in_force(50 * s) != sets[s] for s in range(len(sets))) for r in v] for k, v in runs.items()}
+    every = DECIDE_EVERY
+    sets, best = _optimum_steps(plant, scenario, events, every)
+    steps = len(sets)  # the box may have run longer: every rule over the same events
+    average = {k: float(np.mean([np.mean(r.measure[:steps]) for r in v])) for k, v in runs.items()}
+    wrong = {
+        k: [every * sum(r.in_force(every * s) != sets[s] for s in range(steps)) for r in v] for k, v in runs.items()
+    }
     optimum = float(np.mean(best))
     rows = []
     for baseline in ("box", "oracle"):
@@ -169,9 +177,10 @@ def swap_rows() -> list[Row]:
     plant = _plant()
     ramp = _q16_ramp(plant)
     k_star = _switch(plant, ramp)
-    runs = _three(plant, ramp, RAMP_SEEDS, RAMP_EVENTS)
+    runs = _three(plant, ramp, RAMP_SEEDS, RAMP_TARGETED_EVENTS, RAMP_EVENTS)
     (ours, our_note), (box, box_note), (oracle, oracle_note) = (
-        _swaps(runs[name], k_star, RAMP_EVENTS) for name in ("targeted", "box", "oracle")
+        _swaps(runs[name], k_star, RAMP_EVENTS if name == "box" else RAMP_TARGETED_EVENTS)
+        for name in ("targeted", "box", "oracle")
     )
     figure = f"q16 ramp (k* = {k_star}): median swap − k* over {RAMP_SEEDS} seeds"
     rows = [
@@ -199,7 +208,7 @@ def swap_rows() -> list[Row]:
             Measured(None, "", "—"),
         ),
     ]
-    rows += _regret_rows("q16 ramp", plant, ramp, runs, RAMP_EVENTS)
+    rows += _regret_rows("q16 ramp", plant, ramp, runs, RAMP_TARGETED_EVENTS)
     back = Scenario.load(plant, ROOT / "deploy" / "scenarios" / "q16-reversed.yaml")
     rows += _regret_rows(
         "reversed q16 ramp, no --explore",
@@ -213,55 +222,35 @@ def swap_rows() -> list[Row]:
 
 def reach_rows() -> list[Row]:
     """The stationary plant with q16's self-loop at 0.64 (μ*(q16) = −0.0104; the optimum disables the
-    four i's): the share of 50 runs whose policy is the optimum's by 40 000 events, and how long it
-    takes the targeted test and the oracle (to 100 000 events)."""
+    four i's): the share of 50 runs whose policy is the optimum's by 40 000 events."""
     plant = _plant()
     change = {"from": "q16", "event": "X", "kind": "step", "start": 0, "to": 0.64, "compensate": "s"}
     scenario = Scenario.from_mapping(plant, {"changes": [change]})
     strategies = {
-        "targeted": (Anytime(plant, REACH_RUNS), REACH_LONG),
-        "box": (Anytime(plant, REACH_RUNS, rule=box_rule), REACH_EVENTS),
-        "oracle": (KnownRows(plant, scenario, REACH_RUNS, {"q16"}), REACH_LONG),
+        "targeted": Anytime(plant, REACH_RUNS),
+        "box": Anytime(plant, REACH_RUNS, rule=box_rule),
+        "oracle": KnownRows(plant, scenario, REACH_RUNS, {"q16"}),
     }
     reached = {}
-    for name, (strategy, events) in strategies.items():
-        runs = closed_loop(plant, scenario, strategy, range(REACH_RUNS), events, every=200)
-        reached[name] = [run.first(INTO_Q16) for run in runs]
-
-    def share(times: list[int | None], by: int) -> float:
-        return 100.0 * sum(1 for t in times if t is not None and t <= by) / len(times)
-
-    def median(times: list[int | None], events: int) -> str:
-        return f"median {np.median([t if t is not None else events for t in times]):.0f}" + (
-            f" ({sum(t is None for t in times)} not by {events})" if any(t is None for t in times) else ""
-        )
-
-    def longer(name: str) -> str:
-        return f"by {REACH_LONG}: {share(reached[name], REACH_LONG):.0f} %, {median(reached[name], REACH_LONG)}"
-
+    for name, strategy in strategies.items():
+        runs = closed_loop(plant, scenario, strategy, range(REACH_RUNS), REACH_EVENTS, every=DECIDE_EVERY)
+        reached[name] = 100.0 * sum(run.first(INTO_Q16) is not None for run in runs) / REACH_RUNS
+    figure = f"q16 self-loop 0.64, stationary: runs at the optimum by {REACH_EVENTS} events ({REACH_RUNS} runs)"
     return [
         Row(
-            f"q16 self-loop 0.64, stationary: runs at the optimum by {REACH_EVENTS} events ({REACH_RUNS} runs)",
-            Measured(
-                share(reached["targeted"], REACH_EVENTS),
-                " %",
-                longer("targeted"),
-            ),
+            figure,
+            Measured(reached["targeted"], " %"),
             "box rule (before)",
-            Measured(share(reached["box"], REACH_EVENTS), " %"),
+            Measured(reached["box"], " %"),
             "≥ 90 %",
-            share(reached["targeted"], REACH_EVENTS) >= 90,
+            reached["targeted"] >= 90,
             higher_is_better=True,
         ),
         Row(
-            f"q16 self-loop 0.64, stationary: runs at the optimum by {REACH_EVENTS} events, against the oracle",
-            Measured(share(reached["targeted"], REACH_EVENTS), " %"),
+            figure,
+            Measured(reached["targeted"], " %"),
             "oracle: only q16's row unknown",
-            Measured(
-                share(reached["oracle"], REACH_EVENTS),
-                " %",
-                longer("oracle"),
-            ),
+            Measured(reached["oracle"], " %"),
             higher_is_better=True,
         ),
     ]
