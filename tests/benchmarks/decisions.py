@@ -231,27 +231,25 @@ def reach_rows() -> list[Row]:
         "box": Anytime(plant, REACH_RUNS, rule=box_rule),
         "oracle": KnownRows(plant, scenario, REACH_RUNS, {"q16"}),
     }
-    reached = {}
+    missed = {}
     for name, strategy in strategies.items():
         runs = closed_loop(plant, scenario, strategy, range(REACH_RUNS), REACH_EVENTS, every=DECIDE_EVERY)
-        reached[name] = 100.0 * sum(run.first(INTO_Q16) is not None for run in runs) / REACH_RUNS
-    figure = f"q16 self-loop 0.64, stationary: runs at the optimum by {REACH_EVENTS} events ({REACH_RUNS} runs)"
+        missed[name] = 100.0 * sum(run.first(INTO_Q16) is None for run in runs) / REACH_RUNS
+    figure = f"q16 self-loop 0.64, stationary: runs NOT at the optimum by {REACH_EVENTS} events ({REACH_RUNS} runs)"
     return [
         Row(
             figure,
-            Measured(reached["targeted"], " %"),
+            Measured(missed["targeted"], " %", f"reached: {100 - missed['targeted']:.0f} %"),
             "box rule (before)",
-            Measured(reached["box"], " %"),
-            "≥ 90 %",
-            reached["targeted"] >= 90,
-            higher_is_better=True,
+            Measured(missed["box"], " %"),
+            "≤ 10 % (≥ 90 % reach)",
+            missed["targeted"] <= 10,
         ),
         Row(
             figure,
-            Measured(reached["targeted"], " %"),
+            Measured(missed["targeted"], " %"),
             "oracle: only q16's row unknown",
-            Measured(reached["oracle"], " %"),
-            higher_is_better=True,
+            Measured(missed["oracle"], " %"),
         ),
     ]
 

@@ -155,31 +155,18 @@ def test_the_drift_detector_false_alarm_rate_per_test_is_at_most_its_alpha():
 
 
 def test_no_swap_comes_early_on_the_q16_ramp(pioneer):
-    """20 seeds of the q16 ramp (0.60 → 0.70 over events 6000–24 000): the true optimum switches at k*,
-    and no run disables the i's into q16 before k* − 500. (That the rule does act once the evidence
+    """20 seeds of the q16 ramp moved late (0.60 → 0.70 over events 26 000–44 000, so that the rule is
+    live long before: every row has its 100 visits by about 17 000 events): the true optimum switches at
+    k*, and no run disables the i's into q16 before k* − 500. (That the rule does act once the evidence
     allows, through the real estimator and supervisor cores, is tested in `test_supervisor.py`,
-    `test_the_anytime_rule_acts_on_evidence_and_says_so`.)"""
-    ramp = Scenario.from_mapping(
-        pioneer,
-        {
-            "changes": [
-                {
-                    "from": "q16",
-                    "event": "X",
-                    "kind": "ramp",
-                    "start": 6000,
-                    "end": 24_000,
-                    "to": 0.70,
-                    "compensate": "s",
-                }
-            ]
-        },
-    )
+    `test_the_anytime_rule_acts_on_evidence_and_says_so`; the benchmark times it on the ramp itself.)"""
+    change = {"from": "q16", "event": "X", "kind": "ramp", "start": 26_000, "end": 44_000, "to": 0.70}
+    ramp = Scenario.from_mapping(pioneer, {"changes": [{**change, "compensate": "s"}]})
     k_star = next(
         k
-        for k in range(0, 30_000, 50)
+        for k in range(20_000, 50_000, 50)
         if set(synthesize(pioneer, ramp.pi_tilde(k)).disabled_pairs(pioneer)) >= INTO_Q16
     )
-    assert 10_500 <= k_star <= 11_000
+    assert 30_500 <= k_star <= 31_000
     runs = closed_loop(pioneer, ramp, Anytime(pioneer, 20, 1 - ALPHA), range(20), k_star - 500, every=50)
     assert not [run.changes for run in runs if run.changes]
