@@ -5,8 +5,8 @@ A supervisor that re-tests its estimate every few events and acts on the first l
 needs is a **confidence sequence**: bounds that contain the truth at every time simultaneously
 with probability 1 − α (Howard, Ramdas, McAuliffe & Sekhon, Ann. Statist. 2021). Reading them after
 every event, or stopping on them, costs nothing more. These boxes are finite-sample valid; the
-supervisor no longer decides on them (`supervisor.targeted` tests each state's sign directly, about
-3.5 times sooner), and they stay as the benchmarks' baseline. `check_evidence` is what the supervisor
+supervisor no longer decides on them (`supervisor.targeted` tests each state's sign directly, 3.8
+times sooner on the q16 ramp), and they stay as the benchmarks' baseline. `check_evidence` is what the supervisor
 service still uses from here.
 
 Per element we use Robbins' mixture (1970): with k occurrences of event e in N visits and the
