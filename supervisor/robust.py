@@ -172,9 +172,8 @@ def box_verdicts(
     watch = entered if held is None else np.asarray(held, dtype=bool) & entered
     if not watch.any():
         return negative, np.zeros_like(negative)
-    return negative, (
-        lower_bound(plant, lo, hi, watch=watch.any(axis=tuple(range(watch.ndim - 1)))) >= -TIE_TOL
-    ) & watch
+    asked = np.asarray(watch.reshape(-1, plant.n_states).any(axis=0))  # (n,): watched in some member
+    return negative, (lower_bound(plant, lo, hi, watch=asked) >= -TIE_TOL) & watch
 
 
 def upper_bound(plant: Plant, lo: np.ndarray, hi: np.ndarray, watch: np.ndarray | None = None) -> np.ndarray:
