@@ -81,7 +81,8 @@ def log_inverse_alphas(plant: Plant, segments: np.ndarray, alpha: float) -> np.n
         raise InputError(f"alpha must lie in (0, 1), got {alpha}")
     r = np.asarray(segments, dtype=float)[..., plant.defined.sum(axis=1) >= 2]
     log_weights = np.where(r <= 1, np.log1p(-EPSILON), np.log(EPSILON) - np.log(np.maximum((r - 1) * r, 1)))
-    return np.log(int(box_of(plant).entered.sum()) / alpha) - log_weights.sum(axis=-1)
+    levels: np.ndarray = np.log(int(box_of(plant).entered.sum()) / alpha) - log_weights.sum(axis=-1)
+    return levels
 
 
 def statistic(plant: Plant, point: np.ndarray, spread: np.ndarray, visits: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -141,9 +142,10 @@ def log_mixture(mu: np.ndarray, variance: np.ndarray) -> np.ndarray:
 
     a nonnegative supermartingale under the null, so it ever reaches 1/α_j with probability ≤ α_j."""
     scaled = variance * (1.0 + RHO * variance)  # (I + ρ)/I², so that S²/(I + ρ) = μ̂²/scaled
-    return (
+    log_m: np.ndarray = (
         np.log(2.0) - 0.5 * np.log1p(1.0 / (RHO * variance)) + mu**2 / (2.0 * scaled) + log_ndtr(-mu / np.sqrt(scaled))
     )
+    return log_m
 
 
 def verdicts(mu: np.ndarray, variance: np.ndarray, log_inverse_alpha: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
