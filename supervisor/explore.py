@@ -19,9 +19,14 @@ Which state, and when:
   Dirichlet of the estimator's evidence (its uncensored visits), every count weighed down by
   exp(−age / memory_events), its age in events (stabilised forgetting in time, where the
   forgetting mode forgets per visit). A row the policy froze thus drifts back to the prior, and
-  the visits a probe brings count in full. The disabled state most likely wrong is probed with
-  that probability: a fresh, sure disable is almost never probed, a stale one more and more often,
-  and one whose probe disagreed with it again soon.
+  the visits a probe brings count in full. `memory_events` is 20 000 by default: the anytime rule
+  disables `i` some 17 000 events into the q16 ramp, and a row forgotten within 5000 events was
+  probed again and again while the plant still stood where its evidence said, spending the budget
+  that the plant's return then needed (on the reversed ramp, 3 seeds: with 5000, no run had
+  re-enabled `i` by event 140 000; with 20 000, every run within 21 000 events of the return).
+  The disabled state most likely wrong is probed with that probability: a fresh, sure disable is
+  almost never probed, a stale one more and more often, and one whose probe disagreed with it
+  again soon.
 A probe ends at its length, or as soon as the rule enables its events itself (the probe has become
 the decision); `supervisor.service` publishes each start and each end as a policy version, so that
 the message's `exploring` lists only the probes in force. Seeded: the draws and the coin come from
@@ -48,7 +53,7 @@ class ExploreConfig:
 
     budget: float = 0.05
     probe_events: int = 1000
-    memory_events: int = 5000
+    memory_events: int = 20_000
     draws: int = 64
 
     def __post_init__(self) -> None:
