@@ -18,6 +18,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+from scipy import optimize, stats
 
 from estimator.drift import DriftDetector
 from estimator.measure import measure_of, measures
@@ -251,7 +252,42 @@ def reach_rows() -> list[Row]:
             "oracle: only q16's row unknown",
             Measured(missed["oracle"], " %"),
         ),
+        reach_floor_row(plant, scenario),
     ]
+
+
+def reach_floor_row(plant, scenario: Scenario) -> Row:
+    """The floor of the design space for the 0.64 target: the power, by 40 000 events, of the most
+    powerful level-α test there is for μ*(q16) ≥ 0 against the true row, given every other row exactly,
+    one look at the end (no anytime price), α = 1 − confidence for q16 alone (no share over states), and
+    all of q16's visits of an open loop (nothing disabled before the decision). It is the one-sided
+    binomial test of q16's self-loop share at the boundary plant (Neyman–Pearson: the share is the only
+    unknown, and μ*(q16) falls as it rises). No valid rule can reach the optimum in more runs than this
+    power (and α)."""
+    q16, loop = plant.state_index["q16"], plant.event_index["X"]
+    truth = scenario.pi_tilde(0)
+
+    def at(share_of_loop: float) -> np.ndarray:
+        change = {"from": "q16", "event": "X", "kind": "step", "start": 0, "to": share_of_loop, "compensate": "s"}
+        return Scenario.from_mapping(plant, {"changes": [change]}).pi_tilde(0)
+
+    boundary = optimize.brentq(lambda x: synthesize(plant, at(x)).mu[q16], 0.55, 0.70, xtol=1e-12)
+    null_share = at(boundary)[q16, loop] / at(boundary)[q16].sum()
+    true_share = truth[q16, loop] / truth[q16].sum()
+    powers = []
+    for seed in range(REACH_RUNS):
+        states, _ = MarkovRobot(plant, truth, np.random.default_rng(seed)).run(REACH_EVENTS)
+        visits = int((states == q16).sum())
+        powers.append(float(stats.binom.sf(stats.binom.isf(0.01, visits, null_share), visits, true_share)))
+    floor = 100.0 * (1.0 - float(np.mean(powers)))
+    return Row(
+        f"the floor: runs the most powerful level-0.01 test of q16's row alone cannot decide by {REACH_EVENTS} events",
+        Measured(floor, " %", f"boundary self-loop {boundary:.4f}; q16 visits by then about {visits}"),
+        "the target",
+        Measured(10.0, " %"),
+        "≤ 10 %: not reachable by any valid rule if this floor is above it",
+        bool(floor <= 10),
+    )
 
 
 def validity_rows() -> list[Row]:
