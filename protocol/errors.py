@@ -47,6 +47,7 @@ class Reason(StrEnum):
     # the key it came on
     BAD_KEY = "bad_key"
     WRONG_ROBOT = "wrong_robot"
+    WRONG_GENERATOR = "wrong_generator"  # a batch entry for a robot that is not its generator's
     BAD_QUERY = "bad_query"
     # its meaning for the plant
     UNKNOWN_STATE = "unknown_state"

@@ -183,11 +183,13 @@ class Fleet:
                 plant, sim = first.plant, first.sim
                 found.append(Process(f"eventgen-{k}", "eventgen", host.name, group, plant, (("sim", sim),)))
                 options = (("sim", sim), ("rate_hz", first.rate_hz), ("scenario", first.scenario))
+                options += (("generator", f"eventgen-{k}"),)  # whose batch keys its reports travel on
                 found.append(Process(f"robots-{k}", "robot", host.name, group, plant, options))
+        generator = {r: p.name for p in found if p.role == "eventgen" for r in p.robots}
         for shard in self.estimators:
             plant = self.robot(shard.robots[0]).plant
-            mode = (("mode", shard.mode),)
-            found.append(Process(f"estimator-{shard.name}", "estimator", shard.host, shard.robots, plant, mode))
+            options = (("mode", shard.mode), ("generators", tuple(dict.fromkeys(generator[r] for r in shard.robots))))
+            found.append(Process(f"estimator-{shard.name}", "estimator", shard.host, shard.robots, plant, options))
         for plant in self.plants:
             robots = self.robots_of(plant)
             if self.pool is not None:
@@ -257,21 +259,37 @@ def rights(process: Process) -> Rights:
     | supervisor | lmid/R/policy, diagnostics/supervisor | its robots' estimate/*, policy/active |
     | observer | nothing | lmid/** |
 
-    Each agent also declares `lmid/R/alive/<role>` for its robots, and the ones that wait on an
-    event generator (robot, event generator, estimator) ask for `lmid/R/alive/*`.
+    One message per tick for all the robots of a process (`protocol.keys.generator_key`): event
+    generator G (its process name) puts `lmid/eventgen/G/events` and `lmid/eventgen/G/raw/ack` and
+    reads `lmid/eventgen/G/raw`, which only the robot process of G's robots puts; the estimator shards
+    read the events batches of the generators of their robots.
+
+    Each agent also declares `lmid/R/alive/<role>` for its robots (the event generator also
+    `lmid/R/alive/eventgen/G`), and the ones that wait on an event generator (robot, event generator,
+    estimator) ask for `lmid/R/alive/**`; the event generator also for `lmid/*/alive/eventgen/G`, so
+    that a second process of its name refuses to start.
     """
     r, role = process.robots, process.role
     own = _per_robot(r, "**")
+    watch = _per_robot(r, "alive/**")
     if role == "robot":
         put = _per_robot(r, "raw", "raw/outbox", "sensors/*", "policy/active", "diagnostics/robot")
-        return Rights(put, _per_robot(r, "plant"), own, _per_robot(r, "alive/robot"), _per_robot(r, "alive/*"))
+        gen = process.option("generator")
+        batch = () if gen is None else (keys.generator_raw(gen),)
+        read = own + (() if gen is None else (keys.generator_acks(gen),))
+        return Rights(put + batch, _per_robot(r, "plant"), read, _per_robot(r, "alive/robot"), watch)
     if role == "eventgen":
+        gen = process.name
         put = _per_robot(r, "events", "events/head", "raw/ack", "diagnostics/eventgen")
+        put += (keys.generator_events(gen), keys.generator_acks(gen))
         serve = _per_robot(r, "events/log", "plant")
-        return Rights(put, serve, own, _per_robot(r, "alive/eventgen"), _per_robot(r, "alive/*"))
+        tokens = _per_robot(r, "alive/eventgen", f"alive/eventgen/{keys.check_name(gen)}")
+        watch += (keys.alive_generator(None, gen),)
+        return Rights(put, serve, (*own, keys.generator_raw(gen)), tokens, watch)
     if role == "estimator":
         put = _per_robot(r, "estimate/*", "diagnostics/estimator")
-        return Rights(put, (), own, _per_robot(r, "alive/estimator"), _per_robot(r, "alive/*"))
+        read = own + tuple(keys.generator_events(g) for g in process.option("generators", ()))
+        return Rights(put, (), read, _per_robot(r, "alive/estimator"), watch)
     if role == "pool":
         put = (f"{keys.ROOT}/{keys.FLEET}/estimate/{keys.check_name(process.plant)}/*",)
         put += _per_robot(r, "diagnostics/pool")

@@ -11,6 +11,11 @@ A refusal is `Rejected(reason, detail)`; agents catch it once per input. Events 
 on the hot path: the estimator turns event payloads into columns with `protocol.event_columns`,
 which makes the same checks; `read` on an events key gives their maps, for everything else.
 
+A batch (`lmid/eventgen/<gen>/...`: one process's message for all its robots) reads as a `Batch`:
+each robot's one-robot payload, unread, so that one entry's fault refuses that entry alone
+(`read_entry` reads it as the robot's own key would, the estimator hands an event array to the column
+parser); whether the robot is that generator's is the reader's to check (`protocol.owners`).
+
 Queryables take their parameters through `replay_query`.
 """
 
@@ -23,7 +28,7 @@ import numpy as np
 
 from protocol import keys, messages
 from protocol.errors import PlantError, Reason, Rejected
-from protocol.keys import Fleet, Robot, Target
+from protocol.keys import Fleet, Generator, Robot, Target
 from protocol.plant import Plant
 from protocol.plant_io import plant_from_mapping
 
@@ -191,13 +196,37 @@ class SensorReading:
 
 
 @dataclass(frozen=True, slots=True)
+class Batch:
+    """One process's message for many robots, on a generator's key of `kind` ("events", "raw",
+    "raw/ack"): each robot's payload as its one-robot key would carry it, and the entries refused
+    already (an id that is no robot's, a value that is not bytes), each with its robot's name."""
+
+    gen: str
+    kind: str
+    t: float
+    entries: tuple[tuple[str, bytes], ...]
+    refused: tuple[tuple[str, Rejected], ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
 class ReplayQuery:
     after: int
     limit: int
 
 
 Inbound = (
-    EventMaps | Head | RawBatch | RawAck | Gap | Policy | PolicyAck | Estimate | Diagnostic | PlantReply | SensorReading
+    EventMaps
+    | Head
+    | RawBatch
+    | RawAck
+    | Gap
+    | Policy
+    | PolicyAck
+    | Estimate
+    | Diagnostic
+    | PlantReply
+    | SensorReading
+    | Batch
 )
 
 
@@ -205,6 +234,8 @@ def read(key: str, payload: bytes) -> Inbound:
     """The typed value of a payload received on `key`; `Rejected` if anything about it is wrong."""
     route = keys.route(key)
     kind = route.kind
+    if isinstance(route.target, Generator):
+        return batch(route.target.id, kind, payload)
     if kind.startswith("estimate/"):
         return _estimate(route.target, kind.removeprefix("estimate/"), payload)
     robot = route.robot
@@ -232,6 +263,35 @@ def log_item(robot: str, payload: bytes) -> EventMaps | Gap | PolicyAck:
     if isinstance(data, dict) and "version" in data:
         return _policy_ack(robot, data)
     return _event_maps(robot, data)
+
+
+_BATCH_SCHEMAS = {"events": "event_batch", "raw": "raw_batch", "raw/ack": "ack_batch"}
+
+
+def batch(gen: str, kind: str, payload: bytes) -> Batch:
+    """A batch of generator `gen` of `kind`; the whole is `Rejected` only for a fault of the whole (not
+    msgpack, its schema, another generator's name, more than MAX_ROBOTS_PER_BATCH robots)."""
+    m = messages.decode(_BATCH_SCHEMAS[kind], payload)
+    if m["gen"] != gen:
+        raise Rejected(Reason.WRONG_GENERATOR, f"a batch of {m['gen'][:64]!r} on a key of {gen!r}")
+    robots = m["robots"]
+    if len(robots) > messages.MAX_ROBOTS_PER_BATCH:
+        raise Rejected(Reason.OVERSIZED, f"{len(robots)} robots in one batch")
+    entries, refused = [], []
+    for robot, value in robots.items():
+        name = robot if isinstance(robot, str) else repr(robot)
+        if not (isinstance(robot, str) and keys.is_id(robot)):
+            refused.append((name, Rejected(Reason.BAD_KEY, f"{name[:64]!r} in a batch is not a robot id")))
+        elif not isinstance(value, bytes):
+            refused.append((name, Rejected(Reason.BAD_FIELD, f"the batch entry of {name!r} is not bytes")))
+        else:
+            entries.append((robot, value))
+    return Batch(gen, kind, float(m["t"]), tuple(entries), tuple(refused))
+
+
+def read_entry(kind: str, robot: str, payload: bytes) -> EventMaps | RawBatch | RawAck:
+    """One robot's entry of a batch of `kind`, read as the robot's own key of that kind is read."""
+    return _READERS[kind](robot, payload)  # type: ignore[return-value]
 
 
 def is_array(payload: bytes) -> bool:

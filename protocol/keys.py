@@ -13,8 +13,22 @@
     lmid/<robot>/plant                   queryable: the robot's plant model
     lmid/<robot>/alive/<agent>           liveliness tokens
     lmid/fleet/estimate/<plant>/{pi_tilde,mu,status}   pooled over robots sharing a plant
+    lmid/<robot>/alive/eventgen/<gen>    beside alive/eventgen: which generator process serves the robot
 
-A robot id is one key chunk of letters, digits, '_' and '-', and never "fleet". What an estimate is
+One message per tick for all the robots of one process, keyed by the generator process `<gen>` it
+concerns (`--name` of `lmid eventgen`; by default its first robot's id):
+
+    lmid/eventgen/<gen>/events           the generator's new events of all its robots, every 10 ms
+    lmid/eventgen/<gen>/raw/ack          its receipts for all its robots
+    lmid/eventgen/<gen>/raw              the raw reports of its robots, from the robot process hosting them
+
+The events and receipts are said by generator <gen> itself; the raw batch by the robot process that
+hosts <gen>'s robots, which learns <gen> from the robots' `alive/eventgen/<gen>` tokens, so that no
+generator has to discover its robot processes. Under a fleet's access table exactly one process may
+put each of these keys, and the estimator counts an entry of <gen>'s batch only for a robot whose
+token names <gen> (`protocol.owners`).
+
+A robot id is one key chunk of letters, digits, '_' and '-', and never "fleet" or "eventgen". What an estimate is
 about is a `Target`: a `Robot` or a `Fleet`. They are different types, so a robot named like its
 plant can never stand for the fleet estimate of that plant, nor the other way round.
 """
@@ -28,6 +42,7 @@ from protocol.errors import LmidError, Reason, Rejected
 
 ROOT = "lmid"
 FLEET = "fleet"
+GENERATORS = "eventgen"  # the chunk after lmid/ of the generator processes' batch keys
 ESTIMATES = ("pi_tilde", "mu", "status")
 AGENTS = ("robot", "eventgen", "estimator", "supervisor", "pool")
 _ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -38,9 +53,16 @@ class KeyExprError(LmidError):
 
 
 def check_id(robot: str) -> str:
-    if not isinstance(robot, str) or not _ID.fullmatch(robot) or robot == FLEET:
-        raise KeyExprError(f"invalid robot id {robot!r}: use 1-64 letters, digits, '_' or '-' (not {FLEET!r})")
+    if not isinstance(robot, str) or not is_id(robot):
+        raise KeyExprError(
+            f"invalid robot id {robot!r}: use 1-64 letters, digits, '_' or '-' (not {FLEET!r} or {GENERATORS!r})"
+        )
     return robot
+
+
+def is_id(robot: str) -> bool:
+    """Whether `robot` is a valid robot id (`check_id` without the error)."""
+    return _ID.fullmatch(robot) is not None and robot not in (FLEET, GENERATORS)
 
 
 def check_name(name: str) -> str:
@@ -80,6 +102,16 @@ class Fleet:
 
 
 Target = Robot | Fleet
+
+
+@dataclass(frozen=True, slots=True)
+class Generator:
+    """An event-generator process, whose batch keys carry all its robots at once."""
+
+    id: str
+
+    def __post_init__(self) -> None:
+        check_name(self.id)
 
 
 def robot_key(robot: str, *rest: str) -> str:
@@ -154,6 +186,45 @@ def alive(robot: str, agent: str) -> str:
     return robot_key(robot, "alive", agent)
 
 
+def alive_generator(robot: str | None, gen: str) -> str:
+    """The token that says generator process `gen` serves `robot` (`None`: any robot's, to ask about)."""
+    return "/".join((ROOT, "*" if robot is None else check_id(robot), "alive", GENERATORS, check_name(gen)))
+
+
+def generator_tokens(robot: str | None) -> str:
+    """Both generator tokens of a robot (or of every robot: `None`), old `alive/eventgen` and new."""
+    return "/".join((ROOT, "*" if robot is None else check_id(robot), "alive", "eventgen", "**"))
+
+
+def generator_of_token(key: str) -> tuple[str, str | None]:
+    """(robot, generator process) of a generator token; None for the bare `alive/eventgen` of a generator
+    that names no process (one from before batches)."""
+    parts = key.split("/")
+    if len(parts) not in (4, 5) or parts[0] != ROOT or parts[2:4] != ["alive", "eventgen"]:
+        raise KeyExprError(f"{key[:200]!r} is not a generator token")
+    return check_id(parts[1]), check_name(parts[4]) if len(parts) == 5 else None
+
+
+def generator_key(gen: str | None, *rest: str) -> str:
+    """A key of generator process `gen` (`None`: of every generator, to subscribe to)."""
+    return "/".join((ROOT, GENERATORS, "*" if gen is None else check_name(gen), *rest))
+
+
+def generator_events(gen: str | None) -> str:
+    return generator_key(gen, "events")
+
+
+def generator_raw(gen: str) -> str:
+    return generator_key(gen, "raw")
+
+
+def generator_acks(gen: str) -> str:
+    return generator_key(gen, "raw", "ack")
+
+
+BATCH_KINDS = ("events", "raw", "raw/ack")  # the kinds of a generator key
+
+
 def robot_pattern(robots: list[str] | tuple[str, ...] | None, *rest: str) -> list[str]:
     """Subscription keys for some robots, or for all of them (`None`) with a `*` chunk."""
     if robots is None:
@@ -165,15 +236,15 @@ def robot_pattern(robots: list[str] | tuple[str, ...] | None, *rest: str) -> lis
 class Route:
     """What a key is about: its target and its kind (the chunks after the target, e.g. "events/head")."""
 
-    target: Target
+    target: Target | Generator
     kind: str
 
     @property
     def robot(self) -> str:
-        """The robot id; a `Rejected` for fleet keys, which no robot owns."""
+        """The robot id; a `Rejected` for fleet and generator keys, which no robot owns."""
         if isinstance(self.target, Robot):
             return self.target.id
-        raise Rejected(Reason.BAD_KEY, f"a fleet key has no robot ({self.kind})")
+        raise Rejected(Reason.BAD_KEY, f"a {type(self.target).__name__.lower()} key has no robot ({self.kind})")
 
 
 def route(key: str) -> Route:
@@ -186,6 +257,11 @@ def route(key: str) -> Route:
             if len(parts) != 5 or parts[2] != "estimate" or parts[4] not in ESTIMATES:
                 raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not a fleet estimate key")
             return Route(Fleet(parts[3]), f"estimate/{parts[4]}")
+        if parts[1] == GENERATORS:
+            kind = "/".join(parts[3:])
+            if kind not in BATCH_KINDS:
+                raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not a generator batch key")
+            return Route(Generator(parts[2]), kind)
         return Route(Robot(parts[1]), "/".join(parts[2:]))
     except KeyExprError as exc:
         raise Rejected(Reason.BAD_KEY, str(exc)) from None

@@ -16,6 +16,13 @@ that goes back) is checked by the cores that own it.
 Version 2 (this one) added to version 1: `raw` reports carry `epoch`, `rseq` and `floor` (the
 robot's outbox); the generator's receipt `raw_ack`; declared `gap`s of seqs; estimates name their
 `plant`; `policy_active` carries the disabled pairs it acknowledges; `status` carries `gaps`.
+
+Batches (also version 2, on keys of their own, `protocol.keys.generator_key`): one message per tick
+for all the robots of one process, `{v, gen, t, robots: {robot: payload}}`, where each robot's
+payload is the bytes its one-robot message would carry (an `event` array, a `raw` array, a
+`raw_ack` map), so the estimator hands its robot's event array to the column parser as it is and
+an entry with a fault is refused alone. An agent that reads batches still reads one-robot messages:
+a fleet of old and new agents works.
 """
 
 from __future__ import annotations
@@ -32,6 +39,9 @@ from protocol.errors import Reason, Rejected
 SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
 MAX_EVENTS_PER_MESSAGE = 100_000
+MAX_ROBOTS_PER_BATCH = 10_000
+BATCH_BUDGET_BYTES = 1024 * 1024  # a batch past this is split in several messages (a backlog resent)
+BATCH_KINDS = ("event_batch", "raw_batch", "ack_batch")
 
 _NUM = (int, float)
 _INT = (int,)
@@ -121,6 +131,10 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     ),
     "camera": _fields(robot=_STR, t=_NUM, lighting=_NUM, detections=_LIST),
     "gripper": _fields(robot=_STR, t=_NUM, holding=_STR, result=_STR, results=_INT),
+    # one process's robots at once: gen, the generator process the batch concerns; robots maps each robot
+    # to the bytes of its one-robot message (event_batch: an event array, raw_batch: a raw array,
+    # ack_batch: a raw_ack map)
+    **{kind: _fields(gen=_STR, t=_NUM, robots=_MAP) for kind in BATCH_KINDS},
 }
 SENSORS = ("odometry", "sonar", "laser", "camera", "gripper")
 DETECTION = {"kind": _STR, "bearing_rad": _NUM, "range_m": _NUM}
@@ -147,6 +161,23 @@ def encode_array(kind: str, items: list[dict[str, Any]]) -> bytes:
     for m in messages:
         check(kind, m)
     return msgpack.packb(messages, use_bin_type=True)
+
+
+def encode_batches(kind: str, gen: str, t: float, entries: dict[str, bytes]) -> list[bytes]:
+    """The entries (robot → its one-robot payload) as batch messages: one, unless together they pass
+    BATCH_BUDGET_BYTES or MAX_ROBOTS_PER_BATCH (then as few as fit; one entry alone is never split)."""
+    if kind not in BATCH_KINDS:
+        raise ValueError(f"{kind!r} is not a batch kind; choose one of {BATCH_KINDS}")
+    out, part, size = [], {}, 0
+    for robot, payload in entries.items():
+        if part and (size + len(payload) > BATCH_BUDGET_BYTES or len(part) >= MAX_ROBOTS_PER_BATCH):
+            out.append(encode(kind, {"gen": gen, "t": t, "robots": part}))
+            part, size = {}, 0
+        part[robot] = payload
+        size += len(payload) + len(robot)
+    if part:
+        out.append(encode(kind, {"gen": gen, "t": t, "robots": part}))
+    return out
 
 
 def decode(kind: str, payload: bytes) -> dict[str, Any]:

@@ -321,7 +321,7 @@ def process_argv(fleet: Fleet, process: Process, config: Path) -> list[str]:
         return ["router", *listen, "--config", str(config)]
     if role == "eventgen":
         argv = ["eventgen", "--id", robots, "--plant", plant, "--sim", process.option("sim")]
-        argv += ["--log-dir", str(state / "events")]
+        argv += ["--log-dir", str(state / "events"), "--name", process.name]  # the name its rights give its batches
     elif role == "robot":
         argv = ["robot", "--id", robots, "--plant", plant, "--sim", process.option("sim")]
         argv += ["--rate-hz", f"{process.option('rate_hz'):g}", "--state-dir", str(state / "robots")]

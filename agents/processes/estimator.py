@@ -60,7 +60,8 @@ from protocol import inbound, keys, messages
 from protocol.durable import DirectoryLock, Locked
 from protocol.errors import InputError, Reason, Rejected
 from protocol.event_columns import EventDecoder, compiled_available, parser_name
-from protocol.keys import Robot, Route
+from protocol.keys import Generator, Robot, Route
+from protocol.owners import Owners
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_fingerprint
 
@@ -235,15 +236,21 @@ class EstimatorAgent:
         self.now = 0.0
         self.rebuilt = rebuilt  # why the checkpoint was not used: told on each robot's diagnostics
         robots = list(config.robots) if config.robots else None
-        feeds = robots is None or len(robots) <= MAX_FEEDS  # a feed has a thread: many robots share callbacks
+        self.ours = None if robots is None else frozenset(robots)
+        self.owners = Owners()  # each robot's generator process, whose batch may carry its events
+        self.batch_keys: set[str] = set()  # generators' batch keys subscribed to
+        self.feeds = robots is None or len(robots) <= MAX_FEEDS  # a feed has a thread: many robots share callbacks
         for what in ("events", "events/head", "policy"):
             for key in keys.robot_pattern(robots, *what.split("/")):
-                bus.subscribe(key, history=what != "events", stream=what == "events" and feeds)
+                bus.subscribe(key, history=what != "events", stream=what == "events" and self.feeds)
+        if robots is None:  # every generator's batches; a list learns its robots' generators from their tokens
+            self._subscribe_batches(keys.generator_events(None))
         self.tokens: set[str] = set()
         for robot in robots or ():
             self._token(robot)
         for robot in sorted(self.admitted):
             self._accept(robot)
+        self._look_up(sorted(self.admitted), 0.0)  # restored from the checkpoint: whose batches they come in
 
     def _token(self, robot: str) -> None:
         """Say on the network that this estimator counts `robot` (with '*': once it is admitted)."""
@@ -266,17 +273,24 @@ class EstimatorAgent:
     # -- input ---------------------------------------------------------------------------------
     def handle(self, sample: Sample, now: float) -> None:
         route = self.routes.get(sample.key)
-        if route is not None and route.kind == "events":  # the hot path, once per event
-            waiting = self.incoming.get(route.target.id)  # type: ignore[union-attr]
+        if route is not None and route.kind == "events":  # the hot path, once per message of events
+            target = route.target
+            if target.__class__ is not Robot:
+                self._batch(target.id, sample.payload, now)
+                return
+            waiting = self.incoming.get(target.id)
             if waiting is not None:
                 waiting.append(sample.payload)
             else:
-                self.incoming[route.target.id] = [sample.payload]  # type: ignore[union-attr]
+                self.incoming[target.id] = [sample.payload]
             return
         self.now = now
         try:
             if route is None:
                 route = self._route(sample.key)
+            if route.kind == "events" and isinstance(route.target, Generator):
+                self._batch(route.target.id, sample.payload, now)
+                return
             robot = route.robot
             if route.kind == "events":
                 self.incoming.setdefault(robot, []).append(sample.payload)
@@ -298,6 +312,55 @@ class EstimatorAgent:
             self.routes.clear()
         route = self.routes[key] = keys.route(key)
         return route
+
+    def _batch(self, gen: str, payload: bytes, now: float) -> None:
+        """A generator's events of all its robots: each entry of a robot whose token names that generator
+        waits for the tick beside its robot's one-robot messages, to be counted the same way. An entry for
+        a robot the token gives to another generator is refused alone and counted (`wrong_generator`), as
+        is an entry that is no robot's; a robot not known yet is looked up, and its events wait in its log."""
+        try:
+            batch = inbound.batch(gen, "events", payload)
+        except Rejected as exc:  # the whole message: said on the diagnostics of no robot in particular
+            self.diagnostics.rejected(keys.GENERATORS, exc, now)
+            return
+        ours = self.ours
+        entries = batch.entries if ours is None else [e for e in batch.entries if e[0] in ours]
+        sorted_ = self.owners.sort(gen, entries, now)
+        for robot, exc in (*batch.refused, *sorted_.refused):
+            self.diagnostics.rejected(robot, exc, now)
+        incoming = self.incoming
+        for robot, events in sorted_.counted:
+            waiting = incoming.get(robot)
+            if waiting is not None:
+                waiting.append(events)
+            else:
+                incoming[robot] = [events]
+        for robot in sorted_.unknown:
+            if robot not in self.admitted:
+                self._admit(robot, now)  # verification looks its token up
+        self._look_up([r for r in sorted_.look_up if r in self.admitted], now)
+
+    def _look_up(self, robots: list[str], now: float) -> None:
+        """Ask the generator tokens of these robots (one get each), to learn whose batches carry them."""
+        self.owners.asking(robots, now)
+        for robot in robots:
+            self.bus.alive_keys_request(
+                keys.generator_tokens(robot), lambda found, r=robot: self._learned(found, [r]), ALIVE_TIMEOUT_S
+            )
+
+    def _learned(self, found: list[str], robots: list[str]) -> None:
+        """Tokens found about `robots`: their generator processes, and those generators' batches subscribed to."""
+        self.owners.learn(found, robots)
+        if self.ours is not None:
+            for robot in robots:
+                gen = self.owners.of.get(robot)
+                if gen is not None and robot in self.ours:
+                    self._subscribe_batches(keys.generator_events(gen))
+
+    def _subscribe_batches(self, key: str) -> None:
+        if key not in self.batch_keys:
+            self.batch_keys.add(key)
+            self.bus.subscribe(key, stream=self.feeds)
 
     def _ingest(self, robot: str, payloads: list[bytes], now: float, trusted: bool) -> int:
         """Count a robot's event payloads, in order; each payload the parser refuses is reported.
@@ -347,20 +410,25 @@ class EstimatorAgent:
         batch = self.admission.start(now)
         if not batch:
             return VERIFY_POLL_S if self.admission.waiting else 0.1
+        self.owners.asking(batch, now)
         if self.config.robots is None and len(batch) > 1:
-            asked = set(batch)
+            asked = list(batch)
 
             def alive_all(found: list[str]) -> None:
+                self._learned(found, asked)
                 alive = {keys.robot_of(key) for key in found}
                 for robot in asked:
                     self._answered(robot, "alive", robot in alive)
 
-            self.bus.alive_keys_request(keys.robot_pattern(None, "alive", "eventgen")[0], alive_all, ALIVE_TIMEOUT_S)
+            self.bus.alive_keys_request(keys.generator_tokens(None), alive_all, ALIVE_TIMEOUT_S)
         else:
             for robot in batch:
-                self.bus.alive_request(
-                    keys.alive(robot, "eventgen"), lambda ok, r=robot: self._answered(r, "alive", ok), ALIVE_TIMEOUT_S
-                )
+
+                def alive_one(found: list[str], r: str = robot) -> None:
+                    self._learned(found, [r])
+                    self._answered(r, "alive", bool(found))
+
+                self.bus.alive_keys_request(keys.generator_tokens(robot), alive_one, ALIVE_TIMEOUT_S)
         for robot in batch:
             answered = lambda replies, r=robot: self._answered(r, "plant", replies)  # noqa: E731
             self.bus.request(keys.plant(robot), answered, ALIVE_TIMEOUT_S)

@@ -7,16 +7,26 @@ generator of robot_sim.cd on them (particle-filter tracking, hysteresis); the ro
 `raw` must then have been decided in the state the generator is in, or they are refused as stale.
 
 Nothing the robot executed is lost to an outage: the robot keeps its raw reports until this
-generator's receipt on `lmid/<robot>/raw/ack` says they are logged, and sends them again after an
-outage; reports the robot had to drop become a declared gap (`robot_sim.outbox`). Events carry the
-policy version the robot reported; the disabled pairs of each version the robot acknowledged on
-`policy/active` are kept in the log too. Every event is written to the robot's durable log
-(`--log-dir`, `robot_sim.eventlog`) and committed before it is published on `lmid/<robot>/events`;
-the log answers replays on `lmid/<robot>/events/log?after=SEQ;limit=N` (events, declared gaps and
-policy records), and `events/head` announces the latest seq twice a second, so an estimator notices
-what it missed even when no new event comes. Like the robot, it answers gets on `lmid/<robot>/plant`
-with the plant it checks events against, so an estimator can verify a robot whose log it replays
-while the robot itself is off.
+generator's receipt says they are logged, and sends them again after an outage; reports the robot had
+to drop become a declared gap (`robot_sim.outbox`). Events carry the policy version the robot
+reported; the disabled pairs of each version the robot acknowledged on `policy/active` are kept in
+the log too. Every event is written to the robot's durable log (`--log-dir`, `robot_sim.eventlog`)
+as it is made; the log answers replays on `lmid/<robot>/events/log?after=SEQ;limit=N` (events,
+declared gaps and policy records), and `events/head` announces the latest seq twice a second, so an
+estimator notices what it missed even when no new event comes. Like the robot, it answers gets on
+`lmid/<robot>/plant` with the plant it checks events against, so an estimator can verify a robot
+whose log it replays while the robot itself is off.
+
+One message per tick for all its robots. The process has a name (`--name`, by default its first
+robot's id), declared beside each robot's `alive/eventgen` token as `alive/eventgen/<name>`. Its tick
+comes at most every BATCH_INTERVAL_S (10 ms; the first event after a quiet spell goes out at once):
+it commits the logs that moved, and only then publishes every robot's new events in one message on
+`lmid/eventgen/<name>/events`, and the receipts of the robots whose process reports in batches
+(`lmid/eventgen/<name>/raw`) in one message on `lmid/eventgen/<name>/raw/ack`. A robot process from
+before batches still reports on `lmid/<robot>/raw` and gets its receipt on `lmid/<robot>/raw/ack`.
+With `--per-robot-events` (and always with `--sim physics`, whose robot hears its DFSA state there)
+events go out on each robot's own `lmid/<robot>/events` instead, as they did before batches; heads and
+the log are per robot either way, and they are what people, `lmid record` and late joiners read.
 
 One generator per robot: it refuses to start, in one line, when another process holds the robot's
 log, or when another generator of that robot is alive on the network.
@@ -42,12 +52,13 @@ from robot_sim.eventgen import EventGenerator, published
 from robot_sim.eventlog import EventLog, LogError
 
 HEAD_INTERVAL_S = 0.5
+BATCH_INTERVAL_S = 0.01  # the generator's tick: its robots' new events and receipts go out at most this often
 SIMS = ("markov", "physics")
 REPLAY_CHUNK = 2000
 
 
 class AlreadyRunning(LmidError):
-    """Another event generator already serves one of these robots."""
+    """Another event generator already serves one of these robots, or goes by this process's name."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +69,8 @@ class EventGenConfig:
     duration_s: float | None = None
     sim: str = "markov"
     seed: int = 0
+    name: str | None = None  # the process's name in its batch keys; None: its first robot's id
+    per_robot_events: bool = False  # events on each robot's own key too (forced on for the physics robot)
 
     def __post_init__(self) -> None:
         if not self.robots:
@@ -68,6 +81,18 @@ class EventGenConfig:
             raise InputError("--id names a robot twice")
         if self.sim not in SIMS:
             raise InputError(f"{self.sim!r} is not a robot simulation; choose one of {SIMS}")
+        if self.name is not None:
+            keys.check_name(self.name)
+
+    @property
+    def gen(self) -> str:
+        """The name of this generator process in its keys (`lmid/eventgen/<gen>/...`)."""
+        return self.name or self.robots[0]
+
+    @property
+    def batched(self) -> bool:
+        """Whether events go out as one batch per tick (the physics robot hears its state on its own key)."""
+        return not (self.per_robot_events or self.sim == "physics")
 
 
 def open_logs(config: EventGenConfig) -> dict[str, EventLog]:
@@ -88,18 +113,26 @@ def open_logs(config: EventGenConfig) -> dict[str, EventLog]:
 class EventGenAgent:
     def __init__(self, config: EventGenConfig, bus: Bus, plant: Plant, logs: dict[str, EventLog] | None = None) -> None:
         self.bus = bus
+        self.config = config
+        self.gen = config.gen
         logs = open_logs(config) if logs is None else logs
         self.diagnostics = Diagnostics(bus, "eventgen")
         for robot in config.robots:
             if bus.alive(keys.alive(robot, "eventgen")):
                 raise AlreadyRunning(f"an event generator of {robot} is already running on this network")
+        if bus.alive(keys.alive_generator(None, self.gen)):
+            raise AlreadyRunning(f"an event generator named {self.gen} is already running on this network")
         self.generators = {r: EventGenerator(plant, r, logs[r]) for r in config.robots}
         self.next_head = 0.0
+        self.next_flush = 0.0
         self.now = 0.0
         self.cd: dict[str, CDGenerator] = {}
         self.policy = dict.fromkeys(config.robots, 0)
         self.acked: dict[str, tuple[int, int]] = {}  # the receipt last published per robot
         self.asked_policy: set[tuple[str, int]] = set()
+        self.news: dict[str, list[dict]] = {}  # per robot, events logged since the last tick's publish
+        self.receipts: set[str] = set()  # robots whose receipt may have moved since then
+        self.batched: set[str] = set()  # robots whose reports come in the robot process's batch
         for robot, generator in self.generators.items():
             for gap in generator.log.declared:
                 detail = f"seqs {gap['first']}..{gap['last']} declared lost ({gap['reason']})"
@@ -110,53 +143,100 @@ class EventGenAgent:
                 state = self.generators[robot].state  # where the durable log left off
                 self.cd[robot] = CDGenerator(plant, CDConfig(), np.random.default_rng(seed), state)
                 bus.subscribe(keys.sensor(robot, "*"))
+        bus.subscribe(keys.generator_raw(self.gen))
         for robot in config.robots:
             bus.subscribe(keys.policy_active(robot), history=True)
-            bus.subscribe(keys.raw(robot))
+            bus.subscribe(keys.raw(robot))  # a robot process from before batches
             bus.serve(keys.event_log(robot), self._replay)
             serve_plant(bus, robot, plant)
             bus.token(keys.alive(robot, "eventgen"))
+            bus.token(keys.alive_generator(robot, self.gen))
 
     def handle(self, sample: Sample, now: float) -> None:
         self.now = now
         robot = keys.robot_of(sample.key)
         try:
             message = inbound.read(sample.key, sample.payload)
+            if isinstance(message, inbound.Batch) and message.kind == "raw":
+                self._raw_batch(message, now)
+                return
             if robot not in self.generators:
                 raise Rejected(Reason.BAD_KEY, f"this generator does not serve {robot[:64]!r}")
             if isinstance(message, inbound.RawBatch):
-                events = self._reports(robot, message, now)
-                self.acked.pop(robot, None)  # resends mean the robot missed a receipt: it gets one either way
+                self.batched.discard(robot)
+                self._take(robot, self._reports(robot, message, now))
             elif isinstance(message, inbound.PolicyAck):
                 self._policy(robot, message, now)
-                return
             elif isinstance(message, inbound.SensorReading) and robot in self.cd:
                 events = [
                     self.generators[robot].emit(s, e, self.policy[robot], now)
                     for s, e in self.cd[robot].feed(message.name, message.reading)
                 ]
+                self._take(robot, events)
             else:
                 raise Rejected(Reason.BAD_KEY, f"the event generator reads nothing on {sample.key[:200]!r}")
         except Rejected as exc:
             self.diagnostics.rejected(robot, exc, now)
-            return
-        self._publish(robot, events, now)
 
-    def _publish(self, robot: str, events: list[dict], now: float) -> None:
-        self.generators[robot].log.commit(now)
+    def _raw_batch(self, batch: inbound.Batch, now: float) -> None:
+        """The robot process's reports of all this generator's robots it hosts: each entry read, and
+        refused, alone."""
+        for robot, exc in batch.refused:
+            self.diagnostics.rejected(robot, exc, now)
+        for robot, payload in batch.entries:
+            try:
+                if robot not in self.generators:
+                    raise Rejected(Reason.WRONG_GENERATOR, f"generator {self.gen} does not serve {robot[:64]!r}")
+                reports = inbound.read_entry("raw", robot, payload)
+            except Rejected as exc:
+                self.diagnostics.rejected(robot, exc, now)
+                continue
+            self.batched.add(robot)
+            self._take(robot, self._reports(robot, reports, now))  # type: ignore[arg-type]
+
+    def _take(self, robot: str, events: list[dict]) -> None:
+        """Logged events, to go out at the next tick, after the log's commit; the receipt with them
+        (resends mean the robot missed one: it gets one either way)."""
         if events:
-            self.bus.publish(keys.events(robot), messages.encode_many("event", [published(e) for e in events]))
-        self._ack(robot, now)
+            self.news.setdefault(robot, []).extend(events)
+        self.receipts.add(robot)
+        self.acked.pop(robot, None)
 
-    def _ack(self, robot: str, now: float) -> None:
-        """Tell the robot which of its reports are logged (after the commit, never before): the receipt
-        of the epoch it heard from last."""
+    def _flush(self, now: float) -> None:
+        """Commit the logs that moved, then publish: all robots' new events in one message (or each on its
+        robot's key), and the receipts, in one message for the robots that report in batches."""
+        news, self.news = self.news, {}
+        receipts, self.receipts = self.receipts, set()
+        for robot in receipts | news.keys():
+            self.generators[robot].log.commit(now)
+        arrays = {r: messages.encode_array("event", [published(e) for e in events]) for r, events in news.items()}
+        if self.config.batched:
+            for payload in messages.encode_batches("event_batch", self.gen, now, arrays):
+                self.bus.publish(keys.generator_events(self.gen), payload)
+        else:
+            for robot, payload in arrays.items():
+                self.bus.publish(keys.events(robot), payload)
+        batch = {}
+        for robot in receipts:
+            ack = self._receipt(robot, now)
+            if ack is None:
+                continue
+            if robot in self.batched:
+                batch[robot] = ack
+            else:
+                self.bus.publish(keys.raw_ack(robot), ack, latest=True)
+        for payload in messages.encode_batches("ack_batch", self.gen, now, batch):
+            self.bus.publish(keys.generator_acks(self.gen), payload)
+
+    def _receipt(self, robot: str, now: float) -> bytes | None:
+        """The receipt of which of its reports are logged (sent after the commit, never before), of the
+        epoch it heard from last; None when it was said already."""
         order = self.generators[robot].order
         receipt = (order.epoch, order.logged)
-        if order.epoch >= 0 and receipt != self.acked.get(robot):
-            self.acked[robot] = receipt
-            ack = {"robot": robot, "epoch": order.epoch, "rseq": order.logged, "t": now}
-            self.bus.publish(keys.raw_ack(robot), messages.encode("raw_ack", ack), latest=True)
+        if order.epoch < 0 or receipt == self.acked.get(robot):
+            return None
+        self.acked[robot] = receipt
+        return messages.encode("raw_ack", {"robot": robot, "epoch": order.epoch, "rseq": order.logged, "t": now})
 
     def _reports(self, robot: str, batch: inbound.RawBatch, now: float) -> list[dict]:
         """What the robot executed, in its order: checked against the DFSA (Markov) or the C/D
@@ -234,19 +314,29 @@ class EventGenAgent:
         return replies
 
     def tick(self, now: float) -> float:
+        """Every BATCH_INTERVAL_S at most: what was logged since, published; every HEAD_INTERVAL_S each
+        robot's head, with its receipt again (a lost one is not final)."""
         self.now = now
-        if now >= self.next_head:
+        heads = now >= self.next_head
+        if heads:
+            self.receipts.update(self.generators)
+            self.acked.clear()
+        if (self.news or self.receipts) and (now >= self.next_flush or heads):  # a head never runs ahead
+            self._flush(now)
+            self.next_flush = now + BATCH_INTERVAL_S
+        if heads:
             for robot, generator in self.generators.items():
                 state = generator.plant.state_names[generator.state]
                 head = messages.encode("head", {"robot": robot, "seq": generator.seq, "t": now, "state": state})
                 self.bus.publish(keys.event_head(robot), head, latest=True)
-                self.acked.pop(robot, None)  # the receipt goes out again with the head: a lost one is not final
-                self._ack(robot, now)
             self.next_head = now + HEAD_INTERVAL_S
-        wait = self.diagnostics.flush(now)
-        return max(0.0, min(self.next_head - now, wait))
+        wait = min(self.next_head - now, self.diagnostics.flush(now))
+        if self.news or self.receipts:
+            wait = min(wait, self.next_flush - now)
+        return max(0.0, wait)
 
     def close(self, now: float) -> None:
+        self._flush(now)
         self.diagnostics.flush(now + 1.0)
         for generator in self.generators.values():
             generator.log.close()
@@ -268,13 +358,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--sim", default="markov", help=f"what the robot is ({', '.join(SIMS)})")
     parser.add_argument("--seed", type=seed_value, default=0, help="seed of the particle filters (physics)")
+    parser.add_argument("--name", help="this process's name in its batch keys (default: its first robot's id)")
+    parser.add_argument(
+        "--per-robot-events",
+        action="store_true",
+        help="publish each robot's events on lmid/<robot>/events, not in one batch per tick",
+    )
     parser.add_argument("--duration-s", type=seconds, help="stop after this many seconds")
     add_zenoh_flags(parser)
     return parser
 
 
 def config_from(args: argparse.Namespace) -> EventGenConfig:
-    return EventGenConfig(parse_ids(args.id), args.log_dir, args.plant, args.duration_s, args.sim, args.seed)
+    return EventGenConfig(
+        parse_ids(args.id),
+        args.log_dir,
+        args.plant,
+        args.duration_s,
+        args.sim,
+        args.seed,
+        args.name,
+        args.per_robot_events,
+    )
 
 
 def main(argv: list[str]) -> int:

@@ -1,7 +1,7 @@
 """`lmid robot`: one process hosting one or more simulated robots.
 
 `--sim markov` runs the plant itself at `--rate-hz` events per second and reports every executed
-event on `lmid/<robot>/raw`; if the policy leaves no enabled event at its state, the robot aborts
+event to its generator (below); if the policy leaves no enabled event at its state, the robot aborts
 the mission and restarts it at the initial state (its generator records the jump as a resync).
 `--sim physics` runs the pymunk world `--speed` times faster than real time, publishes its sensors
 on `lmid/<robot>/sensors/<name>`, sends the commands it executes on `raw`, and hears its DFSA state
@@ -9,8 +9,12 @@ back on `lmid/<robot>/events` (agents.processes.robot_physics). Either way a dis
 never executed.
 
 A robot starts once its event generator is alive, and from then on never waits for it: every
-report stays in the robot's outbox until the generator's receipt (`raw/ack`) covers it, and what is
-unacknowledged is sent again after an outage (`robot_sim.outbox`). Each start of the process is
+report stays in the robot's outbox until the generator's receipt covers it, and what is
+unacknowledged is sent again after an outage (`robot_sim.outbox`). The generator's token
+(`alive/eventgen/<gen>`) names the generator process: the Markov robots of one generator then report
+in one message per tick on `lmid/eventgen/<gen>/raw` and hear their receipts in one on
+`lmid/eventgen/<gen>/raw/ack`; a generator that names no process (one from before batches), and the
+physics robot, use the robot's own `lmid/<robot>/raw` and `raw/ack`. Each start of the process is
 counted in `--state-dir` (`<robot>.starts`), and the count, the epoch, seeds the robot's randomness
 with `--seed`: a restarted robot draws fresh events, and the same seed and epoch give the same run.
 
@@ -37,6 +41,7 @@ from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_a
 from agents.processes.robot_physics import PhysicsHost
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Reason, Rejected
+from protocol.owners import Owners
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
 from robot_sim.cd.generator import check_plant
@@ -134,13 +139,9 @@ class MarkovHost:
     def wait_s(self) -> float:
         return max(0.0005, 1.0 / self.rate_hz / 2)
 
-    def advance(self, now: float) -> list[tuple[str, bytes]]:
-        """The events due by `now`, and what the outbox sends again, as raw messages for the generator."""
-        reports = [self.outbox.add(r, now) for r in self.due_events(now)] + self.outbox.due(now)
-        return [
-            (keys.raw(self.name), messages.encode_many("raw", reports[k : k + RESEND_BATCH]))
-            for k in range(0, len(reports), RESEND_BATCH)
-        ]
+    def reports(self, now: float) -> list[dict[str, Any]]:
+        """The events due by `now`, and what the outbox sends again, as raw reports for the generator."""
+        return [self.outbox.add(r, now) for r in self.due_events(now)] + self.outbox.due(now)
 
     def due_events(self, now: float) -> list[dict[str, Any]]:
         due = min(int((now - (self.start or now)) * self.rate_hz) - self.emitted, MAX_EVENTS_PER_TICK)
@@ -186,6 +187,8 @@ class RobotAgent:
         self.next_alive_check = 0.0
         self.next_outbox = 0.0
         self.checking: dict[str, float] = {}  # robot → when its generator was asked about
+        self.generator_of: dict[str, str] = {}  # robot → the generator process whose batches carry it
+        self.ack_keys: set[str] = set()  # generators whose receipts are subscribed to
         self.robots: dict[str, MarkovHost | PhysicsHost] = {}
         for name in config.robots:
             seed = robot_seed(config.seed, name, epochs[name])
@@ -217,6 +220,9 @@ class RobotAgent:
         robot = keys.robot_of(sample.key)
         try:
             message = inbound.read(sample.key, sample.payload)
+            if isinstance(message, inbound.Batch):
+                self._acks(message, now)
+                return
             host = self.robots.get(robot)
             if host is None:
                 raise Rejected(Reason.BAD_KEY, f"this process hosts no robot {robot[:64]!r}")
@@ -231,6 +237,24 @@ class RobotAgent:
         except Rejected as exc:
             self.diagnostics.rejected(robot, exc, now)
 
+    def _acks(self, batch: inbound.Batch, now: float) -> None:
+        """A generator's receipts of all its robots: those of the robots here (a generator may serve
+        robots of other processes too), each read, and refused, alone."""
+        if batch.kind != "raw/ack":
+            raise Rejected(Reason.BAD_KEY, f"a robot reads no {batch.kind} batch")
+        for robot, exc in batch.refused:
+            self.diagnostics.rejected(robot, exc, now)
+        for robot, payload in batch.entries:
+            host = self.robots.get(robot)
+            if host is None or self.generator_of.get(robot) != batch.gen:
+                continue
+            try:
+                ack = inbound.read_entry("raw/ack", robot, payload)
+            except Rejected as exc:
+                self.diagnostics.rejected(robot, exc, now)
+                continue
+            host.outbox.ack(ack.epoch, ack.rseq, now)  # type: ignore[union-attr]
+
     def _policy(self, host: MarkovHost | PhysicsHost, policy: inbound.Policy, now: float) -> None:
         if policy.version <= host.policy:
             return  # an older or repeated policy (e.g. from history): nothing to do
@@ -243,34 +267,67 @@ class RobotAgent:
     def tick(self, now: float) -> float:
         self.now = now
         say_outbox = now >= self.next_outbox
+        due: dict[str, list[dict[str, Any]]] = {}
         for robot in self.robots.values():
             if robot.start is None:
                 self._check_generator(robot, now)
                 continue
-            for key, payload in robot.advance(now):
-                self.bus.publish(key, payload)
+            if isinstance(robot, MarkovHost):
+                due[robot.name] = robot.reports(now)
+            else:
+                for key, payload in robot.advance(now):
+                    self.bus.publish(key, payload)
             if say_outbox:
                 status = {"robot": robot.name, **robot.outbox.status(), "t": now}
                 self.bus.publish(keys.raw_outbox(robot.name), messages.encode("outbox", status), latest=True)
+        self._send(due, now)
         if say_outbox:
             self.next_outbox = now + OUTBOX_INTERVAL_S
         wait = min(robot.wait_s() for robot in self.robots.values())
         return min(wait, self.diagnostics.flush(now))
 
+    def _send(self, due: dict[str, list[dict[str, Any]]], now: float) -> None:
+        """Raw reports to their generators: one message per generator process for all its robots here,
+        or, to a generator that names no process, on each robot's own key (in chunks of RESEND_BATCH)."""
+        batches: dict[str, dict[str, bytes]] = {}
+        for name, reports in due.items():
+            if not reports:
+                continue
+            gen = self.generator_of.get(name)
+            if gen is not None:
+                batches.setdefault(gen, {})[name] = messages.encode_array("raw", reports)
+                continue
+            for k in range(0, len(reports), RESEND_BATCH):
+                self.bus.publish(keys.raw(name), messages.encode_many("raw", reports[k : k + RESEND_BATCH]))
+        for gen, entries in batches.items():
+            for payload in messages.encode_batches("raw_batch", gen, now, entries):
+                self.bus.publish(keys.generator_raw(gen), payload)
+
     def _check_generator(self, robot: MarkovHost | PhysicsHost, now: float) -> None:
-        """Start a robot once its event generator is alive (asked without waiting, every 0.2 s)."""
+        """Start a robot once its event generator is alive (asked without waiting, every 0.2 s); its
+        token also says which generator process serves it, whose batch keys its reports and receipts
+        then travel on (the physics robot's stay on its own keys)."""
         asked = self.checking.get(robot.name)
         if now < self.next_alive_check or (asked is not None and now - asked < ASK_TIMEOUT_S):
             return  # an answer that never comes does not hold the robot back longer than ASK_TIMEOUT_S
         self.checking[robot.name] = now
 
-        def answered(alive: bool) -> None:
+        def answered(found: list[str]) -> None:
             self.checking.pop(robot.name, None)
-            if alive and robot.start is None:
-                robot.start = self.now
-                print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
+            if not found or robot.start is not None:
+                return
+            owners = Owners()
+            owners.learn(found, [robot.name])
+            gen = owners.of.get(robot.name)
+            if gen is not None and isinstance(robot, MarkovHost):
+                self.generator_of[robot.name] = gen
+                if gen not in self.ack_keys:
+                    self.ack_keys.add(gen)
+                    self.bus.subscribe(keys.generator_acks(gen))
+            robot.start = self.now
+            print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
 
-        self.bus.alive_request(keys.alive(robot.name, "eventgen"), answered)
+        self.bus.alive_keys_request(keys.generator_tokens(robot.name), answered)
         self.next_alive_check = now + ALIVE_CHECK_S
 
     def close(self, now: float) -> None:
@@ -280,10 +337,8 @@ class RobotAgent:
         deadline = time.monotonic() + CLOSE_GRACE_S
         while any(r.outbox.reports for r in self.robots.values()) and time.monotonic() < min(deadline, give_up):
             outstanding = sum(len(r.outbox.reports) for r in self.robots.values())
-            for robot in self.robots.values():
-                if robot.outbox.reports:
-                    reports = list(robot.outbox.reports)[:RESEND_BATCH]
-                    self.bus.publish(keys.raw(robot.name), messages.encode_many("raw", _with_floor(robot, reports)))
+            resend = {r.name: _with_floor(r, list(r.outbox.reports)[:RESEND_BATCH]) for r in self.robots.values()}
+            self._send(resend, now)
             sample = self.bus.poll(0.2)
             while sample is not None:
                 self.handle(sample, now)

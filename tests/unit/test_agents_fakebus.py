@@ -585,11 +585,13 @@ def test_every_key_an_agent_touches_is_within_its_roles_rights(pioneer, tmp_path
     from protocol.fleet import Process, rights
 
     system = System(pioneer, tmp_path, robots=("r1", "r2"), min_events=0, named=True)
-    touched = {id(agent.bus): {"put": set(), "read": set()} for agent in system.agents}
+    touched = {id(agent.bus): {"put": set(), "read": set(), "watch": set()} for agent in system.agents}
     for agent in system.agents:
         bus, seen = agent.bus, touched[id(agent.bus)]
         bus.publish = _recording(bus.publish, seen["put"])
         bus.get = _recording(bus.get, seen["read"])
+        for name in ("alive", "alive_request", "alive_keys_request"):
+            setattr(bus, name, _recording(getattr(bus, name), seen["watch"]))
     system.step(2.0)
     system.network.buses[0].connected = False  # the event generator away: replays, waits, liveliness asks
     system.step(2.0)
@@ -599,13 +601,16 @@ def test_every_key_an_agent_touches_is_within_its_roles_rights(pioneer, tmp_path
              "SupervisorAgent": "supervisor", "PoolAgent": "pool"}  # fmt: skip
     for agent in system.agents:
         role = roles[type(agent).__name__]
-        allowed = rights(Process(role, role, "h", ("r1", "r2"), "pioneer-2at"))
+        gen = system.eventgen.gen  # a fleet names the generator process and tells its robots and shards
+        options = {"robot": (("generator", gen),), "estimator": (("generators", (gen,)),)}.get(role, ())
+        name = gen if role == "eventgen" else role
+        allowed = rights(Process(name, role, "h", ("r1", "r2"), "pioneer-2at", options))
         bus, seen = agent.bus, touched[id(agent.bus)]
         puts = seen["put"] - set(bus.tokens)
         assert puts, role
         checks = [("put", k) for k in puts] + [("serve", k) for k, _ in bus.handlers]
         checks += [("read", k.partition("?")[0]) for k in seen["read"] | set(bus.subscriptions)]
-        checks += [("tokens", k) for k in bus.tokens]
+        checks += [("tokens", k) for k in bus.tokens] + [("watch", k) for k in seen["watch"]]
         for what, key in checks:
             patterns = allowed.put + allowed.serve if what == "serve" else getattr(allowed, what)
             if what == "read" and key.endswith("/alive/*"):

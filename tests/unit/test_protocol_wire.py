@@ -102,6 +102,10 @@ EXAMPLES = {
         "detections": [{"kind": "goal", "bearing_rad": 0.1, "range_m": 3.0}],
     },
     "gripper": {"robot": "r1", "t": 0.1, "holding": "object1", "result": "grabbed", "results": 1},
+    # one process's robots at once: each robot's one-robot payload as bytes
+    "event_batch": {"gen": "g1", "t": 0.1, "robots": {"r1": b"\x91\x80", "r2": b"\x90"}},
+    "raw_batch": {"gen": "g1", "t": 0.1, "robots": {"r1": b"\x90"}},
+    "ack_batch": {"gen": "g1", "t": 0.1, "robots": {}},
 }
 
 
