@@ -126,7 +126,8 @@ def test_each_robots_event_array_is_what_the_column_parser_reads(pioneer):
 def test_owners_count_only_the_robots_whose_token_names_the_batchs_generator():
     owners = Owners(recheck_s=1.0)
     tokens = ["lmid/r1/alive/eventgen", "lmid/r1/alive/eventgen/g1", "lmid/r2/alive/eventgen/g2",
-              "lmid/r3/alive/eventgen", "lmid/r4/alive/eventgen/g1", "lmid/r4/alive/eventgen/g2", "lmid/x/other"]  # fmt: skip
+              "lmid/r3/alive/eventgen", "lmid/r4/alive/eventgen/g1", "lmid/r4/alive/eventgen/g2",
+              "lmid/x/other"]  # fmt: skip
     owners.learn(tokens, ["r1", "r2", "r3", "r4", "r5"])
     assert owners.of == {"r1": "g1", "r2": "g2", "r3": None, "r4": None}  # r4: two processes claim it
     entries = [(r, b"\x90") for r in ("r1", "r2", "r3", "r4", "r5")]
