@@ -315,13 +315,15 @@ class EventGenAgent:
 
     def tick(self, now: float) -> float:
         """Every BATCH_INTERVAL_S at most: what was logged since, published; every HEAD_INTERVAL_S each
-        robot's head, with its receipt again (a lost one is not final)."""
+        robot's head, and its receipt again at the next publish (a lost one is not final). A head may name
+        events that go out at the next publish, at most BATCH_INTERVAL_S later: an estimator waits for
+        a head ahead of its count for longer than that before it asks the log."""
         self.now = now
         heads = now >= self.next_head
         if heads:
             self.receipts.update(self.generators)
             self.acked.clear()
-        if (self.news or self.receipts) and (now >= self.next_flush or heads):  # a head never runs ahead
+        if (self.news or self.receipts) and now >= self.next_flush:
             self._flush(now)
             self.next_flush = now + BATCH_INTERVAL_S
         if heads:

@@ -268,9 +268,11 @@ class RobotAgent:
         self.now = now
         say_outbox = now >= self.next_outbox
         due: dict[str, list[dict[str, Any]]] = {}
+        check = now >= self.next_alive_check
         for robot in self.robots.values():
             if robot.start is None:
-                self._check_generator(robot, now)
+                if check:
+                    self._check_generator(robot, now)
                 continue
             if isinstance(robot, MarkovHost):
                 due[robot.name] = robot.reports(now)
@@ -281,6 +283,8 @@ class RobotAgent:
                 status = {"robot": robot.name, **robot.outbox.status(), "t": now}
                 self.bus.publish(keys.raw_outbox(robot.name), messages.encode("outbox", status), latest=True)
         self._send(due, now)
+        if check:
+            self.next_alive_check = now + ALIVE_CHECK_S
         if say_outbox:
             self.next_outbox = now + OUTBOX_INTERVAL_S
         wait = min(robot.wait_s() for robot in self.robots.values())
@@ -304,11 +308,11 @@ class RobotAgent:
                 self.bus.publish(keys.generator_raw(gen), payload)
 
     def _check_generator(self, robot: MarkovHost | PhysicsHost, now: float) -> None:
-        """Start a robot once its event generator is alive (asked without waiting, every 0.2 s); its
-        token also says which generator process serves it, whose batch keys its reports and receipts
-        then travel on (the physics robot's stay on its own keys)."""
+        """Start a robot once its event generator is alive (each robot waiting asked without waiting,
+        every 0.2 s); its token also says which generator process serves it, whose batch keys its reports
+        and receipts then travel on (the physics robot's stay on its own keys)."""
         asked = self.checking.get(robot.name)
-        if now < self.next_alive_check or (asked is not None and now - asked < ASK_TIMEOUT_S):
+        if asked is not None and now - asked < ASK_TIMEOUT_S:
             return  # an answer that never comes does not hold the robot back longer than ASK_TIMEOUT_S
         self.checking[robot.name] = now
 
@@ -328,7 +332,6 @@ class RobotAgent:
             print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
 
         self.bus.alive_keys_request(keys.generator_tokens(robot.name), answered)
-        self.next_alive_check = now + ALIVE_CHECK_S
 
     def close(self, now: float) -> None:
         """Before the process ends, give the generator a moment to log what is still unacknowledged, and
