@@ -73,7 +73,11 @@ def test_each_process_sends_one_message_per_tick_whatever_its_number_of_robots(p
     fleet = Fleet(pioneer, tmp_path, [robots], rate_hz=40.0, publish_interval_s=1.0)  # few μ: a fast test
     fleet.step(1.2)
     gen = fleet.generators[0].gen
-    batch_keys = {"events": keys.generator_events(gen), "raw": keys.generator_raw(gen), "acks": keys.generator_acks(gen)}
+    batch_keys = {
+        "events": keys.generator_events(gen),
+        "raw": keys.generator_raw(gen),
+        "acks": keys.generator_acks(gen),
+    }
     per_tick = {what: [sum(s.key == key for s in tick) for tick in fleet.ticks] for what, key in batch_keys.items()}
     for what, counts in per_tick.items():
         assert max(counts) == 1, what
