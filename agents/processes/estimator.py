@@ -1,8 +1,13 @@
 """`lmid estimator`: identifies Π̃ and μ for many robots and publishes the estimates.
 
-It subscribes to the events of `--robots` (a list, or '*' for every robot), counts each event
-exactly once (`estimator.service`), and publishes `lmid/<robot>/estimate/{mu,pi_tilde,status}` (the
-pooled `lmid/fleet/...` comes from `lmid pool`):
+It subscribes to the events of `--robots` (a list, or '*' for every robot): each robot's own
+`lmid/<robot>/events` (from generators that publish per robot) and the generators' batches,
+`lmid/eventgen/<gen>/events`, one message per tick for all of a generator's robots (every
+generator's with '*'; with a list, those of the generators its robots' tokens name, learned as they
+are admitted). A batch entry is counted only for a robot whose token `alive/eventgen/<gen>` names
+that generator (`protocol.owners`); any other entry is refused alone, on that robot's diagnostics as
+`wrong_generator`. It counts each event exactly once (`estimator.service`), and publishes
+`lmid/<robot>/estimate/{mu,pi_tilde,status}` (the pooled `lmid/fleet/...` comes from `lmid pool`):
 - μ, which the supervisor waits on, for every robot with news at every tick (at most every
   `--publish-interval-s` per robot), all robots of a tick in one stacked solve (`estimator.batch`);
 - Π̃ and the status, which cost a millisecond or more per robot, on the cadence of
@@ -12,11 +17,12 @@ pooled `lmid/fleet/...` comes from `lmid pool`):
   busy machine the CPU first goes to μ. On exit every robot's latest estimate goes out whole.
 
 A robot is counted only once it is known to be real: its event generator's liveliness token is
-present and its plant queryable answers with this estimator's plant model (asked without waiting,
-so one silent robot stalls nobody). Robots announcing themselves are queued and asked about up to
-VERIFY_IN_FLIGHT at once: a shard of every robot ('*') asks one liveliness get `lmid/*/alive/eventgen`
-for all of them, a shard with a list one per robot (its rights name its robots), and plant answers
-are read once per distinct plant (`PlantAnswers`). Until then a robot's events are dropped, not
+present (the same get learns which generator process serves it) and its plant queryable answers
+with this estimator's plant model (asked without waiting, so one silent robot stalls nobody).
+Robots announcing themselves are queued and asked about up to VERIFY_IN_FLIGHT at once: a shard of
+every robot ('*') asks one liveliness get `lmid/*/alive/eventgen/**` for all of them, a shard with
+a list one per robot (its rights name its robots), and plant answers are read once per distinct
+plant (`PlantAnswers`). Until then a robot's events are dropped, not
 lost: once admitted, the robot's durable log gives them all.
 
 Nothing is lost or counted twice:
@@ -405,8 +411,9 @@ class EstimatorAgent:
 
     def _verify(self, now: float) -> float:
         """Ask about the queued robots, up to VERIFY_IN_FLIGHT at once: one liveliness get for all of
-        them when this estimator takes every robot ('*': its rights cover `lmid/*/alive/*`), else one
-        per robot; and one plant get per robot. Returns the seconds until it should look again."""
+        them when this estimator takes every robot ('*': its rights cover `lmid/*/alive/**`), else one
+        per robot; and one plant get per robot. The tokens found also say which generator process
+        serves each robot (`protocol.owners`). Returns the seconds until it should look again."""
         batch = self.admission.start(now)
         if not batch:
             return VERIFY_POLL_S if self.admission.waiting else 0.1

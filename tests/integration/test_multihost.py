@@ -358,7 +358,7 @@ class TestTwoHosts:
         for tag, who in (("attack-robot", "robot r1,r2,r3"), ("attack-observer", "observer")):
             for key, _ in attempts[tag]:
                 print(f"as {who}: put {key} | {attempts['repeat']} | {delivered.get(tag, {}).get(key, 0)}")
-        print(f"as robot r1,r2,r3: subscribe lmid/r4/events for 2 s | - | {as_robot['heard']} samples heard")
+        print(f"as robot r1,r2,r3: subscribe r4's batches for 2 s | - | {as_robot['heard']} samples heard")
         forbidden = {k: n for tag in delivered for k, n in delivered[tag].items() if k != "lmid/r1/sensors/odometry"}
         assert forbidden == {}, f"forbidden puts were delivered: {forbidden}"
         assert as_robot["heard"] == 0, "a robot's identity read another robot's events"
@@ -390,11 +390,15 @@ class TestTwoHosts:
         policy = {"v": 2, "robot": "r1", "version": 1_000_000, "t": 0.0, "disabled": [["q2", "i"]], "based_on": 0}
         event = {"v": 2, "robot": "r4", "seq": 10**6, "t": 0.0, "state": "q0", "event": "s", "next": "q1", "policy": 0}
         estimate = {"v": 2, "robot": "r1", "plant": "pioneer-2at", "seq": 10**15, "t": 0.0}
+        batch = {"v": 2, "gen": "eventgen-1", "t": 0.0, "robots": {}}  # r1-r3's generator; r4's is eventgen-2
         as_robot = [("lmid/r1/policy", policy), ("lmid/r4/events", event), ("lmid/r1/estimate/pi_tilde", estimate),
-                    ("lmid/r1/events", {**event, "robot": "r1"}), ("lmid/r4/raw", {"robot": "r4"})]  # fmt: skip
+                    ("lmid/r1/events", {**event, "robot": "r1"}), ("lmid/r4/raw", {"robot": "r4"}),
+                    ("lmid/eventgen/eventgen-1/events", batch), ("lmid/eventgen/eventgen-1/raw/ack", batch),
+                    ("lmid/eventgen/eventgen-2/raw", {**batch, "gen": "eventgen-2"})]  # fmt: skip
         as_observer = [("lmid/r1/policy", policy), ("lmid/r1/events", {**event, "robot": "r1"}),
                        ("lmid/r1/raw", {"robot": "r1"}), ("lmid/r1/estimate/pi_tilde", estimate),
                        ("lmid/fleet/estimate/pioneer-2at/pi_tilde", estimate),
+                       ("lmid/eventgen/eventgen-1/events", batch), ("lmid/eventgen/eventgen-1/raw", batch),
                        ("lmid/anything/at/all", {})]  # fmt: skip
         repeat = 20
         control = ("lmid/r1/sensors/odometry", {"robot": "r1"})  # allowed for this identity: proves delivery works
@@ -405,7 +409,8 @@ class TestTwoHosts:
             {"name": "a wrong password", "config": variant("password", wrong_password), "puts": as_robot,
              "tag": "attack-conn"},
             {"name": "as robot r1,r2,r3", "config": str(deploy / "robots-1.json5"), "puts": [*as_robot, control],
-             "repeat": repeat, "tag": "attack-robot", "subscribe": "lmid/r4/events", "listen_s": 2.0},
+             "repeat": repeat, "tag": "attack-robot", "subscribe": "lmid/eventgen/eventgen-2/events",
+             "listen_s": 2.0},
             {"name": "as an observer", "config": str(deploy / "observer-ops.json5"), "puts": as_observer,
              "repeat": repeat, "tag": "attack-observer"},
         ]  # fmt: skip
