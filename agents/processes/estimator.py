@@ -347,21 +347,33 @@ class EstimatorAgent:
         self._look_up([r for r in sorted_.look_up if r in self.admitted], now)
 
     def _look_up(self, robots: list[str], now: float) -> None:
-        """Ask the generator tokens of these robots (one get each), to learn whose batches carry them."""
+        """Ask the generator tokens of these robots, to learn whose batches carry them: one get for all
+        of them when this estimator takes every robot, else one each (its rights name its robots)."""
+        if not robots:
+            return
         self.owners.asking(robots, now)
+        if self.config.robots is None and len(robots) > 1:
+            self.bus.alive_keys_request(
+                keys.generator_tokens(None), lambda found, rs=robots: self._learned(found, rs), ALIVE_TIMEOUT_S
+            )
+            return
         for robot in robots:
             self.bus.alive_keys_request(
                 keys.generator_tokens(robot), lambda found, r=robot: self._learned(found, [r]), ALIVE_TIMEOUT_S
             )
 
     def _learned(self, found: list[str], robots: list[str]) -> None:
-        """Tokens found about `robots`: their generator processes, and those generators' batches subscribed to."""
+        """Tokens found about `robots`: their generator processes, whose batch keys are declared to the
+        transport (`Bus.expect`: routed by a cached route) and, for a shard of named robots, subscribed to."""
         self.owners.learn(found, robots)
-        if self.ours is not None:
-            for robot in robots:
-                gen = self.owners.of.get(robot)
-                if gen is not None and robot in self.ours:
-                    self._subscribe_batches(keys.generator_events(gen))
+        for robot in robots:
+            gen = self.owners.of.get(robot)
+            if gen is None or (self.ours is not None and robot not in self.ours):
+                continue
+            key = keys.generator_events(gen)
+            self.bus.expect(key)
+            if self.ours is not None:
+                self._subscribe_batches(key)
 
     def _subscribe_batches(self, key: str) -> None:
         if key not in self.batch_keys:

@@ -638,11 +638,14 @@ def test_the_estimator_declares_the_keys_of_the_robots_it_admits_and_of_no_other
     wanted = {key for r in ("r1", "r2") for key in (keys.events(r), keys.event_head(r))}
     estimates = {keys.estimate(keys.Robot(r), kind) for r in ("r1", "r2") for kind in ("mu", "pi_tilde", "status")}
     assert system.estimator.core.robots["r1"].last_seq > 0 and system.estimator.core.robots["r2"].last_seq > 0
-    assert system.estimator.bus.expected == wanted
+    batch = keys.generator_events(system.eventgen.gen)  # the batches of their generator, once its token is read
+    assert system.estimator.bus.expected == wanted | {batch}
     assert system.estimator.bus.declared == estimates
     saved = system.estimator.core.state()
     restarted = EstimatorAgent(system.estimator.config, system.network.bus(), pioneer, saved)
     assert (restarted.bus.expected, restarted.bus.declared) == (wanted, estimates)
+    restarted.bus.poll(0)  # the answer about its restored robots' tokens
+    assert restarted.bus.expected == wanted | {batch}
 
 
 def test_the_estimator_keeps_its_robots_tracks_out_of_the_garbage_collector(pioneer, tmp_path):
