@@ -100,7 +100,9 @@ def main(argv: list[str] | None = None) -> int:
         row = one_round(args.robots, args.rate_hz, args.measure_s, args.code)
         load = os.getloadavg()[0]
         cells = " ".join(f"{name} {value:.1f} µs/event" for name, value in row.items() if name != "events")
-        print(f"round {k + 1}: {row['events']} events in {args.measure_s:g} s; {cells}; load {load:.1f}", flush=True)
+        rate = row["events"] / args.measure_s
+        print(f"round {k + 1}: {row['events']} events in {args.measure_s:g} s ({rate:.0f}/s of "
+              f"{args.robots * args.rate_hz:g}/s executed); {cells}; load {load:.1f}", flush=True)  # fmt: skip
     return 0
 
 
