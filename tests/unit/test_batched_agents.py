@@ -6,7 +6,7 @@ import pytest
 from agents.processes.estimator import EstimatorAgent, EstimatorConfig
 from agents.processes.eventgen import BATCH_INTERVAL_S, EventGenAgent, EventGenConfig
 from agents.processes.robot import RobotAgent, RobotConfig
-from protocol import keys, messages
+from protocol import inbound, keys, messages
 from protocol.plant_io import plant_to_mapping
 from robot_sim.eventlog import EventLog, scan
 from tests.support.events import events_from
@@ -187,3 +187,27 @@ def test_the_estimator_refuses_another_generators_robot_and_a_bad_entry_alone(pi
     g1.bus.publish(keys.generator_events("g1"), b"\xc1")  # not msgpack: the whole batch, on no robot's count
     run(0.3)
     assert estimator.diagnostics.counts["unknown"]["not_msgpack"] == 1
+
+
+def test_every_robot_in_a_batch_had_its_log_committed_before_the_batch_went_out(pioneer, tmp_path):
+    fleet = Fleet(pioneer, tmp_path, [["r1", "r2", "r3"]], rate_hz=200.0)
+    generator, order = fleet.generators[0], []
+    for robot, core in generator.generators.items():
+        commit = core.log.commit
+        core.log.commit = lambda now, force_sync=False, r=robot, c=commit: (order.append(("commit", r)), c(now))
+    publish = generator.bus.publish
+    generator.bus.publish = lambda key, payload, **kw: (
+        order.append(("publish", key, payload)),
+        publish(key, payload, **kw),
+    )
+    fleet.step(1.0)
+    committed, batches = set(), 0
+    for item in order:
+        if item[0] == "commit":
+            committed.add(item[1])
+        elif item[1] == keys.generator_events(generator.gen):
+            robots = {r for r, _ in inbound.batch(generator.gen, "events", item[2]).entries}
+            assert robots and robots <= committed, f"{robots - committed} published before their log's commit"
+            committed.clear()
+            batches += 1
+    assert batches > 20
