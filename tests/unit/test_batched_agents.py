@@ -189,25 +189,23 @@ def test_the_estimator_refuses_another_generators_robot_and_a_bad_entry_alone(pi
     assert estimator.diagnostics.counts["unknown"]["not_msgpack"] == 1
 
 
-def test_every_robot_in_a_batch_had_its_log_committed_before_the_batch_went_out(pioneer, tmp_path):
+def test_every_event_of_a_batch_is_in_its_robots_log_on_disk_before_the_batch_goes_out(pioneer, tmp_path):
+    """The log-before-publish order: at each publish, the file (flushed to the OS) holds every event of it."""
     fleet = Fleet(pioneer, tmp_path, [["r1", "r2", "r3"]], rate_hz=200.0)
-    generator, order = fleet.generators[0], []
-    for robot, core in generator.generators.items():
-        commit = core.log.commit
-        core.log.commit = lambda now, force_sync=False, r=robot, c=commit: (order.append(("commit", r)), c(now))
+    generator, seen = fleet.generators[0], []
     publish = generator.bus.publish
-    generator.bus.publish = lambda key, payload, **kw: (
-        order.append(("publish", key, payload)),
-        publish(key, payload, **kw),
-    )
+
+    def checked(key, payload, **kwargs):
+        if key == keys.generator_events(generator.gen):
+            for robot, events in inbound.batch(generator.gen, "events", payload).entries:
+                on_disk = max(
+                    r.fields["seq"] for r in scan(tmp_path / "events" / f"{robot}.events") if r.kind == "event"
+                )
+                newest = max(e["seq"] for e in inbound.read_entry("events", robot, events).events)
+                assert newest <= on_disk, f"{robot}: seq {newest} published, the log on disk ends at {on_disk}"
+            seen.append(key)
+        publish(key, payload, **kwargs)
+
+    generator.bus.publish = checked
     fleet.step(1.0)
-    committed, batches = set(), 0
-    for item in order:
-        if item[0] == "commit":
-            committed.add(item[1])
-        elif item[1] == keys.generator_events(generator.gen):
-            robots = {r for r, _ in inbound.batch(generator.gen, "events", item[2]).entries}
-            assert robots and robots <= committed, f"{robots - committed} published before their log's commit"
-            committed.clear()
-            batches += 1
-    assert batches > 20
+    assert len(seen) > 20
