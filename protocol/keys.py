@@ -35,6 +35,7 @@ plant can never stand for the fleet estimate of that plant, nor the other way ro
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -60,6 +61,7 @@ def check_id(robot: str) -> str:
     return robot
 
 
+@functools.lru_cache(maxsize=16_384)  # a batch names the same robots tick after tick
 def is_id(robot: str) -> bool:
     """Whether `robot` is a valid robot id (`check_id` without the error)."""
     return _ID.fullmatch(robot) is not None and robot not in (FLEET, GENERATORS)

@@ -54,6 +54,7 @@ _MAP = (dict,)
 class Field:
     types: tuple[type, ...]
     optional: bool = False
+    numbers: bool = True  # whether a list or map holds numbers, each checked finite (a batch's map holds bytes)
 
 
 def _fields(**spec: tuple[type, ...] | Field) -> dict[str, Field]:
@@ -134,7 +135,7 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     # one process's robots at once: gen, the generator process the batch concerns; robots maps each robot
     # to the bytes of its one-robot message (event_batch: an event array, raw_batch: a raw array,
     # ack_batch: a raw_ack map)
-    **{kind: _fields(gen=_STR, t=_NUM, robots=_MAP) for kind in BATCH_KINDS},
+    **{kind: _fields(gen=_STR, t=_NUM, robots=Field(_MAP, numbers=False)) for kind in BATCH_KINDS},
 }
 SENSORS = ("odometry", "sonar", "laser", "camera", "gripper")
 DETECTION = {"kind": _STR, "bearing_rad": _NUM, "range_m": _NUM}
@@ -199,7 +200,9 @@ def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
 
 # per kind: (field, accepted types, optional, whether the value nests numbers that must be finite)
 _PLANS = {
-    kind: tuple((name, f.types, f.optional, any(t in (list, dict) for t in f.types)) for name, f in schema.items())
+    kind: tuple(
+        (name, f.types, f.optional, f.numbers and any(t in (list, dict) for t in f.types)) for name, f in schema.items()
+    )
     for kind, schema in SCHEMAS.items()
 }
 
