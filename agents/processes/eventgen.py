@@ -204,18 +204,25 @@ class EventGenAgent:
 
     def _flush(self, now: float) -> None:
         """Commit the logs that moved, then publish: all robots' new events in one message (or each on its
-        robot's key), and the receipts, in one message for the robots that report in batches."""
+        robot's key; a backlog of a robot's events in arrays of REPLAY_CHUNK, over as many messages, in
+        order), and the receipts, in one message for the robots that report in batches."""
         news, self.news = self.news, {}
         receipts, self.receipts = self.receipts, set()
         for robot in receipts | news.keys():
             self.generators[robot].log.commit(now)
-        arrays = {r: messages.encode_array("event", [published(e) for e in events]) for r, events in news.items()}
-        if self.config.batched:
-            for payload in messages.encode_batches("event_batch", self.gen, now, arrays):
-                self.bus.publish(keys.generator_events(self.gen), payload)
-        else:
-            for robot, payload in arrays.items():
-                self.bus.publish(keys.events(robot), payload)
+        longest = max(map(len, news.values()), default=0)
+        for k in range(0, longest, REPLAY_CHUNK):  # a backlog in arrays of REPLAY_CHUNK events, in order
+            arrays = {
+                r: messages.encode_array("event", [published(e) for e in events[k : k + REPLAY_CHUNK]])
+                for r, events in news.items()
+                if len(events) > k
+            }
+            if self.config.batched:
+                for payload in messages.encode_batches("event_batch", self.gen, now, arrays):
+                    self.bus.publish(keys.generator_events(self.gen), payload)
+            else:
+                for robot, payload in arrays.items():
+                    self.bus.publish(keys.events(robot), payload)
         batch = {}
         for robot in receipts:
             ack = self._receipt(robot, now)

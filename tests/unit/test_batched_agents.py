@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from agents.processes.estimator import EstimatorAgent, EstimatorConfig
-from agents.processes.eventgen import BATCH_INTERVAL_S, EventGenAgent, EventGenConfig
+from agents.processes.eventgen import BATCH_INTERVAL_S, REPLAY_CHUNK, EventGenAgent, EventGenConfig
 from agents.processes.robot import RobotAgent, RobotConfig
 from protocol import inbound, keys, messages
 from protocol.plant_io import plant_to_mapping
@@ -209,3 +209,18 @@ def test_every_event_of_a_batch_is_in_its_robots_log_on_disk_before_the_batch_go
     generator.bus.publish = checked
     fleet.step(1.0)
     assert len(seen) > 20
+
+
+def test_a_backlog_goes_out_in_arrays_of_a_replay_chunk_over_several_messages_in_order(pioneer, tmp_path):
+    fleet = Fleet(pioneer, tmp_path, [["r1", "r2"]], rate_hz=25_000.0)
+    fleet.step(0.2, dt=0.1)  # 2500 events per robot in a tick: past REPLAY_CHUNK (2000) in one publish
+    fleet.step(0.1, dt=0.05)
+    gen = fleet.generators[0].gen
+    per_tick = [[s.payload for s in tick if s.key == keys.generator_events(gen)] for tick in fleet.ticks]
+    assert max(map(len, per_tick)) >= 2
+    for payloads in per_tick:
+        for payload in payloads:
+            for robot, events in inbound.batch(gen, "events", payload).entries:
+                assert len(inbound.read_entry("events", robot, events).events) <= REPLAY_CHUNK
+    fleet.assert_counted_exactly_once(["r1", "r2"])
+    assert not any("seq_not_increasing" in c for c in fleet.estimator.diagnostics.counts.values())
