@@ -144,8 +144,21 @@ class Client:
         """Each event of a robot published from this call on, as its map ({robot, seq, t, state, event,
         next, policy}), in the order published (exactly once and in seq order is the estimator's
         guarantee, from the durable log, not the client's)."""
-        values = self._follow([keys.events(keys.check_id(robot))], timeout_s)
-        return (dict(e) for v in values if isinstance(v, inbound.EventMaps) for e in v.events)
+        values = self._follow([keys.events(keys.check_id(robot)), keys.generator_events(None)], timeout_s)
+        return (dict(e) for v in values for e in self._events_in(robot, v))
+
+    def _events_in(self, robot: str, value: inbound.Inbound) -> tuple[dict[str, Any], ...]:
+        """The robot's events in a value: its own key's, or its entry of a generator's batch of all its robots."""
+        if isinstance(value, inbound.EventMaps):
+            return value.events
+        if isinstance(value, inbound.Batch):
+            for name, payload in value.entries:
+                if name == robot:
+                    try:
+                        return inbound.read_entry("events", name, payload).events  # type: ignore[union-attr]
+                    except Rejected:
+                        self.refused += 1
+        return ()
 
     def _follow(self, patterns: list[str], timeout_s: float | None) -> Iterator[inbound.Inbound]:
         """Subscribe now (so nothing published from here on is missed), and iterate later."""

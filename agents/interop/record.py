@@ -114,6 +114,7 @@ class Recorder:
         live = LIVE + (RAW if config.raw else ())
         for pattern in [
             f"{keys.ROOT}/{keys.FLEET}/**",
+            keys.generator_events(None),  # the events of generators that batch their robots
             *(p for chunks in live for p in keys.robot_pattern(robots, *chunks)),
         ]:
             bus.subscribe(pattern, stream=True)
@@ -128,6 +129,9 @@ class Recorder:
         key = sample.key
         try:
             route = keys.route(key)
+            if isinstance(route.target, keys.Generator):
+                self._batch(route.target.id, sample.payload)
+                return
             robot = route.target.id if isinstance(route.target, keys.Robot) else None
             if robot is not None and self.robots is not None and robot not in self.robots:
                 return
@@ -142,6 +146,19 @@ class Recorder:
             del self.pending[key]
             self.snapshot_at[key] = now + self.interval_s
         self._record(key, kind, robot, sample.payload)
+
+    def _batch(self, gen: str, payload: bytes) -> None:
+        """A generator's events of all its robots: each chosen robot's recorded as if it came on its own key."""
+        try:
+            batch = inbound.batch(gen, "events", payload)
+        except Rejected as exc:
+            self.refused[exc.reason] += 1
+            return
+        for _, exc in batch.refused:
+            self.refused[exc.reason] += 1
+        for robot, events in batch.entries:
+            if self.robots is None or robot in self.robots:
+                self._record(keys.events(robot), "event", robot, events)
 
     def _record(self, key: str, kind: str, robot: str | None, payload: bytes) -> None:
         try:

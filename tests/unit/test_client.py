@@ -59,6 +59,23 @@ def test_estimates_and_events_iterate_in_order_and_refusals_are_counted(network,
     assert client.refused == 1
 
 
+def test_events_of_a_robot_whose_generator_batches_come_from_its_entry(network):
+    publisher, user = network.bus(), network.bus()
+    client = Client.on(user)
+    events = client.events("r1", timeout_s=0.3)  # subscribed from here on
+    event = {"robot": "r1", "seq": 1, "t": 0.0, "state": "q0", "event": "s", "next": "q1", "policy": 0}
+    entries = {"r1": messages.encode_array("event", [event, {**event, "seq": 2}]),
+               "r2": messages.encode_array("event", [{**event, "robot": "r2"}]), "r3": b"\xc1"}  # fmt: skip
+    for payload in messages.encode_batches("event_batch", "g1", 0.0, entries):
+        publisher.publish(keys.generator_events("g1"), payload)
+    publisher.publish(
+        keys.generator_events("g1"), messages.encode_batches("event_batch", "g1", 0.0, {"r1": b"\xc1"})[0]
+    )
+    publisher.publish(keys.events("r1"), messages.encode_many("event", [{**event, "seq": 3}]))
+    assert [e["seq"] for e in events] == [1, 2, 3]  # r2's entry is not r1's; r3's is not looked at
+    assert client.refused == 1  # r1's bad entry
+
+
 def test_watch_json_prints_one_object_per_message(capsys, pioneer):
     model = WatchModel()
     event = {"robot": "r1", "seq": 1, "t": 0.0, "state": "q0", "event": "s", "next": "q1", "policy": 0}

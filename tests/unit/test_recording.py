@@ -39,7 +39,8 @@ def test_recorder_fills_holes_from_the_log_thins_estimates_and_attaches_plants(t
     )
     deliver = lambda now: [recorder.handle(s, now) for s in recorder_bus.drain(1000)]  # noqa: E731
     robot_side.publish(keys.events("r1"), messages.encode_many("event", body[:10]))
-    robot_side.publish(keys.events("r1"), messages.encode_many("event", body[20:]))  # seqs 11..20 missed live
+    batch = messages.encode_batches("event_batch", "g1", 0.0, {"r1": messages.encode_array("event", body[20:])})
+    robot_side.publish(keys.generator_events("g1"), batch[0])  # from a generator's batch; seqs 11..20 missed live
     robot_side.publish(keys.events("r1"), b"not msgpack")
     mu = {"robot": "r1", "plant": pioneer.name, "t": 0.0, "states": list(pioneer.state_names),
           "mu": [0.0] * 17, "mu_supervised": [0.0] * 17, "policy": 0}  # fmt: skip
