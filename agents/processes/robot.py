@@ -56,6 +56,7 @@ from robot_sim.scenario import Scenario
 SIMS = ("markov", "physics")
 MAX_EVENTS_PER_TICK = 10_000
 ALIVE_CHECK_S = 0.2
+ASKS_PER_CHECK = 64  # robots asked about per ALIVE_CHECK_S while they wait for their generator
 ASK_TIMEOUT_S = 5.0
 SCENARIO_STEP = 50
 CLOSE_GRACE_S = 2.0  # on stop, how long to wait for the generator's receipts to move before giving up
@@ -185,6 +186,7 @@ class RobotAgent:
         self.plant = plant
         self.diagnostics = Diagnostics(bus, "robot")
         self.next_alive_check = 0.0
+        self.ask_from = 0  # where the next round of asks about waiting robots begins
         self.next_outbox = 0.0
         self.checking: dict[str, float] = {}  # robot → when its generator was asked about
         self.generator_of: dict[str, str] = {}  # robot → the generator process whose batches carry it
@@ -268,11 +270,10 @@ class RobotAgent:
         self.now = now
         say_outbox = now >= self.next_outbox
         due: dict[str, list[dict[str, Any]]] = {}
-        check = now >= self.next_alive_check
+        if now >= self.next_alive_check:
+            self._check_generators(now)
         for robot in self.robots.values():
             if robot.start is None:
-                if check:
-                    self._check_generator(robot, now)
                 continue
             if isinstance(robot, MarkovHost):
                 due[robot.name] = robot.reports(now)
@@ -283,8 +284,6 @@ class RobotAgent:
                 status = {"robot": robot.name, **robot.outbox.status(), "t": now}
                 self.bus.publish(keys.raw_outbox(robot.name), messages.encode("outbox", status), latest=True)
         self._send(due, now)
-        if check:
-            self.next_alive_check = now + ALIVE_CHECK_S
         if say_outbox:
             self.next_outbox = now + OUTBOX_INTERVAL_S
         wait = min(robot.wait_s() for robot in self.robots.values())
@@ -307,13 +306,28 @@ class RobotAgent:
             for payload in messages.encode_batches("raw_batch", gen, now, entries):
                 self.bus.publish(keys.generator_raw(gen), payload)
 
-    def _check_generator(self, robot: MarkovHost | PhysicsHost, now: float) -> None:
-        """Start a robot once its event generator is alive (each robot waiting asked without waiting,
-        every 0.2 s); its token also says which generator process serves it, whose batch keys its reports
-        and receipts then travel on (the physics robot's stay on its own keys)."""
+    def _check_generators(self, now: float) -> None:
+        """Every ALIVE_CHECK_S, ask about up to ASKS_PER_CHECK of the robots still waiting for their
+        generator, in turn (a process of many robots starts them all within seconds, and a generator that
+        is down costs at most ASKS_PER_CHECK liveliness gets per round)."""
+        waiting = [r for r in self.robots.values() if r.start is None]
+        if waiting:
+            first = self.ask_from % len(waiting)
+            asked = 0
+            for robot in waiting[first:] + waiting[:first]:
+                if asked >= ASKS_PER_CHECK:
+                    break
+                asked += self._check_generator(robot, now)
+            self.ask_from = first + asked
+        self.next_alive_check = now + ALIVE_CHECK_S
+
+    def _check_generator(self, robot: MarkovHost | PhysicsHost, now: float) -> bool:
+        """Start a robot once its event generator is alive (asked without waiting); its token also says
+        which generator process serves it, whose batch keys its reports and receipts then travel on (the
+        physics robot's stay on its own keys). Whether it asked."""
         asked = self.checking.get(robot.name)
         if asked is not None and now - asked < ASK_TIMEOUT_S:
-            return  # an answer that never comes does not hold the robot back longer than ASK_TIMEOUT_S
+            return False  # an answer that never comes does not hold the robot back longer than ASK_TIMEOUT_S
         self.checking[robot.name] = now
 
         def answered(found: list[str]) -> None:
@@ -332,6 +346,7 @@ class RobotAgent:
             print(f"lmid robot: {robot.name} started: its event generator is alive", flush=True)
 
         self.bus.alive_keys_request(keys.generator_tokens(robot.name), answered)
+        return True
 
     def close(self, now: float) -> None:
         """Before the process ends, give the generator a moment to log what is still unacknowledged, and

@@ -5,7 +5,7 @@ import pytest
 
 from agents.processes.estimator import EstimatorAgent, EstimatorConfig
 from agents.processes.eventgen import BATCH_INTERVAL_S, REPLAY_CHUNK, EventGenAgent, EventGenConfig
-from agents.processes.robot import RobotAgent, RobotConfig
+from agents.processes.robot import ALIVE_CHECK_S, ASKS_PER_CHECK, RobotAgent, RobotConfig
 from protocol import inbound, keys, messages
 from protocol.plant_io import plant_to_mapping
 from robot_sim.eventlog import EventLog, scan
@@ -224,3 +224,25 @@ def test_a_backlog_goes_out_in_arrays_of_a_replay_chunk_over_several_messages_in
                 assert len(inbound.read_entry("events", robot, events).events) <= REPLAY_CHUNK
     fleet.assert_counted_exactly_once(["r1", "r2"])
     assert not any("seq_not_increasing" in c for c in fleet.estimator.diagnostics.counts.values())
+
+
+def test_a_process_of_many_robots_asks_about_their_generator_in_turns_and_starts_them_all(pioneer):
+    network, robots = FakeNetwork(), [f"r{k}" for k in range(150)]  # past ASKS_PER_CHECK (64)
+    agent = RobotAgent(RobotConfig(tuple(robots), rate_hz=10.0), network.bus(), pioneer)
+    asked, request = [], agent.bus.alive_keys_request
+    agent.bus.alive_keys_request = lambda key, done, *a: (asked.append(key), request(key, done, *a))
+    now, per_round = 0.0, []
+    for _ in range(10):  # 2 s with no generator: a round of at most ASKS_PER_CHECK, each robot in turn
+        now += ALIVE_CHECK_S
+        before = len(asked)
+        agent.bus.poll(0)
+        agent.tick(now)
+        per_round.append(len(asked) - before)
+    assert max(per_round) == ASKS_PER_CHECK and {keys.generator_tokens(r) for r in robots} <= set(asked)
+    HandGenerator(network, pioneer, "g1", robots)
+    for _ in range(4):
+        now += ALIVE_CHECK_S
+        agent.bus.poll(0)
+        agent.tick(now)
+    assert all(host.start is not None for host in agent.robots.values())
+    assert set(agent.generator_of.values()) == {"g1"}
