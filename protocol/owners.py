@@ -38,6 +38,24 @@ class Sorted:
     look_up: list[str] = field(default_factory=list)
 
 
+def named(tokens: Iterable[str]) -> dict[str, set[str | None]]:
+    """Per robot, the generator processes its tokens name (None for a bare `alive/eventgen`)."""
+    found: dict[str, set[str | None]] = {}
+    for token in tokens:
+        try:
+            robot, gen = keys.generator_of_token(token)
+        except KeyExprError:
+            continue
+        found.setdefault(robot, set()).add(gen)
+    return found
+
+
+def process_of(gens: set[str | None]) -> str | None:
+    """The one generator process named, or None: none named, or two claiming one robot (neither is believed)."""
+    processes = gens - {None}
+    return next(iter(processes)) if len(processes) == 1 else None
+
+
 class Owners:
     """Each robot's generator process, as its tokens said at the last look-up."""
 
@@ -51,21 +69,14 @@ class Owners:
 
     def learn(self, tokens: Iterable[str], robots: Iterable[str]) -> None:
         """What a look-up about `robots` found (token keys). A robot with no token at all keeps what was
-        known (its generator may be restarting); two processes naming one robot leave it to neither."""
-        named: dict[str, set[str | None]] = {}
-        for token in tokens:
-            try:
-                robot, gen = keys.generator_of_token(token)
-            except KeyExprError:
-                continue
-            named.setdefault(robot, set()).add(gen)
+        known (its generator may be restarting)."""
+        found = named(tokens)
         for robot in robots:
-            gens = named.get(robot)
+            gens = found.get(robot)
             if gens is None:
                 continue
-            processes = gens - {None}
             self.of.pop(robot, None)  # re-inserted last: the longest known are forgotten first
-            self.of[robot] = next(iter(processes)) if len(processes) == 1 else None
+            self.of[robot] = process_of(gens)
             while len(self.of) > self.max_owners:
                 del self.of[next(iter(self.of))]
 

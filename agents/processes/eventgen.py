@@ -172,7 +172,7 @@ class EventGenAgent:
                     self.generators[robot].emit(s, e, self.policy[robot], now)
                     for s, e in self.cd[robot].feed(message.name, message.reading)
                 ]
-                self._take(robot, events)
+                self._take(robot, events, reports=False)
             else:
                 raise Rejected(Reason.BAD_KEY, f"the event generator reads nothing on {sample.key[:200]!r}")
         except Rejected as exc:
@@ -194,13 +194,14 @@ class EventGenAgent:
             self.batched.add(robot)
             self._take(robot, self._reports(robot, reports, now))  # type: ignore[arg-type]
 
-    def _take(self, robot: str, events: list[dict]) -> None:
-        """Logged events, to go out at the next tick, after the log's commit; the receipt with them
-        (resends mean the robot missed one: it gets one either way)."""
+    def _take(self, robot: str, events: list[dict], reports: bool = True) -> None:
+        """Logged events, to go out at the next tick, after the log's commit, and the receipt with them
+        if it moved; after raw reports whatever it says (resends mean the robot missed a receipt)."""
         if events:
             self.news.setdefault(robot, []).extend(events)
         self.receipts.add(robot)
-        self.acked.pop(robot, None)
+        if reports:
+            self.acked.pop(robot, None)
 
     def _flush(self, now: float) -> None:
         """Commit the logs that moved, then publish: all robots' new events in one message (or each on its

@@ -41,7 +41,7 @@ from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_ids, run_a
 from agents.processes.robot_physics import PhysicsHost
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, Reason, Rejected
-from protocol.owners import Owners
+from protocol.owners import named, process_of
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
 from robot_sim.cd.generator import check_plant
@@ -334,9 +334,7 @@ class RobotAgent:
             self.checking.pop(robot.name, None)
             if not found or robot.start is not None:
                 return
-            owners = Owners()
-            owners.learn(found, [robot.name])
-            gen = owners.of.get(robot.name)
+            gen = process_of(named(found).get(robot.name, set()))
             if gen is not None and isinstance(robot, MarkovHost):
                 self.generator_of[robot.name] = gen
                 if gen not in self.ack_keys:
