@@ -182,14 +182,15 @@ class Fleet:
                 first = self.robot(group[0])
                 plant, sim = first.plant, first.sim
                 found.append(Process(f"eventgen-{k}", "eventgen", host.name, group, plant, (("sim", sim),)))
-                options = (("sim", sim), ("rate_hz", first.rate_hz), ("scenario", first.scenario))
-                options += (("generator", f"eventgen-{k}"),)  # whose batch keys its reports travel on
+                options: tuple[tuple[str, Any], ...] = (("sim", sim), ("rate_hz", first.rate_hz))
+                options += (("scenario", first.scenario), ("generator", f"eventgen-{k}"))  # whose batches it feeds
                 found.append(Process(f"robots-{k}", "robot", host.name, group, plant, options))
         generator = {r: p.name for p in found if p.role == "eventgen" for r in p.robots}
         for shard in self.estimators:
             plant = self.robot(shard.robots[0]).plant
-            options = (("mode", shard.mode), ("generators", tuple(dict.fromkeys(generator[r] for r in shard.robots))))
-            found.append(Process(f"estimator-{shard.name}", "estimator", shard.host, shard.robots, plant, options))
+            gens = tuple(dict.fromkeys(generator[r] for r in shard.robots))  # whose batches carry its robots
+            found.append(Process(f"estimator-{shard.name}", "estimator", shard.host, shard.robots, plant,
+                                 (("mode", shard.mode), ("generators", gens))))  # fmt: skip
         for plant in self.plants:
             robots = self.robots_of(plant)
             if self.pool is not None:

@@ -531,7 +531,7 @@ def _groups(value: list[Any], shape: tuple[int, int]) -> tuple[tuple[Pairs, np.n
 def target_of(key: str) -> Target:
     """The target of an estimate key (`Rejected` for any other key)."""
     route = keys.route(key)
-    if not route.kind.startswith("estimate/"):
+    if not route.kind.startswith("estimate/") or isinstance(route.target, Generator):
         raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not an estimate key")
     return route.target
 

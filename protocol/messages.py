@@ -169,7 +169,9 @@ def encode_batches(kind: str, gen: str, t: float, entries: dict[str, bytes]) -> 
     BATCH_BUDGET_BYTES or MAX_ROBOTS_PER_BATCH (then as few as fit; one entry alone is never split)."""
     if kind not in BATCH_KINDS:
         raise ValueError(f"{kind!r} is not a batch kind; choose one of {BATCH_KINDS}")
-    out, part, size = [], {}, 0
+    out: list[bytes] = []
+    part: dict[str, bytes] = {}
+    size = 0
     for robot, payload in entries.items():
         if part and (size + len(payload) > BATCH_BUDGET_BYTES or len(part) >= MAX_ROBOTS_PER_BATCH):
             out.append(encode(kind, {"gen": gen, "t": t, "robots": part}))

@@ -142,7 +142,8 @@ class FoxgloveBridge:
             self.refused += 1
             return
         route = keys.route(sample.key)
-        where = route.target.id if isinstance(route.target, keys.Robot) else f"fleet/{route.target.plant}"
+        target = route.target
+        where = f"fleet/{target.plant}" if isinstance(target, keys.Fleet) else target.id
         if isinstance(value, inbound.SensorReading):
             self._sensor(where, value)
         elif isinstance(value, inbound.PiTildeEstimate):

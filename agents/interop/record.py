@@ -154,8 +154,8 @@ class Recorder:
         except Rejected as exc:
             self.refused[exc.reason] += 1
             return
-        for _, exc in batch.refused:
-            self.refused[exc.reason] += 1
+        for _, refusal in batch.refused:
+            self.refused[refusal.reason] += 1
         for robot, events in batch.entries:
             if self.robots is None or robot in self.robots:
                 self._record(keys.events(robot), "event", robot, events)

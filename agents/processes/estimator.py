@@ -42,6 +42,7 @@ One estimator per state dir: a second one refuses to start, in one line.
 from __future__ import annotations
 
 import argparse
+import functools
 import gc
 import itertools
 import os
@@ -281,14 +282,14 @@ class EstimatorAgent:
         route = self.routes.get(sample.key)
         if route is not None and route.kind == "events":  # the hot path, once per message of events
             target = route.target
-            if target.__class__ is not Robot:
+            if isinstance(target, Generator):
                 self._batch(target.id, sample.payload, now)
                 return
-            waiting = self.incoming.get(target.id)
+            waiting = self.incoming.get(target.id)  # type: ignore[union-attr]
             if waiting is not None:
                 waiting.append(sample.payload)
             else:
-                self.incoming[target.id] = [sample.payload]
+                self.incoming[target.id] = [sample.payload]  # type: ignore[union-attr]
             return
         self.now = now
         try:
@@ -332,8 +333,8 @@ class EstimatorAgent:
         ours = self.ours
         entries = batch.entries if ours is None else [e for e in batch.entries if e[0] in ours]
         sorted_ = self.owners.sort(gen, entries, now)
-        for robot, exc in (*batch.refused, *sorted_.refused):
-            self.diagnostics.rejected(robot, exc, now)
+        for robot, refusal in (*batch.refused, *sorted_.refused):
+            self.diagnostics.rejected(robot, refusal, now)
         incoming = self.incoming
         for robot, events in sorted_.counted:
             waiting = incoming.get(robot)
@@ -353,9 +354,8 @@ class EstimatorAgent:
             return
         self.owners.asking(robots, now)
         if self.config.robots is None and len(robots) > 1:
-            self.bus.alive_keys_request(
-                keys.generator_tokens(None), lambda found, rs=robots: self._learned(found, rs), ALIVE_TIMEOUT_S
-            )
+            learned = functools.partial(self._learned, robots=robots)
+            self.bus.alive_keys_request(keys.generator_tokens(None), learned, ALIVE_TIMEOUT_S)
             return
         for robot in robots:
             self.bus.alive_keys_request(

@@ -37,6 +37,7 @@ from __future__ import annotations
 import argparse
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -130,7 +131,7 @@ class EventGenAgent:
         self.policy = dict.fromkeys(config.robots, 0)
         self.acked: dict[str, tuple[int, int]] = {}  # the receipt last published per robot
         self.asked_policy: set[tuple[str, int]] = set()
-        self.news: dict[str, list[dict]] = {}  # per robot, events logged since the last tick's publish
+        self.news: dict[str, list[dict[str, Any]]] = {}  # per robot, events logged since the last tick's publish
         self.receipts: set[str] = set()  # robots whose receipt may have moved since then
         self.batched: set[str] = set()  # robots whose reports come in the robot process's batch
         for robot, generator in self.generators.items():
@@ -194,7 +195,7 @@ class EventGenAgent:
             self.batched.add(robot)
             self._take(robot, self._reports(robot, reports, now))  # type: ignore[arg-type]
 
-    def _take(self, robot: str, events: list[dict], reports: bool = True) -> None:
+    def _take(self, robot: str, events: list[dict[str, Any]], reports: bool = True) -> None:
         """Logged events, to go out at the next tick, after the log's commit, and the receipt with them
         if it moved; after raw reports whatever it says (resends mean the robot missed a receipt)."""
         if events:
@@ -224,7 +225,7 @@ class EventGenAgent:
             else:
                 for robot, payload in arrays.items():
                     self.bus.publish(keys.events(robot), payload)
-        batch = {}
+        batch: dict[str, bytes] = {}
         for robot in receipts:
             ack = self._receipt(robot, now)
             if ack is None:
