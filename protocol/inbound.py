@@ -15,6 +15,10 @@ A shard's batch (`lmid/shard/<shard>/estimate/batch`) becomes an `EstimateBatch`
 robots; an entry with a bad robot id or seq is refused on its own (`EstimateBatch.refused`), the
 rest of the batch stands; a batch whose columns do not fit together is refused whole.
 `protocol.batches` encodes the same value, so what a shard builds is what a supervisor reads.
+A batch (`lmid/eventgen/<gen>/...`: one process's message for all its robots) reads as a `Batch`:
+each robot's one-robot payload, unread, so that one entry's fault refuses that entry alone
+(`read_entry` reads it as the robot's own key would, the estimator hands an event array to the column
+parser); whether the robot is that generator's is the reader's to check (`protocol.owners`).
 
 Queryables take their parameters through `replay_query`.
 """
@@ -28,7 +32,7 @@ import numpy as np
 
 from protocol import keys, messages
 from protocol.errors import PlantError, Reason, Rejected
-from protocol.keys import Fleet, Robot, Target
+from protocol.keys import Fleet, Generator, Robot, Target
 from protocol.plant import Plant
 from protocol.plant_io import plant_from_mapping
 
@@ -196,6 +200,19 @@ class SensorReading:
 
 
 @dataclass(frozen=True, slots=True)
+class Batch:
+    """One process's message for many robots, on a generator's key of `kind` ("events", "raw",
+    "raw/ack"): each robot's payload as its one-robot key would carry it, and the entries refused
+    already (an id that is no robot's, a value that is not bytes), each with its robot's name."""
+
+    gen: str
+    kind: str
+    t: float
+    entries: tuple[tuple[str, bytes], ...]
+    refused: tuple[tuple[str, Rejected], ...] = ()
+
+
+@dataclass(frozen=True, slots=True)
 class ReplayQuery:
     after: int
     limit: int
@@ -268,6 +285,7 @@ Inbound = (
     | PlantReply
     | SensorReading
     | EstimateBatch
+    | Batch
 )
 
 
@@ -277,6 +295,8 @@ def read(key: str, payload: bytes) -> Inbound:
     kind = route.kind
     if isinstance(route.target, keys.Shard):
         return estimate_batch(route.target.name, payload)
+    if isinstance(route.target, Generator):
+        return batch(route.target.id, kind, payload)
     if kind.startswith("estimate/"):
         return _estimate(route.target, kind.removeprefix("estimate/"), payload)
     robot = route.robot
@@ -304,6 +324,35 @@ def log_item(robot: str, payload: bytes) -> EventMaps | Gap | PolicyAck:
     if isinstance(data, dict) and "version" in data:
         return _policy_ack(robot, data)
     return _event_maps(robot, data)
+
+
+_BATCH_SCHEMAS = {"events": "event_batch", "raw": "raw_batch", "raw/ack": "ack_batch"}
+
+
+def batch(gen: str, kind: str, payload: bytes) -> Batch:
+    """A batch of generator `gen` of `kind`; the whole is `Rejected` only for a fault of the whole (not
+    msgpack, its schema, another generator's name, more than MAX_BATCH_ROBOTS robots)."""
+    m = messages.decode(_BATCH_SCHEMAS[kind], payload)
+    if m["gen"] != gen:
+        raise Rejected(Reason.WRONG_GENERATOR, f"a batch of {m['gen'][:64]!r} on a key of {gen!r}")
+    robots = m["robots"]
+    if len(robots) > messages.MAX_BATCH_ROBOTS:
+        raise Rejected(Reason.OVERSIZED, f"{len(robots)} robots in one batch")
+    entries, refused = [], []
+    for robot, value in robots.items():
+        name = robot if isinstance(robot, str) else repr(robot)
+        if not (isinstance(robot, str) and keys.is_id(robot)):
+            refused.append((name, Rejected(Reason.BAD_KEY, f"{name[:64]!r} in a batch is not a robot id")))
+        elif not isinstance(value, bytes):
+            refused.append((name, Rejected(Reason.BAD_FIELD, f"the batch entry of {name!r} is not bytes")))
+        else:
+            entries.append((robot, value))
+    return Batch(gen, kind, float(m["t"]), tuple(entries), tuple(refused))
+
+
+def read_entry(kind: str, robot: str, payload: bytes) -> EventMaps | RawBatch | RawAck:
+    """One robot's entry of a batch of `kind`, read as the robot's own key of that kind is read."""
+    return _READERS[kind](robot, payload)  # type: ignore[return-value]
 
 
 def is_array(payload: bytes) -> bool:
@@ -631,7 +680,7 @@ def _without_bad_entries(batch: EstimateBatch) -> EstimateBatch:
 def target_of(key: str) -> Target:
     """The target of an estimate key (`Rejected` for any other key)."""
     route = keys.route(key)
-    if not route.kind.startswith("estimate/") or isinstance(route.target, keys.Shard):
+    if not route.kind.startswith("estimate/") or isinstance(route.target, keys.Shard | Generator):
         raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not an estimate key")
     return route.target
 

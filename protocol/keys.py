@@ -16,15 +16,31 @@
     lmid/shard/<shard>/estimate/batch    one message per tick of an estimator shard: μ of every robot
                                          with news, and the supervisor's rule input (`protocol.batches`)
 
-A robot id is one key chunk of letters, digits, '_' and '-', and never "fleet" or "shard". What an
-estimate is about is a `Target`: a `Robot` or a `Fleet`. They are different types, so a robot named
-like its plant can never stand for the fleet estimate of that plant, nor the other way round. A
-shard's batch is about a `Shard`, the identity that publishes it, so an access table can let
-exactly that shard say it.
+    lmid/<robot>/alive/eventgen/<gen>    beside alive/eventgen: which generator process serves the robot
+
+One message per tick for all the robots of one process, keyed by the generator process `<gen>` it
+concerns (`--name` of `lmid eventgen`; by default its first robot's id):
+
+    lmid/eventgen/<gen>/events           the generator's new events of all its robots, every 10 ms
+    lmid/eventgen/<gen>/raw/ack          its receipts for all its robots
+    lmid/eventgen/<gen>/raw              the raw reports of its robots, from the robot process hosting them
+
+The events and receipts are said by generator <gen> itself; the raw batch by the robot process that
+hosts <gen>'s robots, which learns <gen> from the robots' `alive/eventgen/<gen>` tokens, so that no
+generator has to discover its robot processes. Under a fleet's access table exactly one process may
+put each of these keys, and the estimator counts an entry of <gen>'s batch only for a robot whose
+token names <gen> (`protocol.owners`).
+
+A robot id is one key chunk of letters, digits, '_' and '-', and never "fleet", "shard" or "eventgen". What
+an estimate is about is a `Target`: a `Robot` or a `Fleet`. They are different types, so a robot named
+like its plant can never stand for the fleet estimate of that plant, nor the other way round. A shard's
+batch is about a `Shard`, a generator's batches about a `Generator`: the identity that publishes them,
+so that an access table can let exactly that process say them.
 """
 
 from __future__ import annotations
 
+import functools
 import re
 from dataclasses import dataclass
 
@@ -33,7 +49,8 @@ from protocol.errors import LmidError, Reason, Rejected
 ROOT = "lmid"
 FLEET = "fleet"
 SHARD = "shard"
-RESERVED = (FLEET, SHARD)  # key chunks no robot may be called
+GENERATORS = "eventgen"  # the chunk after lmid/ of the generator processes' batch keys
+RESERVED = (FLEET, SHARD, GENERATORS)  # key chunks no robot may be called
 ESTIMATES = ("pi_tilde", "mu", "status")
 AGENTS = ("robot", "eventgen", "estimator", "supervisor", "pool")
 _ID = re.compile(r"[A-Za-z0-9_-]{1,64}")
@@ -44,11 +61,17 @@ class KeyExprError(LmidError):
 
 
 def check_id(robot: str) -> str:
-    if not isinstance(robot, str) or not _ID.fullmatch(robot) or robot in RESERVED:
+    if not isinstance(robot, str) or not is_id(robot):
         raise KeyExprError(
-            f"invalid robot id {robot!r}: use 1-64 letters, digits, '_' or '-' (not {FLEET!r} or {SHARD!r})"
+            f"invalid robot id {robot!r}: use 1-64 letters, digits, '_' or '-' (not {', '.join(map(repr, RESERVED))})"
         )
     return robot
+
+
+@functools.lru_cache(maxsize=16_384)  # a batch names the same robots tick after tick
+def is_id(robot: str) -> bool:
+    """Whether `robot` is a valid robot id (`check_id` without the error)."""
+    return _ID.fullmatch(robot) is not None and robot not in RESERVED
 
 
 def check_name(name: str) -> str:
@@ -98,6 +121,16 @@ class Shard:
 
     def __post_init__(self) -> None:
         check_name(self.name)
+
+
+@dataclass(frozen=True, slots=True)
+class Generator:
+    """An event-generator process, whose batch keys carry all its robots at once."""
+
+    id: str
+
+    def __post_init__(self) -> None:
+        check_name(self.id)
 
 
 def robot_key(robot: str, *rest: str) -> str:
@@ -184,6 +217,45 @@ def alive(robot: str, agent: str) -> str:
     return robot_key(robot, "alive", agent)
 
 
+def alive_generator(robot: str | None, gen: str) -> str:
+    """The token that says generator process `gen` serves `robot` (`None`: any robot's, to ask about)."""
+    return "/".join((ROOT, "*" if robot is None else check_id(robot), "alive", GENERATORS, check_name(gen)))
+
+
+def generator_tokens(robot: str | None) -> str:
+    """Both generator tokens of a robot (or of every robot: `None`), old `alive/eventgen` and new."""
+    return "/".join((ROOT, "*" if robot is None else check_id(robot), "alive", "eventgen", "**"))
+
+
+def generator_of_token(key: str) -> tuple[str, str | None]:
+    """(robot, generator process) of a generator token; None for the bare `alive/eventgen` of a generator
+    that names no process (one from before batches)."""
+    parts = key.split("/")
+    if len(parts) not in (4, 5) or parts[0] != ROOT or parts[2:4] != ["alive", "eventgen"]:
+        raise KeyExprError(f"{key[:200]!r} is not a generator token")
+    return check_id(parts[1]), check_name(parts[4]) if len(parts) == 5 else None
+
+
+def generator_key(gen: str | None, *rest: str) -> str:
+    """A key of generator process `gen` (`None`: of every generator, to subscribe to)."""
+    return "/".join((ROOT, GENERATORS, "*" if gen is None else check_name(gen), *rest))
+
+
+def generator_events(gen: str | None) -> str:
+    return generator_key(gen, "events")
+
+
+def generator_raw(gen: str) -> str:
+    return generator_key(gen, "raw")
+
+
+def generator_acks(gen: str) -> str:
+    return generator_key(gen, "raw", "ack")
+
+
+BATCH_KINDS = ("events", "raw", "raw/ack")  # the kinds of a generator key
+
+
 def robot_pattern(robots: list[str] | tuple[str, ...] | None, *rest: str) -> list[str]:
     """Subscription keys for some robots, or for all of them (`None`) with a `*` chunk."""
     if robots is None:
@@ -195,15 +267,15 @@ def robot_pattern(robots: list[str] | tuple[str, ...] | None, *rest: str) -> lis
 class Route:
     """What a key is about: its target and its kind (the chunks after the target, e.g. "events/head")."""
 
-    target: Target | Shard
+    target: Target | Shard | Generator
     kind: str
 
     @property
     def robot(self) -> str:
-        """The robot id; a `Rejected` for fleet and shard keys, which no robot owns."""
+        """The robot id; a `Rejected` for fleet and generator keys, which no robot owns."""
         if isinstance(self.target, Robot):
             return self.target.id
-        raise Rejected(Reason.BAD_KEY, f"a fleet or shard key has no robot ({self.kind})")
+        raise Rejected(Reason.BAD_KEY, f"a {type(self.target).__name__.lower()} key has no robot ({self.kind})")
 
 
 def route(key: str) -> Route:
@@ -220,6 +292,11 @@ def route(key: str) -> Route:
             if len(parts) != 5 or parts[3:] != ["estimate", "batch"]:
                 raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not a shard batch key")
             return Route(Shard(parts[2]), "estimate/batch")
+        if parts[1] == GENERATORS:
+            kind = "/".join(parts[3:])
+            if kind not in BATCH_KINDS:
+                raise Rejected(Reason.BAD_KEY, f"{key[:200]!r} is not a generator batch key")
+            return Route(Generator(parts[2]), kind)
         return Route(Robot(parts[1]), "/".join(parts[2:]))
     except KeyExprError as exc:
         raise Rejected(Reason.BAD_KEY, str(exc)) from None

@@ -18,6 +18,13 @@ robot's outbox); the generator's receipt `raw_ack`; declared `gap`s of seqs; est
 `plant`; `policy_active` carries the disabled pairs it acknowledges; `status` carries `gaps`.
 Extended within version 2 by a kind on a key of its own, so that no reader of version 2 loses
 anything: `estimate_batch`, one message per tick of an estimator shard (`protocol.batches`).
+
+Batches (also version 2, on keys of their own, `protocol.keys.generator_key`): one message per tick
+for all the robots of one process, `{v, gen, t, robots: {robot: payload}}`, where each robot's
+payload is the bytes its one-robot message would carry (an `event` array, a `raw` array, a
+`raw_ack` map), so the estimator hands its robot's event array to the column parser as it is and
+an entry with a fault is refused alone. An agent that reads batches still reads one-robot messages:
+a fleet of old and new agents works.
 """
 
 from __future__ import annotations
@@ -34,7 +41,9 @@ from protocol.errors import Reason, Rejected
 SCHEMA_VERSION = 2
 MAX_PAYLOAD_BYTES = 4 * 1024 * 1024
 MAX_EVENTS_PER_MESSAGE = 100_000
-MAX_BATCH_ROBOTS = 10_000  # robots in one estimate batch (an estimator counts at most this many)
+MAX_BATCH_ROBOTS = 10_000  # robots in one batch, a shard's or a process's (what an estimator counts at most)
+BATCH_BUDGET_BYTES = 1024 * 1024  # a batch past this is split in several messages (a backlog resent)
+BATCH_KINDS = ("event_batch", "raw_batch", "ack_batch")
 
 _NUM = (int, float)
 _INT = (int,)
@@ -47,6 +56,7 @@ _MAP = (dict,)
 class Field:
     types: tuple[type, ...]
     optional: bool = False
+    numbers: bool = True  # whether a list or map holds numbers, each checked finite (a batch's map holds bytes)
 
 
 def _fields(**spec: tuple[type, ...] | Field) -> dict[str, Field]:
@@ -149,6 +159,10 @@ SCHEMAS: dict[str, dict[str, Field]] = {
     ),
     "camera": _fields(robot=_STR, t=_NUM, lighting=_NUM, detections=_LIST),
     "gripper": _fields(robot=_STR, t=_NUM, holding=_STR, result=_STR, results=_INT),
+    # one process's robots at once: gen, the generator process the batch concerns; robots maps each robot
+    # to the bytes of its one-robot message (event_batch: an event array, raw_batch: a raw array,
+    # ack_batch: a raw_ack map)
+    **{kind: _fields(gen=_STR, t=_NUM, robots=Field(_MAP, numbers=False)) for kind in BATCH_KINDS},
 }
 SENSORS = ("odometry", "sonar", "laser", "camera", "gripper")
 DETECTION = {"kind": _STR, "bearing_rad": _NUM, "range_m": _NUM}
@@ -177,6 +191,25 @@ def encode_array(kind: str, items: list[dict[str, Any]]) -> bytes:
     return msgpack.packb(messages, use_bin_type=True)
 
 
+def encode_batches(kind: str, gen: str, t: float, entries: dict[str, bytes]) -> list[bytes]:
+    """The entries (robot → its one-robot payload) as batch messages: one, unless together they pass
+    BATCH_BUDGET_BYTES or MAX_BATCH_ROBOTS (then as few as fit; one entry alone is never split)."""
+    if kind not in BATCH_KINDS:
+        raise ValueError(f"{kind!r} is not a batch kind; choose one of {BATCH_KINDS}")
+    out: list[bytes] = []
+    part: dict[str, bytes] = {}
+    size = 0
+    for robot, payload in entries.items():
+        if part and (size + len(payload) > BATCH_BUDGET_BYTES or len(part) >= MAX_BATCH_ROBOTS):
+            out.append(encode(kind, {"gen": gen, "t": t, "robots": part}))
+            part, size = {}, 0
+        part[robot] = payload
+        size += len(payload) + len(robot)
+    if part:
+        out.append(encode(kind, {"gen": gen, "t": t, "robots": part}))
+    return out
+
+
 def decode(kind: str, payload: bytes) -> dict[str, Any]:
     message = unpack(payload)
     check(kind, message)
@@ -196,7 +229,9 @@ def decode_many(kind: str, payload: bytes) -> list[dict[str, Any]]:
 
 # per kind: (field, accepted types, optional, whether the value nests numbers that must be finite)
 _PLANS = {
-    kind: tuple((name, f.types, f.optional, any(t in (list, dict) for t in f.types)) for name, f in schema.items())
+    kind: tuple(
+        (name, f.types, f.optional, f.numbers and any(t in (list, dict) for t in f.types)) for name, f in schema.items()
+    )
     for kind, schema in SCHEMAS.items()
 }
 

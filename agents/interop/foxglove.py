@@ -236,9 +236,10 @@ class FoxgloveBridge:
             self.refused += 1
             return
         route = keys.route(sample.key)
-        if isinstance(route.target, keys.Shard):
-            return  # a shard's batches: the bridge shows each robot's own keys
-        where = route.target.id if isinstance(route.target, keys.Robot) else f"fleet/{route.target.plant}"
+        target = route.target
+        if isinstance(target, keys.Shard | keys.Generator):
+            return  # a process's batch: the bridge shows each robot's own keys
+        where = f"fleet/{target.plant}" if isinstance(target, keys.Fleet) else target.id
         if isinstance(value, inbound.SensorReading):
             self._sensor(where, value)
         elif isinstance(value, inbound.PiTildeEstimate):

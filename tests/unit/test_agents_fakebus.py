@@ -588,11 +588,13 @@ def test_every_key_an_agent_touches_is_within_its_roles_rights(pioneer, tmp_path
     from protocol.fleet import Process, rights
 
     system = System(pioneer, tmp_path, robots=("r1", "r2"), min_events=0, named=True)
-    touched = {id(agent.bus): {"put": set(), "read": set()} for agent in system.agents}
+    touched = {id(agent.bus): {"put": set(), "read": set(), "watch": set()} for agent in system.agents}
     for agent in system.agents:
         bus, seen = agent.bus, touched[id(agent.bus)]
         bus.publish = _recording(bus.publish, seen["put"])
         bus.get = _recording(bus.get, seen["read"])
+        for name in ("alive", "alive_request", "alive_keys_request"):
+            setattr(bus, name, _recording(getattr(bus, name), seen["watch"]))
     system.step(2.0)
     system.network.buses[0].connected = False  # the event generator away: replays, waits, liveliness asks
     system.step(2.0)
@@ -602,14 +604,20 @@ def test_every_key_an_agent_touches_is_within_its_roles_rights(pioneer, tmp_path
              "SupervisorAgent": "supervisor", "PoolAgent": "pool"}  # fmt: skip
     for agent in system.agents:
         role = roles[type(agent).__name__]
-        options = {"estimator": (("shard", "default"),), "supervisor": (("shards", (("default", ("r1", "r2")),)),)}
-        allowed = rights(Process(role, role, "h", ("r1", "r2"), "pioneer-2at", options.get(role, ())))
+        gen = system.eventgen.gen  # a fleet names the generator process and tells its robots and shards
+        options = {
+            "robot": (("generator", gen),),
+            "estimator": (("shard", "default"), ("generators", (gen,))),
+            "supervisor": (("shards", (("default", ("r1", "r2")),)),),
+        }.get(role, ())
+        name = gen if role == "eventgen" else role
+        allowed = rights(Process(name, role, "h", ("r1", "r2"), "pioneer-2at", options))
         bus, seen = agent.bus, touched[id(agent.bus)]
         puts = seen["put"] - set(bus.tokens)
         assert puts, role
         checks = [("put", k) for k in puts] + [("serve", k) for k, _ in bus.handlers]
         checks += [("read", k.partition("?")[0]) for k in seen["read"] | set(bus.subscriptions)]
-        checks += [("tokens", k) for k in bus.tokens]
+        checks += [("tokens", k) for k in bus.tokens] + [("watch", k) for k in seen["watch"]]
         for what, key in checks:
             patterns = allowed.put + allowed.serve if what == "serve" else getattr(allowed, what)
             if what == "read" and key.endswith("/alive/*"):
@@ -638,11 +646,14 @@ def test_the_estimator_declares_the_keys_of_the_robots_it_admits_and_of_no_other
     estimates = {keys.estimate(keys.Robot(r), kind) for r in ("r1", "r2") for kind in ("mu", "pi_tilde", "status")}
     estimates.add(keys.shard_batch("default"))  # the shard's own batch key, declared at start
     assert system.estimator.core.robots["r1"].last_seq > 0 and system.estimator.core.robots["r2"].last_seq > 0
-    assert system.estimator.bus.expected == wanted
+    batch = keys.generator_events(system.eventgen.gen)  # the batches of their generator, once its token is read
+    assert system.estimator.bus.expected == wanted | {batch}
     assert system.estimator.bus.declared == estimates
     saved = system.estimator.core.state()
     restarted = EstimatorAgent(system.estimator.config, system.network.bus(), pioneer, saved)
     assert (restarted.bus.expected, restarted.bus.declared) == (wanted, estimates)
+    restarted.bus.poll(0)  # the answer about its restored robots' tokens
+    assert restarted.bus.expected == wanted | {batch}
 
 
 def test_the_estimator_keeps_its_robots_tracks_out_of_the_garbage_collector(pioneer, tmp_path):

@@ -124,6 +124,10 @@ EXAMPLES = {
         "segments": [[1, 1]],
         "concentration": [[3.0, 2.0]],
     },
+    # one process's robots at once: each robot's one-robot payload as bytes
+    "event_batch": {"gen": "g1", "t": 0.1, "robots": {"r1": b"\x91\x80", "r2": b"\x90"}},
+    "raw_batch": {"gen": "g1", "t": 0.1, "robots": {"r1": b"\x90"}},
+    "ack_batch": {"gen": "g1", "t": 0.1, "robots": {}},
 }
 
 
