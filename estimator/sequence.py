@@ -57,6 +57,7 @@ class Sequence:
         self.max_ahead = max_ahead
         self.last_seq = 0  # every seq up to here is counted or known-missing
         self.head_seq = 0  # the highest seq known to exist (from the generator's heads and the log)
+        self.announced = 0  # the seq the latest head said (heads can be forged: the highest is not the latest)
         self.held: dict[int, tuple[int, int, int]] = {}  # seq → (state, event, policy), or a gap marker
         self.gaps: list[DeclaredGap] = []
         self.pending_gaps: dict[int, str] = {}  # first seq → reason, of gaps held in line
@@ -68,13 +69,20 @@ class Sequence:
         """Whether seqs are known to exist that are not counted yet."""
         return self.last_seq < self.head_seq or bool(self.held)
 
+    @property
+    def claimed(self) -> bool:
+        """Whether the latest head says more than was counted: the generator stands by its log."""
+        return self.announced > self.last_seq
+
     def note_head(self, seq: int) -> None:
+        self.announced = seq
         self.head_seq = max(self.head_seq, min(seq, self.last_seq + self.max_ahead))
 
     def forget_head(self) -> int:
-        """The log gave nothing past `last_seq`, again and again: the head that said more is not
-        believed (a forged one, or a log that lost it). Back to what was counted; the next true head
-        raises it again. Returns the head forgotten."""
+        """The log gave nothing past `last_seq` for a while, nothing is held, and the latest head
+        does not say more (`estimator.catchup` decides): the head that said more is not believed (a
+        forged one, or one from a log that lost it). Back to what was counted; the next head that
+        says more raises it again. Returns the head forgotten."""
         forgotten, self.head_seq = self.head_seq, self.last_seq
         return forgotten
 

@@ -31,6 +31,7 @@ from typing import Any
 import numpy as np
 
 from estimator.batch import SMALL_BATCH, plain_pi_tilde, stacked_measures
+from estimator.catchup import AskAlive, CatchUp, Stalled
 from estimator.censored import identify_row
 from estimator.drift import Alarm, DriftDetector
 from estimator.modes import PRIOR, Mode, make_mode
@@ -148,6 +149,7 @@ class EstimatorCore:
         self.changed: dict[str, None] = {}  # robots whose estimate has news since the caller last took it
         self.censored_rows: dict[str, dict[int, np.ndarray | None]] = {}  # `_censored_rows`, remembered
         self.plain: dict[str, bool] = {}  # `_uncensored`, remembered until it may change
+        self.catchup = CatchUp()  # robots behind their head: paging their logs, and for how long
 
     def track(self, robot: str) -> RobotTrack:
         if robot not in self.robots:
@@ -239,6 +241,20 @@ class EstimatorCore:
         track = self.track(robot)
         track.sequence.note_head(seq)
         return not track.mismatch and track.sequence.behind
+
+    def drop_head(self, robot: str) -> int:
+        """Forget a head the log does not bear out (`estimator.catchup` decided); its status says so.
+        Returns the head dropped."""
+        self.changed[robot] = None
+        return self.robots[robot].sequence.forget_head()
+
+    def sweep_behind(self, now: float) -> list[Stalled | AskAlive]:
+        """`CatchUp.sweep` over the tracks; a stalled robot's estimate goes out again, with `behind_s`."""
+        effects = self.catchup.sweep(now, lambda robot: self.robots[robot].sequence.behind)
+        for effect in effects:
+            if isinstance(effect, Stalled):
+                self.changed[effect.robot] = None
+        return effects
 
     def note_policy(self, robot: str, version: int, disabled: tuple[tuple[str, str], ...] | list) -> None:
         """Remember which events policy `version` disables; `Rejected` for pairs the plant lacks."""
@@ -487,6 +503,8 @@ class EstimatorCore:
                     ],
                     "intervals": self._intervals(target, now, pi_tilde, concentration, disabled, counts, unidentified),
                     "gaps": self._gaps(robots),
+                    "behind_s": max((self.catchup.behind_s(r, now) for r in robots), default=0.0),
+                    "dropped_heads": sum(self.catchup.dropped.get(r, 0) for r in robots),
                 },
             )
 

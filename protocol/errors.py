@@ -69,6 +69,8 @@ class Reason(StrEnum):
     DRIFT = "drift"
     GAP = "gap"
     CHECKPOINT = "checkpoint"
+    BEHIND = "behind"  # a robot stays behind its head while its event generator answers
+    HEAD_NOT_IN_LOG = "head_not_in_log"  # a head the log does not bear out, nor the generator's latest: dropped
 
 
 class Rejected(LmidError):

@@ -162,6 +162,8 @@ class StatusEstimate:
     prior_rows: tuple[str, ...]
     intervals: dict[str, Any]
     gaps: dict[str, Any]
+    behind_s: float = 0.0  # how long the robot has been behind its head (0: in step)
+    dropped_heads: int = 0  # heads dropped as not borne out by the log
 
 
 Estimate = PiTildeEstimate | MuEstimate | StatusEstimate
@@ -437,9 +439,12 @@ def _estimate(target: Target, what: str, payload: bytes) -> Estimate:
             m["policy"], m["n_events"],
         )  # fmt: skip
     if what == "status":
+        behind_s, dropped = m.get("behind_s", 0.0), m.get("dropped_heads", 0)
+        if behind_s < 0 or dropped < 0:
+            raise Rejected(Reason.BAD_FIELD, "status behind_s or dropped_heads < 0")
         return StatusEstimate(
             *head, m["n_events"], m["gaussian"], m["perron_frobenius"], _names(m["prior_rows"], "status.prior_rows"),
-            m["intervals"], m["gaps"],
+            m["intervals"], m["gaps"], float(behind_s), dropped,
         )  # fmt: skip
     states, events = _names(m["states"], "pi_tilde.states"), _names(m["events"], "pi_tilde.events")
     shape = (len(states), len(events))

@@ -91,6 +91,8 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         intervals=_MAP,
         gaps=_MAP,
         unidentified=Field(_LIST, optional=True),  # [[state, event, reason], ...] the data leave open
+        behind_s=Field(_NUM, optional=True),  # how long the robot has been behind its head (0: in step)
+        dropped_heads=Field(_INT, optional=True),  # heads dropped as not borne out by the log (forged, lost)
     ),
     "policy": _fields(
         robot=_STR,

@@ -51,7 +51,7 @@ import msgpack
 from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, seconds
 from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
-from estimator import checkpoint
+from estimator import catchup, checkpoint
 from estimator.cadence import RestCadence
 from estimator.modes import MODES
 from estimator.service import EstimatorCore, Ingested
@@ -64,10 +64,6 @@ from protocol.keys import Robot, Route
 from protocol.plant import Plant
 from protocol.plant_io import load_plant, plant_fingerprint
 
-REPLAY_PAGE = 20_000  # events asked for at once; the log answers in chunks of 2000
-REPLAY_RETRY_S = 0.5  # after a page that brought nothing new; doubling up to REPLAY_RETRY_MAX_S
-REPLAY_RETRY_MAX_S = 5.0
-REPLAYS_IN_FLIGHT = 64  # robots whose log is being asked at once
 ASK_TIMEOUT_S = 8.0  # a get or liveliness query whose answer has not come by then is asked again
 REPLAY_OVERLAP_S = 1.0  # live events this soon after a replay may repeat what it counted: no diagnostic
 HEAD_GRACE_S = 0.3  # a head ahead of the count may just mean events in flight: replay only if it persists
@@ -222,9 +218,6 @@ class EstimatorAgent:
         self.admission = Admission()
         self.plants = PlantAnswers()
         self.wanted: set[str] = set(self.admitted)  # robots whose log to ask for what came after
-        self.replaying: dict[str, float] = {}  # robot → when its page was asked for
-        self.replay_at: dict[str, float] = {}
-        self.replay_backoff: dict[str, float] = {}
         self.replayed_at: dict[str, float] = {}
         self.head_seen: dict[str, float] = {}
         self.published_at: dict[str, float] = {}  # per robot, when its latest μ went out
@@ -396,25 +389,24 @@ class EstimatorAgent:
 
     # -- replays -------------------------------------------------------------------------------
     def _replay(self, now: float) -> None:
-        """Ask each robot that is behind for the next page of its log (one page in flight per robot)."""
+        """Ask each robot that is behind for the next page of its log, as `estimator.catchup` allows
+        (one page in flight per robot, back-off after empty pages, a bounded number of robots at once)."""
         for robot in list(self.wanted):
-            if len(self.replaying) >= REPLAYS_IN_FLIGHT:
-                return
-            asked = self.replaying.get(robot)
-            if (asked is not None and now - asked < ASK_TIMEOUT_S) or now < self.replay_at.get(robot, 0.0):
-                continue  # one page in flight per robot; one whose answer never came is asked again
-            self.wanted.discard(robot)
             track = self.core.robots.get(robot)
             if track is None or track.mismatch:
+                self.wanted.discard(robot)
                 continue
-            after = track.last_seq
-            self.replaying[robot] = now
-            selector = f"{keys.event_log(robot)}?after={after};limit={REPLAY_PAGE}"
-            self.bus.request(selector, lambda replies, r=robot, a=after: self._replayed(r, a, replies), timeout_s=5.0)
+            page = self.core.catchup.page(robot, track.last_seq, now)
+            if page is None:
+                continue
+            self.wanted.discard(robot)
+            selector = f"{keys.event_log(robot)}?after={page.after};limit={page.limit}"
+            done = lambda replies, r=robot: self._replayed(r, replies)  # noqa: E731
+            self.bus.request(selector, done, timeout_s=catchup.PAGE_TIMEOUT_S)
 
-    def _replayed(self, robot: str, after: int, replies: list[Sample]) -> None:
-        """A page of the log: policy records, declared gaps and events, counted in order."""
-        self.replaying.pop(robot, None)
+    def _replayed(self, robot: str, replies: list[Sample]) -> None:
+        """A page of the log: policy records, declared gaps and events, counted in order; then what
+        `estimator.catchup` makes of it (the next page, later, or a head the log does not bear out)."""
         now = self.now
         self.replayed_at[robot] = now
         brought = 0  # seqs this page let us count or skip: progress, whatever the live stream did meanwhile
@@ -438,24 +430,36 @@ class EstimatorAgent:
                     self.diagnostics.rejected(robot, exc, now)
             else:
                 brought += self._ingest(robot, [sample.payload], now, trusted=True)
-        track = self.core.robots[robot]
-        if not track.sequence.behind:
-            self.replay_backoff.pop(robot, None)
-            return
-        if brought:  # progress: the next page at once
-            self.replay_backoff.pop(robot, None)
-            self.wanted.add(robot)
-            return
-        wait = min(self.replay_backoff.get(robot, REPLAY_RETRY_S / 2) * 2, REPLAY_RETRY_MAX_S)
-        if wait >= REPLAY_RETRY_MAX_S and not track.sequence.held:  # pages brought nothing for ~10 s
-            head = track.sequence.forget_head()
-            detail = f"a head said seq {head}, but the log gives nothing after {track.last_seq}: not believed"
-            self.diagnostics.report(robot, Reason.BAD_FIELD, detail, now)
-            self.replay_backoff.pop(robot, None)
-            return
-        self.replay_backoff[robot] = wait
-        self.replay_at[robot] = now + wait
-        self.wanted.add(robot)
+        sequence = self.core.robots[robot].sequence
+        verdict = self.core.catchup.answered(
+            robot, now, replies=len(replies), brought=brought, behind=sequence.behind, held=bool(sequence.held),
+            claimed=sequence.claimed,
+        )  # fmt: skip
+        if verdict is catchup.Verdict.DROP_HEAD:
+            head = self.core.drop_head(robot)
+            detail = (
+                f"a head said seq {head}, but the log gives nothing after {sequence.last_seq} and the generator's "
+                f"latest head says {sequence.announced}: dropped"
+            )
+            self.diagnostics.report(robot, Reason.HEAD_NOT_IN_LOG, detail, now)
+        elif verdict is not catchup.Verdict.CAUGHT_UP:
+            self.wanted.add(robot)  # the next page at once, or after the back-off
+
+    def _behind(self, now: float) -> None:
+        """Say which robots stay behind while their generator answers, and ask about the generators
+        not heard from (`estimator.catchup`)."""
+        for effect in self.core.sweep_behind(now):
+            robot = effect.robot
+            if isinstance(effect, catchup.Stalled):
+                sequence = self.core.robots[robot].sequence
+                detail = (
+                    f"behind for {effect.behind_s:.0f} s: counted up to seq {sequence.last_seq}, its head says "
+                    f"{sequence.head_seq}, {len(sequence.held)} held; its generator answered {effect.heard_s:.1f} s ago"
+                )
+                self.diagnostics.report(robot, Reason.BEHIND, detail, now)
+            else:
+                answer = lambda alive, r=robot: self.core.catchup.alive(r, alive, self.now)  # noqa: E731
+                self.bus.alive_request(keys.alive(robot, "eventgen"), answer, ALIVE_TIMEOUT_S)
 
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
@@ -475,13 +479,15 @@ class EstimatorAgent:
             if now - seen_at >= HEAD_GRACE_S:
                 del self.head_seen[robot]
                 if self.core.robots[robot].sequence.behind:
+                    self.core.catchup.heard(robot, seen_at)  # a head is the generator's heartbeat
                     self.wanted.add(robot)
             else:
                 wait = min(wait, HEAD_GRACE_S)
         if self.wanted:
             self._replay(now)
             if self.wanted:
-                wait = min(wait, REPLAY_RETRY_S)
+                wait = min(wait, catchup.RETRY_S)
+        self._behind(now)
         wait = min(wait, self._publish_news(now))
         if now >= self.next_checkpoint:
             started = time.thread_time()

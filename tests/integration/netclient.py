@@ -34,7 +34,8 @@ from protocol import messages
 def probe(config: Path) -> None:
     lock = threading.Lock()
     state: dict[str, Any] = {
-        "mu": {}, "pi_tilde": {}, "gaps": {}, "head": {}, "active": {}, "policy": {}, "fleet": {}, "rogue": {}
+        "mu": {}, "pi_tilde": {}, "gaps": {}, "head": {}, "active": {}, "policy": {}, "fleet": {}, "rogue": {},
+        "behind": {}, "said": {},
     }  # fmt: skip
     history: dict[str, list[tuple[float, int]]] = {}  # per robot: (when received, n_events) of each new mu
     heads: dict[str, list[float]] = {}  # per robot: when each head was received
@@ -61,7 +62,12 @@ def probe(config: Path) -> None:
                 heard = state["pi_tilde"].get(parts[1], {}).get("heard", 0) + 1
                 state["pi_tilde"][parts[1]] = {"n_events": m["n_events"], "counts": m["counts"], "heard": heard}
             elif parts[2:] == ["estimate", "status"]:
-                state["gaps"][parts[1]] = messages.decode("status", payload)["gaps"]["missing"]
+                m = messages.decode("status", payload)
+                state["gaps"][parts[1]] = m["gaps"]["missing"]
+                state["behind"][parts[1]] = [m.get("behind_s", 0.0), m.get("dropped_heads", 0)]
+            elif parts[2:] == ["diagnostics", "estimator"]:  # the latest detail per reason, for failures to show
+                m = messages.decode("diagnostics", payload)
+                state["said"].setdefault(parts[1], {})[m["reason"]] = m["detail"][:300]
             elif parts[2:] == ["events", "head"]:
                 m = messages.decode("head", payload)
                 state["head"][parts[1]] = [m["seq"], m["t"]]

@@ -267,6 +267,15 @@ def loop(hosts, tmp_path_factory) -> Iterator[Deployment]:
             print(f"--- {log.relative_to(folder)}\n{log.read_text(errors='replace')[-1500:]}")
 
 
+def heard(state: dict, robot: str, logged: tuple[int, ...]) -> str:
+    """What the probe heard of a robot the estimator has not caught up with: enough to tell a stalled
+    replay (its head ahead, `behind_s` growing, the estimator's diagnostics) from a silent link."""
+    return (
+        f"logged by the cut and the heal {logged}; μ counts {state['mu'].get(robot)}; head {state['head'].get(robot)}; "
+        f"status behind_s, dropped heads {state['behind'].get(robot)}; the estimator said {state['said'].get(robot)}"
+    )
+
+
 def swapped(state: dict, robot: str, after: float = 0.0) -> bool:
     active = state["active"].get(robot)
     return bool(active) and {tuple(p) for p in active[1]} >= INTO_Q16 and active[2] > after
@@ -291,7 +300,8 @@ class TestTwoHosts:
         in_step = {}
         for robot in robots:  # when the estimator, as the probe heard it, had counted what was logged by the heal
             when = wait_until(lambda r=robot: loop.ask(f"counted {r} {logged[r][1]} {healed_at}"), 90,
-                              f"the estimator to count what {robot} logged before the heal", poll_s=0.2)  # fmt: skip
+                              f"the estimator to count what {robot} logged before the heal", poll_s=0.2,
+                              explain=lambda r=robot: heard(loop.state(), r, logged[r]))  # fmt: skip
             in_step[robot] = when - healed_at
         link_back = min(wait_until(lambda r=r: loop.ask(f"head {r} {healed_at}"), 30, "heads") for r in robots)
         swap_at = wait_until(lambda: swapped(s := loop.state(), "r4", after=healed_at) and s["active"]["r4"][2], 90,

@@ -138,7 +138,8 @@ def test_diagnostics_of_ten_times_the_robots_it_keeps_are_counted_in_bounded_mem
 
 def test_a_forged_head_far_ahead_is_forgotten_once_the_log_gives_nothing_past_it(pioneer, tmp_path):
     """A head says 10¹² events exist; the log, asked page after page, gives nothing past what was
-    counted. The estimator stops believing it (and says so), keeps counting, and saves no such head."""
+    counted, and the generator's own heads say no more. The estimator stops believing it (and says
+    so, on diagnostics and in the status), keeps counting, and saves no such head."""
     system = System(pioneer, tmp_path)
     system.step(1.0)
     forged = messages.encode("head", {"robot": "r1", "seq": 10**12, "t": 0.0, "state": "q0"})
@@ -148,7 +149,8 @@ def test_a_forged_head_far_ahead_is_forgotten_once_the_log_gives_nothing_past_it
     assert sequence.head_seq > sequence.last_seq + 1000  # believed at first: it could be a true outage
     system.step(20.0)
     assert sequence.head_seq <= system.logged() and sequence.last_seq == system.logged()
-    assert system.estimator.diagnostics.counts["r1"].get("bad_field", 0) >= 1
+    assert system.estimator.diagnostics.counts["r1"].get(Reason.HEAD_NOT_IN_LOG, 0) >= 1
+    assert system.latest(keys.estimate("r1", "status"), "status")["dropped_heads"] >= 1
     np.testing.assert_array_equal(
         system.estimator.core.robots["r1"].counts, log_counts(pioneer, tmp_path / "events" / "r1.events")
     )
