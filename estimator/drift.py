@@ -63,7 +63,10 @@ class DriftDetector:
     its state's open chunk, and a full chunk enters every window, leaving the windows it is now too
     old for. At every test each window is exactly the last `window`·2^k visits, and `observe_many`,
     the estimator's hot path, does Python work per state and per chunk, not per event (the counts
-    are plain Python lists: a numpy element update costs more than the arithmetic it does)."""
+    are plain Python sequences: a numpy element update costs more than the arithmetic it does).
+    The closed chunks, most of what a detector keeps, are tuples of ints, which Python's cyclic
+    garbage collector stops tracking at its first look; as lists, a shard of 1000 robots made every
+    full collection walk some 750 of them per robot (`python -m tests.benchmarks.gc_tracks`)."""
 
     def __init__(
         self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = 25, scales: int = 3
@@ -76,14 +79,14 @@ class DriftDetector:
         self.sizes = [window << k for k in range(scales)]  # the ladder of windows, in visits
         n, m = plant.delta.shape
         self.open_chunks: list[list[int]] = [[] for _ in range(n)]  # each state's visits since its last test
-        self.chunks = [deque[list[int]]() for _ in range(n)]  # per-event counts of the longest window's chunks
+        self.chunks = [deque[tuple[int, ...]]() for _ in range(n)]  # per-event counts of the longest window's chunks
         self.windows = [[[0] * m for _ in self.sizes] for _ in range(n)]  # per state, per rung
         self.totals = [[0] * m for _ in range(n)]  # per state, its segment's counts in closed chunks
         self.visits = [0] * n  # per state, its segment's visits in closed chunks
         self.segments = [1] * n
         self.restarted: set[int] = set()  # rows whose segment began since the last `evidence` call
         self.segment_start = np.zeros((n, m), dtype=np.int64)  # their counts where the segment began
-        self.support = [np.flatnonzero(row).tolist() for row in plant.defined]
+        self.support = [tuple(np.flatnonzero(row).tolist()) for row in plant.defined]
         most = max(map(len, self.support), default=0)
         self.screens = {k: _screen(alpha / scales, k) for k in range(2, most + 1)}  # per number k of events seen
         self.seen = 0
@@ -149,7 +152,7 @@ class DriftDetector:
     def _close_chunk(self, state: int, chunk: list[int], seen: int) -> Alarm | None:
         """Add one chunk to the state's segment and windows, then test them (`seen`: events observed so far)."""
         support = self.support[state]
-        counts = [chunk.count(j) for j in support]  # per defined event: only those can occur
+        counts = tuple(map(chunk.count, support))  # per defined event: only those can occur
         chunks, total = self.chunks[state], self.totals[state]
         chunks.append(counts)
         for j, c in zip(support, counts, strict=True):

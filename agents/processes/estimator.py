@@ -36,7 +36,6 @@ One estimator per state dir: a second one refuses to start, in one line.
 from __future__ import annotations
 
 import argparse
-import gc
 import itertools
 import os
 import shutil
@@ -224,7 +223,6 @@ class EstimatorAgent:
         self.publish_seq: dict[str, int] = {}
         self.mu_keys: dict[str, str] = {}  # per counted robot, its μ key
         self.next_checkpoint = 0.0
-        self.frozen_tracks = 0  # tracks there were at the last `gc.freeze`
         self.now = 0.0
         self.rebuilt = rebuilt  # why the checkpoint was not used: told on each robot's diagnostics
         robots = list(config.robots) if config.robots else None
@@ -495,17 +493,7 @@ class EstimatorAgent:
             cost = time.thread_time() - started
             self.next_checkpoint = now + checkpoint.next_checkpoint_in(self.config.checkpoint_interval_s, cost)
         wait = min(wait, self.diagnostics.flush(now))
-        self._freeze_tracks()
         return min(wait, REST_DELAY_S) if self.rest else wait
-
-    def _freeze_tracks(self) -> None:
-        """Keep the robots' tracks out of Python's cyclic garbage collector once they exist: they live as
-        long as the process, and a full collection walked all of them (some 300 000 objects at 1000
-        robots: pauses of 0.1–0.3 s in an offline replay of such a shard). Refcounting still frees what
-        they drop; only a reference cycle made before a freeze and dropped after it is never freed."""
-        if len(self.core.robots) != self.frozen_tracks:
-            gc.freeze()
-            self.frozen_tracks = len(self.core.robots)
 
     def _publish_news(self, now: float) -> float:
         """μ of every robot with news (at most every `--publish-interval-s` per robot), computed in one

@@ -640,24 +640,11 @@ def test_the_estimator_declares_the_keys_of_the_robots_it_admits_and_of_no_other
     assert (restarted.bus.expected, restarted.bus.declared) == (wanted, estimates)
 
 
-def test_the_estimator_keeps_its_robots_tracks_out_of_the_garbage_collector(pioneer, tmp_path):
-    """Tracks live as long as the process: full collections walking them all paused an offline replay of
-    a 1000-robot shard for 0.1–0.3 s. The estimator freezes what exists once a robot is tracked, again
-    each time more are, and not at every tick."""
+def test_the_estimator_leaves_the_process_garbage_collector_alone(pioneer, tmp_path):
+    """It once froze every object of the process (`gc.freeze`) to keep its tracks out of full
+    collections; the tracks now give the collector little to walk (`tests/unit/test_drift.py`), and
+    nothing else in the process is frozen with them."""
     gc.unfreeze()
-    try:
-        system = System(pioneer, tmp_path, robots=("r1",))
-        for _ in range(20):
-            system.step(0.1)
-        assert "r1" in system.estimator.core.robots
-        frozen = gc.get_freeze_count()
-        track = system.estimator.core.robots["r1"]
-        assert frozen > 0 and not any(o is track for o in gc.get_objects())  # not in any generation collected
-        for _ in range(5):
-            system.step(0.1)
-        assert gc.get_freeze_count() <= frozen  # no freeze while the tracks stay the same (frozen objects may die)
-        system.estimator.core.track("r2")  # a robot more: what it brought is frozen at the next tick
-        system.step(0.1)
-        assert system.estimator.frozen_tracks == 2 and gc.get_freeze_count() > frozen
-    finally:
-        gc.unfreeze()
+    system = System(pioneer, tmp_path, robots=("r1", "r2"))
+    system.step(2.0)
+    assert system.estimator.core.robots["r1"].last_seq > 100 and gc.get_freeze_count() == 0

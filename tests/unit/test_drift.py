@@ -348,3 +348,30 @@ def test_the_detector_is_calibrated_right_after_start_and_after_every_rearm(pion
     assert first.sum() >= 300 and len(record) > 30_000
     for tests in (first, small, np.ones(len(record), dtype=bool)):
         assert record[tests, 1].mean() <= alpha
+
+
+def test_a_drift_detector_gives_the_garbage_collector_a_bounded_few_objects_to_walk_however_long_it_runs(pioneer):
+    """A shard keeps one detector per robot for as long as it runs: the objects of it that Python's
+    cyclic collector tracks are what every full collection walks, 1000 times over. Its closed chunks
+    (up to 48 per state) are tuples, untracked at the collector's first look; as lists they made some
+    870 tracked objects per detector after 60 000 events."""
+    import gc
+
+    def walked(detector: DriftDetector) -> int:
+        """The tracked objects a full collection visits because of this detector (its plant is shared)."""
+        seen, stack = set(), [v for k, v in vars(detector).items() if k != "plant"]
+        while stack:
+            item = stack.pop()
+            if id(item) not in seen and gc.is_tracked(item):
+                seen.add(id(item))
+                stack += gc.get_referents(item)
+        return len(seen)
+
+    detector = DriftDetector(pioneer)
+    states, evs = events(pioneer, 60_000, seed=8)
+    counts = []
+    for k in range(0, 60_000, 5_000):
+        detector.observe_many(states[k : k + 5_000], evs[k : k + 5_000])
+        gc.collect()
+        counts.append(walked(detector))
+    assert max(counts) < 200 and counts[-1] == counts[len(counts) // 2]
