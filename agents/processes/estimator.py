@@ -29,7 +29,9 @@ Nothing is lost or counted twice:
 - a gap in seq, or an `events/head` ahead of what was counted (after an outage, or on a late start),
   makes it page through the log (`events/log?after=SEQ;limit=N`, consolidation off) until it is
   back in step, whatever the gap's size; duplicates are dropped by seq, declared gaps are recorded
-  as known-missing and reported in the status.
+  as known-missing and reported in the status. No robot is given up while its generator's latest
+  head says more than was counted, and one behind for more than 10 s while its generator answers is
+  said on diagnostics (`behind`) and in its status (`behind_s`): `estimator.catchup`.
 One estimator per state dir: a second one refuses to start, in one line.
 """
 

@@ -92,3 +92,15 @@ def test_state_round_trips():
     again = Sequence()
     again.restore(seq.state())
     assert (again.last_seq, again.head_seq, again.missing) == (20, 40, 10) and again.behind
+
+
+def test_the_latest_head_not_the_highest_says_whether_the_generator_stands_by_it():
+    seq = Sequence()
+    seq.take(rows(range(1, 11)))
+    seq.note_head(10**9)  # a forged head, far ahead
+    assert seq.claimed and seq.behind
+    seq.note_head(10)  # the generator's own: nothing more than was counted
+    assert not seq.claimed and seq.behind and seq.head_seq == 10 + MAX_AHEAD
+    assert seq.forget_head() == 10 + MAX_AHEAD and not seq.behind
+    seq.note_head(12)
+    assert seq.claimed and seq.head_seq == 12
