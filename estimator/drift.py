@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -64,9 +63,12 @@ class DriftDetector:
     old for. At every test each window is exactly the last `window`·2^k visits, and `observe_many`,
     the estimator's hot path, does Python work per state and per chunk, not per event (the counts
     are plain Python sequences: a numpy element update costs more than the arithmetic it does).
-    The closed chunks, most of what a detector keeps, are tuples of ints, which Python's cyclic
-    garbage collector stops tracking at its first look; as lists, a shard of 1000 robots made every
-    full collection walk some 750 of them per robot (`python -m tests.benchmarks.gc_tracks`)."""
+    A detector lives as long as its robot, so what it keeps is held in a few objects, to give Python's
+    cyclic garbage collector little to walk: the open and the closed chunks are bytes, one untracked
+    `bytearray` per state (a visit's event index and a chunk's count of an event are below 256), and
+    the windows' and segments' counts are one flat list each. As lists of lists and a deque of lists
+    per state, a shard of 1000 robots made every full collection walk some 750 objects per robot
+    (`python -m tests.benchmarks.gc_tracks`)."""
 
     def __init__(
         self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = 25, scales: int = 3
@@ -78,10 +80,14 @@ class DriftDetector:
         self.plant, self.window, self.alpha, self.check_every = plant, window, alpha, check_every
         self.sizes = [window << k for k in range(scales)]  # the ladder of windows, in visits
         n, m = plant.delta.shape
-        self.open_chunks: list[list[int]] = [[] for _ in range(n)]  # each state's visits since its last test
-        self.chunks = [deque[tuple[int, ...]]() for _ in range(n)]  # per-event counts of the longest window's chunks
-        self.windows = [[[0] * m for _ in self.sizes] for _ in range(n)]  # per state, per rung
-        self.totals = [[0] * m for _ in range(n)]  # per state, its segment's counts in closed chunks
+        if check_every > 255 or m > 256:
+            raise InputError(f"drift check_every {check_every} must be at most 255, and events at most 256, got {m}")
+        self.m = m
+        self.open_chunks = [bytearray() for _ in range(n)]  # each state's visits (event indices) since its last test
+        # per state, the counts of the longest window's chunks, oldest first: one byte per defined event each
+        self.chunks = [bytearray() for _ in range(n)]
+        self.windows = [0] * (n * scales * m)  # per state, per rung, per event: `_at(state, rung)`
+        self.totals = [0] * (n * m)  # per state, per event: its segment's counts in closed chunks
         self.visits = [0] * n  # per state, its segment's visits in closed chunks
         self.segments = [1] * n
         self.restarted: set[int] = set()  # rows whose segment began since the last `evidence` call
@@ -94,7 +100,7 @@ class DriftDetector:
 
     def window_counts(self, state: int) -> np.ndarray:
         """The counts of the state's last `window` visits up to its latest test, per event."""
-        return np.array(self.windows[state][0], dtype=float)
+        return np.array(self._window(state, 0), dtype=float)
 
     def evidence(self, counts: np.ndarray) -> np.ndarray:
         """The counts of each row's current segment (n×m), from its uncensored counts so far (n×m)."""
@@ -112,7 +118,7 @@ class DriftDetector:
         self.seen += 1
         if len(chunk) < self.check_every:
             return None
-        self.open_chunks[state] = []
+        self.open_chunks[state] = bytearray()
         return self._close_chunk(state, chunk, self.seen)
 
     def observe_few(self, states: list[int], events: list[int]) -> list[Alarm]:
@@ -137,7 +143,7 @@ class DriftDetector:
         for start, stop in itertools.pairwise(bounds):
             state = int(sorted_states[start])
             earlier = self.open_chunks[state]  # visits of the open chunk, from earlier batches
-            pending = earlier + grouped_events[start:stop]
+            pending = earlier + bytes(grouped_events[start:stop])
             full = len(pending) - len(pending) % size
             for end in range(size, full + 1, size):  # visit `end - 1` of `pending` closes a chunk
                 position = positions[start + end - 1 - len(earlier)]
@@ -149,23 +155,35 @@ class DriftDetector:
         alarms.sort(key=lambda alarm: alarm.event_index)
         return alarms
 
-    def _close_chunk(self, state: int, chunk: list[int], seen: int) -> Alarm | None:
+    def _at(self, state: int, rung: int) -> int:
+        """Where the state's window of rung `rung` begins in `windows`."""
+        return (state * len(self.sizes) + rung) * self.m
+
+    def _window(self, state: int, rung: int) -> list[int]:
+        at = self._at(state, rung)
+        return self.windows[at : at + self.m]
+
+    def _close_chunk(self, state: int, chunk: bytes, seen: int) -> Alarm | None:
         """Add one chunk to the state's segment and windows, then test them (`seen`: events observed so far)."""
         support = self.support[state]
-        counts = tuple(map(chunk.count, support))  # per defined event: only those can occur
-        chunks, total = self.chunks[state], self.totals[state]
-        chunks.append(counts)
+        k = len(support)
+        counts = bytes(map(chunk.count, support))  # per defined event: only those can occur
+        chunks = self.chunks[state]
+        chunks += counts
+        closed = len(chunks) // k
+        totals, windows, base = self.totals, self.windows, state * self.m
         for j, c in zip(support, counts, strict=True):
-            total[j] += c
-        for size, window in zip(self.sizes, self.windows[state], strict=True):
+            totals[base + j] += c
+        for rung, size in enumerate(self.sizes):
+            at = self._at(state, rung)
             for j, c in zip(support, counts, strict=True):
-                window[j] += c
+                windows[at + j] += c
             span = size // self.check_every
-            if len(chunks) > span:  # the chunk that has just become too old for this window
-                for j, c in zip(support, chunks[-span - 1], strict=True):
-                    window[j] -= c
-        if len(chunks) > self.sizes[-1] // self.check_every:
-            chunks.popleft()
+            if closed > span:  # the chunk that has just become too old for this window
+                for j, c in zip(support, chunks[(closed - span - 1) * k : (closed - span) * k], strict=True):
+                    windows[at + j] -= c
+        if closed > self.sizes[-1] // self.check_every:
+            del chunks[:k]
         self.visits[state] += self.check_every
         if self.visits[state] < 2 * self.window:
             return None
@@ -173,15 +191,15 @@ class DriftDetector:
         p_value, threshold, rung = self._test(state)
         if p_value > threshold:
             return None
-        fired = tuple(self.windows[state][rung])
+        fired = tuple(self._window(state, rung))
         self._start_again(state)
         return Alarm(state, seen, p_value, threshold, fired)
 
     def _start_again(self, state: int) -> None:
         """A new segment: nothing kept of the old one."""
-        m = self.plant.n_events
-        self.windows[state] = [[0] * m for _ in self.sizes]
-        self.totals[state] = [0] * m
+        m, at, span = self.m, self._at(state, 0), len(self.sizes) * self.m
+        self.windows[at : at + span] = [0] * span
+        self.totals[state * m : (state + 1) * m] = [0] * m
         self.visits[state] = 0
         self.chunks[state].clear()
         self.segments[state] += 1
@@ -191,7 +209,7 @@ class DriftDetector:
         """(the smallest two-sided exact p-value over the ladder's windows and the row's events, the
         Bonferroni threshold, the rung where it is). Plain floats for the screen, which most tests
         stop at (a row has a few events)."""
-        total, support = self.totals[state], self.support[state]
+        total, support = self.totals[state * self.m : (state + 1) * self.m], self.support[state]
         seen = [j for j in support if total[j]]
         k = len(seen)
         if k < 2:
@@ -199,10 +217,11 @@ class DriftDetector:
         threshold, screen = self.screens[k]
         pooled = float(self.visits[state])
         best, rung = 1.0, 0
-        for index, (size, window) in enumerate(zip(self.sizes, self.windows[state], strict=True)):
+        for index, size in enumerate(self.sizes):
             drawn = float(size)
             if pooled < 2.0 * drawn:  # a window is tested once its reference is as large as itself
                 break
+            window = self._window(state, index)
             spread = drawn * (pooled - drawn) / (pooled - 1.0)
             shares = [(window[j], total[j] / pooled) for j in seen]
             if all(abs(w - drawn * c) < screen * math.sqrt(spread * c * (1.0 - c)) for w, c in shares):

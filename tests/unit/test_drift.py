@@ -238,6 +238,9 @@ def test_a_batch_raises_the_alarms_of_its_events_one_by_one_and_its_window_is_ex
     assert batched.window_counts(q1).tolist() == expected.tolist()
     with pytest.raises(InputError, match="multiple of check_every"):
         DriftDetector(pioneer, window=310, check_every=25)
+    with pytest.raises(InputError, match="check_every 256 must be at most 255"):
+        DriftDetector(pioneer, window=512, check_every=256)
+    assert DriftDetector(pioneer, window=510, check_every=255).check_every == 255
 
 
 def test_scenarios_move_pi_and_keep_rows(pioneer):
@@ -352,9 +355,9 @@ def test_the_detector_is_calibrated_right_after_start_and_after_every_rearm(pion
 
 def test_a_drift_detector_gives_the_garbage_collector_a_bounded_few_objects_to_walk_however_long_it_runs(pioneer):
     """A shard keeps one detector per robot for as long as it runs: the objects of it that Python's
-    cyclic collector tracks are what every full collection walks, 1000 times over. Its closed chunks
-    (up to 48 per state) are tuples, untracked at the collector's first look; as lists they made some
-    870 tracked objects per detector after 60 000 events."""
+    cyclic collector tracks are what every full collection walks, 1000 times over. Its chunks are
+    bytes (one untracked bytearray per state) and its counts flat lists: 9 tracked objects, however
+    long it runs. As lists of lists and deques of lists they were some 870 after 60 000 events."""
     import gc
 
     def walked(detector: DriftDetector) -> int:
@@ -374,4 +377,4 @@ def test_a_drift_detector_gives_the_garbage_collector_a_bounded_few_objects_to_w
         detector.observe_many(states[k : k + 5_000], evs[k : k + 5_000])
         gc.collect()
         counts.append(walked(detector))
-    assert max(counts) < 200 and counts[-1] == counts[len(counts) // 2]
+    assert max(counts) < 20 and counts[-1] == counts[len(counts) // 2]
