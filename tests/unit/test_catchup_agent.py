@@ -49,10 +49,10 @@ def test_a_robot_whose_log_does_not_answer_is_said_behind_and_never_given_up_whi
         system.agents.remove(system.robot)  # no more events: the generator's heads alone say r1 is behind
         system.step(0.5)
     system.estimator.bus.connected = True
-    system.step(30.0)
+    system.step(13.0)
     behind = said(system, "r1", Reason.BEHIND)
     assert behind and "its generator answered" in behind[-1]["detail"]
-    assert status(system)["behind_s"] > 20.0 and status(system)["dropped_heads"] == 0
+    assert status(system)["behind_s"] > 10.0 and status(system)["dropped_heads"] == 0
     assert not said(system, "r1", Reason.HEAD_NOT_IN_LOG)  # its generator's heads stand by the head
     assert counted(system) < system.logged() - 300
     generator.handlers = served  # the log answers again: caught up at the next page (at most 5 s away)
@@ -63,7 +63,7 @@ def test_a_robot_whose_log_does_not_answer_is_said_behind_and_never_given_up_whi
 def test_a_log_answer_too_large_to_arrive_in_time_is_asked_again_smaller(pioneer, tmp_path):
     """On a loaded machine a page's answer can take longer than its get's timeout: modelled here as
     every answer of more than 2500 events lost. The estimator halves the page until it gets through."""
-    system = System(pioneer, tmp_path)
+    system = System(pioneer, tmp_path, rate_hz=1000.0)
     system.step(1.0)
     bus = system.estimator.bus
     request = bus.request
@@ -76,6 +76,6 @@ def test_a_log_answer_too_large_to_arrive_in_time_is_asked_again_smaller(pioneer
         request(selector, arrived, timeout_s)
 
     bus.request = slow
-    cut(system, 15.0)  # 3000 events to fetch
-    system.step(10.0)
+    cut(system, 4.0)  # 4000 events to fetch: pages of 20 000, 10 000 and 5000 are lost, 3.5 s of back-off
+    system.step(8.0)
     assert counted(system) == system.logged() and status(system)["behind_s"] == 0.0
