@@ -82,7 +82,7 @@ class DriftDetector:
         n, m = plant.delta.shape
         if check_every > 255 or m > 256:
             raise InputError(f"drift check_every {check_every} must be at most 255, and events at most 256, got {m}")
-        self.m = m
+        self.m = int(m)
         self.open_chunks = [bytearray() for _ in range(n)]  # each state's visits (event indices) since its last test
         # per state, the counts of the longest window's chunks, oldest first: one byte per defined event each
         self.chunks = [bytearray() for _ in range(n)]
@@ -163,7 +163,7 @@ class DriftDetector:
         at = self._at(state, rung)
         return self.windows[at : at + self.m]
 
-    def _close_chunk(self, state: int, chunk: bytes, seen: int) -> Alarm | None:
+    def _close_chunk(self, state: int, chunk: bytes | bytearray, seen: int) -> Alarm | None:
         """Add one chunk to the state's segment and windows, then test them (`seen`: events observed so far)."""
         support = self.support[state]
         k = len(support)
