@@ -352,6 +352,17 @@ def batch(gen: str, kind: str, payload: bytes) -> Batch:
     return Batch(gen, kind, float(m["t"]), tuple(entries), tuple(refused))
 
 
+def per_robot(key: str, payload: bytes) -> list[tuple[str, bytes]]:
+    """What a sample says robot by robot: a generator's batch as the (key, payload) of each robot's own
+    key that its entries stand for (`lmid/<robot>/events`, `raw`, `raw/ack`), any other sample as it
+    is. `Rejected` for a batch that is refused whole; entries refused alone are left out."""
+    route = keys.route(key)
+    if not isinstance(route.target, Generator):
+        return [(key, payload)]
+    split = batch(route.target.id, route.kind, payload)
+    return [(keys.robot_key(robot, *route.kind.split("/")), entry) for robot, entry in split.entries]
+
+
 def read_entry(kind: str, robot: str, payload: bytes) -> EventMaps | RawBatch | RawAck:
     """One robot's entry of a batch of `kind`, read as the robot's own key of that kind is read."""
     return _READERS[kind](robot, payload)  # type: ignore[return-value]

@@ -20,18 +20,28 @@ when made can stay in force after the plant drifts back until the evidence (or a
 and a drop on renewal returns to not knowing, claiming nothing. Within a segment that spans a
 drift the visits mix two plants, and the guarantee says nothing there.
 
-`anytime_policy` is the rule from any two verdicts per state; `decide` feeds it the targeted
-test. `supervisor.robust.box_verdicts` gives the verdicts of the finite-sample box of
-`estimator.anytime`, the rule of before, kept as the benchmarks' baseline: on the shipped plant
-it never decided sooner than the targeted test (docs/decisions.md has the figures).
+`anytime_policy` is the rule from any two verdicts per state; `decide` feeds it two tests, α split
+between them (a union bound, so the guarantee holds for both at once):
+- the targeted test, at (1 − BOX_SHARE)·α: it decides a small margin sooner, since the rows'
+  errors add in quadrature, but not before every row a state reaches has 100 visits;
+- the finite-sample box of `estimator.anytime` (`supervisor.robust.box_verdicts`, the rule of
+  before), at BOX_SHARE·α: it decides sooner where the evidence is thin and the margin wide, as in a
+  short physics mission whose q16 is very bad (`tests/unit/test_physics.py`), where the targeted
+  test is still waiting for its rows' visits. On the q16 ramp it never decided first.
+A state both tests call, one bad and one good, is left as it was (their union errs with probability
+at most α anyway).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from estimator.anytime import row_bounds
 from protocol.plant import Plant
+from supervisor.robust import box_verdicts
 from supervisor.targeted import from_evidence, log_inverse_alphas, statistic, verdicts
+
+BOX_SHARE = 0.1  # of α, for the finite-sample box; the targeted test has the rest
 
 
 def anytime_policy(
@@ -53,6 +63,14 @@ def anytime_policy(
     return np.where(renewed[..., targets] & candidates, disabled & bad, disabled)
 
 
+def targeted_verdicts(
+    plant: Plant, evidence: np.ndarray, segments: np.ndarray, alpha: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(sure_negative, sure_nonnegative) (..., n) of the targeted test alone, at level 1 − α."""
+    mu, variance = statistic(plant, *from_evidence(plant, evidence))
+    return verdicts(mu, variance, log_inverse_alphas(plant, segments, alpha))
+
+
 def decide(
     plant: Plant,
     evidence: np.ndarray,
@@ -62,9 +80,14 @@ def decide(
     alpha: float,
 ) -> np.ndarray:
     """The rule from the estimator's evidence (..., n, m) and segment numbers (..., n): the targeted
-    test at level 1 − α, then `anytime_policy`, with the rows renewed whose segment number rose
+    test and the box, together at level 1 − α, then `anytime_policy`, with the rows renewed whose segment number rose
     since `previous_segments` (those of the decision that gave `previous`)."""
-    mu, variance = statistic(plant, *from_evidence(plant, evidence))
-    negative, nonnegative = verdicts(mu, variance, log_inverse_alphas(plant, segments, alpha))
+    negative, nonnegative = targeted_verdicts(plant, evidence, segments, (1.0 - BOX_SHARE) * alpha)
+    lo, hi = row_bounds(plant, evidence, segments, BOX_SHARE * alpha)
+    into = np.where(plant.defined, plant.delta, 0)[..., None] == np.arange(plant.n_states)
+    held = (np.asarray(previous, dtype=bool)[..., None] & into).any(axis=(-3, -2))  # a disable in force
+    box_negative, box_nonnegative = box_verdicts(plant, lo, hi, held)
+    negative, nonnegative = negative | box_negative, nonnegative | box_nonnegative
+    both = negative & nonnegative  # the two tests disagree: neither acts
     renewed = False if previous_segments is None else np.asarray(segments) > previous_segments
-    return anytime_policy(plant, negative, nonnegative, previous, renewed)
+    return anytime_policy(plant, negative & ~both, nonnegative & ~both, previous, renewed)

@@ -4,6 +4,8 @@ Like `ros2 topic echo`: `lmid echo 'lmid/r1/events'`, `lmid echo 'lmid/*/estimat
 `lmid echo 'lmid/r1/**' --count 20`. Every payload is decoded through `protocol.inbound`, as an agent
 would decode it, so events, raw reports, heads, receipts, estimates, policies, sensors and
 diagnostics all print as their fields; an array of events (or raw reports) prints one line per item.
+A robot's events, raw reports and receipts print on its own keys whether they came there or in its
+generator's batch (`lmid/eventgen/<gen>/...`, one message a tick for all the generator's robots).
 A payload an agent would refuse is not printed: one line on stderr says which key and why.
 `--history` first prints the latest message of keys that keep one (estimates, policies, heads).
 `--timeout-s` ends the wait when nothing more comes (exit 1 if nothing came at all).
@@ -22,7 +24,7 @@ from typing import TextIO
 from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, positive_int, seconds
 from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
-from agents.tools.traffic import json_lines
+from agents.tools.traffic import EVERY_BATCH, json_lines, robot_samples
 from protocol import keys
 from protocol.errors import InputError, Rejected
 
@@ -65,18 +67,30 @@ class Printer:
     def done(self) -> bool:
         return self.count is not None and self.printed >= self.count
 
+    key_expr: str = "lmid/**"
+
     def take(self, sample: Sample) -> None:
+        """Print what the sample says on the keys asked for, a generator's batch robot by robot."""
         try:
-            lines = json_lines(sample.key, sample.payload)
+            samples = [s for s in robot_samples(sample) if keys.matches(self.key_expr, s.key)]
         except Rejected as exc:
-            self.refused += 1
-            print(f"lmid echo: refused a message on {sample.key}: {exc.reason}: {exc.detail}", file=self.errors)
-            return
-        for line in lines:
-            if self.done:
-                return
-            print(json.dumps(line), file=self.out, flush=True)
-            self.printed += 1
+            samples = []
+            self.refuse(sample.key, exc)
+        for one in samples:
+            try:
+                lines = json_lines(one.key, one.payload)
+            except Rejected as exc:
+                self.refuse(one.key, exc)
+                continue
+            for line in lines:
+                if self.done:
+                    return
+                print(json.dumps(line), file=self.out, flush=True)
+                self.printed += 1
+
+    def refuse(self, key: str, exc: Rejected) -> None:
+        self.refused += 1
+        print(f"lmid echo: refused a message on {key}: {exc.reason}: {exc.detail}", file=self.errors)
 
 
 def run(
@@ -84,6 +98,7 @@ def run(
 ) -> int:
     """Print until `count` lines, `timeout_s` of quiet, or a stop; the exit code (1: nothing came)."""
     bus.subscribe(config.key_expr, history=config.history, stream=True)
+    bus.subscribe(EVERY_BATCH, stream=True)  # a robot's events, raw reports and receipts may come batched
     quiet_since = now = clock()
     while not stop.is_set() and not printer.done:
         if config.timeout_s is not None and now - quiet_since >= config.timeout_s:
@@ -115,4 +130,4 @@ def main(argv: list[str]) -> int:
     config = EchoConfig(args.key_expr, 1 if args.once else args.count, args.timeout_s, args.history)
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args), stop) as bus:
-        return run(config, bus, stop, Printer(sys.stdout, sys.stderr, config.count))
+        return run(config, bus, stop, Printer(sys.stdout, sys.stderr, config.count, key_expr=config.key_expr))

@@ -1,7 +1,8 @@
 """`lmid hz KEYEXPR`: the rate of the messages on the matching lmid keys, as `ros2 topic hz` gives it.
 
 Once a second it prints the average rate over the last `--window` gaps between messages, with the
-smallest and largest gap and their standard deviation; `--per-key` prints a line per key instead
+smallest and largest gap and their standard deviation (a robot's events that come in its
+generator's batch count as messages on the robot's own key); `--per-key` prints a line per key instead
 of one for all keys that match. It stops on Ctrl-C, after `--duration-s`, or with `--json` lines
 for a program to read.
 """
@@ -16,11 +17,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, TextIO
 
-from agents.common.bus import Bus
+from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, positive_int, seconds
 from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
 from agents.tools.echo import check_key_expr
-from agents.tools.traffic import DEFAULT_WINDOW, Gaps, Traffic
+from agents.tools.traffic import DEFAULT_WINDOW, EVERY_BATCH, Gaps, Traffic, robot_samples_or_none
+from protocol import keys
 
 REPORT_EVERY_S = 1.0
 POLL_S = 0.05
@@ -53,20 +55,27 @@ def run(config: HzConfig, bus: Bus, stop: StopFlag, out: TextIO, clock: Callable
     """Listen and report once a second; the exit code (1: nothing came)."""
     every, per_key = Gaps(config.window), Traffic(config.window)
     bus.subscribe(config.key_expr, stream=True)
+    bus.subscribe(EVERY_BATCH, stream=True)  # a robot's events, raw reports and receipts may come batched
     start = clock()
     next_report = start + REPORT_EVERY_S
     while not stop.is_set() and (config.duration_s is None or clock() - start < config.duration_s):
         sample = bus.poll(POLL_S)
         while sample is not None:
             now = clock()
-            every.observe(now)
-            per_key.observe(sample.key, now)
+            for key in matching_keys(config.key_expr, sample):
+                every.observe(now)
+                per_key.observe(key, now)
             sample = bus.poll(0)
         if clock() >= next_report:
             next_report += REPORT_EVERY_S
             _print(config, every, per_key, out)
     _print(config, every, per_key, out)
     return 0 if every.count else 1
+
+
+def matching_keys(key_expr: str, sample: Sample) -> list[str]:
+    """The keys, of those the sample stands for (a generator's batch: its robots' own), that match."""
+    return [s.key for s in robot_samples_or_none(sample) if keys.matches(key_expr, s.key)]
 
 
 def _print(config: HzConfig, every: Gaps, per_key: Traffic, out: TextIO) -> None:

@@ -2,7 +2,8 @@
 
 It listens to `lmid/**` for `--duration-s` (default 2 s), asks which liveliness tokens are up, and
 prints one row per key that carried a message: its message kind, the agent that publishes it and
-whether that agent's token for the robot is up, how many messages came, their rate and how long ago
+whether that agent's token for the robot is up (a generator's batch is listed, and so is each robot's
+events key it carries), how many messages came, their rate and how long ago
 the last one came. Keys that answer gets but were quiet (a plant, a log) are not traffic and are not
 listed. `--json` prints one JSON object per key instead of the table.
 """
@@ -19,7 +20,7 @@ from typing import Any
 from agents.common.bus import Bus
 from agents.common.parsing import Parser, seconds
 from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
-from agents.tools.traffic import EVERY_TOKEN, Traffic
+from agents.tools.traffic import EVERY_TOKEN, Traffic, robot_samples_or_none
 from protocol import keys
 
 EVERY_KEY = f"{keys.ROOT}/**"
@@ -38,7 +39,11 @@ def listen(bus: Bus, traffic: Traffic, stop: StopFlag, duration_s: float, clock:
     while not stop.is_set() and clock() < deadline:
         sample = bus.poll(min(POLL_S, max(0.0, deadline - clock())))
         while sample is not None:
-            traffic.observe(sample.key, clock())
+            now = clock()
+            traffic.observe(sample.key, now)
+            for one in robot_samples_or_none(sample):
+                if one.key != sample.key:
+                    traffic.observe(one.key, now)  # a robot's events in its generator's batch
             sample = bus.poll(0)
 
 

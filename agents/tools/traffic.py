@@ -10,6 +10,9 @@ monotonic clock in seconds), so the rates and gaps are unit-tested with made-up 
   message (`publisher_of`), so `lmid topics` can say whether that agent's liveliness token is up.
 - `json_lines` decodes any lmid payload through `protocol.inbound`, as an agent would, into the
   JSON-ready maps `lmid echo` prints: an array of events or raw reports gives one map per item.
+- `robot_samples` splits a generator's batch (one message per tick for all its robots, on
+  `lmid/eventgen/<gen>/...`) into the samples of each robot's own key that it stands for, so that
+  `lmid echo lmid/r1/events` shows r1's events whichever way its generator sends them.
 """
 
 from __future__ import annotations
@@ -19,7 +22,8 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
-from protocol import keys, recording
+from agents.common.bus import Sample
+from protocol import inbound, keys, recording
 from protocol.errors import Rejected
 
 EVERY_TOKEN = f"{keys.ROOT}/*/alive/*"  # every agent's liveliness token
@@ -41,12 +45,19 @@ PUBLISHERS = {
 }
 
 
+EVERY_BATCH = keys.generator_key(None, "**")  # the generators' batches, which carry robots' events, raw, receipts
+
+
 def publisher_of(key: str) -> str | None:
-    """The agent kind that publishes on `key` (None for keys lmid does not name, or fleet keys: `lmid pool`)."""
+    """The agent kind that publishes on `key` (None for keys lmid does not name; fleet keys: `lmid pool`)."""
     try:
         route = keys.route(key)
     except Rejected:
         return None
+    if isinstance(route.target, keys.Generator):
+        return "robot" if route.kind == "raw" else "eventgen"
+    if isinstance(route.target, keys.Shard):
+        return "estimator"
     if not isinstance(route.target, keys.Robot):
         return "pool"
     if route.kind.startswith("sensors/"):
@@ -126,7 +137,7 @@ class Traffic:
         for key, gaps in sorted(self.keys.items()):
             publisher = publisher_of(key)
             robot = key.split("/")[1] if key.count("/") >= 2 else ""
-            token = f"{keys.ROOT}/{robot}/alive/{publisher}" if publisher else None
+            token = f"{keys.ROOT}/{robot}/alive/{publisher}" if publisher and keys.is_id(robot) else None
             out.append(
                 {
                     "key": key,
@@ -142,11 +153,31 @@ class Traffic:
 
 
 def kind_name(key: str) -> str | None:
-    """The message kind a key carries (`lmid.<kind>` in recordings), None if it carries none lmid knows."""
+    """The message kind a key carries (`lmid.<kind>` in recordings, or a batch's), None if lmid knows none."""
     try:
+        route = keys.route(key)
+        if isinstance(route.target, keys.Generator):
+            return {"events": "event_batch", "raw": "raw_batch", "raw/ack": "ack_batch"}[route.kind]
+        if isinstance(route.target, keys.Shard):
+            return "estimate_batch"
         return recording.kind_of(key)
     except Rejected:
         return None
+
+
+def robot_samples(sample: Sample) -> list[Sample]:
+    """The sample as the robots' own keys carry it: a generator's batch split into one sample per robot
+    (its entry, on `lmid/<robot>/events`, `raw` or `raw/ack`), any other sample as it is; `Rejected`
+    for a batch refused whole."""
+    return [Sample(key, payload) for key, payload in inbound.per_robot(sample.key, sample.payload)]
+
+
+def robot_samples_or_none(sample: Sample) -> list[Sample]:
+    """`robot_samples`, with nothing for a batch refused whole (for counting, not for showing)."""
+    try:
+        return robot_samples(sample)
+    except Rejected:
+        return []
 
 
 def json_lines(key: str, payload: bytes) -> list[dict[str, Any]]:

@@ -135,3 +135,40 @@ def test_topics_lists_each_key_with_its_publisher_and_whether_it_is_alive():
     assert r1["publisher_alive"] is True and r2["publisher_alive"] is False
     assert r1["rate_hz"] == pytest.approx(10.0, rel=0.1)
     assert "lmid/r1/estimate/mu" in topics.table(list(rows.values()))
+
+
+def test_echo_and_hz_read_a_robots_events_out_of_its_generators_batch(pioneer, rng):
+    network = FakeNetwork()
+    bus, source = network.bus(), network.bus()
+    world = World(source)
+    for k in range(1, 21):  # a batching generator: every 0.05 s one message for both of its robots
+        entries = {
+            r: messages.encode_array("event", events_from(pioneer, r, rng, 2, start_seq=2 * k - 1))
+            for r in ("r1", "r2")
+        }
+        batch = messages.encode("event_batch", {"gen": "g1", "t": 0.0, "robots": entries})
+        world.at(k * 0.05, keys.generator_events("g1"), batch)
+    world.at(1.2, keys.generator_events("g1"), b"\xc1")  # a batch refused whole: named, not fatal
+    out, errors = io.StringIO(), io.StringIO()
+    echo.run(
+        echo.EchoConfig("lmid/r1/events", timeout_s=0.5),
+        bus,
+        StopFlag(),
+        echo.Printer(out, errors, key_expr="lmid/r1/events"),
+        world,
+    )
+    lines = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert [line["seq"] for line in lines] == list(range(1, 41)) and {line["robot"] for line in lines} == {"r1"}
+    assert {line["key"] for line in lines} == {"lmid/r1/events"} and "lmid/eventgen/g1/events" in errors.getvalue()
+    world2 = World(source, step_s=0.005)
+    for k in range(1, 41):
+        entries = {"r2": messages.encode_array("event", events_from(pioneer, "r2", rng, 1, start_seq=k))}
+        world2.at(
+            k * 0.05,
+            keys.generator_events("g1"),
+            messages.encode("event_batch", {"gen": "g1", "t": 0.0, "robots": entries}),
+        )
+    report = io.StringIO()
+    hz.run(hz.HzConfig("lmid/r2/events", duration_s=2.1, json=True), network.bus(), StopFlag(), report, world2)
+    last = json.loads(report.getvalue().splitlines()[-1])
+    assert last["messages"] == 40 and last["rate_hz"] == pytest.approx(20.0, rel=0.05)

@@ -6,7 +6,7 @@ import pytest
 
 from protocol.errors import InputError
 from protocol.plant_io import load_plant
-from supervisor.anytime import decide
+from supervisor.anytime import decide, targeted_verdicts
 from supervisor.optimal import synthesize
 from supervisor.robust import box_of
 from supervisor.targeted import (
@@ -89,8 +89,9 @@ def test_the_verdicts_read_the_sign_and_know_nothing_without_evidence(pioneer):
 
 
 def test_a_row_without_enough_evidence_keeps_every_state_it_reaches_undecided(pioneer):
-    """Plenty of evidence that q16 is bad, but q11's row (reached from q16) seen 99 times: nothing
-    is decided; at 100 visits the disable comes."""
+    """Plenty of evidence that q16 is bad, but q11's row (reached from q16) seen 99 times: the targeted
+    test decides nothing; at 100 visits it calls q16 bad. (The shipped rule adds the finite-sample box,
+    which may decide on thin rows by itself: `test_anytime.py`.)"""
     pi = with_self_loop(pioneer, 0.75)
     frequencies, rows = visit_frequencies(pioneer, pi, np.zeros(pioneer.delta.shape, dtype=bool))
     counts = np.round(frequencies[:, None] * 200_000 * rows)
@@ -102,7 +103,8 @@ def test_a_row_without_enough_evidence_keeps_every_state_it_reaches_undecided(pi
         thin = counts.copy()
         thin[q11] = np.round(rows[q11] * seen)
         thin[q11, pioneer.event_index["p"]] = seen - thin[q11].sum() + thin[q11, pioneer.event_index["p"]]
-        assert decide(pioneer, thin, ones, none, None, ALPHA).any() == decided
+        negative, _ = targeted_verdicts(pioneer, thin, ones, ALPHA)
+        assert negative[pioneer.state_index["q16"]] == decided
     assert not decide(pioneer, np.zeros(pioneer.delta.shape), ones, none, None, ALPHA).any()
 
 
