@@ -16,7 +16,7 @@ free one and the ready line says which). In the Foxglove app: "Open connection",
 | `/R/policy` | JSON `{version, based_on, disabled: ["state:event", ...], n_disabled}` | `policy` |
 | `/R/policy_active` | JSON `{version, disabled}`, what the robot acknowledged it runs | `policy/active` |
 | `/R/status` | JSON `{n_events, rule_1, perron_frobenius, gaps, prior_rows}` | `estimate/status` |
-| `/R/events` | JSON `{seq, t, state, event, next, policy}`, one message per event | `events` |
+| `/R/events` | JSON `{seq, t, state, event, next, policy}`, one per event | `events`, or its generator's batch |
 | `/R/diagnostics` | JSON `{agent, t, counts, reason, detail}`, per agent that reports | `diagnostics/*` |
 | `/R/plant` | JSON, the robot's plant in the plant-file format | the `plant` queryable |
 | `/fleet/P/pi_tilde`, `/fleet/P/mu` | as above, pooled over the robots of plant P | `lmid/fleet/estimate/P/...` |
@@ -221,6 +221,7 @@ class FoxgloveBridge:
         self.plants: set[str] = set()  # robots whose plant is on its channel
         self.plant_asked: dict[str, float] = {}  # per robot without one, when its plant may be asked again
         self.refused = 0
+        self.robots = set(config.robots) if config.robots else None
         robots = list(config.robots) if config.robots else None
         for chunks, history in ((("sensors", "odometry"), False), (("sensors", "laser"), False),
                                 (("estimate", "*"), True), (("policy",), True), (("policy", "active"), True),
@@ -228,17 +229,23 @@ class FoxgloveBridge:
             for key in keys.robot_pattern(robots, *chunks):
                 bus.subscribe(key, history=history)
         bus.subscribe(f"{keys.ROOT}/{keys.FLEET}/estimate/*/*", history=True)
+        bus.subscribe(keys.generator_events(None))  # generators that batch their robots' events
 
     def handle(self, sample: Sample, now: float) -> None:
         try:
+            route = keys.route(sample.key)
+            if isinstance(route.target, keys.Generator):  # a generator's events of all its robots
+                for key, payload in inbound.per_robot(sample.key, sample.payload):
+                    if self.robots is None or keys.robot_of(key) in self.robots:
+                        self.handle(Sample(key, payload), now)
+                return
             value = inbound.read(sample.key, sample.payload)
         except Rejected:
             self.refused += 1
             return
-        route = keys.route(sample.key)
         target = route.target
         if isinstance(target, keys.Shard | keys.Generator):
-            return  # a process's batch: the bridge shows each robot's own keys
+            return  # a shard's batch: the bridge shows each robot's own keys
         where = f"fleet/{target.plant}" if isinstance(target, keys.Fleet) else target.id
         if isinstance(value, inbound.SensorReading):
             self._sensor(where, value)

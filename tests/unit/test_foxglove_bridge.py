@@ -35,3 +35,22 @@ def test_a_plant_query_that_got_no_answer_is_asked_again_until_the_plant_is_ther
         for sample in bus.drain(100):
             bridge.handle(sample, k * 0.5)
     assert len(asked) == asked_after  # answered once: never asked again
+
+
+def test_a_robots_events_in_its_generators_batch_reach_its_events_channel(pioneer, rng):
+    from tests.support.events import events_from
+
+    network = FakeNetwork()
+    bus, generator = network.bus(), network.bus()
+    bridge = FoxgloveBridge(FoxgloveConfig(robots=("r1",)), bus)
+    entries = {r: messages.encode_array("event", events_from(pioneer, r, rng, 3)) for r in ("r1", "r2")}
+    generator.publish(
+        keys.generator_events("g1"), messages.encode("event_batch", {"gen": "g1", "t": 0.0, "robots": entries})
+    )
+    for sample in bus.drain(100):
+        bridge.handle(sample, 0.0)
+    assert "/r1/events" in bridge.channels and "/r2/events" not in bridge.channels  # r2 is not this bridge's
+    generator.publish(keys.generator_events("g1"), b"\xc1")
+    for sample in bus.drain(100):
+        bridge.handle(sample, 1.0)
+    assert bridge.refused == 1
