@@ -28,8 +28,9 @@ between them (a union bound, so the guarantee holds for both at once):
   before), at BOX_SHARE·α: it decides sooner where the evidence is thin and the margin wide, as in a
   short physics mission whose q16 is very bad (`tests/unit/test_physics.py`), where the targeted
   test is still waiting for its rows' visits. On the q16 ramp it never decided first.
-A state both tests call, one bad and one good, is left as it was (their union errs with probability
-at most α anyway).
+The box is asked only of the states the targeted test is waiting on (a row they reach has fewer
+than 100 visits): everywhere else the targeted test decides first, and the box's guarantee, which
+holds at every look at once, is not weakened by asking it at some looks only.
 """
 
 from __future__ import annotations
@@ -38,7 +39,7 @@ import numpy as np
 
 from estimator.anytime import row_bounds
 from protocol.plant import Plant
-from supervisor.robust import box_verdicts
+from supervisor.robust import box_of, box_verdicts
 from supervisor.targeted import from_evidence, log_inverse_alphas, statistic, verdicts
 
 BOX_SHARE = 0.1  # of α, for the finite-sample box; the targeted test has the rest
@@ -63,14 +64,6 @@ def anytime_policy(
     return np.where(renewed[..., targets] & candidates, disabled & bad, disabled)
 
 
-def targeted_verdicts(
-    plant: Plant, evidence: np.ndarray, segments: np.ndarray, alpha: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """(sure_negative, sure_nonnegative) (..., n) of the targeted test alone, at level 1 − α."""
-    mu, variance = statistic(plant, *from_evidence(plant, evidence))
-    return verdicts(mu, variance, log_inverse_alphas(plant, segments, alpha))
-
-
 def decide(
     plant: Plant,
     evidence: np.ndarray,
@@ -82,12 +75,14 @@ def decide(
     """The rule from the estimator's evidence (..., n, m) and segment numbers (..., n): the targeted
     test and the box, together at level 1 − α, then `anytime_policy`, with the rows renewed whose segment number rose
     since `previous_segments` (those of the decision that gave `previous`)."""
-    negative, nonnegative = targeted_verdicts(plant, evidence, segments, (1.0 - BOX_SHARE) * alpha)
-    lo, hi = row_bounds(plant, evidence, segments, BOX_SHARE * alpha)
-    into = np.where(plant.defined, plant.delta, 0)[..., None] == np.arange(plant.n_states)
-    held = (np.asarray(previous, dtype=bool)[..., None] & into).any(axis=(-3, -2))  # a disable in force
-    box_negative, box_nonnegative = box_verdicts(plant, lo, hi, held)
-    negative, nonnegative = negative | box_negative, nonnegative | box_nonnegative
-    both = negative & nonnegative  # the two tests disagree: neither acts
+    mu, variance = statistic(plant, *from_evidence(plant, evidence))
+    negative, nonnegative = verdicts(mu, variance, log_inverse_alphas(plant, segments, (1.0 - BOX_SHARE) * alpha))
+    waiting = np.isinf(variance) & box_of(plant).entered  # the targeted test waits for some row's visits
+    if waiting.any():
+        lo, hi = row_bounds(plant, evidence, segments, BOX_SHARE * alpha)
+        into = np.where(plant.defined, plant.delta, 0)[..., None] == np.arange(plant.n_states)
+        held = (np.asarray(previous, dtype=bool)[..., None] & into).any(axis=(-3, -2))  # a disable in force
+        box_negative, box_nonnegative = box_verdicts(plant, lo, hi, held & waiting)
+        negative, nonnegative = negative | (box_negative & waiting), nonnegative | (box_nonnegative & waiting)
     renewed = False if previous_segments is None else np.asarray(segments) > previous_segments
-    return anytime_policy(plant, negative & ~both, nonnegative & ~both, previous, renewed)
+    return anytime_policy(plant, negative, nonnegative, previous, renewed)
