@@ -103,7 +103,8 @@ def test_a_row_without_enough_evidence_keeps_every_state_it_reaches_undecided(pi
         thin = counts.copy()
         thin[q11] = np.round(rows[q11] * seen)
         thin[q11, pioneer.event_index["p"]] = seen - thin[q11].sum() + thin[q11, pioneer.event_index["p"]]
-        negative, _ = verdicts(*statistic(pioneer, *from_evidence(pioneer, thin)), log_inverse_alphas(pioneer, ones, ALPHA))
+        level = log_inverse_alphas(pioneer, ones, ALPHA)
+        negative, _ = verdicts(*statistic(pioneer, *from_evidence(pioneer, thin)), level)
         assert negative[pioneer.state_index["q16"]] == decided
     assert not decide(pioneer, np.zeros(pioneer.delta.shape), ones, none, None, ALPHA).any()
 
