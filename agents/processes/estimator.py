@@ -242,6 +242,7 @@ class EstimatorAgent:
         self.head_seen: dict[str, float] = {}
         self.published_at: dict[str, float] = {}  # per robot, when its latest μ went out
         self.publish_seq: dict[str, int] = {}
+        self.own_mu_seq: dict[str, int] = {}  # per robot, the seq of its latest μ on its own key
         self.mu_keys: dict[str, str] = {}  # per counted robot, its μ key
         self.next_checkpoint = 0.0
         self.now = 0.0
@@ -645,16 +646,22 @@ class EstimatorAgent:
         for robot, seq in zip(robots, seqs, strict=True):
             self.publish_seq[robot] = seq
             self.published_at[robot] = now
-            self.cadence.stale(robot)
+            if robot in single_set:  # its own μ went out: its Π̃ and status may follow with that seq
+                self.own_mu_seq[robot] = seq
+                self.cadence.stale(robot)
 
     def _finish(self) -> None:
-        """Π̃ and the status of the robots the cadence picked, with the seq and time of their latest μ;
-        the cadence is told their CPU time, its budget."""
+        """Π̃ and the status of the robots the cadence picked, with the seq and time of their own latest μ,
+        so that on a robot's keys μ, Π̃ and status of one publication share its seq and counts. A robot
+        whose latest batch entry came after its own μ (its μ is rate-limited, the batch is not) waits for
+        its next own μ, which marks it again. The cadence is told their CPU time, its budget."""
         rest, self.rest = self.rest, []
         if not rest:
             return
         started = time.thread_time()
         for robot in rest:
+            if self.own_mu_seq.get(robot) != self.publish_seq[robot]:
+                continue
             target = Robot(robot)
             stream = self.core.rest_stream(target, self.publish_seq[robot], self.published_at[robot])
             for kind, fields in stream:
@@ -669,8 +676,12 @@ class EstimatorAgent:
         self.core.changed = {}
         self.singles.news(news)
         self.decisions.news(news)
-        self._publish_batch(news, self.singles.take_all(), self.decisions.take_all(), now)
-        self.rest += self.cadence.take_all()
+        waiting = self.cadence.take_all()  # Π̃ and status not out yet: their own μ goes out again with them
+        behind = [r for r in waiting if self.own_mu_seq.get(r) != self.publish_seq.get(r)]
+        decide = self.decisions.take_all()
+        final = list(dict.fromkeys([*news, *self.singles.take_all(), *behind, *decide]))
+        self._publish_batch(news, final, decide, now)  # every robot of the last batch on its own keys too
+        self.rest += list(dict.fromkeys([*waiting, *self.cadence.take_all()]))
         self._finish()
         self.diagnostics.flush(now + 1.0)
         self.writer.close(self.core.state())
