@@ -64,6 +64,13 @@ def anytime_policy(
     return np.where(renewed[..., targets] & candidates, disabled & bad, disabled)
 
 
+def held_states(plant: Plant, previous: np.ndarray) -> np.ndarray:
+    """(..., n): the states that a disable in force (`previous`, (..., n, m)) keeps the robot out of."""
+    into = np.where(plant.defined, plant.delta, 0)[..., None] == np.arange(plant.n_states)
+    held: np.ndarray = (np.asarray(previous, dtype=bool)[..., None] & into).any(axis=(-3, -2))
+    return held
+
+
 def decide(
     plant: Plant,
     evidence: np.ndarray,
@@ -73,16 +80,14 @@ def decide(
     alpha: float,
 ) -> np.ndarray:
     """The rule from the estimator's evidence (..., n, m) and segment numbers (..., n): the targeted
-    test and the box, together at level 1 − α, then `anytime_policy`, with the rows renewed whose segment number rose
-    since `previous_segments` (those of the decision that gave `previous`)."""
+    test and the box, together at level 1 − α, then `anytime_policy`, with the rows renewed whose
+    segment number rose since `previous_segments` (those of the decision that gave `previous`)."""
     mu, variance = statistic(plant, *from_evidence(plant, evidence))
     negative, nonnegative = verdicts(mu, variance, log_inverse_alphas(plant, segments, (1.0 - BOX_SHARE) * alpha))
     waiting = np.isinf(variance) & box_of(plant).entered  # the targeted test waits for some row's visits
     if waiting.any():
         lo, hi = row_bounds(plant, evidence, segments, BOX_SHARE * alpha)
-        into = np.where(plant.defined, plant.delta, 0)[..., None] == np.arange(plant.n_states)
-        held = (np.asarray(previous, dtype=bool)[..., None] & into).any(axis=(-3, -2))  # a disable in force
-        box_negative, box_nonnegative = box_verdicts(plant, lo, hi, held & waiting)
+        box_negative, box_nonnegative = box_verdicts(plant, lo, hi, held_states(plant, previous) & waiting)
         negative, nonnegative = negative | (box_negative & waiting), nonnegative | (box_nonnegative & waiting)
     renewed = False if previous_segments is None else np.asarray(segments) > previous_segments
     return anytime_policy(plant, negative, nonnegative, previous, renewed)

@@ -29,7 +29,7 @@ from estimator.measure import measures
 from protocol.plant import Plant
 from robot_sim.markov import MarkovRobot
 from robot_sim.scenario import Scenario
-from supervisor.anytime import anytime_policy, decide
+from supervisor.anytime import anytime_policy, decide, held_states
 from supervisor.explore import ExploreConfig, Explorer
 from supervisor.optimal import TIE_TOL, synthesize
 from supervisor.robust import box_verdicts
@@ -135,9 +135,7 @@ def box_rule(
     """The rule of before, with `decide`'s signature: the verdicts of the worst plant of the
     anytime-valid boxes of `estimator.anytime` instead of the targeted test."""
     lo, hi = row_bounds(plant, evidence, segments, alpha)
-    into = np.where(plant.defined, plant.delta, 0)[..., None] == np.arange(plant.n_states)
-    held = (np.asarray(previous, dtype=bool)[..., None] & into).any(axis=(-3, -2))
-    negative, nonnegative = box_verdicts(plant, lo, hi, held)
+    negative, nonnegative = box_verdicts(plant, lo, hi, held_states(plant, previous))
     renewed = False if previous_segments is None else np.asarray(segments) > previous_segments
     return anytime_policy(plant, negative, nonnegative, previous, renewed)
 

@@ -15,6 +15,12 @@ from protocol.gen_format import gen_text, load_gen_plant, read_gen, sidecar, sid
 from protocol.plant_io import plant_to_mapping
 from protocol.random_plant import random_plant
 
+ONCE = (  # a spec: `i` at most once
+    '<Generator name="once"> <Alphabet> i +C+ </Alphabet> <States> before after </States>'
+    "<TransRel> before i after </TransRel> <InitStates> before </InitStates>"
+    "<MarkedStates> before after </MarkedStates> </Generator>"
+)
+
 
 def run(capsys, *argv):
     code = main([str(a) for a in argv])
@@ -172,11 +178,7 @@ def test_draw_renders_svg_and_png_with_graphviz_or_names_what_is_missing(capsys,
 
 def test_solve_with_a_spec(capsys, tmp_path):
     spec = tmp_path / "once.gen"
-    spec.write_text(
-        '<Generator name="once"> <Alphabet> i +C+ </Alphabet> <States> before after </States>'
-        "<TransRel> before i after </TransRel> <InitStates> before </InitStates>"
-        "<MarkedStates> before after </MarkedStates> </Generator>"
-    )
+    spec.write_text(ONCE)
     code, out, _ = run(capsys, "solve", "pioneer-2at", "--spec", spec, "--json")
     report = json.loads(out)
     assert code == 0 and report["spec"] == "once"
@@ -190,11 +192,7 @@ def test_solve_with_a_spec(capsys, tmp_path):
 
 def test_draw_takes_the_policy_of_solve_with_a_spec_on_the_products_states(capsys, tmp_path):
     spec = tmp_path / "once.gen"
-    spec.write_text(
-        '<Generator name="once"> <Alphabet> i +C+ </Alphabet> <States> before after </States>'
-        "<TransRel> before i after </TransRel> <InitStates> before </InitStates>"
-        "<MarkedStates> before after </MarkedStates> </Generator>"
-    )
+    spec.write_text(ONCE)
     code, out, _ = run(capsys, "solve", "pioneer-2at", "--spec", spec, "--json")
     report = json.loads(out)
     report["optimal"]["disabled"] = [["q2", "before", "i"], ["q17", "before", "a"]]  # a product policy
