@@ -653,14 +653,15 @@ class EstimatorAgent:
     def _finish(self) -> None:
         """Π̃ and the status of the robots the cadence picked, with the seq and time of their own latest μ,
         so that on a robot's keys μ, Π̃ and status of one publication share its seq and counts. A robot
-        whose latest batch entry came after its own μ (its μ is rate-limited, the batch is not) waits for
-        its next own μ, which marks it again. The cadence is told their CPU time, its budget."""
+        whose latest batch entry came after its own μ (its μ is rate-limited, the batch is not) is given
+        its own μ again, at its own rate, which marks it again. The cadence is told their CPU time, its budget."""
         rest, self.rest = self.rest, []
         if not rest:
             return
         started = time.thread_time()
         for robot in rest:
             if self.own_mu_seq.get(robot) != self.publish_seq[robot]:
+                self.singles.news([robot])  # its own μ goes out again at its own rate, and marks it then
                 continue
             target = Robot(robot)
             stream = self.core.rest_stream(target, self.publish_seq[robot], self.published_at[robot])
