@@ -14,6 +14,7 @@ A payload an agent would refuse is not printed: one line on stderr says which ke
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -45,12 +46,35 @@ class EchoConfig:
 def check_key_expr(key_expr: str) -> str:
     """An lmid key expression: `lmid/` and then chunks of an id's alphabet, `*`, `**` or `$*`."""
     chunks = key_expr.split("/")
-    if chunks[0] != keys.ROOT or len(chunks) < 2 or any(not c for c in chunks):
+    if chunks[0] != keys.ROOT or len(chunks) < 2:
         raise InputError(f"{key_expr!r} is not an lmid key expression: it starts with 'lmid/' (e.g. lmid/r1/events)")
+    if any(not c for c in chunks):
+        raise InputError(f"{key_expr!r} has an empty chunk (two slashes, or one at an end)")
     for chunk in chunks[1:]:
         if chunk not in ("*", "**") and not all(ch.isalnum() or ch in "_-*$@" for ch in chunk):
             raise InputError(f"{key_expr!r}: the chunk {chunk!r} is neither a name nor a wildcard")
+        if chunk == "$*":
+            raise InputError(f"{key_expr!r}: a chunk of only '$*' is written '*'")
+    for first, second in itertools.pairwise(chunks):
+        if first == "**" and second in ("*", "**"):
+            raise InputError(f"{key_expr!r}: write '**/{second}' as '{'*/**' if second == '*' else '**'}'")
     return key_expr
+
+
+def subscriptions(key_expr: str) -> list[str]:
+    """What to subscribe to for `key_expr`: it, and the generators' batches too unless it takes them
+    already (a robot's events, raw reports and receipts may come batched; twice would print twice)."""
+    batch_keys = [keys.generator_key("g", *kind.split("/")) for kind in keys.BATCH_KINDS]
+    return [key_expr] if any(keys.matches(key_expr, k) for k in batch_keys) else [key_expr, EVERY_BATCH]
+
+
+def wanted(key_expr: str, sample: Sample) -> list[Sample]:
+    """The samples a sample stands for (a batch: one per robot) that `key_expr` asks for: a robot's
+    own key it matches, or the batch's own key (then every robot's entry)."""
+    samples = robot_samples(sample)
+    if keys.matches(key_expr, sample.key):
+        return samples
+    return [s for s in samples if keys.matches(key_expr, s.key)]
 
 
 @dataclass
@@ -67,12 +91,10 @@ class Printer:
     def done(self) -> bool:
         return self.count is not None and self.printed >= self.count
 
-    key_expr: str = "lmid/**"
-
-    def take(self, sample: Sample) -> None:
-        """Print what the sample says on the keys asked for, a generator's batch robot by robot."""
+    def take(self, sample: Sample, key_expr: str) -> None:
+        """Print what the sample says on the keys `key_expr` asks for, a generator's batch robot by robot."""
         try:
-            samples = [s for s in robot_samples(sample) if keys.matches(self.key_expr, s.key)]
+            samples = wanted(key_expr, sample)
         except Rejected as exc:
             samples = []
             self.refuse(sample.key, exc)
@@ -97,16 +119,18 @@ def run(
     config: EchoConfig, bus: Bus, stop: StopFlag, printer: Printer, clock: Callable[[], float] = time.monotonic
 ) -> int:
     """Print until `count` lines, `timeout_s` of quiet, or a stop; the exit code (1: nothing came)."""
-    bus.subscribe(config.key_expr, history=config.history, stream=True)
-    bus.subscribe(EVERY_BATCH, stream=True)  # a robot's events, raw reports and receipts may come batched
+    for key in subscriptions(config.key_expr):
+        bus.subscribe(key, history=config.history and key == config.key_expr, stream=True)
     quiet_since = now = clock()
     while not stop.is_set() and not printer.done:
         if config.timeout_s is not None and now - quiet_since >= config.timeout_s:
             break
         sample = bus.poll(POLL_S)
         while sample is not None and not printer.done:
-            printer.take(sample)
-            quiet_since = clock()
+            printed = printer.printed
+            printer.take(sample, config.key_expr)
+            if printer.printed > printed:  # quiet means nothing printed: batches of other robots come on
+                quiet_since = clock()
             sample = bus.poll(0)
         now = clock()
     return 0 if printer.printed else 1
@@ -130,4 +154,4 @@ def main(argv: list[str]) -> int:
     config = EchoConfig(args.key_expr, 1 if args.once else args.count, args.timeout_s, args.history)
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args), stop) as bus:
-        return run(config, bus, stop, Printer(sys.stdout, sys.stderr, config.count, key_expr=config.key_expr))
+        return run(config, bus, stop, Printer(sys.stdout, sys.stderr, config.count))

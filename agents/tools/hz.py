@@ -20,9 +20,9 @@ from typing import Any, TextIO
 from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, positive_int, seconds
 from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
-from agents.tools.echo import check_key_expr
-from agents.tools.traffic import DEFAULT_WINDOW, EVERY_BATCH, Gaps, Traffic, robot_samples_or_none
-from protocol import keys
+from agents.tools.echo import check_key_expr, subscriptions, wanted
+from agents.tools.traffic import DEFAULT_WINDOW, Gaps, Traffic
+from protocol.errors import Rejected
 
 REPORT_EVERY_S = 1.0
 POLL_S = 0.05
@@ -54,8 +54,8 @@ def report(label: str, summary: dict[str, Any]) -> str:
 def run(config: HzConfig, bus: Bus, stop: StopFlag, out: TextIO, clock: Callable[[], float] = time.monotonic) -> int:
     """Listen and report once a second; the exit code (1: nothing came)."""
     every, per_key = Gaps(config.window), Traffic(config.window)
-    bus.subscribe(config.key_expr, stream=True)
-    bus.subscribe(EVERY_BATCH, stream=True)  # a robot's events, raw reports and receipts may come batched
+    for key in subscriptions(config.key_expr):
+        bus.subscribe(key, stream=True)
     start = clock()
     next_report = start + REPORT_EVERY_S
     while not stop.is_set() and (config.duration_s is None or clock() - start < config.duration_s):
@@ -68,21 +68,33 @@ def run(config: HzConfig, bus: Bus, stop: StopFlag, out: TextIO, clock: Callable
             sample = bus.poll(0)
         if clock() >= next_report:
             next_report += REPORT_EVERY_S
-            _print(config, every, per_key, out)
-    _print(config, every, per_key, out)
+            _print(config, every, per_key, out, clock())
+    _print(config, every, per_key, out, clock())
     return 0 if every.count else 1
 
 
 def matching_keys(key_expr: str, sample: Sample) -> list[str]:
     """The keys, of those the sample stands for (a generator's batch: its robots' own), that match."""
-    return [s.key for s in robot_samples_or_none(sample) if keys.matches(key_expr, s.key)]
+    try:
+        return [s.key for s in wanted(key_expr, sample)]
+    except Rejected:
+        return []
 
 
-def _print(config: HzConfig, every: Gaps, per_key: Traffic, out: TextIO) -> None:
-    lines = [(k, g.summary()) for k, g in sorted(per_key.keys.items())] if config.per_key else []
-    lines = lines or [(config.key_expr, every.summary())]
-    for label, summary in lines:
-        print(json.dumps({"key": label, **summary}) if config.json else report(label, summary), file=out, flush=True)
+def _print(config: HzConfig, every: Gaps, per_key: Traffic, out: TextIO, now: float) -> None:
+    """One report; a key with nothing new for a whole report interval says so, its last rate is no rate."""
+    chosen = sorted(per_key.keys.items()) if config.per_key and per_key.keys else [(config.key_expr, every)]
+    for label, gaps in chosen:
+        summary = gaps.summary()
+        quiet_s = now - gaps.last_s if gaps.count else None
+        if quiet_s is not None and quiet_s > REPORT_EVERY_S:
+            summary = {**summary, "rate_hz": None, "quiet_s": quiet_s}
+        if config.json:
+            print(json.dumps({"key": label, **summary}), file=out, flush=True)
+        elif summary.get("quiet_s") is not None:
+            print(f"{label}: no new messages for {summary['quiet_s']:.1f} s", file=out, flush=True)
+        else:
+            print(report(label, summary), file=out, flush=True)
 
 
 def build_parser() -> argparse.ArgumentParser:

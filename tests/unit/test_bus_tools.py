@@ -8,6 +8,7 @@ import math
 
 import pytest
 
+from agents.common.bus import Sample
 from agents.common.runtime import StopFlag
 from agents.tools import echo, hz, topics
 from agents.tools.traffic import PUBLISHERS, Gaps, Traffic, publisher_of
@@ -154,7 +155,7 @@ def test_echo_and_hz_read_a_robots_events_out_of_its_generators_batch(pioneer, r
         echo.EchoConfig("lmid/r1/events", timeout_s=0.5),
         bus,
         StopFlag(),
-        echo.Printer(out, errors, key_expr="lmid/r1/events"),
+        echo.Printer(out, errors),
         world,
     )
     lines = [json.loads(line) for line in out.getvalue().splitlines()]
@@ -172,3 +173,51 @@ def test_echo_and_hz_read_a_robots_events_out_of_its_generators_batch(pioneer, r
     hz.run(hz.HzConfig("lmid/r2/events", duration_s=2.1, json=True), network.bus(), StopFlag(), report, world2)
     last = json.loads(report.getvalue().splitlines()[-1])
     assert last["messages"] == 40 and last["rate_hz"] == pytest.approx(20.0, rel=0.05)
+
+
+def batch_of(pioneer, rng, robots: tuple[str, ...], seq: int) -> bytes:
+    entries = {r: messages.encode_array("event", events_from(pioneer, r, rng, 1, start_seq=seq)) for r in robots}
+    return messages.encode("event_batch", {"gen": "g1", "t": 0.0, "robots": entries})
+
+
+def test_echo_times_out_on_a_quiet_key_while_other_robots_batches_flow(pioneer, rng):
+    network = FakeNetwork()
+    bus, source = network.bus(), network.bus()
+    world = World(source)
+    for k in range(1, 200):  # r2's events every 10 ms for 2 s: nothing for r1
+        world.at(k * 0.01, keys.generator_events("g1"), batch_of(pioneer, rng, ("r2",), k))
+    out = io.StringIO()
+    code = echo.run(echo.EchoConfig("lmid/r1/events", timeout_s=0.5), bus, StopFlag(), echo.Printer(out, out), world)
+    assert code == 1 and out.getvalue() == "" and world.now < 0.7
+
+
+def test_a_batch_is_taken_once_and_its_own_key_asks_for_all_its_robots(pioneer, rng):
+    assert echo.subscriptions("lmid/**") == ["lmid/**"]  # it takes the batches already: twice would print twice
+    assert echo.subscriptions("lmid/eventgen/*/events") == ["lmid/eventgen/*/events"]
+    assert echo.subscriptions("lmid/r1/events") == ["lmid/r1/events", "lmid/eventgen/*/**"]
+    batch = Sample(keys.generator_events("g1"), batch_of(pioneer, rng, ("r1", "r2"), 1))
+    assert [s.key for s in echo.wanted("lmid/eventgen/g1/events", batch)] == ["lmid/r1/events", "lmid/r2/events"]
+    assert [s.key for s in echo.wanted("lmid/r2/events", batch)] == ["lmid/r2/events"]
+
+
+@pytest.mark.parametrize(
+    ("expr", "error"),
+    [("lmid/**/**", "write '\\*\\*/\\*\\*' as"), ("lmid/**/*", "as '\\*/\\*\\*'"), ("lmid/r1/$*", "written '\\*'"),
+     ("lmid//r1", "empty chunk"), ("lmid/r1/events/", "empty chunk")],
+)  # fmt: skip
+def test_a_key_expression_zenoh_would_refuse_is_refused_first_in_words(expr, error):
+    with pytest.raises(InputError, match=error):
+        echo.EchoConfig(expr)
+
+
+def test_hz_says_when_a_key_went_quiet_instead_of_its_last_rate():
+    network = FakeNetwork()
+    bus, source = network.bus(), network.bus()
+    world = World(source, step_s=0.005)
+    for k in range(1, 41):  # 20 Hz for 2 s, then nothing for 3 s
+        world.at(k * 0.05, keys.estimate(keys.Robot("r1"), "mu"), mu_payload("r1", k))
+    out = io.StringIO()
+    hz.run(hz.HzConfig("lmid/r1/estimate/mu", duration_s=5.0, json=True), bus, StopFlag(), out, world)
+    reports = [json.loads(line) for line in out.getvalue().splitlines()]
+    assert reports[1]["rate_hz"] == pytest.approx(20.0, rel=0.1)
+    assert reports[-1]["rate_hz"] is None and reports[-1]["quiet_s"] > 2.5 and reports[-1]["messages"] == 40
