@@ -4,8 +4,9 @@ It listens to `lmid/**` for `--duration-s` (default 2 s), asks which liveliness 
 prints one row per key that carried a message: its message kind, the agent that publishes it and
 whether that agent's token for the robot is up (a generator's batch is listed, and so is each robot's
 events key it carries), how many messages came, their rate and how long ago
-the last one came. Keys that answer gets but were quiet (a plant, a log) are not traffic and are not
-listed. `--json` prints one JSON object per key instead of the table.
+the last one came. A key whose publisher keeps its latest value (policies, acknowledgements, estimates,
+heads, diagnostics) is listed even if it was quiet meanwhile, its last time "kept"; queryables (a
+plant, a log) are not traffic and are not listed. `--json` prints one JSON object per key instead of the table.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from agents.tools.traffic import EVERY_TOKEN, Traffic, robot_samples_or_none
 from protocol import keys
 
 EVERY_KEY = f"{keys.ROOT}/**"
+LATEST_VALUES = ("policy", "policy/active", "estimate/*", "events/head", "diagnostics/*")  # kept, answer gets
 POLL_S = 0.05
 
 
@@ -55,6 +57,8 @@ def run(
     tokens: list[list[str]] = []
     bus.subscribe(EVERY_KEY, stream=True)
     listen(bus, traffic, stop, config.duration_s, clock)
+    for kind in LATEST_VALUES:  # quiet keys that are live all the same: their publishers answer for them
+        traffic.held.update(s.key for s in bus.get(f"{keys.ROOT}/*/{kind}", timeout_s=1.0))
     bus.alive_keys_request(EVERY_TOKEN, tokens.append)
     deadline = clock() + 2.0
     while not tokens and clock() < deadline:  # the token get's answer comes through poll
@@ -68,13 +72,14 @@ def table(rows: list[dict[str, Any]]) -> str:
     """The rows as a plain text table, one key per line."""
     if not rows:
         return "no lmid traffic heard"
-    lines = [f"{'key':<44} {'kind':<12} {'publisher':<16} {'msgs':>7} {'rate_hz':>9} {'last_s':>7}"]
+    lines = [f"{'key':<44} {'kind':<14} {'publisher':<16} {'msgs':>7} {'rate_hz':>9} {'last_s':>7}"]
     for row in rows:
         alive = {True: "", False: " (gone)", None: ""}[row["publisher_alive"]]
         rate = "—" if row["rate_hz"] is None else f"{row['rate_hz']:.1f}"
+        last = "kept" if row["last_seen_s"] is None else f"{row['last_seen_s']:.1f}"
         lines.append(
-            f"{row['key']:<44} {row['kind'] or '—':<12} {(row['publisher'] or '?') + alive:<16} "
-            f"{row['messages']:>7} {rate:>9} {row['last_seen_s']:>7.1f}"
+            f"{row['key']:<44} {row['kind'] or '—':<14} {(row['publisher'] or '?') + alive:<16} "
+            f"{row['messages']:>7} {rate:>9} {last:>7}"
         )
     return "\n".join(lines)
 

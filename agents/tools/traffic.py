@@ -120,6 +120,7 @@ class Traffic:
     max_keys: int = MAX_KEYS
     keys: dict[str, Gaps] = field(default_factory=dict)
     dropped_keys: int = 0  # samples on keys past `max_keys`
+    held: set[str] = field(default_factory=set)  # keys whose publisher keeps a latest value, quiet meanwhile
 
     def observe(self, key: str, now: float) -> None:
         gaps = self.keys.get(key)
@@ -132,9 +133,11 @@ class Traffic:
 
     def rows(self, now: float, alive: set[str]) -> list[dict[str, Any]]:
         """One row per key, sorted: its kind, publisher (and whether its liveliness token is up, from the
-        `lmid/<robot>/alive/<agent>` keys in `alive`), messages, rate, and seconds since the last one."""
+        `lmid/<robot>/alive/<agent>` keys in `alive`), messages, rate, and seconds since the last one; a
+        key that only answered for its latest value (`held`) has no messages and no last time."""
         out = []
-        for key, gaps in sorted(self.keys.items()):
+        quiet = {key: Gaps(self.window) for key in self.held - set(self.keys)}
+        for key, gaps in sorted({**self.keys, **quiet}.items()):
             publisher = publisher_of(key)
             robot = key.split("/")[1] if key.count("/") >= 2 else ""
             token = f"{keys.ROOT}/{robot}/alive/{publisher}" if publisher and keys.is_id(robot) else None
@@ -146,7 +149,7 @@ class Traffic:
                     "publisher_alive": None if token is None or publisher == "pool" else token in alive,
                     "messages": gaps.count,
                     "rate_hz": gaps.rate_hz(),
-                    "last_seen_s": max(0.0, now - gaps.last_s),
+                    "last_seen_s": max(0.0, now - gaps.last_s) if gaps.count else None,  # None: a latest value
                 }
             )
         return out

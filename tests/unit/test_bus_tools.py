@@ -221,3 +221,15 @@ def test_hz_says_when_a_key_went_quiet_instead_of_its_last_rate():
     reports = [json.loads(line) for line in out.getvalue().splitlines()]
     assert reports[1]["rate_hz"] == pytest.approx(20.0, rel=0.1)
     assert reports[-1]["rate_hz"] is None and reports[-1]["quiet_s"] > 2.5 and reports[-1]["messages"] == 40
+
+
+def test_topics_lists_a_quiet_key_its_publisher_keeps_a_latest_value_of():
+    network = FakeNetwork()
+    bus, supervisor = network.bus(), network.bus()
+    policy = {"robot": "r1", "version": 3, "t": 0.0, "disabled": [], "based_on": 10}
+    supervisor.publish(keys.policy("r1"), messages.encode("policy", policy), latest=True)  # before topics listens
+    rows = {row["key"]: row for row in topics.run(topics.TopicsConfig(duration_s=0.5), bus, StopFlag(), World(bus))}
+    row = rows["lmid/r1/policy"]
+    assert row["messages"] == 0 and row["last_seen_s"] is None and row["publisher"] == "supervisor"
+    assert row["publisher_alive"] is False  # no supervisor token: a kept value of a publisher gone
+    assert "kept" in topics.table(list(rows.values()))
