@@ -45,7 +45,7 @@ from __future__ import annotations
 import itertools
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.special import gammaln, ndtri
@@ -54,6 +54,10 @@ from estimator.batch import SMALL_BATCH
 from protocol.errors import InputError
 from protocol.plant import Plant
 
+if TYPE_CHECKING:
+    from estimator.columns import Columns
+
+CHECK_EVERY = 25  # visits of a state between two of its tests
 SCREEN_MARGIN = 1.0  # a test whose largest |z| is this far below the threshold's normal quantile is not computed
 
 
@@ -73,14 +77,16 @@ class DriftDetector:
     the estimator's hot path, does Python work per state and per chunk, not per event (the counts
     are plain Python sequences: a numpy element update costs more than the arithmetic it does).
     A detector lives as long as its robot, so what it keeps is held in a few objects, to give Python's
-    cyclic garbage collector little to walk: the open and the closed chunks are bytes, one untracked
-    `bytearray` per state (a visit's event index and a chunk's count of an event are below 256), and
-    the windows' and segments' counts are one flat list each. As lists of lists and a deque of lists
+    cyclic garbage collector little to walk: the open chunks are one uint8 array (state × `check_every`,
+    with each state's length beside it: in a shard, a view of the robot's slot of
+    `estimator.columns.Columns`, where `estimator.lane` fills them for every robot at once), the
+    closed chunks one untracked `bytearray` per state (a visit's event index and a chunk's count of an
+    event are below 256), and the windows' and segments' counts one flat list each. As lists of lists and a deque of lists
     per state, a shard of 1000 robots made every full collection walk some 750 objects per robot
     (`python -m tests.benchmarks.gc_tracks`)."""
 
     def __init__(
-        self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = 25, scales: int = 3
+        self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = CHECK_EVERY, scales: int = 3
     ) -> None:
         if window <= 0 or check_every <= 0 or window % check_every:
             raise InputError(f"drift window {window} must be a positive multiple of check_every {check_every}")
@@ -92,7 +98,9 @@ class DriftDetector:
         if check_every > 255 or m > 256:
             raise InputError(f"drift check_every {check_every} must be at most 255, and events at most 256, got {m}")
         self.m = int(m)
-        self.open_chunks = [bytearray() for _ in range(n)]  # each state's visits (event indices) since its last test
+        # each state's visits (event indices) since its last test, the first `open_len[state]` of its row
+        self.open_events = np.zeros((n, check_every), dtype=np.uint8)
+        self.open_len = np.zeros(n, dtype=np.int64)
         # per state, the counts of the longest window's chunks, oldest first: one byte per defined event each
         self.chunks = [bytearray() for _ in range(n)]
         self.windows = [0] * (n * scales * m)  # per state, per rung, per event: `_at(state, rung)`
@@ -104,8 +112,25 @@ class DriftDetector:
         self.support = [tuple(np.flatnonzero(row).tolist()) for row in plant.defined]
         most = max(map(len, self.support), default=0)
         self.screens = {k: _screen(alpha / scales, k) for k in range(2, most + 1)}  # per number k of events seen
-        self.seen = 0
+        self._seen = np.zeros(1, dtype=np.int64)  # events observed, over every state
         self.tests = 0  # tests made (a ladder at a time), over every state: the false-alarm rate's denominator
+
+    @property
+    def seen(self) -> int:
+        return int(self._seen[0])
+
+    @seen.setter
+    def seen(self, value: int) -> None:
+        self._seen[0] = value
+
+    def bind(self, columns: Columns, slot: int) -> None:
+        """Keep the open chunks and the events seen in slot `slot` of `columns` (see `estimator.columns`)."""
+        for name, view in (
+            ("open_events", columns.open_events[slot]), ("open_len", columns.open_len[slot]),
+            ("_seen", columns.seen[slot]),
+        ):  # fmt: skip
+            view[...] = getattr(self, name)
+            setattr(self, name, view)
 
     def window_counts(self, state: int) -> np.ndarray:
         """The counts of the state's last `window` visits up to its latest test, per event."""
@@ -140,13 +165,14 @@ class DriftDetector:
     def observe(self, state: int, event: int) -> Alarm | None:
         """Take one event; return an alarm if this state's recent behaviour left its reference (the
         per-event callers' form: the pf mode's restarts; `observe_many` is the same for a batch)."""
-        chunk = self.open_chunks[state]
-        chunk.append(event)
-        self.seen += 1
-        if len(chunk) < self.check_every:
+        size = int(self.open_len[state])
+        self.open_events[state, size] = event
+        seen = self._seen[0] = self._seen[0] + 1
+        if size + 1 < self.check_every:
+            self.open_len[state] = size + 1
             return None
-        self.open_chunks[state] = bytearray()
-        return self._close_chunk(state, chunk, self.seen)
+        self.open_len[state] = 0
+        return self._close_chunk(state, self.open_events[state].tobytes(), int(seen))
 
     def observe_few(self, states: list[int], events: list[int]) -> list[Alarm]:
         """A few events, as lists, one by one: the same as `observe_many`, without its sort."""
@@ -169,7 +195,7 @@ class DriftDetector:
         size = self.check_every
         for start, stop in itertools.pairwise(bounds):
             state = int(sorted_states[start])
-            earlier = self.open_chunks[state]  # visits of the open chunk, from earlier batches
+            earlier = self.open_events[state, : self.open_len[state]].tobytes()  # the open chunk's visits so far
             pending = earlier + bytes(grouped_events[start:stop])
             full = len(pending) - len(pending) % size
             for end in range(size, full + 1, size):  # visit `end - 1` of `pending` closes a chunk
@@ -177,7 +203,9 @@ class DriftDetector:
                 alarm = self._close_chunk(state, pending[end - size : end], self.seen + position + 1)
                 if alarm is not None:
                     alarms.append(alarm)
-            self.open_chunks[state] = pending[full:]
+            rest = pending[full:]
+            self.open_events[state, : len(rest)] = np.frombuffer(rest, dtype=np.uint8)
+            self.open_len[state] = len(rest)
         self.seen += states.size
         alarms.sort(key=lambda alarm: alarm.event_index)
         return alarms

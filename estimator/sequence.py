@@ -21,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
+import numpy as np
+
 from protocol.event_columns import EventColumns
 
 MAX_HELD = 100_000
@@ -55,14 +57,36 @@ class Sequence:
     def __init__(self, max_held: int = MAX_HELD, max_ahead: int = MAX_AHEAD) -> None:
         self.max_held = max_held
         self.max_ahead = max_ahead
-        self.last_seq = 0  # every seq up to here is counted or known-missing
-        self.head_seq = 0  # the highest seq known to exist (from the generator's heads and the log)
+        self._pos = np.zeros(2, dtype=np.int64)  # last_seq, head_seq: a private row, or a view of a slot
         self.announced = 0  # the seq the latest head said (heads can be forged: the highest is not the latest)
         self.held: dict[int, tuple[int, int, int]] = {}  # seq → (state, event, policy), or a gap marker
         self.gaps: list[DeclaredGap] = []
         self.pending_gaps: dict[int, str] = {}  # first seq → reason, of gaps held in line
         self._farthest = 0  # the highest seq held (kept, so a full hold costs no max() per event)
         self.missing = 0
+
+    @property
+    def last_seq(self) -> int:
+        """Every seq up to here is counted or known-missing."""
+        return int(self._pos[0])
+
+    @last_seq.setter
+    def last_seq(self, value: int) -> None:
+        self._pos[0] = value
+
+    @property
+    def head_seq(self) -> int:
+        """The highest seq known to exist (from the generator's heads and the log)."""
+        return int(self._pos[1])
+
+    @head_seq.setter
+    def head_seq(self, value: int) -> None:
+        self._pos[1] = value
+
+    def bind(self, pos: np.ndarray) -> None:
+        """Keep last_seq and head_seq in `pos` (a view of a slot of `estimator.columns.Columns`)."""
+        pos[...] = self._pos
+        self._pos = pos
 
     @property
     def behind(self) -> bool:

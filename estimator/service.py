@@ -38,7 +38,9 @@ import numpy as np
 from estimator.batch import SMALL_BATCH, plain_pi_tilde, stacked_measures
 from estimator.catchup import AskAlive, CatchUp, Stalled
 from estimator.censored import identify_row
-from estimator.drift import Alarm, DriftDetector
+from estimator.columns import Columns
+from estimator.drift import CHECK_EVERY, Alarm, DriftDetector
+from estimator.lane import Rules, Tick, count, eligible
 from estimator.modes import PRIOR, Mode, make_mode
 from estimator.sequence import DeclaredGap, Sequence
 from estimator.stopping import StoppingConfig, StoppingMonitor, stopping_report
@@ -68,17 +70,41 @@ class Ingested:
 
 
 class RobotTrack:
-    """One robot's counts, seq position and stopping-rule progress."""
+    """One robot's counts, seq position and stopping-rule progress, kept in its slot of the shard's
+    `estimator.columns.Columns` (the counts of policy versions older than its newest in `older`)."""
 
-    def __init__(self, plant: Plant, config: StoppingConfig, mode: Mode | None) -> None:
+    def __init__(self, plant: Plant, config: StoppingConfig, mode: Mode | None, columns: Columns) -> None:
         self.plant = plant
         self.mode = mode
         self.drift = DriftDetector(plant)
         self.sequence = Sequence()
-        self.by_version: dict[int, np.ndarray] = {}
-        self.total = np.zeros(plant.delta.shape, dtype=np.int64)  # the sum of by_version, kept as it grows
         self.monitor = StoppingMonitor(plant, config)
-        self.mismatch = ""
+        self.older: dict[int, np.ndarray] = {}
+        self._mismatch = ""
+        self.columns = columns
+        self.total: np.ndarray  # views of the slot, set by `bind`
+        self.current: np.ndarray
+        self.slot = columns.add(self)
+
+    def bind(self, columns: Columns, slot: int) -> None:
+        """Keep this track in slot `slot` of `columns` (again, after they grew)."""
+        self.columns, self.slot = columns, slot
+        self.total = columns.total[slot]  # the sum over every version, kept as it grows
+        self.current = columns.current[slot]  # the counts under version `columns.version[slot]`
+        self.sequence.bind(columns.seq[slot])
+        self.monitor.bind(columns, slot)
+        self.drift.bind(columns, slot)
+
+    @property
+    def mismatch(self) -> str:
+        """Why this robot is not counted (its plant is not ours), or empty."""
+        return self._mismatch
+
+    @mismatch.setter
+    def mismatch(self, detail: str) -> None:
+        self._mismatch = detail
+        if detail:
+            self.columns.lane[self.slot] = False
 
     @property
     def last_seq(self) -> int:
@@ -88,6 +114,18 @@ class RobotTrack:
     def counts(self) -> np.ndarray:
         """Every counted event per (state, event), over all policy versions (a copy)."""
         return self.total.copy()
+
+    @property
+    def version(self) -> int:
+        """The newest policy version counted under (0 before any)."""
+        return int(self.columns.version[self.slot])
+
+    @property
+    def by_version(self) -> dict[int, np.ndarray]:
+        """The counts per policy version counted under (the newest one a view of the slot)."""
+        if not self.columns.used[self.slot]:
+            return dict(self.older)
+        return {**self.older, self.version: self.current}
 
     def count(self, columns: EventColumns, versions: list[int]) -> None:
         """Add counted events to the counts of their policy versions (`versions`: those in `columns`)
@@ -102,8 +140,8 @@ class RobotTrack:
         self.monitor.observe(s, e)
 
     def count_few(self, states: list[int], events: list[int], version: int) -> None:
-        """The same for a few events of one policy version, as lists (a shard's usual batch: one robot's
-        events of one tick), element by element: numpy's fixed cost per call is the larger there."""
+        """The same for a few events of one policy version, as lists, element by element: numpy's
+        fixed cost per call is the larger there."""
         counts, total = self._of_version(version), self.total
         for state, event in zip(states, events, strict=True):
             counts[state, event] += 1
@@ -111,16 +149,28 @@ class RobotTrack:
         self.monitor.observe_few(states, events)
 
     def _of_version(self, version: int) -> np.ndarray:
-        """The counts under policy `version`, created empty the first time."""
-        counts = self.by_version.get(version)
+        """The counts under policy `version`, created empty the first time. A version newer than the
+        slot's takes the slot (the one before moves to `older`), so live events count in the slot."""
+        columns, slot = self.columns, self.slot
+        newest = int(columns.version[slot])
+        if version == newest:
+            columns.used[slot] = True
+            return self.current
+        if version > newest:
+            if columns.used[slot]:
+                self.older[newest] = self.current.copy()
+            self.current[...] = self.older.pop(version, 0)
+            columns.version[slot], columns.used[slot] = version, True
+            return self.current
+        counts = self.older.get(version)
         if counts is None:
-            counts = self.by_version[version] = np.zeros(self.plant.delta.shape, dtype=np.int64)
+            counts = self.older[version] = np.zeros(self.plant.delta.shape, dtype=np.int64)
         return counts
 
     def state(self) -> dict[str, Any]:
         return {
             **self.sequence.state(),
-            "by_version": {str(k): v.ravel().tolist() for k, v in self.by_version.items()},
+            "by_version": {str(k): v.ravel().tolist() for k, v in sorted(self.by_version.items())},
             "monitor": self.monitor.state(),
             "drift": self.drift.state(),
         }
@@ -128,8 +178,13 @@ class RobotTrack:
     def restore(self, state: dict[str, Any]) -> None:
         self.sequence.restore(state)
         shape = self.plant.delta.shape
-        self.by_version = {int(k): np.array(v, dtype=np.int64).reshape(shape) for k, v in state["by_version"].items()}
-        self.total = sum(self.by_version.values(), np.zeros(shape, dtype=np.int64))
+        versions = {int(k): np.array(v, dtype=np.int64).reshape(shape) for k, v in state["by_version"].items()}
+        newest = max(versions, default=0)
+        columns, slot = self.columns, self.slot
+        self.current[...] = versions.pop(newest, 0)
+        columns.version[slot], columns.used[slot] = newest, bool(state["by_version"])
+        self.older = versions
+        self.total[...] = sum(versions.values(), self.current.copy())
         self.monitor.restore(state["monitor"])
         self.drift.restore(state["drift"])
 
@@ -159,12 +214,69 @@ class EstimatorCore:
         self.censored_rows: dict[str, dict[int, np.ndarray | None]] = {}  # `_censored_rows`, remembered
         self.plain: dict[str, bool] = {}  # `_uncensored`, remembered until it may change
         self.catchup = CatchUp()  # robots behind their head: paging their logs, and for how long
+        self.columns = Columns(plant, CHECK_EVERY)  # every track's hot state, a slot each
+        self.by_slot: list[RobotTrack] = []
+        self.rules = Rules.of(plant, self.config)
 
     def track(self, robot: str) -> RobotTrack:
-        if robot not in self.robots:
+        track = self.robots.get(robot)
+        if track is None:
             mode = None if self.mode == "cumulative" else make_mode(self.mode, self.plant, self.forgetting_rate)
-            self.robots[robot] = RobotTrack(self.plant, self.config, mode)
-        return self.robots[robot]
+            track = self.robots[robot] = RobotTrack(self.plant, self.config, mode, self.columns)
+            self.by_slot.append(track)
+            self._relane(robot)
+        return track
+
+    def _relane(self, robot: str) -> None:
+        """Whether the robot's next live events may take the tick's array path (`estimator.lane`), and
+        where its newest policy version disables events: looked at again whenever either may change."""
+        track = self.robots[robot]
+        slot, version = track.slot, track.version
+        known = version == 0 or version in self.policies.get(robot, {})
+        self.columns.lane[slot] = known and not track.mismatch and track.mode is None and not track.sequence.held
+        rows = self._censored_rows(robot, version) if known else None
+        self.columns.censored[slot] = False if rows is None else rows
+
+    def ingest_tick(self, items: list[tuple[str, EventColumns]]) -> dict[str, Ingested]:
+        """Count one tick's live events of several robots (each once, with events): those the lane can
+        take all at once (`estimator.lane`), the others robot by robot (`ingest`), to the same state.
+        Returns what a caller must act on: each robot's `Ingested` if it has refusals, repeats, gaps,
+        alarms, or is behind (the others counted their events and have news)."""
+        tracks = [self.track(robot) for robot, _ in items]
+        columns = self.columns
+        sizes = np.array([c.size for _, c in items], dtype=np.int64)
+        joined = EventColumns.joined([c for _, c in items])
+        slots = np.array([t.slot for t in tracks], dtype=np.int64)
+        tick = Tick(slots, sizes, *joined)
+        ok = eligible(columns, tick) if sizes.all() else np.zeros(len(items), dtype=bool)
+        results: dict[str, Ingested] = {}
+        for k in np.flatnonzero(~ok).tolist():
+            robot, events = items[k]
+            result = self.ingest(robot, events)
+            if result.refused or result.repeats or result.gaps or result.alarms or result.behind:
+                results[robot] = result
+        if not ok.any():
+            return results
+        if not ok.all():
+            picked = np.repeat(ok, sizes)
+            tick = Tick(slots[ok], sizes[ok], *(c[picked] for c in joined))
+        lane = [items[k][0] for k in np.flatnonzero(ok).tolist()]
+        for k, alarm in count(columns, self.plant, self.rules, tick, self._close_chunk):
+            robot = lane[k]
+            results.setdefault(robot, Ingested(accepted=int(tick.sizes[k]))).alarms.append(alarm)
+        censored = columns.censored[tick.slots].any(axis=1)
+        behind = columns.seq[tick.slots, 1] > columns.seq[tick.slots, 0]
+        for k in np.flatnonzero(censored | behind).tolist():
+            robot = lane[k]
+            if censored[k]:
+                self.plain.pop(robot, None)  # counts under a policy that disables events: look again
+            if behind[k]:
+                results.setdefault(robot, Ingested(accepted=int(tick.sizes[k]))).behind = True
+        self.changed.update(dict.fromkeys(lane))
+        return results
+
+    def _close_chunk(self, slot: int, state: int, chunk: bytes, seen: int) -> Alarm | None:
+        return self.by_slot[slot].drift._close_chunk(state, chunk, seen)
 
     def ingest(self, robot: str, columns: EventColumns, trusted: bool = False) -> Ingested:
         """Count one robot's events (valid events of the plant, as `protocol.event_columns` gives
@@ -212,6 +324,7 @@ class EstimatorCore:
             self.changed[robot] = None
             result.accepted = counted.size
         result.behind = track.sequence.behind
+        self._relane(robot)
 
     def _follow(self, robot: str, counted: EventColumns, censoring: dict[int, np.ndarray], result: Ingested) -> None:
         """Feed the drift detector and the tracking mode, in seq order, with each event's policy
@@ -279,6 +392,7 @@ class EstimatorCore:
         self.plain.pop(robot, None)
         self.active_policy[robot] = max(version, self.active_policy.get(robot, 0))
         self.track(robot)
+        self._relane(robot)
         self.changed[robot] = None
 
     def _groups(self, robots: list[str]) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -611,3 +725,5 @@ class EstimatorCore:
                 self.active_policy[robot] = max(int(version), self.active_policy.get(robot, 0))
         self.plain.clear()
         self.censored_rows.clear()
+        for robot in self.robots:
+            self._relane(robot)

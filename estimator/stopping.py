@@ -32,7 +32,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -42,6 +42,9 @@ from scipy.special import ndtri
 from estimator.batch import SMALL_BATCH
 from protocol.errors import InputError
 from protocol.plant import Plant
+
+if TYPE_CHECKING:
+    from estimator.columns import Columns
 
 
 @dataclass(frozen=True)
@@ -116,11 +119,35 @@ class StoppingMonitor:
         self.gaussian_met_at = np.zeros(plant.n_states, dtype=np.int64)  # 0: not yet
         self.row_met_at = np.zeros(plant.n_states, dtype=np.int64)
         self.imbalance = np.zeros(plant.n_states, dtype=np.int64)  # departures − arrivals
-        self.n_events = 0
-        self.pf_met_at = 0
+        self._counters = np.zeros(2, dtype=np.int64)  # events seen, rule 2 met at (0: not yet)
         self._delta: list[list[int]] | None = None  # δ and the row bounds as lists, for `observe_few`
         self._rows: list[int] = []
-        self._norm: int | None = None  # ‖imbalance‖₁ while rule 2 waits, kept by `observe_few`
+
+    @property
+    def n_events(self) -> int:
+        return int(self._counters[0])
+
+    @n_events.setter
+    def n_events(self, value: int) -> None:
+        self._counters[0] = value
+
+    @property
+    def pf_met_at(self) -> int:
+        return int(self._counters[1])
+
+    @pf_met_at.setter
+    def pf_met_at(self, value: int) -> None:
+        self._counters[1] = value
+
+    def bind(self, columns: Columns, slot: int) -> None:
+        """Keep this monitor's progress in slot `slot` of `columns` (see `estimator.columns`)."""
+        for name in ("visits", "gaussian_met_at", "row_met_at", "imbalance"):
+            view = getattr(columns, name)[slot]
+            view[...] = getattr(self, name)
+            setattr(self, name, view)
+        view = columns.monitor[slot]
+        view[...] = self._counters
+        self._counters = view
 
     def observe(self, states: np.ndarray, events: np.ndarray) -> None:
         """Take a batch of events (already validated by the estimator)."""
@@ -140,12 +167,11 @@ class StoppingMonitor:
         if self._delta is None:
             self._delta, self._rows = self.plant.delta.tolist(), self.row_required.tolist()
         visits, required, rows, delta = self.visits, self.n_required, self._rows, self._delta
-        imbalance, met_at = self.imbalance, self.pf_met_at
-        if not met_at and self._norm is None:
-            self._norm = int(np.abs(imbalance).sum())
-        norm, threshold = self._norm, self.config.eta / self.plant.n_states + 1e-15
+        imbalance, met_at, n_events = self.imbalance, self.pf_met_at, self.n_events
+        norm = 0 if met_at else int(np.abs(imbalance).sum())
+        threshold = self.config.eta / self.plant.n_states + 1e-15
         for k, (state, event) in enumerate(zip(states, events, strict=True)):
-            index = self.n_events + k + 1
+            index = n_events + k + 1
             seen = int(visits[state]) + 1
             visits[state] = seen
             if seen == required:
@@ -160,9 +186,8 @@ class StoppingMonitor:
                     norm += abs(out + 1) - abs(out) + abs(into - 1) - abs(into)
             if not met_at and index >= self.n_stop and norm / index <= threshold:
                 met_at = index
-        self._norm = None if met_at else norm
         self.pf_met_at = met_at
-        self.n_events += len(states)
+        self.n_events = n_events + len(states)
 
     def _gaussian(self, states: np.ndarray) -> None:
         before = self.visits.copy()
@@ -201,7 +226,6 @@ class StoppingMonitor:
                 met_at = index
         self.imbalance[:] = imbalance
         self.pf_met_at = met_at
-        self._norm = None
 
     @property
     def pf_residual(self) -> float:
@@ -229,10 +253,9 @@ class StoppingMonitor:
             value = np.array(state.get(name, late), dtype=np.int64)
             if value.shape != (self.plant.n_states,):
                 raise InputError(f"checkpoint: {name} has shape {value.shape}, plant needs ({self.plant.n_states},)")
-            setattr(self, name, value)
+            getattr(self, name)[...] = value
         self.n_events = n_events
         self.pf_met_at = int(state["pf_met_at"])
-        self._norm = None
 
 
 def stopping_report(

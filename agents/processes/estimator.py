@@ -397,6 +397,25 @@ class EstimatorAgent:
         self._took(robot, result, now, trusted)
         return result.accepted
 
+    def _count_live(self, now: float) -> None:
+        """The live events since the last tick: decoded robot by robot (each payload the parser refuses
+        is reported), then counted for every robot at once (`EstimatorCore.ingest_tick`)."""
+        incoming, self.incoming = self.incoming, {}
+        items = []
+        for robot, payloads in incoming.items():
+            if robot not in self.admitted:
+                detail = "its events wait in its log until it is verified (generator alive, plant ours)"
+                self.diagnostics.report(robot, Reason.UNVERIFIED_ROBOT, detail, now)
+                self._admit(robot, now)
+                continue
+            decoded = self.decoder.decode(payloads, robot)
+            for exc in decoded.rejected:
+                self.diagnostics.rejected(robot, exc, now)
+            if decoded.columns.size:
+                items.append((robot, decoded.columns))
+        for robot, result in self.core.ingest_tick(items).items():
+            self._took(robot, result, now, trusted=False)
+
     def _took(self, robot: str, result: Ingested, now: float, trusted: bool) -> None:
         for exc in result.refused:
             self.diagnostics.rejected(robot, exc, now)
@@ -565,14 +584,7 @@ class EstimatorAgent:
         self.now = now
         self._finish()  # the rest of the last estimates, before any new event changes the counts
         if self.incoming:
-            incoming, self.incoming = self.incoming, {}
-            for robot, payloads in incoming.items():
-                if robot in self.admitted:
-                    self._ingest(robot, payloads, now, trusted=False)
-                else:
-                    detail = "its events wait in its log until it is verified (generator alive, plant ours)"
-                    self.diagnostics.report(robot, Reason.UNVERIFIED_ROBOT, detail, now)
-                    self._admit(robot, now)
+            self._count_live(now)
         wait = min(0.1, self._verify(now))
         for robot, seen_at in list(self.head_seen.items()):
             if now - seen_at >= HEAD_GRACE_S:
