@@ -57,8 +57,8 @@ def plain_pi_tilde(plant: Plant, counts: np.ndarray, prior: np.ndarray) -> np.nd
     scaled by 1 − θ, the prior in rows never visited. A visited row is divided by its visits as
     `EstimatorCore._estimate` divides it (an unvisited one by 1, then replaced): the same bits."""
     visits = counts.sum(axis=2)
-    unvisited = visits == 0
-    pi_tilde = counts / np.maximum(visits, 1)[..., None] * (1.0 - plant.theta)[None, :, None]
-    if unvisited.any():
-        pi_tilde = np.where(unvisited[..., None], prior[None], pi_tilde)
+    pi_tilde = counts / np.maximum(visits, 1)[..., None]
+    pi_tilde *= (1.0 - plant.theta)[None, :, None]
+    robots, states = np.nonzero(visits == 0)
+    pi_tilde[robots, states] = prior[states]
     return pi_tilde

@@ -9,6 +9,8 @@ on its per-robot key (`robot_mu_interval_s`: every tick for a few robots, at mos
 messages a second over the shard: a message per robot costs a put, a router hop and a delivery,
 which the batch pays once for all).
 
+`TickPace` spaces the ticks' work (at the publish interval, 5 ms by default).
+
 The rest of an estimate, Π̃ and the status
 (stopping rules, intervals), costs a millisecond or more per robot, so at 10 events/s × 1000 robots
 it cannot follow every μ. `RestCadence` decides whose rest goes out:
@@ -41,6 +43,31 @@ REST_POLL_S = 0.05  # how soon to look again while rests wait for their turn
 DECIDE_INTERVAL_S = 0.5  # a robot's rule input rides in the batch at most this often (twice per target second)
 DECIDE_MOST = 1000  # robots whose rule input one tick carries, at most (about 0.4 KB each)
 ROBOT_MU_PER_S = 500.0  # per-robot μ messages a shard publishes a second, at most, beside its batches
+
+
+class TickPace:
+    """When a shard does a tick's work. Its runtime ticks it whenever its inbox is drained, and with a
+    thousand robots that is on almost every message (each robot's head, twice a second, wakes it):
+    the work is per tick, not per robot (see `estimator.lane`), so doing it on every wake-up would pay
+    it thousands of times a second for nothing. Events are worth a tick at once (the event → μ
+    latency waits on it); anything else (heads, timers, replies) waits for the first call
+    `interval_s` after the last work (the shard's publish interval: no robot's estimate goes out
+    more often anyway)."""
+
+    def __init__(self, interval_s: float) -> None:
+        if not interval_s >= 0.0:
+            raise ValueError(f"a tick interval must be at least 0 s, got {interval_s!r}")
+        self.interval_s = interval_s
+        self.last = -math.inf
+
+    def wait_s(self, now: float, events: bool) -> float:
+        """0 if the work is to be done now (and it is taken to be done now), else the seconds until it
+        is due; `events`: events are waiting to be counted."""
+        due = self.last + self.interval_s
+        if events or now >= due:
+            self.last = now
+            return 0.0
+        return due - now
 
 
 def robot_mu_interval_s(robots: int, floor_s: float) -> float:

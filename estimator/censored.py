@@ -26,9 +26,12 @@ the prior's mass, and within a part the MLE's ratios apply. A connected row is t
 
 from __future__ import annotations
 
+from collections import OrderedDict
+
 import numpy as np
 
 MAX_ITERATIONS = 500
+REMEMBERED_ROWS = 20_000  # `RowMemory`'s answers kept: a few censored rows of each of thousands of robots
 TOLERANCE = 1e-12
 DISABLED_THROUGHOUT, DISCONNECTED = "disabled_throughout", "disconnected"
 
@@ -96,3 +99,29 @@ def identify_row(
         DISABLED_THROUGHOUT if never[j] and defined[j] else DISCONNECTED if defined[j] else "" for j in range(len(p))
     ]
     return out, reasons
+
+
+class RowMemory:
+    """`identify_row`, remembered by its inputs. A shard publishes a robot's estimate some ten times a
+    second, and a censored row's counts change only when the robot visits that state: most calls
+    ask what was asked before. The key is the inputs' bytes, so an answer is returned only for the
+    very inputs it was computed from, and is the same bits; the least recently used are forgotten."""
+
+    def __init__(self, size: int = REMEMBERED_ROWS) -> None:
+        self.size = size
+        self.answers: OrderedDict[bytes, tuple[np.ndarray, list[str]]] = OrderedDict()
+
+    def identify(
+        self, enabled: np.ndarray, counts: np.ndarray, defined: np.ndarray, prior: np.ndarray
+    ) -> tuple[np.ndarray, list[str]]:
+        enabled, counts = np.ascontiguousarray(enabled, dtype=bool), np.ascontiguousarray(counts, dtype=np.int64)
+        key = b"".join((enabled.tobytes(), counts.tobytes(), np.asarray(defined, dtype=bool).tobytes(),
+                        np.asarray(prior, dtype=float).tobytes(), len(counts).to_bytes(4, "little")))  # fmt: skip
+        answer = self.answers.get(key)
+        if answer is None:
+            answer = self.answers[key] = identify_row(enabled, counts, defined, prior)
+            if len(self.answers) > self.size:
+                self.answers.popitem(last=False)
+        else:
+            self.answers.move_to_end(key)
+        return answer[0].copy(), list(answer[1])

@@ -81,8 +81,9 @@ class DriftDetector:
     with each state's length beside it: in a shard, a view of the robot's slot of
     `estimator.columns.Columns`, where `estimator.lane` fills them for every robot at once), the
     closed chunks one untracked `bytearray` per state (a visit's event index and a chunk's count of an
-    event are below 256), and the windows' and segments' counts one flat list each. As lists of lists and a deque of lists
-    per state, a shard of 1000 robots made every full collection walk some 750 objects per robot
+    event are below 256), and the windows' and segments' counts one flat list each. As lists of lists
+    and a deque of lists per state, a shard of 1000 robots made every full collection walk some 750
+    objects per robot
     (`python -m tests.benchmarks.gc_tracks`)."""
 
     def __init__(

@@ -65,8 +65,8 @@ class Tick:
 
     @property
     def starts(self) -> np.ndarray:
-        ends: np.ndarray = np.cumsum(self.sizes)
-        return ends - self.sizes
+        starts: np.ndarray = np.cumsum(self.sizes) - self.sizes
+        return starts
 
 
 def eligible(columns: Columns, tick: Tick) -> np.ndarray:

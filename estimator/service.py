@@ -37,7 +37,7 @@ import numpy as np
 
 from estimator.batch import SMALL_BATCH, plain_pi_tilde, stacked_measures
 from estimator.catchup import AskAlive, CatchUp, Stalled
-from estimator.censored import identify_row
+from estimator.censored import RowMemory
 from estimator.columns import Columns
 from estimator.drift import CHECK_EVERY, Alarm, DriftDetector
 from estimator.lane import Rules, Tick, count, eligible
@@ -217,6 +217,8 @@ class EstimatorCore:
         self.columns = Columns(plant, CHECK_EVERY)  # every track's hot state, a slot each
         self.by_slot: list[RobotTrack] = []
         self.rules = Rules.of(plant, self.config)
+        self.rows = RowMemory()  # the censored rows' MLEs, by their inputs
+        self.cells = np.argwhere(plant.defined)  # the plant's transitions: what the wire carries of an n×m matrix
 
     def track(self, robot: str) -> RobotTrack:
         track = self.robots.get(robot)
@@ -451,7 +453,7 @@ class EstimatorCore:
         for i in np.flatnonzero(censored):
             enabled = np.array([plant.defined[i] & ~mask[i] for mask, _ in groups])
             row_counts = np.array([counts[i] for _, counts in groups])
-            p[i], reasons = identify_row(enabled, row_counts, plant.defined[i], prior[i])
+            p[i], reasons = self.rows.identify(enabled, row_counts, plant.defined[i], prior[i])
             unidentified.update({(int(i), j): reason for j, reason in enumerate(reasons) if reason})
         mode = self.robots[robots[0]].mode if len(robots) == 1 else None
         if mode is None:
@@ -513,30 +515,45 @@ class EstimatorCore:
         self, shard: str, robots: list[str], seqs: list[int], decide: set[str], now: float
     ) -> EstimateBatch:
         plant = self.plant
-        counts, pi_tildes, uncensored = self._stack(robots)
-        mus, supervised = self._measures([Robot(r) for r in robots], pi_tildes)
+        tracks = [self.robots[r] for r in robots]
+        counts, pi_tildes, uncensored = self._stack(robots, tracks)
+        mus, supervised = self._measures([self._policy_mask(r) for r in robots], pi_tildes)
         picks = [k for k, r in enumerate(robots) if r in decide]
-        n = plant.n_states
-        evidence = np.zeros((len(picks), *plant.delta.shape), dtype=np.int64)
-        segments = np.ones((len(picks), n), dtype=np.int64)
-        concentration = np.zeros((len(picks), n))
-        for j, k in enumerate(picks):  # the rule's input of a few robots a tick (each at most every 0.5 s)
-            seen = uncensored.get(k, counts[k])  # a robot never censored: every count is uncensored
-            drift = self.robots[robots[k]].drift
-            evidence[j], segments[j] = drift.evidence(seen), drift.segments
-            concentration[j] = self.concentration([robots[k]], counts[k], seen)
+        seen = counts[picks]  # the rule's input of a few robots a tick (each at most every 0.5 s)
+        for j, k in enumerate(picks):
+            if k in uncensored:  # a robot never censored: every count is uncensored
+                seen[j] = uncensored[k]
+        evidence = np.empty_like(seen)
+        segments = np.empty((len(picks), plant.n_states), dtype=np.int64)
+        for j, k in enumerate(picks):
+            drift = tracks[k].drift
+            evidence[j], segments[j] = drift.evidence(seen[j]), drift.segments
+        concentration = self._concentrations([tracks[k] for k in picks], counts[picks], seen)
         policy = self.active_policy
         return EstimateBatch(
             shard, plant.name, now, plant.state_names, plant.event_names, plant.theta, self.mode,
-            np.argwhere(plant.defined), tuple(robots), np.array(seqs, dtype=np.int64), counts.sum(axis=(1, 2)),
+            self.cells, tuple(robots), np.array(seqs, dtype=np.int64), counts.sum(axis=(1, 2)),
             np.array([policy.get(r, 0) for r in robots], dtype=np.int64), mus, supervised,
             np.array(picks, dtype=np.int64), pi_tildes[picks], counts[picks], evidence, segments, concentration,
         )  # fmt: skip
 
-    def _stack(self, robots: list[str]) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
+    def _concentrations(self, tracks: list[RobotTrack], counts: np.ndarray, uncensored: np.ndarray) -> np.ndarray:
+        """`concentration` of each of these robots (a stack), the cumulative ones at once."""
+        visits = counts.sum(axis=2).astype(float)
+        seen = uncensored.sum(axis=2)
+        out: np.ndarray = np.where(seen > 0, seen, visits) + PRIOR * self.plant.defined.sum(axis=1)
+        for j, track in enumerate(tracks):
+            if track.mode is not None:
+                out[j] = track.mode.concentration()
+        return out
+
+    def _stack(
+        self, robots: list[str], tracks: list[RobotTrack]
+    ) -> tuple[np.ndarray, np.ndarray, dict[int, np.ndarray]]:
         """(counts R×n×m, π̃ R×n×m, the uncensored counts of the robots that are not plain, by index):
         π̃ of the rows never censored as one stack (`plain_pi_tilde`), the others by `_estimate`."""
-        counts = np.stack([self.robots[r].total for r in robots])
+        slots = np.fromiter((t.slot for t in tracks), dtype=np.int64, count=len(tracks))
+        counts = self.columns.total[slots]
         plain = [k for k, r in enumerate(robots) if self._uncensored(r)]
         uncensored: dict[int, np.ndarray] = {}
         if len(plain) == len(robots):  # the usual case: no fancy indexing
@@ -548,12 +565,12 @@ class EstimatorCore:
             pi_tildes[k], _, uncensored[k] = self._estimate([robots[k]])
         return counts, pi_tildes, uncensored
 
-    def _measures(self, targets: list[Target], pi_tildes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """μ of each target from its π̃ (a stack), and μ under its policy (μ itself without one).
+    def _measures(self, disabled: list[np.ndarray | None], pi_tildes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """μ of each π̃ of a stack, and μ under the pairs its policy disables (μ itself where none).
         `SolverError` if a μ is not finite, so that the messages need no check value by value."""
         mus = stacked_measures(self.plant, pi_tildes)
         supervised = mus.copy()
-        policed = [(k, d) for k, t in enumerate(targets) if (d := self._disabled(t)) is not None and d.any()]
+        policed = [(k, d) for k, d in enumerate(disabled) if d is not None and d.any()]
         if policed:
             picks = [k for k, _ in policed]
             supervised[picks] = stacked_measures(self.plant, pi_tildes[picks], ~np.stack([d for _, d in policed]))
@@ -565,7 +582,7 @@ class EstimatorCore:
         self, targets: list[Target], seqs: list[int], now: float, pi_tildes: np.ndarray, n_events: list[int]
     ) -> list[dict[str, Any]]:
         """The μ message of each target from its π̃ (a stack): μ and, under a policy, μ supervised."""
-        mus, supervised = self._measures(targets, pi_tildes)
+        mus, supervised = self._measures([self._disabled(t) for t in targets], pi_tildes)
         states, name = list(self.plant.state_names), self.plant.name
         policy = self.active_policy
         return [
@@ -593,9 +610,12 @@ class EstimatorCore:
 
     def _disabled(self, target: Target) -> np.ndarray | None:
         """The pairs the policy in force disables, for a robot; None for the fleet or no policy."""
-        if not isinstance(target, Robot):
-            return None
-        return self.policies.get(target.id, {}).get(self.active_policy.get(target.id, 0))
+        return self._policy_mask(target.id) if isinstance(target, Robot) else None
+
+    def _policy_mask(self, robot: str) -> np.ndarray | None:
+        """The pairs the policy in force on `robot` disables; None before any policy."""
+        known = self.policies.get(robot)
+        return None if known is None else known.get(self.active_policy.get(robot, 0))
 
     def _uncensored(self, robot: str) -> bool:
         """Whether `_estimate` of this robot is the plain frequency: the cumulative mode, every counted

@@ -9,6 +9,10 @@ say it, and a reader can refuse an entry for a robot the shard does not own.
 The batch is the typed value `protocol.inbound.EstimateBatch`, numpy columns across its robots.
 `encode` turns it into the schema's map (`protocol.messages`, kind "estimate_batch") and checks it
 there, as every encode is; `protocol.inbound.estimate_batch` reads it back into the same value. The
+numeric columns travel packed, little-endian int64 or float64 in row-major order (a msgpack bin
+each): a shard sends some hundred robots a tick, and as msgpack lists their numbers cost more to
+pack, check and unpack than everything else the shard does for them. Readers also take the
+columns as lists (the form of earlier shards), so a mixed fleet works. The
 rule-input matrices (π̃, counts, evidence: n×m each) travel only on `cells`, the plant's transitions
 (35 of 374 elements for the Pioneer plant), so a robot's rule input is some 400 bytes.
 
@@ -44,19 +48,30 @@ def encode(batch: EstimateBatch) -> bytes:
         "mode": batch.mode,
         "cells": batch.cells.tolist(),
         "robots": list(batch.robots),
-        "seq": batch.seq.tolist(),
-        "n_events": batch.n_events.tolist(),
-        "policy": batch.policy.tolist(),
-        "mu": batch.mu.tolist(),
-        "mu_supervised": batch.mu_supervised.tolist(),
-        "decide": batch.decide.tolist(),
-        "pi_tilde": batch.pi_tilde[:, rows, cols].tolist(),
-        "counts": batch.counts[:, rows, cols].tolist(),
-        "evidence": batch.evidence[:, rows, cols].tolist(),
-        "segments": batch.segments.tolist(),
-        "concentration": batch.concentration.tolist(),
+        "seq": _ints(batch.seq),
+        "n_events": _ints(batch.n_events),
+        "policy": _ints(batch.policy),
+        "mu": _floats(batch.mu),
+        "mu_supervised": _floats(batch.mu_supervised),
+        "decide": _ints(batch.decide),
+        "pi_tilde": _floats(batch.pi_tilde[:, rows, cols]),
+        "counts": _ints(batch.counts[:, rows, cols]),
+        "evidence": _ints(batch.evidence[:, rows, cols]),
+        "segments": _ints(batch.segments),
+        "concentration": _floats(batch.concentration),
     }
+    for name in ("mu", "mu_supervised", "pi_tilde", "concentration"):
+        if not np.isfinite(np.frombuffer(fields[name], dtype="<f8")).all():
+            raise ValueError(f"an estimate batch's {name} holds NaN or infinity")
     return messages.encode("estimate_batch", fields)
+
+
+def _ints(values: np.ndarray) -> bytes:
+    return np.ascontiguousarray(values, dtype="<i8").tobytes()
+
+
+def _floats(values: np.ndarray) -> bytes:
+    return np.ascontiguousarray(values, dtype="<f8").tobytes()
 
 
 def mu_fields(batch: EstimateBatch, k: int) -> dict[str, Any]:

@@ -624,26 +624,44 @@ def estimate_batch(shard: str, payload: bytes) -> EstimateBatch:
         raise Rejected(Reason.BAD_FIELD, "estimate_batch.cells names a state or event the batch lacks")
     if len({(i, j) for i, j in cells.tolist()}) != len(cells):
         raise Rejected(Reason.BAD_FIELD, "estimate_batch.cells repeats an element")
-    index = _array(decide, (len(decide),), "estimate_batch.decide", int)
+    index = _column(decide, None, "estimate_batch.decide", int)
     if (index >= size).any() or len(set(index.tolist())) != len(index):
         raise Rejected(Reason.BAD_FIELD, "estimate_batch.decide must name distinct robots of the batch")
-    columns = {name: _array(m[name], (size,), f"estimate_batch.{name}", int) for name in ("seq", "n_events", "policy")}
-    per_robot = {name: _array(m[name], (size, n), f"estimate_batch.{name}", float) for name in ("mu", "mu_supervised")}
+    columns = {name: _column(m[name], (size,), f"estimate_batch.{name}", int) for name in ("seq", "n_events", "policy")}
+    per_robot = {name: _column(m[name], (size, n), f"estimate_batch.{name}", float) for name in ("mu", "mu_supervised")}
     k, c = len(index), len(cells)
     on_cells = {
-        "pi_tilde": _array(m["pi_tilde"], (k, c), "estimate_batch.pi_tilde", float),
-        "counts": _array(m["counts"], (k, c), "estimate_batch.counts", int),
-        "evidence": _array(m["evidence"], (k, c), "estimate_batch.evidence", int),
+        "pi_tilde": _column(m["pi_tilde"], (k, c), "estimate_batch.pi_tilde", float),
+        "counts": _column(m["counts"], (k, c), "estimate_batch.counts", int),
+        "evidence": _column(m["evidence"], (k, c), "estimate_batch.evidence", int),
     }
     dense = {name: _dense(values, (n, len(events)), cells) for name, values in on_cells.items()}
     batch = EstimateBatch(
         shard, m["plant"], float(m["t"]), states, events, _vector(m["theta"], n, "estimate_batch.theta"), m["mode"],
         cells, tuple(robots), columns["seq"], columns["n_events"], columns["policy"], per_robot["mu"],
         per_robot["mu_supervised"], index, dense["pi_tilde"], dense["counts"], dense["evidence"],
-        _array(m["segments"], (k, n), "estimate_batch.segments", int),
-        _array(m["concentration"], (k, n), "estimate_batch.concentration", float),
+        _column(m["segments"], (k, n), "estimate_batch.segments", int),
+        _column(m["concentration"], (k, n), "estimate_batch.concentration", float),
     )  # fmt: skip
     return _without_bad_entries(batch)
+
+
+def _column(value: bytes | list[Any], shape: tuple[int, ...] | None, what: str, dtype: type) -> np.ndarray:
+    """A batch's numeric column of `shape` (None: a vector of any length): packed little-endian int64 or
+    float64 bytes, or (an earlier shard's) a list, read by `_array`. Floats must be finite; ints whole
+    numbers >= 0, as `_array` asks."""
+    if not isinstance(value, bytes):
+        return _array(value, shape if shape is not None else (len(value),), what, dtype)
+    width = 8
+    if len(value) % width or (shape is not None and len(value) != width * int(np.prod(shape))):
+        raise Rejected(Reason.BAD_FIELD, f"{what} has {len(value)} bytes, expected {shape} of {width}")
+    array = np.frombuffer(value, dtype="<f8" if dtype is float else "<i8")
+    array = array.reshape(shape if shape is not None else (len(array),)).astype(array.dtype.newbyteorder("="))
+    if dtype is float and not np.isfinite(array).all():
+        raise Rejected(Reason.NAN, f"{what} holds NaN or infinity")
+    if dtype is int and ((array < 0).any() or (array > 2**62).any()):
+        raise Rejected(Reason.BAD_FIELD, f"{what} must hold whole numbers >= 0")
+    return array
 
 
 def _is_robot_id(robot: object) -> bool:

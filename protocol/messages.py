@@ -50,6 +50,7 @@ _INT = (int,)
 _STR = (str,)
 _LIST = (list,)
 _MAP = (dict,)
+_COLUMN = (bytes, list)  # a batch's numeric column: packed little-endian (as `protocol.batches` sends it) or a list
 
 
 @dataclass(frozen=True, slots=True)
@@ -108,17 +109,17 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         mode=_STR,
         cells=_LIST,
         robots=_LIST,
-        seq=_LIST,
-        n_events=_LIST,
-        policy=_LIST,
-        mu=_LIST,
-        mu_supervised=_LIST,
-        decide=_LIST,
-        pi_tilde=_LIST,
-        counts=_LIST,
-        evidence=_LIST,
-        segments=_LIST,
-        concentration=_LIST,
+        seq=_COLUMN,
+        n_events=_COLUMN,
+        policy=_COLUMN,
+        mu=_COLUMN,
+        mu_supervised=_COLUMN,
+        decide=_COLUMN,
+        pi_tilde=_COLUMN,
+        counts=_COLUMN,
+        evidence=_COLUMN,
+        segments=_COLUMN,
+        concentration=_COLUMN,
     ),
     "status": _fields(
         **_ESTIMATE_HEAD,

@@ -10,7 +10,8 @@ that generator (`protocol.owners`); any other entry is refused alone, on that ro
 `lmid/shard/<--shard>/estimate/batch` and each robot's `lmid/<robot>/estimate/{mu,pi_tilde,status}`
 (the pooled `lmid/fleet/...` comes from `lmid pool`):
 - the batch (`protocol.batches`): μ of every robot with news (at most every `--publish-interval-s`
-  per robot), all robots of a tick in one stacked solve (`estimator.batch`), and for each robot at
+  per robot), all robots of a tick in one stacked solve (`estimator.batch`), their events counted
+  in one set of array operations (`estimator.lane`), and for each robot at
   most every 0.5 s the supervisor's rule input (evidence, segments, counts, π̃): what the supervisor
   decides from, so it hears every robot at least once a second however large the shard;
 - each robot's own μ, a latest value for people and the client, at most 500 a second over the shard
@@ -20,6 +21,8 @@ that generator (`protocol.owners`); any other entry is refused alone, on that ro
   shard, and at most 10 % of the time in CPU. They go out at the next tick after a μ, at most
   1 ms later and before any new event is counted, with that μ's seq and counts, so that on a
   busy machine the CPU first goes to μ. On exit every robot's latest estimate goes out whole.
+A tick's work is done at once when events wait, else at most every `--publish-interval-s`
+(`estimator.cadence.TickPace`): a thousand robots' heads wake the loop thousands of times a second.
 
 A robot is counted only once it is known to be real: its event generator's liveliness token is
 present (the same get learns which generator process serves it) and its plant queryable answers
@@ -65,7 +68,14 @@ from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, seconds
 from agents.common.runtime import Diagnostics, add_zenoh_flags, parse_selection, run_agent
 from estimator import catchup, checkpoint
-from estimator.cadence import DECIDE_INTERVAL_S, DECIDE_MOST, NewsCadence, RestCadence, robot_mu_interval_s
+from estimator.cadence import (
+    DECIDE_INTERVAL_S,
+    DECIDE_MOST,
+    NewsCadence,
+    RestCadence,
+    TickPace,
+    robot_mu_interval_s,
+)
 from estimator.modes import MODES
 from estimator.service import EstimatorCore, Ingested
 from estimator.stopping import StoppingConfig
@@ -227,6 +237,7 @@ class EstimatorAgent:
         self.incoming: dict[str, list[bytes]] = {}  # per robot, event payloads waiting for tick
         self.rest: list[str] = []  # robots whose Π̃ and status go out at the next tick, after their μ
         self.cadence = RestCadence()
+        self.pace = TickPace(config.publish_interval_s)  # the tick's work at most so often, however many messages come
         self.singles = NewsCadence()  # robots whose own estimate/mu is to go out
         self.decisions = NewsCadence()  # robots whose rule input is to ride in the batch
         self.batch_key = keys.shard_batch(config.shard)
@@ -581,6 +592,11 @@ class EstimatorAgent:
 
     # -- output --------------------------------------------------------------------------------
     def tick(self, now: float) -> float:
+        """The tick's work, when `TickPace` says; the seconds until it should be called again."""
+        waiting = self.pace.wait_s(now, bool(self.incoming))
+        return waiting if waiting else self._work(now)
+
+    def _work(self, now: float) -> float:
         self.now = now
         self._finish()  # the rest of the last estimates, before any new event changes the counts
         if self.incoming:
@@ -683,7 +699,7 @@ class EstimatorAgent:
 
     def close(self, now: float) -> None:
         """Count what has come, and publish every estimate not out yet, whatever the rate limits."""
-        self.tick(now)
+        self._work(now)
         self._finish()
         news = [r for r in self.core.changed if not self.core.robots[r].mismatch]
         self.core.changed = {}
@@ -745,7 +761,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--shard", default="default", help="this shard's name: its batches go out on lmid/shard/<shard>/estimate/batch"
     )
-    parser.add_argument("--publish-interval-s", type=float, default=0.005, help="min time between estimates")
+    parser.add_argument(
+        "--publish-interval-s",
+        type=float,
+        default=0.005,
+        help="min time between a robot's estimates, and between ticks without events",
+    )
     parser.add_argument(
         "--checkpoint-interval-s", type=float, default=1.0, help="at least this often (at most 2 %% of the CPU)"
     )

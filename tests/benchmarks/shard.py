@@ -30,7 +30,9 @@
 from __future__ import annotations
 
 import json
+import math
 import os
+import queue
 import statistics
 import subprocess
 import sys
@@ -72,6 +74,9 @@ SHARD_SECONDS = 30.0
 WARM_UP_S = 3.0
 ADMIT_S = float(os.environ.get("LMID_SHARD_ADMIT_S", 120))  # how long a round waits for every robot's admission
 ADMITTED = os.environ.get("LMID_SHARD_ADMITTED") == "1"  # the shard starts with every robot (see `deployment`)
+GENERATOR = "eventgen-1"  # the load generator's process name in the shard rows (batched, as generators send)
+TICK_S = 0.01  # a generator process's tick: one batch of all its robots' new events
+HEAD_INTERVAL_S = 0.5  # as a generator announces each robot's head
 BURST_S = 0.001  # the load generator sleeps at most once a millisecond: a sleep per event cost it more than the put
 
 
@@ -134,7 +139,7 @@ def deployment(
     estimator = (*LMID, "estimator", "--robots", selection, "--state-dir", str(folder / "estimator"),
                  *setup.argv("estimator-bench"))  # fmt: skip
     if relay:
-        estimator = (sys.executable, "-m", "tests.benchmarks.shard", "relay", setup.endpoint)
+        estimator = (sys.executable, "-m", "tests.benchmarks.shard", "relay", setup.endpoint, "--batched")
     children = Children(folder)
     try:
         for spec in (setup.router(), ProcessSpec("estimator", estimator)):
@@ -190,11 +195,15 @@ def feed(settings_path: Path) -> None:
             query.reply(keys.event_log(robot), _array(done[k : k + 2000]))
         query.drop()
 
+    gen = spec.get("gen")  # batched: act as this generator process, one message per tick for all robots
+    ticks = _ticks(payloads, rate, gen) if gen else []
     with zenoh.open(client_config(settings)) as session:
         kept = []
         for r in robots:
             answer, key = messages.encode("plant", {"robot": r, "plant": plant}), keys.plant(r)
             kept.append(session.liveliness().declare_token(keys.alive(r, "eventgen")))
+            if gen:
+                kept.append(session.liveliness().declare_token(keys.alive_generator(r, gen)))
             kept.append(session.declare_queryable(key, lambda q, a=answer, k=key: _answer(q, k, a)))
             kept.append(session.declare_queryable(keys.event_log(r), lambda q, r=r: replay(q, r)))
         publishers = {
@@ -214,35 +223,48 @@ def feed(settings_path: Path) -> None:
         if not line.strip():  # the round was called off
             return
         start = float(line)
-        lag = _send(publishers, payloads, sent, start, rate)
+        if gen:
+            batch_publisher = session.declare_publisher(
+                keys.generator_events(gen), congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            lag = _send_ticks(batch_publisher, heads, ticks, sent, start)
+            batch_publisher.undeclare()
+        else:
+            lag = _send(publishers, payloads, sent, start, rate)
         print(json.dumps({"done": True, "worst_lag_s": lag}), flush=True)
         sys.stdin.readline()  # stay until told to leave: the shard may still ask for replays
         for entity in [*kept, *publishers.values(), *heads.values()]:
             entity.undeclare()
 
 
-def relay(endpoint: str) -> None:
+def relay(endpoint: str, batched: bool) -> None:
     """The transport without the estimator: take every robot's events as a shard does (one wildcard
-    FIFO subscription, each admitted robot's key declared) and answer each payload with one μ-sized
-    message, on the robot's μ key, that says how many of its events came. A robot is admitted at its
-    first head, by one get of its log, as a shard's first replay."""
+    FIFO subscription, each admitted robot's key declared) and answer with μ-sized messages that say
+    how many of each robot's events came: one per event payload on the robot's μ key, or (`batched`)
+    one per generator batch, a shard batch of every robot in it. A robot is admitted at its first
+    head, by one get of its log, as a shard's first replay."""
     follow_parent()
+    n = PLANT.n_states
     shape = {"v": messages.SCHEMA_VERSION, "plant": PLANT.name, "states": list(PLANT.state_names),
-             "mu": [0.5] * PLANT.n_states, "mu_supervised": [0.5] * PLANT.n_states, "policy": 0}  # fmt: skip
+             "mu": [0.5] * n, "mu_supervised": [0.5] * n, "policy": 0}  # fmt: skip
     with zenoh.open(client_config(ZenohSettings((endpoint,), connect_timeout_s=30))) as session:
-        feed = session.declare_subscriber(
-            keys.robot_pattern(None, "events", "**")[0], zenoh.handlers.FifoChannel(65_536)
-        )
+        events = keys.generator_events(None) if batched else keys.robot_pattern(None, "events", "**")[0]
+        feed = session.declare_subscriber(events, zenoh.handlers.FifoChannel(65_536))
+        if batched:
+            admitted = _Admitted(session)
+            _heads = session.declare_subscriber(keys.robot_pattern(None, "events", "head")[0], admitted.on_head)
+            out = session.declare_publisher(keys.shard_batch("relay"))
+            while True:  # until the benchmark stops this process
+                _relay_batch(feed.recv(), admitted, out, n)
         counted: dict[str, int] = {}
         publishers, declared = {}, []
-        while True:  # until the benchmark stops this process
+        while True:
             sample = feed.recv()
             key = str(sample.key_expr)
             robot = keys.robot_of(key)
             if key.endswith("/head"):
                 if robot not in counted:
-                    replies = session.get(keys.event_log(robot), consolidation=zenoh.ConsolidationMode.NONE)
-                    counted[robot] = sum(len(msgpack.unpackb(r.ok.payload.to_bytes())) for r in replies if r.ok)
+                    counted[robot] = _log_size(session, robot)
                     declared += [session.declare_keyexpr(keys.events(robot)), session.declare_keyexpr(key)]
                     publishers[robot] = session.declare_publisher(keys.estimate(Robot(robot), "mu"))
                 else:
@@ -253,6 +275,53 @@ def relay(endpoint: str) -> None:
                 continue
             message = {**shape, "robot": robot, "n_events": counted[robot], "t": time.time()}
             publishers[robot].put(msgpack.packb(message))
+
+
+class _Admitted:
+    """The batched relay's robots: admitted at their first head, by a thread that gets each one's log
+    (a get inside zenoh's callback would wait on the thread that must deliver its reply)."""
+
+    def __init__(self, session: zenoh.Session) -> None:
+        self.session = session
+        self.counted: dict[str, int] = {}
+        self.lock = threading.Lock()
+        self.heads: queue.SimpleQueue[str] = queue.SimpleQueue()
+        threading.Thread(target=self._admit, daemon=True).start()
+
+    def on_head(self, sample: zenoh.Sample) -> None:
+        robot = keys.robot_of(str(sample.key_expr))
+        if robot not in self.counted:
+            self.heads.put(robot)
+
+    def _admit(self) -> None:
+        while True:
+            robot = self.heads.get()
+            if robot not in self.counted:
+                size = _log_size(self.session, robot)
+                with self.lock:
+                    self.counted[robot] = size
+
+
+def _log_size(session: zenoh.Session, robot: str) -> int:
+    replies = session.get(keys.event_log(robot), consolidation=zenoh.ConsolidationMode.NONE)
+    return sum(len(msgpack.unpackb(r.ok.payload.to_bytes())) for r in replies if r.ok)
+
+
+def _relay_batch(sample: zenoh.Sample, admitted: _Admitted, out: zenoh.Publisher, n: int) -> None:
+    """One generator batch: its admitted robots counted, and one batch back with each one's count and a
+    μ-sized vector."""
+    batch = msgpack.unpackb(sample.payload.to_bytes())
+    counted = admitted.counted
+    with admitted.lock:
+        robots = [r for r in batch["robots"] if r in counted]
+        for robot in robots:
+            counted[robot] += len(msgpack.unpackb(batch["robots"][robot]))
+        n_events = [counted[r] for r in robots]
+    if robots:
+        mu = [[0.5] * n] * len(robots)
+        message = {"t": time.time(), "robots": robots, "n_events": n_events, "decide": [], "mu": mu,
+                   "mu_supervised": mu}  # fmt: skip
+        out.put(msgpack.packb(message))
 
 
 def _answer(query: zenoh.Query, key: str, payload: bytes) -> None:
@@ -270,6 +339,48 @@ def send_time(start: float, rate: float, robots: int, index: int, seq: int) -> f
     """When robot number `index` sends event `seq` (from 2; 1 was its admission): robots spread evenly
     within each period."""
     return start + (seq - 2 + index / robots) / rate
+
+
+def _ticks(payloads: dict[str, list[bytes]], rate: float, gen: str) -> list[tuple[float, bytes, dict[str, int]]]:
+    """The schedule as a generator process sends it: per TICK_S, one batch of every event that fell due in
+    it (an entry per robot: its events as an array), as (due, payload, robot → events sent so far)."""
+    robots = list(payloads)
+    due: dict[int, dict[str, list[int]]] = {}
+    for i, robot in enumerate(robots):
+        for k in range(1, len(payloads[robot])):
+            tick = math.ceil((send_time(0.0, rate, len(robots), i, k + 1)) / TICK_S - 1e-9)
+            due.setdefault(tick, {}).setdefault(robot, []).append(k)
+    out = []
+    for tick in sorted(due):
+        entries = {r: _array([payloads[r][k] for k in ks]) for r, ks in due[tick].items()}
+        for payload in messages.encode_batches("event_batch", gen, tick * TICK_S, entries):
+            out.append((tick * TICK_S, payload, {r: ks[-1] + 1 for r, ks in due[tick].items()}))
+    return out
+
+
+def _send_ticks(publisher, heads: dict, ticks: list, sent: dict, start: float) -> float:
+    """Put each tick's batch at its time (never early), and every robot's head every HEAD_INTERVAL_S, as
+    a generator process does; the worst lag behind the schedule."""
+    worst, next_head = 0.0, start
+    for due, payload, counts in ticks:
+        now = time.time()
+        if now < start + due:
+            time.sleep(start + due - now)
+        else:
+            worst = max(worst, now - start - due)
+        publisher.put(payload)
+        sent.update(counts)
+        if time.time() >= next_head:
+            for robot, head in heads.items():
+                message = {
+                    "robot": robot,
+                    "seq": sent[robot],
+                    "t": time.time(),
+                    "state": PLANT.state_names[PLANT.initial],
+                }
+                head.put(messages.encode("head", message))
+            next_head += HEAD_INTERVAL_S
+    return worst
 
 
 def _send(publishers: dict, payloads: dict, sent: dict, start: float, rate: float) -> float:
@@ -308,8 +419,11 @@ class NotAdmitted(TimedOut):
 
 
 class Feeder:
-    def __init__(self, setup: Setup, robots: list[str], events: int, rate_hz: float, folder: Path) -> None:
+    def __init__(
+        self, setup: Setup, robots: list[str], events: int, rate_hz: float, folder: Path, gen: str | None = None
+    ) -> None:
         spec = {
+            "gen": gen,
             "robots": robots,
             "events": events,
             "rate_hz": rate_hz,
@@ -344,6 +458,11 @@ class Feeder:
         self.process.wait(30)
 
 
+def _listed(column: bytes | list[int]) -> list[int]:
+    """A shard batch's int column, packed (`protocol.batches`) or, from the relay, a list."""
+    return np.frombuffer(column, dtype="<i8").tolist() if isinstance(column, bytes) else column
+
+
 class Counted:
     """What the shard's messages say is counted per robot, and when each event first was: its batches
     (`lmid/shard/*/estimate/batch`, μ of every robot with news), or the per-robot μ keys (the relay's);
@@ -373,11 +492,12 @@ class Counted:
         now = time.time()
         batch = msgpack.unpackb(sample.payload.to_bytes())
         robots = batch["robots"]
+        n_events, decide = (_listed(batch[name]) for name in ("n_events", "decide"))
         with self.lock:
             self.batches.append((batch["t"], now))
-            for robot, n in zip(robots, batch["n_events"], strict=True):
+            for robot, n in zip(robots, n_events, strict=True):
                 self._count(now, robot, n)
-            for k in batch["decide"]:
+            for k in decide:
                 if robots[k] in self.heard:
                     self.heard[robots[k]].append(now)
 
@@ -441,9 +561,12 @@ class Counted:
         return out
 
 
-def run_round(setup: Setup, robots: list[str], events: int, rate: float, folder: Path, skip_s: float = 0.5) -> dict:
-    """One feeding round: ingest rate (rate 0) or latencies and backlog (scheduled)."""
-    feeder = Feeder(setup, robots, events, rate, folder)
+def run_round(
+    setup: Setup, robots: list[str], events: int, rate: float, folder: Path, skip_s: float = 0.5, gen: str | None = None
+) -> dict:
+    """One feeding round: ingest rate (rate 0) or latencies and backlog (scheduled); with `gen`, the load
+    generator sends as generator process `gen` does, one batch per tick (`_ticks`)."""
+    feeder = Feeder(setup, robots, events, rate, folder, gen)
     total = (events + 1) * len(robots)
     try:
         with zenoh.open(client_config(setup.settings("observer-bench"))) as session:
@@ -557,11 +680,11 @@ def _shard_rows(relay: bool) -> list[Row]:
         TemporaryDirectory() as folder,
         deployment(robots + few, False, Path(folder), listed=False, relay=relay, admitted=ADMITTED) as setup,
     ):
-        baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder))
+        baseline = run_round(setup, few, int(10 * SHARD_RATE_HZ), SHARD_RATE_HZ, Path(folder), gen=GENERATOR)
         before = {name: cpu_s(pid) for name, pid in setup.pids.items()}
         threads_before = thread_cpu_s(setup.pids["estimator"])
         try:
-            result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S)
+            result = run_round(setup, robots, events, SHARD_RATE_HZ, Path(folder), WARM_UP_S, gen=GENERATOR)
         except NotAdmitted as exc:
             return [Row(f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s", Measured(None, "", str(exc)),
                         "one second of events", Measured(len(robots) * SHARD_RATE_HZ, " ev"), "no growing backlog",
@@ -676,7 +799,7 @@ def backlog(robots: int = SHARD_ROBOTS, seconds: float = 6.0) -> None:
 
 if __name__ == "__main__":
     if sys.argv[1] == "relay":
-        relay(sys.argv[2])
+        relay(sys.argv[2], batched="--batched" in sys.argv[3:])
     elif sys.argv[1] == "backlog":
         backlog()
     else:

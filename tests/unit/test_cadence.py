@@ -1,9 +1,10 @@
 """The cadence of Π̃ and the status (`estimator.cadence`): at most once per interval per robot, at most
-`per_s` per second over the shard, every robot in its turn."""
+`per_s` per second over the shard, every robot in its turn; and the pace of a shard's ticks."""
 
 import numpy as np
+import pytest
 
-from estimator.cadence import NewsCadence, RestCadence
+from estimator.cadence import NewsCadence, RestCadence, TickPace
 
 
 def test_a_robots_first_rest_goes_at_once_and_the_next_one_interval_later():
@@ -117,3 +118,17 @@ def test_news_goes_out_at_most_once_per_interval_per_robot_and_none_is_dropped()
         assert len(times) > 20 and min(np.diff(times)) >= interval - 1e-9
     assert worst_wait <= interval + 50 / most * 0.01 + 1e-9  # a turn of the queue at `most` a tick
     assert sorted(cadence.take_all()) == sorted(news_at) and cadence.take_all() == []
+
+
+def test_a_tick_without_events_waits_for_the_pace_and_one_with_events_does_not():
+    pace = TickPace(0.005)
+    assert pace.wait_s(10.0, events=False) == 0.0  # the first tick works
+    assert pace.wait_s(10.001, events=False) == pytest.approx(0.004)  # a head woke it: nothing to do yet
+    assert pace.wait_s(10.002, events=True) == 0.0  # events: counted at once, whatever the pace
+    assert pace.wait_s(10.006, events=False) == pytest.approx(0.001)  # the pace counts from that work
+    assert pace.wait_s(10.0071, events=False) == 0.0
+    wakes = 11.0 + np.arange(10_000) * 1e-4  # 10 000 wake-ups in 1 s
+    works = [now for now in wakes.tolist() if pace.wait_s(now, events=False) == 0.0]
+    assert min(np.diff(works)) >= 0.005 - 1e-9 and 190 <= len(works) <= 200  # once per interval, no more
+    with pytest.raises(ValueError):
+        TickPace(float("nan"))

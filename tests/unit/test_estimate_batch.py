@@ -60,6 +60,28 @@ def test_a_batch_round_trips_and_each_entry_is_the_robots_own_estimate(pioneer, 
         assert (estimate.n_events, estimate.states, estimate.events) == (own.n_events, own.states, own.events)
 
 
+def test_a_batch_with_its_columns_as_lists_reads_as_the_packed_one(pioneer, rng):
+    """An earlier shard sent the numeric columns as msgpack lists: a mixed fleet reads both the same."""
+    robots = [f"r{k}" for k in range(4)]
+    (batch,) = _core(pioneer, rng, robots).estimate_batches("a", robots, [5, 6, 7, 8], {"r1", "r2"}, 1.0)
+    payload = batches.encode(batch)
+    message = msgpack.unpackb(payload)
+    shapes = {"mu": (4, 17), "mu_supervised": (4, 17), "pi_tilde": (2, 35), "concentration": (2, 17)}
+    as_lists = {
+        name: np.frombuffer(value, dtype="<f8" if name in shapes else "<i8").reshape(shapes.get(name, (-1,))).tolist()
+        for name, value in message.items()
+        if isinstance(value, bytes)
+    }
+    for name in ("counts", "evidence"):
+        as_lists[name] = np.array(as_lists[name]).reshape(2, 35).tolist()
+    as_lists["segments"] = np.array(as_lists["segments"]).reshape(2, 17).tolist()
+    packed, listed = inbound.read(KEY, payload), inbound.read(KEY, _wire(payload, **as_lists))
+    for name in ("seq", "n_events", "policy", "mu", "mu_supervised", "decide", "pi_tilde", "counts", "evidence",
+                 "segments", "concentration"):  # fmt: skip
+        np.testing.assert_array_equal(getattr(listed, name), getattr(packed, name), err_msg=name)
+        assert getattr(listed, name).dtype == getattr(packed, name).dtype, name
+
+
 def test_bad_entries_are_refused_one_by_one_and_the_rest_stands(pioneer, rng):
     robots = ["r0", "r1", "r2", "r3"]
     (batch,) = _core(pioneer, rng, robots).estimate_batches("a", robots, [5, 6, 7, 8], set(robots), 1.0)
@@ -85,6 +107,12 @@ def test_bad_entries_are_refused_one_by_one_and_the_rest_stands(pioneer, rng):
         ({"mu": [[float("nan")] * 17] * 4}, "nan"),
         ({"robots": [f"r{k}" for k in range(messages.MAX_BATCH_ROBOTS + 1)]}, "oversized"),
         ({"v": 1}, "version"),
+        ({"mu": b"\x00" * 8}, "bad_field"),  # packed: not one per state and robot
+        ({"seq": b"\x01" * 7}, "bad_field"),  # packed: not a whole number of int64
+        ({"mu": np.full((4, 17), np.nan).tobytes()}, "nan"),
+        ({"concentration": np.full((4, 17), np.inf).tobytes()}, "nan"),
+        ({"counts": np.full((4, 35), -1, dtype="<i8").tobytes()}, "bad_field"),
+        ({"decide": np.array([0, 0], dtype="<i8").tobytes()}, "bad_field"),
     ],
 )
 def test_a_batch_whose_columns_do_not_fit_together_is_refused_whole(pioneer, rng, change, reason):
