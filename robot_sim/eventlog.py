@@ -10,7 +10,8 @@ robot acknowledged, so that a log replayed from scratch still says what was cens
 
 What it guarantees:
 - **Nothing published is lost by a killed process.** Each batch is flushed to the OS before its
-  events are published (`commit`), and fsynced every `fsync_interval_s`.
+  events are published (`commit`), and fsynced every `fsync_interval_s` (a generator process
+  syncs all its logs at once, `SyncGroup`).
 - **A flipped or torn record is found, never read as an event.** On open the file is scanned and
   every record's CRC checked. A bad stretch in the middle is skipped, its seqs become a declared gap
   ("corrupt"); a bad tail is cut off.
@@ -31,6 +32,7 @@ What it guarantees:
 from __future__ import annotations
 
 import bisect
+import ctypes
 import os
 import struct
 import time
@@ -55,6 +57,59 @@ RESERVE_BLOCK = 256  # seqs reserved at least at a time: one small fsynced write
 RESERVE_S = 2.0  # blocks grow to about this long at the rate events come (at most RESERVE_MAX seqs)
 RESERVE_MAX = 1 << 16
 LOST_RESERVATION_JUMP = 1_000_000
+
+
+class SyncGroup:
+    """The logs of one generator process made durable together: each is flushed to the OS at every
+    commit, as `EventLog.commit` does, and every `interval_s` one syncfs(2) of their file system puts
+    them all on disk at once, where an fsync per log cost a system call and a journal commit per
+    robot (5000 a second for 1000 robots at 0.2 s, about half the generator's CPU). The bound on what
+    a power cut can take is the same, `interval_s`. Where syncfs is missing (not Linux) or fails, each
+    log that has something unsynced is fsynced, as before."""
+
+    def __init__(self, interval_s: float = 0.2) -> None:
+        if not interval_s > 0:
+            raise ValueError(f"a sync interval must be positive, got {interval_s!r}")
+        self.interval_s = interval_s
+        self.last = -float("inf")
+        self.pending: dict[str, EventLog] = {}  # logs written since the last sync, by path
+
+    def commit(self, logs: Iterator[EventLog] | list[EventLog], now: float) -> None:
+        """Flush these logs; sync every log written since the last sync when `interval_s` is due."""
+        for log in logs:
+            log.flush()
+            if log.unsynced:
+                self.pending[str(log.path)] = log
+        if self.pending and now - self.last >= self.interval_s:
+            self.sync(now)
+
+    def next_s(self, now: float) -> float | None:
+        """Seconds until the next sync is due (0: now), or None when nothing waits for one."""
+        return max(0.0, self.last + self.interval_s - now) if self.pending else None
+
+    def sync(self, now: float) -> None:
+        """Every pending log on disk now."""
+        pending, self.pending = list(self.pending.values()), {}
+        self.last = now
+        if not pending:
+            return
+        if not _syncfs(pending[0].fileno()) or len({os.fstat(log.fileno()).st_dev for log in pending}) > 1:
+            for log in pending:
+                os.fsync(log.fileno())
+        for log in pending:
+            log.synced(now)
+
+
+def _syncfs(fd: int) -> bool:
+    """syncfs(2) of the file system holding `fd`; False where it is missing or fails."""
+    call = getattr(_LIBC, "syncfs", None) if _LIBC is not None else None
+    return call is not None and call(fd) == 0
+
+
+try:
+    _LIBC: ctypes.CDLL | None = ctypes.CDLL(None, use_errno=True)
+except OSError:  # no C library to load: fsync each log
+    _LIBC = None
 
 
 class LogError(LmidError):
@@ -308,10 +363,25 @@ class EventLog:
         """Flush to the OS (survives a killed process) and fsync when `fsync_interval_s` is due (and
         something was written since the last fsync)."""
         self._file.flush()
-        unsynced = self._file.tell() != self._synced_at
-        if force_sync or (unsynced and now - self._last_sync >= self.fsync_interval_s):
+        if force_sync or (self.unsynced and now - self._last_sync >= self.fsync_interval_s):
             os.fsync(self._file.fileno())
-            self._last_sync, self._synced_at = now, self._file.tell()
+            self.synced(now)
+
+    @property
+    def unsynced(self) -> bool:
+        """Whether something was written (and flushed) since the last fsync."""
+        return self._file.tell() != self._synced_at
+
+    def fileno(self) -> int:
+        return self._file.fileno()
+
+    def flush(self) -> None:
+        """To the OS: what a killed process leaves is in the log."""
+        self._file.flush()
+
+    def synced(self, now: float) -> None:
+        """Everything flushed so far is on disk (an fsync of this log, or `SyncGroup`'s syncfs)."""
+        self._last_sync, self._synced_at = now, self._file.tell()
 
     # -- reading -------------------------------------------------------------------------------
     def read_after(self, seq: int, limit: int) -> list[Record]:

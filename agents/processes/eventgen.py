@@ -50,7 +50,7 @@ from protocol.plant import Plant
 from protocol.plant_io import load_plant
 from robot_sim.cd.generator import CDConfig, CDGenerator, check_plant
 from robot_sim.eventgen import EventGenerator, published
-from robot_sim.eventlog import EventLog, LogError
+from robot_sim.eventlog import EventLog, LogError, SyncGroup
 
 HEAD_INTERVAL_S = 0.5
 BATCH_INTERVAL_S = 0.01  # the generator's tick: its robots' new events and receipts go out at most this often
@@ -124,6 +124,7 @@ class EventGenAgent:
         if bus.alive(keys.alive_generator(None, self.gen)):
             raise AlreadyRunning(f"an event generator named {self.gen} is already running on this network")
         self.generators = {r: EventGenerator(plant, r, logs[r]) for r in config.robots}
+        self.sync = SyncGroup()  # every log on disk at most 0.2 s after it is written, one syncfs for all
         self.next_head = 0.0
         self.next_flush = 0.0
         self.now = 0.0
@@ -210,8 +211,7 @@ class EventGenAgent:
         order), and the receipts, in one message for the robots that report in batches."""
         news, self.news = self.news, {}
         receipts, self.receipts = self.receipts, set()
-        for robot in receipts | news.keys():
-            self.generators[robot].log.commit(now)
+        self.sync.commit([self.generators[robot].log for robot in receipts | news.keys()], now)
         longest = max(map(len, news.values()), default=0)
         for k in range(0, longest, REPLAY_CHUNK):  # a backlog in arrays of REPLAY_CHUNK events, in order
             arrays = {
@@ -341,7 +341,10 @@ class EventGenAgent:
                 head = messages.encode("head", {"robot": robot, "seq": generator.seq, "t": now, "state": state})
                 self.bus.publish(keys.event_head(robot), head, latest=True)
             self.next_head = now + HEAD_INTERVAL_S
+        self.sync.commit([], now)  # logs written at the last publish, on disk once the interval is up
         wait = min(self.next_head - now, self.diagnostics.flush(now))
+        syncing = self.sync.next_s(now)
+        wait = wait if syncing is None else min(wait, syncing)
         if self.news or self.receipts:
             wait = min(wait, self.next_flush - now)
         return max(0.0, wait)

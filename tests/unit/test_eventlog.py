@@ -2,6 +2,7 @@
 
 import os
 
+import numpy as np
 import pytest
 
 from protocol.inbound import RawReport
@@ -146,3 +147,63 @@ def test_a_file_that_is_not_a_log_holds_no_records(tmp_path):
     path = tmp_path / "README.md"
     path.write_text("# lmid\n" * 50)
     assert list(scan(path)) == []
+
+
+def test_a_sync_group_puts_every_log_on_disk_with_one_syncfs_per_interval(pioneer, tmp_path, monkeypatch):
+    """50 logs written every 10 ms for 1 s: each is flushed at every commit (a killed process loses
+    nothing), one syncfs a 0.2 s interval covers all of them, none stays unsynced past it, and a log
+    written and then left alone is synced by the next commit once the interval is up."""
+    import robot_sim.eventlog as eventlog
+
+    logs = [EventGenerator(pioneer, f"r{k}", EventLog(tmp_path / f"r{k}.events", f"r{k}")) for k in range(50)]
+    fds = {g.log.fileno() for g in logs}
+    calls = {"syncfs": 0, "fsync": 0}  # of the logs themselves (a seq reservation is fsynced on its own)
+    monkeypatch.setattr(eventlog, "_syncfs", lambda fd: calls.__setitem__("syncfs", calls["syncfs"] + 1) or True)
+    real_fsync = os.fsync
+    monkeypatch.setattr(
+        os, "fsync", lambda fd: (calls.__setitem__("fsync", calls["fsync"] + (fd in fds)), real_fsync(fd))[1]
+    )
+    group = eventlog.SyncGroup(0.2)
+    rng = np.random.default_rng(3)
+    syncs = 0
+    for step in range(100):
+        now = 100.0 + step * 0.01
+        written = [g for g in logs if rng.random() < 0.5]
+        for g in written:
+            g.emit(0, int(np.flatnonzero(pioneer.defined[0])[0]), 0, now)
+        group.commit([g.log for g in written], now)
+        assert all(g.log._file.tell() == os.path.getsize(g.log.path) for g in written)  # flushed
+        if group.last == now:  # a sync was due: everything is on disk
+            assert not any(g.log.unsynced for g in logs), step
+            syncs += 1
+        assert now - group.last < 0.2  # whatever is unsynced was written less than the interval ago
+    assert 5 <= syncs <= 6 and calls == {"syncfs": syncs, "fsync": 0}
+    now = group.last + 0.05
+    logs[7].emit(0, int(np.flatnonzero(pioneer.defined[0])[0]), 0, now)
+    group.commit([logs[7].log], now)  # too soon after the last sync: flushed, waiting
+    assert logs[7].log.unsynced and group.next_s(now) == pytest.approx(0.15)
+    group.commit([], now + 0.16)  # nothing new written: the waiting log is synced all the same
+    assert not logs[7].log.unsynced and group.next_s(now + 0.16) is None
+    for g in logs:
+        g.log.close()
+
+
+def test_without_syncfs_a_sync_group_fsyncs_each_log(pioneer, tmp_path, monkeypatch):
+    import robot_sim.eventlog as eventlog
+
+    monkeypatch.setattr(eventlog, "_LIBC", None)
+    logs = [EventGenerator(pioneer, f"r{k}", EventLog(tmp_path / f"r{k}.events", f"r{k}")) for k in range(3)]
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd))[1])
+    for g in logs[:2]:
+        g.emit(0, int(np.flatnonzero(pioneer.defined[0])[0]), 0, 1.0)
+    group = eventlog.SyncGroup(0.2)
+    group.commit([g.log for g in logs], 1.0)
+    fds = {g.log.fileno() for g in logs}
+    assert sorted(fd for fd in synced if fd in fds) == sorted(g.log.fileno() for g in logs[:2])  # not the idle one
+    assert not any(g.log.unsynced for g in logs)
+    with pytest.raises(ValueError):
+        eventlog.SyncGroup(0.0)
+    for g in logs:
+        g.log.close()
