@@ -1,7 +1,8 @@
 """`lmid up`: the main job. An embedded router and every agent for N robots, as separate processes.
 
 The plan (`plan_processes`) is data: one router; robot and event-generator processes hosting up to
-`--robots-per-process` robots each (every robot keeps its own keys); one estimator; one supervisor
+`--robots-per-process` robots each (by default `default_grouping`: at most four of each kind; every
+robot keeps its own keys); one estimator; one supervisor
 (with `--explore`, its probes, within `--explore-budget`). Before anything starts, every child's
 arguments are checked by that agent's own parser and config, the state dir is locked (one `lmid up`
 per state dir), and the listen endpoint must be free: `up` never attaches to a router that is
@@ -49,7 +50,7 @@ class UpConfig:
     rate_hz: float = 100.0
     listen: str = DEFAULT_ENDPOINT
     state_dir: Path = Path("lmid-state")
-    robots_per_process: int = 8
+    robots_per_process: int | None = None  # None: `default_grouping`
     duration_s: float | None = None
     seed: int = 0
     fresh: bool = False
@@ -63,7 +64,7 @@ class UpConfig:
     def __post_init__(self) -> None:
         if not 1 <= self.robots <= 1000:
             raise InputError(f"--robots must lie in [1, 1000], got {self.robots}")
-        if self.robots_per_process < 1:
+        if self.robots_per_process is not None and self.robots_per_process < 1:
             raise InputError("--robots-per-process must be at least 1")
         if self.duration_s is not None and self.duration_s <= 0:
             raise InputError("--duration-s must be positive")
@@ -77,6 +78,20 @@ class UpConfig:
         return self.connect or self.listen
 
 
+PROCESSES_PER_KIND = 4  # robot and event-generator processes each, by default, however many robots
+LEAST_PER_PROCESS = 8
+
+
+def default_grouping(robots: int) -> int:
+    """Robots per robot (and event-generator) process when `--robots-per-process` is not given: at least
+    LEAST_PER_PROCESS, and no more than PROCESSES_PER_KIND processes of each kind. A process batches
+    its robots' messages (one per tick for all of them) and costs a Python interpreter, a zenoh session
+    and its threads whatever it hosts: 1000 robots in 125 processes of 8 were 253 processes on two
+    cores, most of the CPU their fixed costs; in 4 processes of 250 each one sends 2500 events a second
+    in 100 messages."""
+    return max(LEAST_PER_PROCESS, -(-robots // PROCESSES_PER_KIND))
+
+
 def robot_ids(n: int) -> list[str]:
     return [f"r{k}" for k in range(1, n + 1)]
 
@@ -87,7 +102,8 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
     connect = ("--connect", config.endpoint)
     plant = ("--plant", config.plant)
     ids = robot_ids(config.robots)
-    groups = [ids[k : k + config.robots_per_process] for k in range(0, len(ids), config.robots_per_process)]
+    size = config.robots_per_process or default_grouping(config.robots)
+    groups = [ids[k : k + size] for k in range(0, len(ids), size)]
     specs = [] if config.connect else [ProcessSpec("router", (*lmid, "router", "--listen", config.listen))]
     for k, group in enumerate(groups, start=1):
         robots = ",".join(group)
@@ -168,7 +184,12 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="empty --state-dir first (only a state dir of lmid up, with nothing running on it)",
     )
-    parser.add_argument("--robots-per-process", type=int, default=8)
+    parser.add_argument(
+        "--robots-per-process",
+        type=int,
+        help=f"robots hosted by each robot and event-generator process (default: at least {LEAST_PER_PROCESS}, "
+        f"at most {PROCESSES_PER_KIND} processes of each kind)",
+    )
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="estimator publish interval")
     parser.add_argument("--seed", type=seed_value, default=0)
     parser.add_argument(

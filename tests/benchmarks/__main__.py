@@ -8,7 +8,18 @@ from collections.abc import Callable
 
 from rich.console import Console
 
-from tests.benchmarks import decisions, distributed, ecosystem, faults, numerics, physics, routing, shard, tracking
+from tests.benchmarks import (
+    decisions,
+    distributed,
+    ecosystem,
+    faults,
+    numerics,
+    physics,
+    routing,
+    shard,
+    tracking,
+    up_scale,
+)
 from tests.benchmarks.harness import Row, run_sections
 
 SECTIONS: dict[str, Callable[[], list[Row]]] = {
@@ -22,6 +33,7 @@ SECTIONS: dict[str, Callable[[], list[Row]]] = {
     "tls-acl": shard.tls_acl_rows,
     "shard": shard.shard_rows,
     "shard-floor": shard.floor_rows,
+    "up": up_scale.up_rows,
     "routing": routing.routing_rows,
     "tracking": tracking.tracking_rows,
     "swap-events": decisions.swap_rows,
