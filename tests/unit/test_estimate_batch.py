@@ -186,7 +186,8 @@ def test_whatever_a_batch_holds_reading_it_gives_a_batch_or_rejected(pioneer, rn
     robots = ["r0", "r1", "r2"]
     (batch,) = _core(pioneer, rng, robots).estimate_batches("a", robots, [5, 6, 7], {"r0", "r2"}, 1.0)
     payload = batches.encode(batch)
-    odd = [None, -1, 2**63, 1.5, "x", [], [[]], [["x"]], {"a": 1}, [1, [2]], [[1, 2, 3]] * 3, [True] * 3]
+    odd = [None, -1, 2**63, 1.5, "x", [], [[]], [["x"]], {"a": 1}, [1, [2]], [[1, 2, 3]] * 3, [True] * 3,
+           b"", b"\x00" * 5, b"\xff" * 8 * 51, np.full(51, np.nan).tobytes()]  # fmt: skip
     fields = list(msgpack.unpackb(payload))
     outcomes = set()
     for name in fields:

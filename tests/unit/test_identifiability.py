@@ -98,3 +98,27 @@ def test_a_censored_row_with_open_loop_visits_is_identified(pioneer):
     evidence = np.array(messages["pi_tilde"]["evidence"])
     assert evidence[q2].sum() < counts[q2].sum()  # only the open-loop visits are evidence of the full row
     assert messages["pi_tilde"]["concentration"][q2] == pytest.approx(evidence[q2].sum() + 1.0)
+
+
+def test_a_remembered_row_is_the_same_bits_as_one_computed_again_and_is_never_shared(pioneer, rng):
+    """`RowMemory` answers only for the very inputs it computed from: the same p and reasons as
+    `identify_row`, a copy the caller may change, and with its size bounded (least recently used out)."""
+    from estimator.censored import RowMemory, identify_row
+
+    memory = RowMemory(size=8)
+    row = int(np.flatnonzero(pioneer.defined.sum(axis=1) >= 3)[0])
+    defined, prior = pioneer.defined[row], pioneer.pi_nominal[row]
+    cases = []
+    for _ in range(20):
+        enabled = np.vstack([defined, defined & (rng.random(defined.size) < 0.6)])
+        counts = rng.integers(0, 40, size=enabled.shape) * enabled
+        cases.append((enabled, counts))
+    for enabled, counts in cases + cases[::-1]:
+        p, reasons = memory.identify(enabled, counts, defined, prior)
+        want_p, want_reasons = identify_row(enabled, counts, defined, prior)
+        assert p.tobytes() == want_p.tobytes() and reasons == want_reasons
+        p[:] = -1.0  # the caller's copy: the memory's answer is untouched
+        reasons.append("x")
+    assert len(memory.answers) == 8
+    again, _ = memory.identify(*cases[0], defined, prior)
+    assert again.tobytes() == identify_row(*cases[0], defined, prior)[0].tobytes()
