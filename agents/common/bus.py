@@ -12,7 +12,8 @@ never waiting; a burst of events costs a few list appends per sample, against 1.
   the main thread's again. One owner at a time keeps its order.
 - other subscriptions, queries and history replies arrive through callbacks that only append to
   the inbox, run on zenoh's own thread (`indirect=False`: given a plain function, zenoh-python
-  starts a Python thread per subscription, 3000 of them in an estimator of 1000 listed robots). Their samples come at once: lending and reclaiming a feed per sample costs thread
+  starts a Python thread per subscription, 3000 of them in an estimator of 1000 listed robots).
+  Their samples come at once: lending and reclaiming a feed per sample costs thread
   switches, which raised the policy swap's p99 from 11 to 38–46 ms when every key was a feed.
   Queries are answered inside `poll`/`drain`, by the handler `serve` registered. An exception
   raised in a callback or a waiter is queued too, and `poll`/`drain` raise it as a `BusError` in
