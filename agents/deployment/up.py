@@ -78,6 +78,7 @@ class UpConfig:
         return self.connect or self.listen
 
 
+UP_ROWS = 20  # robots the live table shows at most (those with faults first); `lmid watch` shows them all
 PROCESSES_PER_KIND = 4  # robot and event-generator processes each, by default, however many robots
 LEAST_PER_PROCESS = 8
 
@@ -341,13 +342,13 @@ def _run(config: UpConfig, specs: list[ProcessSpec]) -> int:
         console.print(f"lmid up: {config.robots} robot(s), router on {config.endpoint}, state in {config.state_dir}")
         with open_bus(ZenohSettings((config.endpoint,)), stop) as bus:
             subscribe_all(bus, None)
-            with Live(model.overview(), console=console, refresh_per_second=2, transient=False) as live:
+            with Live(model.overview(most=UP_ROWS), console=console, refresh_per_second=2, transient=False) as live:
                 while not stop.is_set() and not (config.duration_s and time.monotonic() - started >= config.duration_s):
                     sample = bus.poll(0.25)
                     while sample is not None:
                         model.take(sample)
                         sample = bus.poll(0)
-                    live.update(model.overview())
+                    live.update(model.overview(most=UP_ROWS))
                     failures = children.failed()
                     if failures:
                         break

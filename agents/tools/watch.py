@@ -87,11 +87,21 @@ class WatchModel:
         age = f"newest message {max(0.0, now - self.newest_at):.1f} s ago"
         return f"lmid: robots (no router; {age})" if not router_up else f"lmid: robots ({age})"
 
-    def overview(self, now: float | None = None, router_up: bool = True) -> Table:
+    def overview(self, now: float | None = None, router_up: bool = True, most: int | None = None) -> Table:
+        """One row per robot; with `most`, at most that many, those with faults first, and a caption that
+        counts the rest (a table of a thousand rows, redrawn twice a second, took a fifth of a core)."""
         table = Table(title=self.title(now, router_up))
         for column, widest in COLUMNS:
             table.add_column(column, no_wrap=True, overflow="ellipsis", max_width=widest)
-        for robot, latest in sorted(self.latest.items()):
+        robots = sorted(self.latest.items())
+        if most is not None and len(robots) > most:
+            cells = {r: faults_cell(latest, "estimate/mu" in latest) for r, latest in robots}
+            rank = {r: 2 if cell == "0" else 1 if cell == "admitting" else 0 for r, cell in cells.items()}
+            faulty = sum(rank[r] == 0 for r in rank)
+            counted = sum(latest["estimate/mu"].n_events for _, latest in robots if "estimate/mu" in latest)
+            table.caption = f"… and {len(robots) - most} more robots ({faulty} with faults; {counted} events counted)"
+            robots = sorted(robots, key=lambda item: rank[item[0]])[:most]  # stable: by id within each rank
+        for robot, latest in robots:
             status, mu = latest.get("estimate/status"), latest.get("estimate/mu")
             per_state = status.gaussian.get("per_state", []) if status else []
             met = sum(1 for s in per_state if isinstance(s, dict) and s.get("met_at"))

@@ -657,22 +657,41 @@ def tls_acl_rows() -> list[Row]:
 
 
 def shard_rows() -> list[Row]:
-    return _shard_rows(relay=False)
+    """The batched floor first (`floor_rows`), then the shard in the same run, and the whole pipeline's CPU
+    per event (shard or relay, router, load generator, observer) of each beside the other."""
+    floor, floor_pipeline = _shard_rows(relay=True)
+    rows, pipeline = _shard_rows(relay=False)
+    if floor_pipeline is None or pipeline is None:
+        return [*floor, *rows]
+    ratio_row = Row(
+        f"the whole pipeline at {len(_robots())} robots × {SHARD_RATE_HZ:g} ev/s: CPU per event (shard, router, load "
+        "generator, observer)",
+        Measured(pipeline * 1e-6, "s"),
+        "the same with the relay in the shard's place (the batched floor), this run",
+        Measured(floor_pipeline * 1e-6, "s"),
+        "≤ 2× the floor",
+        pipeline <= 2 * floor_pipeline,
+    )
+    return [*floor, *rows, ratio_row]
 
 
 def floor_rows() -> list[Row]:
     """`shard_rows` with the relay in the estimator's place: the transport's cost alone."""
-    return _shard_rows(relay=True)
+    return _shard_rows(relay=True)[0]
 
 
-def _shard_rows(relay: bool) -> list[Row]:
+def _robots() -> list[str]:
+    return [f"b{k}" for k in range(1, int(os.environ.get("LMID_SHARD_ROBOTS", SHARD_ROBOTS)) + 1)]
+
+
+def _shard_rows(relay: bool) -> tuple[list[Row], float | None]:
     """One shard subscribed to every robot ('*', one subscription), over plain TCP: an estimator given an
     explicit list subscribes once per robot, and `agents.common.bus` gives every such subscription a waiter
     thread of its own (3079 threads for 1010 robots, which stalled this 2-core VM: see docs/deploy.md).
     The baseline round feeds 10 other robots of the same shard first (c1..c10, also at 10 ev/s): the
     same path with a hundredth of the load. CPU seconds of the estimator and the router over the
     measured round give the capacity model its costs per event."""
-    robots = [f"b{k}" for k in range(1, int(os.environ.get("LMID_SHARD_ROBOTS", SHARD_ROBOTS)) + 1)]
+    robots = _robots()
     few = [f"c{k}" for k in range(1, 11)]
     events = int(SHARD_SECONDS * SHARD_RATE_HZ)
     shard = "relay (no estimation)" if relay else "shard"
@@ -688,7 +707,7 @@ def _shard_rows(relay: bool) -> list[Row]:
         except NotAdmitted as exc:
             return [Row(f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s", Measured(None, "", str(exc)),
                         "one second of events", Measured(len(robots) * SHARD_RATE_HZ, " ev"), "no growing backlog",
-                        False, timed_out=True)]  # fmt: skip
+                        False, timed_out=True)], None  # fmt: skip
         used = {name: cpu_s(pid) - before[name] for name, pid in setup.pids.items()}
         threads = {k: v - threads_before.get(k, 0.0) for k, v in thread_cpu_s(setup.pids["estimator"]).items()}
     backlog = [b for t, b in result["backlog"] if t >= WARM_UP_S]
@@ -708,6 +727,7 @@ def _shard_rows(relay: bool) -> list[Row]:
             f"{shard} {per_event['estimator']:.0f} µs ({split}), router {per_event['router']:.0f} µs, load generator "
             f"{per_event['feeder']:.0f} µs, this observer of every μ {per_event['observer']:.0f} µs; "
             f"{cores} cores give {budget:.0f} µs per event at {second:.0f} ev/s")  # fmt: skip
+    pipeline = sum(per_event[name] for name in ("estimator", "router", "feeder", "observer"))
     return [
         Row(
             f"one {shard}, {len(robots)} robots at {SHARD_RATE_HZ:g} ev/s: worst backlog (events)",
@@ -736,7 +756,7 @@ def _shard_rows(relay: bool) -> list[Row]:
             None if relay else per_event["estimator"] <= 40,
         ),
         *([] if relay else [_heard_row(len(robots), result["gaps"], result["ticks"])]),
-    ]
+    ], pipeline
 
 
 def _heard_row(robots: int, gaps: list[float], ticks: tuple[float, float]) -> Row:

@@ -80,3 +80,18 @@ def test_an_unknown_robot_is_an_error_naming_the_robots_there_are():
     with pytest.raises(InputError, match=r"no robot 'nosuch' on this network; robots: r1, r2"):
         check_robot_exists(bus, "nosuch", model, StopFlag(), grace_s=0.05)
     check_robot_exists(bus, "r2", model, StopFlag(), grace_s=0.05)  # known by its token: no error
+
+
+def test_a_large_fleets_overview_shows_at_most_so_many_rows_faults_first():
+    model = WatchModel()
+    for k in range(1, 51):
+        robot = f"r{k}"
+        mu = {"robot": robot, "plant": "p", "seq": 1, "t": 1.0, "states": ["q0"], "mu": [0.5], "mu_supervised": [0.5],
+              "policy": 0, "n_events": 10}  # fmt: skip
+        model.take(Sample(f"lmid/{robot}/estimate/mu", messages.encode("mu", mu)))
+    bad = {"robot": "r37", "agent": "estimator", "t": 1.0, "counts": {"gap": 2}, "reason": "gap", "detail": "x"}
+    model.take(Sample("lmid/r37/diagnostics/estimator", messages.encode("diagnostics", bad)))
+    table = model.overview(most=5)
+    assert table.row_count == 5 and "45 more robots (1 with faults; 500 events counted)" in table.caption
+    assert list(table.columns[0].cells) == ["r37", "r1", "r10", "r11", "r12"]
+    assert model.overview().row_count == 50  # lmid watch: every robot
