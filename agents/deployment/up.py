@@ -119,15 +119,18 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
             *(("--scenario", str(config.scenario)) if config.scenario else ()),
         )  # fmt: skip
         specs.append(ProcessSpec(f"robot-{k}", (*lmid, *robot, *connect)))
+    # on its own router every robot is ours: '*' is one subscription per kind (a feed each, no Python on zenoh's
+    # threads per head) and one liveliness get to admit them all; attached to a router of others, the list
+    selection = ",".join(ids) if config.connect else "*"
     estimator = (
-        "estimator", "--robots", ",".join(ids), *plant, "--state-dir", str(config.state_dir),
+        "estimator", "--robots", selection, *plant, "--state-dir", str(config.state_dir),
         "--publish-interval-s", str(config.publish_interval_s), "--mode", config.mode,
     )  # fmt: skip
     specs.append(ProcessSpec("estimator", (*lmid, *estimator, *connect)))
     explore = ("--explore", "--explore-budget", str(config.explore.budget)) if config.explore else ()
-    supervisor = ("supervisor", "--robots", ",".join(ids), *plant, *explore)
+    supervisor = ("supervisor", "--robots", selection, *plant, *explore)
     specs.append(ProcessSpec("supervisor", (*lmid, *supervisor, *connect)))
-    specs.append(ProcessSpec("pool", (*lmid, "pool", "--robots", ",".join(ids), *plant, *connect)))
+    specs.append(ProcessSpec("pool", (*lmid, "pool", "--robots", selection, *plant, *connect)))
     return specs
 
 

@@ -263,9 +263,9 @@ class EstimatorAgent:
         self.owners = Owners()  # each robot's generator process, whose batch may carry its events
         self.batch_keys: set[str] = set()  # generators' batch keys subscribed to
         self.feeds = robots is None or len(robots) <= MAX_FEEDS  # a feed has a thread: many robots share callbacks
-        for what in ("events", "events/head", "policy"):
+        for what in ("events", "events/head", "policy"):  # events and heads, thousands a second: read from feeds
             for key in keys.robot_pattern(robots, *what.split("/")):
-                bus.subscribe(key, history=what != "events", stream=what == "events" and self.feeds)
+                bus.subscribe(key, history=what != "events", stream=what != "policy" and self.feeds)
         if robots is None:  # every generator's batches; a list learns its robots' generators from their tokens
             self._subscribe_batches(keys.generator_events(None))
         self.tokens: set[str] = set()
