@@ -64,7 +64,7 @@ class TickPace:
         """0 if the work is to be done now (and it is taken to be done now), else the seconds until it
         is due; `events`: events are waiting to be counted."""
         due = self.last + self.interval_s
-        if events or now >= due:
+        if events or now >= due or now < self.last:  # a clock stepped back: work now, not an interval later
             self.last = now
             return 0.0
         return due - now

@@ -240,10 +240,15 @@ class EstimatorCore:
         self.columns.censored[slot] = False if rows is None else rows
 
     def ingest_tick(self, items: list[tuple[str, EventColumns]]) -> dict[str, Ingested]:
-        """Count one tick's live events of several robots (each once, with events): those the lane can
+        """Count one tick's live events of several robots (a robot's items are joined in order): those the lane can
         take all at once (`estimator.lane`), the others robot by robot (`ingest`), to the same state.
         Returns what a caller must act on: each robot's `Ingested` if it has refusals, repeats, gaps,
         alarms, or is behind (the others counted their events and have news)."""
+        if len({robot for robot, _ in items}) < len(items):  # a robot twice: its events as one item, in order
+            merged: dict[str, list[EventColumns]] = {}
+            for robot, events in items:
+                merged.setdefault(robot, []).append(events)
+            items = [(robot, EventColumns.joined(parts)) for robot, parts in merged.items()]
         tracks = [self.track(robot) for robot, _ in items]
         columns = self.columns
         sizes = np.array([c.size for _, c in items], dtype=np.int64)

@@ -542,19 +542,26 @@ def _matrix(value: list[Any], shape: tuple[int, int], what: str, dtype: type = f
 
 
 def _array(value: list[Any], shape: tuple[int, ...], what: str, dtype: type) -> np.ndarray:
-    """`value` as a float array of `shape`, or (dtype int) an int64 array of whole numbers >= 0."""
+    """`value` (nested lists of numbers: no strings, booleans or nil) as a finite float array of `shape`,
+    or (dtype int) an int64 array of whole numbers in [0, 2^62], read exactly (not through a float)."""
     try:
-        array = np.array(value, dtype=float)
-    except (TypeError, ValueError, OverflowError):
+        raw = np.array(value)
+    except (TypeError, ValueError, OverflowError):  # ragged, or nested in a way no array is
         raise Rejected(Reason.BAD_FIELD, f"{what} is not numeric") from None
-    if array.size == 0 and 0 in shape:
-        array = array.reshape(shape)  # none of something: `[]` stands for any empty shape
-    if array.shape != shape:
-        raise Rejected(Reason.BAD_FIELD, f"{what} has shape {array.shape}, expected {shape}")
+    if raw.size == 0 and 0 in shape:
+        raw = raw.astype(float).reshape(shape)  # none of something: `[]` stands for any empty shape
+    if raw.size and raw.dtype.kind not in "iuf":  # strings, booleans, nil, ints past 64 bits
+        raise Rejected(Reason.BAD_FIELD, f"{what} is not numeric")
+    if raw.shape != shape:
+        raise Rejected(Reason.BAD_FIELD, f"{what} has shape {raw.shape}, expected {shape}")
     if dtype is int:
-        if (array < 0).any() or (array != np.round(array)).any() or (array > 2**62).any():
+        whole = raw.dtype.kind in "iu" or bool(np.isfinite(raw).all() and (raw == np.round(raw)).all())
+        if not whole or (raw < 0).any() or (raw > 2**62).any():
             raise Rejected(Reason.BAD_FIELD, f"{what} must hold whole numbers >= 0")
-        return array.astype(np.int64)
+        return raw.astype(np.int64)
+    array = raw.astype(float)
+    if not np.isfinite(array).all():
+        raise Rejected(Reason.NAN, f"{what} holds NaN or infinity")
     return array
 
 

@@ -88,16 +88,30 @@ class SyncGroup:
         return max(0.0, self.last + self.interval_s - now) if self.pending else None
 
     def sync(self, now: float) -> None:
-        """Every pending log on disk now."""
-        pending, self.pending = list(self.pending.values()), {}
-        self.last = now
+        """Every pending log on disk now: what each had flushed when the sync began (what is written
+        after stays unsynced, for the next). A closed log needs none (closing fsyncs it); a log whose
+        fsync fails stays pending, and the error is raised once the others are synced."""
+        pending = [log for log in self.pending.values() if not log.closed]
+        self.pending, self.last = {}, now
+        flushed = []
+        for log in pending:
+            log.flush()
+            flushed.append(log.tell())
         if not pending:
             return
+        failed: OSError | None = None
         if not _syncfs(pending[0].fileno()) or len({os.fstat(log.fileno()).st_dev for log in pending}) > 1:
-            for log in pending:
-                os.fsync(log.fileno())
-        for log in pending:
-            log.synced(now)
+            for k, log in enumerate(pending):
+                try:
+                    os.fsync(log.fileno())
+                except OSError as exc:
+                    failed, flushed[k] = failed or exc, -1
+                    self.pending[str(log.path)] = log
+        for log, position in zip(pending, flushed, strict=True):
+            if position >= 0:
+                log.synced(now, position)
+        if failed is not None:
+            raise failed
 
 
 def _syncfs(fd: int) -> bool:
@@ -379,9 +393,17 @@ class EventLog:
         """To the OS: what a killed process leaves is in the log."""
         self._file.flush()
 
-    def synced(self, now: float) -> None:
-        """Everything flushed so far is on disk (an fsync of this log, or `SyncGroup`'s syncfs)."""
-        self._last_sync, self._synced_at = now, self._file.tell()
+    def tell(self) -> int:
+        return self._file.tell()
+
+    @property
+    def closed(self) -> bool:
+        return self._file.closed
+
+    def synced(self, now: float, position: int | None = None) -> None:
+        """The log is on disk up to `position` (default: all flushed so far), by an fsync of it or
+        `SyncGroup`'s syncfs."""
+        self._last_sync, self._synced_at = now, self._file.tell() if position is None else position
 
     # -- reading -------------------------------------------------------------------------------
     def read_after(self, seq: int, limit: int) -> list[Record]:

@@ -98,6 +98,7 @@ def parse_parameters(text: str) -> dict[str, str]:
 # task waits, other traffic on that link may wait too, so under that much overload a `get` can time out (the
 # estimator's replays retry).
 FEED_CAPACITY = 65_536
+MAX_FEEDS = 32  # feeds per session, each with its waiter thread; stream keys past them are callbacks
 FEED_BURST = 64  # samples a busy feed yields in a row before the next feed's turn
 WAITER_JOIN_S = 5.0  # how long closing a feed waits for its waiter thread to leave zenoh
 
@@ -200,9 +201,10 @@ class ZenohBus:
         return [] if payload is None else [(key, payload)]
 
     def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None:
-        """`stream`: a high-rate key (events), read from a FIFO feed; otherwise a callback delivers
-        each sample at once, the lower latency for occasional ones (estimates, policies, heads)."""
-        if stream:
+        """`stream`: a high-rate key (events), read from a FIFO feed (the first MAX_FEEDS such keys: a
+        feed has a waiter thread, the rest are callbacks); otherwise a callback delivers each sample at
+        once, the lower latency for occasional ones (estimates, policies)."""
+        if stream and len(self._feeds) < MAX_FEEDS:
             subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(FEED_CAPACITY))
             self._feeds.append(Feed(subscriber, self._deliver))
         else:

@@ -84,13 +84,24 @@ LEAST_PER_PROCESS = 8
 
 
 def default_grouping(robots: int) -> int:
-    """Robots per robot (and event-generator) process when `--robots-per-process` is not given: at least
-    LEAST_PER_PROCESS, and no more than PROCESSES_PER_KIND processes of each kind. A process batches
-    its robots' messages (one per tick for all of them) and costs a Python interpreter, a zenoh session
-    and its threads whatever it hosts: 1000 robots in 125 processes of 8 were 253 processes on two
-    cores, most of the CPU their fixed costs; in 4 processes of 250 each one sends 2500 events a second
-    in 100 messages."""
-    return max(LEAST_PER_PROCESS, -(-robots // PROCESSES_PER_KIND))
+    """How many robot (and event-generator) processes host `robots` when `--robots-per-process` is not
+    given: at most PROCESSES_PER_KIND, each with at least LEAST_PER_PROCESS robots (one for fewer), the
+    robots split evenly between them. A process batches its robots' messages (one per tick for all of
+    them) and costs a Python interpreter, a zenoh session and its threads whatever it hosts: 1000
+    robots in 125 processes of 8 were 253 processes on two cores, most of the CPU their fixed costs; in
+    4 processes of 250 each one sends 2500 events a second in 100 messages."""
+    return max(1, min(PROCESSES_PER_KIND, robots // LEAST_PER_PROCESS))
+
+
+def groups_of(ids: list[str], per_process: int | None) -> list[list[str]]:
+    """The robots of each process: `per_process` at a time, or (None) `default_grouping` processes of
+    sizes that differ by one at most."""
+    if per_process is not None:
+        return [ids[k : k + per_process] for k in range(0, len(ids), per_process)]
+    count = default_grouping(len(ids))
+    size, extra = divmod(len(ids), count)
+    bounds = [k * size + min(k, extra) for k in range(count + 1)]
+    return [ids[bounds[k] : bounds[k + 1]] for k in range(count)]
 
 
 def robot_ids(n: int) -> list[str]:
@@ -103,8 +114,7 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
     connect = ("--connect", config.endpoint)
     plant = ("--plant", config.plant)
     ids = robot_ids(config.robots)
-    size = config.robots_per_process or default_grouping(config.robots)
-    groups = [ids[k : k + size] for k in range(0, len(ids), size)]
+    groups = groups_of(ids, config.robots_per_process)
     specs = [] if config.connect else [ProcessSpec("router", (*lmid, "router", "--listen", config.listen))]
     for k, group in enumerate(groups, start=1):
         robots = ",".join(group)
@@ -191,8 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--robots-per-process",
         type=int,
-        help=f"robots hosted by each robot and event-generator process (default: at least {LEAST_PER_PROCESS}, "
-        f"at most {PROCESSES_PER_KIND} processes of each kind)",
+        help=f"robots hosted by each robot and event-generator process (default: the robots split evenly over at "
+        f"most {PROCESSES_PER_KIND} processes of each kind, at least {LEAST_PER_PROCESS} robots each)",
     )
     parser.add_argument("--publish-interval-s", type=float, default=0.005, help="estimator publish interval")
     parser.add_argument("--seed", type=seed_value, default=0)

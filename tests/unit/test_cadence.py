@@ -132,3 +132,10 @@ def test_a_tick_without_events_waits_for_the_pace_and_one_with_events_does_not()
     assert min(np.diff(works)) >= 0.005 - 1e-9 and 190 <= len(works) <= 200  # once per interval, no more
     with pytest.raises(ValueError):
         TickPace(float("nan"))
+
+
+def test_a_clock_that_steps_back_does_not_hold_the_tick_for_the_step():
+    pace = TickPace(0.005)
+    assert pace.wait_s(1000.0, events=False) == 0.0
+    assert pace.wait_s(900.0, events=False) == 0.0  # 100 s back: work now, not in 100 s
+    assert pace.wait_s(900.001, events=False) == pytest.approx(0.004)

@@ -207,3 +207,58 @@ def test_without_syncfs_a_sync_group_fsyncs_each_log(pioneer, tmp_path, monkeypa
         eventlog.SyncGroup(0.0)
     for g in logs:
         g.log.close()
+
+
+def _record(log, seq):
+    return {"v": 2, "robot": log.robot, "seq": seq, "t": 0.0, "state": "q0", "event": "s", "next": "q1", "policy": 0}
+
+
+def test_a_sync_marks_a_log_synced_only_up_to_what_was_on_disk_when_it_synced(tmp_path, monkeypatch):
+    """Records appended between a log's last commit and the sync (still in Python's buffer) are flushed
+    by the sync before its fsync; whatever comes after the sync stays unsynced for the next one. A log
+    closed while pending needs no sync and stops nobody; a log whose fsync fails stays pending and the
+    error is raised, after the others are synced."""
+    import robot_sim.eventlog as eventlog
+
+    on_disk: dict[str, int] = {}
+    real_fsync = os.fsync
+
+    def fsync(fd):
+        path = os.readlink(f"/proc/self/fd/{fd}")
+        if path.endswith(".events") and "bad" in path and state["fail"]:
+            raise OSError(5, "Input/output error")
+        real_fsync(fd)
+        on_disk[path] = os.path.getsize(path)
+
+    state = {"fail": False}
+    monkeypatch.setattr(eventlog, "_syncfs", lambda fd: False)
+    monkeypatch.setattr(os, "fsync", fsync)
+    log = EventLog(tmp_path / "r1.events", "r1")
+    group = eventlog.SyncGroup(0.2)
+    log.append([_record(log, 1)])
+    group.commit([log], 0.0)
+    log.append([_record(log, 2)])
+    group.commit([log], 0.1)  # flushed, waiting for the interval
+    log.append([_record(log, 3)])  # buffered: no commit names it yet
+    group.commit([], 0.25)  # the sync: record 3 goes to disk with the rest
+    assert not log.unsynced and on_disk[str(log.path)] == log.tell() == os.path.getsize(log.path)
+    log.append([_record(log, 4)])
+    assert log.unsynced  # after the sync: the next one's
+    group.commit([log], 0.3)
+    group.commit([], 0.46)
+    assert not log.unsynced and on_disk[str(log.path)] == os.path.getsize(log.path)
+
+    closed, other = EventLog(tmp_path / "r2.events", "r2"), EventLog(tmp_path / "bad.events", "bad")
+    for each in (log, closed, other):
+        each.append([_record(each, each.last_seq + 1)])
+    group.commit([log, closed, other], 0.5)
+    closed.close()
+    state["fail"] = True
+    with pytest.raises(OSError, match="Input/output"):
+        group.commit([], 0.7)
+    assert not log.unsynced and other.unsynced and str(other.path) in group.pending
+    state["fail"] = False
+    group.commit([], 0.9)
+    assert not other.unsynced and not group.pending
+    for each in (log, other):
+        each.close()
