@@ -2,8 +2,11 @@
 
 `EstimatorCore.ingest_tick` hands over each robot's events of the tick. Those of a robot in the
 lane (`estimator.columns`: nothing held, its plant ours, the cumulative mode, its newest policy
-version known) whose seqs follow its last one, all of that version, are taken here; every other
-robot's go the per-robot way (`EstimatorCore.ingest`), which gives the same state event by event.
+version known) whose seqs follow its last one, all of that version, at most `SMALL_BATCH` of them,
+are taken here; every other robot's go the per-robot way (`EstimatorCore.ingest`), which gives the
+same state event by event. A robot with more events in one tick (one robot's burst, a backlog) is
+counted faster there, with numpy over its own events: the lane's rounds cost a dozen array
+operations each, however few robots they hold.
 
 The tick is a few array operations over all its robots, in *rounds*: round t holds each robot's
 t-th event of the tick (one or two per robot at 10 ev/s, so a round or two), so that within a round

@@ -255,7 +255,7 @@ class EstimatorCore:
         joined = EventColumns.joined([c for _, c in items])
         slots = np.array([t.slot for t in tracks], dtype=np.int64)
         tick = Tick(slots, sizes, *joined)
-        ok = eligible(columns, tick) if sizes.all() else np.zeros(len(items), dtype=bool)
+        ok = eligible(columns, tick) & (sizes <= SMALL_BATCH) if sizes.all() else np.zeros(len(items), dtype=bool)
         results: dict[str, Ingested] = {}
         for k in np.flatnonzero(~ok).tolist():
             robot, events = items[k]

@@ -186,7 +186,7 @@ def test_lane_equals_per_robot_adversarial(pioneer, seed, restores, monkeypatch)
     assert alarms > 0 or len(restores) > 2
     total = sum(int(lane.robots[r].total.sum()) for r in lane.robots)
     print("laned", sum(laned), "of", total, "alarms", alarms)
-    assert sum(laned) > 0.5 * total
+    assert sum(laned) > 0.15 * total  # batches of more than SMALL_BATCH events go robot by robot
 
 
 def test_same_robot_twice_in_one_tick_same_seqs(pioneer):
