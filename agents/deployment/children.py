@@ -20,6 +20,7 @@ from agents.common.runtime import PARENT_ENV, Interrupted, StopFlag
 from protocol.errors import InputError, LmidError
 
 STOP_GRACE_S = 10.0
+AGENT_READY_S = 60.0  # an agent that must be up before the others (lmid up's estimator) has this long
 ROUTER_READY_S = 60.0  # a bound to catch a router that never listens; a loaded machine can take 15 s to start one
 
 
@@ -94,12 +95,36 @@ class Children:
                     problems.append(f"{spec.name} did not stop within {STOP_GRACE_S:g} s and was killed")
         return problems
 
-    def start_all(self, specs: list[ProcessSpec], router: tuple[str, int], stop: StopFlag) -> None:
-        """Start `specs` in order, waiting after the one named "router" until it listens on `router`."""
+    def start_all(
+        self, specs: list[ProcessSpec], router: tuple[str, int], stop: StopFlag, ready_first: tuple[str, ...] = ()
+    ) -> None:
+        """Start `specs` in order, waiting after the one named "router" until it listens on `router`, and
+        after those named in `ready_first` until each says it is ready."""
         for spec in specs:
             self.start(spec)
             if spec.name == "router":
                 self.wait_listening(spec, router, stop)
+            elif spec.name in ready_first:
+                self.wait_ready(spec, stop)
+
+    def wait_ready(self, spec: ProcessSpec, stop: StopFlag) -> None:
+        """Wait until the agent's log says `lmid <agent>: ready`; `ChildFailed` if it exits first or takes
+        longer than AGENT_READY_S."""
+        deadline = time.monotonic() + AGENT_READY_S
+        process = next(p for s, p in self.running if s is spec)
+        path = self.log_dir / f"{spec.name}.log"
+        while time.monotonic() < deadline:
+            if process.poll() is not None:
+                raise ChildFailed(f"{spec.name} exited with code {process.returncode}: {self.last_line(spec)}")
+            if stop.is_set():
+                raise Interrupted(f"stopped while {spec.name} started")
+            try:
+                if f"lmid {spec.agent}: ready" in path.read_text(errors="replace"):
+                    return
+            except OSError:
+                pass
+            stop.wait(0.05)
+        raise ChildFailed(f"{spec.name} did not say it was ready within {AGENT_READY_S:g} s: {self.last_line(spec)}")
 
     def wait_listening(self, spec: ProcessSpec, address: tuple[str, int], stop: StopFlag) -> None:
         """Wait until the router accepts connections on (host, port); `ChildFailed` if it exits first."""

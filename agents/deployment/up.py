@@ -116,6 +116,20 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
     ids = robot_ids(config.robots)
     groups = groups_of(ids, config.robots_per_process)
     specs = [] if config.connect else [ProcessSpec("router", (*lmid, "router", "--listen", config.listen))]
+    # on its own router every robot is ours: '*' is one subscription per kind (a feed each, no Python on zenoh's
+    # threads per head) and one liveliness get to admit them all; attached to a router of others, the list.
+    # The estimator starts first and is ready before any robot runs (`start_all`'s `ready_first`): it admits
+    # each robot at its first events, so catching up is a few seconds of log, not the whole start-up's
+    selection = ",".join(ids) if config.connect else "*"
+    estimator = (
+        "estimator", "--robots", selection, *plant, "--state-dir", str(config.state_dir),
+        "--publish-interval-s", str(config.publish_interval_s), "--mode", config.mode,
+    )  # fmt: skip
+    specs.append(ProcessSpec("estimator", (*lmid, *estimator, *connect)))
+    explore = ("--explore", "--explore-budget", str(config.explore.budget)) if config.explore else ()
+    supervisor = ("supervisor", "--robots", selection, *plant, *explore)
+    specs.append(ProcessSpec("supervisor", (*lmid, *supervisor, *connect)))
+    specs.append(ProcessSpec("pool", (*lmid, "pool", "--robots", selection, *plant, *connect)))
     for k, group in enumerate(groups, start=1):
         robots = ",".join(group)
         eventgen = ("eventgen", "--id", robots, *plant, "--sim", config.sim, "--seed", str(config.seed + k))
@@ -129,18 +143,6 @@ def plan_processes(config: UpConfig) -> list[ProcessSpec]:
             *(("--scenario", str(config.scenario)) if config.scenario else ()),
         )  # fmt: skip
         specs.append(ProcessSpec(f"robot-{k}", (*lmid, *robot, *connect)))
-    # on its own router every robot is ours: '*' is one subscription per kind (a feed each, no Python on zenoh's
-    # threads per head) and one liveliness get to admit them all; attached to a router of others, the list
-    selection = ",".join(ids) if config.connect else "*"
-    estimator = (
-        "estimator", "--robots", selection, *plant, "--state-dir", str(config.state_dir),
-        "--publish-interval-s", str(config.publish_interval_s), "--mode", config.mode,
-    )  # fmt: skip
-    specs.append(ProcessSpec("estimator", (*lmid, *estimator, *connect)))
-    explore = ("--explore", "--explore-budget", str(config.explore.budget)) if config.explore else ()
-    supervisor = ("supervisor", "--robots", selection, *plant, *explore)
-    specs.append(ProcessSpec("supervisor", (*lmid, *supervisor, *connect)))
-    specs.append(ProcessSpec("pool", (*lmid, "pool", "--robots", selection, *plant, *connect)))
     return specs
 
 
@@ -351,7 +353,7 @@ def _run(config: UpConfig, specs: list[ProcessSpec]) -> int:
     failures: list[str] = []
     interrupted = False
     try:
-        children.start_all(specs, tcp_address(config.listen), stop)
+        children.start_all(specs, tcp_address(config.listen), stop, ready_first=("estimator",))
         console.print(f"lmid up: {config.robots} robot(s), router on {config.endpoint}, state in {config.state_dir}")
         with open_bus(ZenohSettings((config.endpoint,)), stop) as bus:
             subscribe_all(bus, None)
