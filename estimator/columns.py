@@ -26,13 +26,27 @@ and every track is bound again (`Bindable.bind`).
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
 from protocol.plant import Plant
 
 FIRST_CAPACITY = 64
+
+
+class Cell:
+    """An int attribute kept in element `index` of the object's array attribute `store` (its private row,
+    or a view of its slot), so the per-robot objects read and write the columns as plain attributes."""
+
+    def __init__(self, store: str, index: int) -> None:
+        self.store, self.index = store, index
+
+    def __get__(self, obj: Any, owner: type | None = None) -> int:
+        return int(getattr(obj, self.store)[self.index])
+
+    def __set__(self, obj: Any, value: int) -> None:
+        getattr(obj, self.store)[self.index] = value
 
 
 class Bindable(Protocol):

@@ -51,6 +51,7 @@ import numpy as np
 from scipy.special import gammaln, ndtri
 
 from estimator.batch import SMALL_BATCH
+from estimator.columns import Cell
 from protocol.errors import InputError
 from protocol.plant import Plant
 
@@ -86,6 +87,8 @@ class DriftDetector:
     objects per robot
     (`python -m tests.benchmarks.gc_tracks`)."""
 
+    seen = Cell("_seen", 0)  # events observed, over every state
+
     def __init__(
         self, plant: Plant, window: int = 300, alpha: float = 1e-4, check_every: int = CHECK_EVERY, scales: int = 3
     ) -> None:
@@ -115,14 +118,6 @@ class DriftDetector:
         self.screens = {k: _screen(alpha / scales, k) for k in range(2, most + 1)}  # per number k of events seen
         self._seen = np.zeros(1, dtype=np.int64)  # events observed, over every state
         self.tests = 0  # tests made (a ladder at a time), over every state: the false-alarm rate's denominator
-
-    @property
-    def seen(self) -> int:
-        return int(self._seen[0])
-
-    @seen.setter
-    def seen(self, value: int) -> None:
-        self._seen[0] = value
 
     def bind(self, columns: Columns, slot: int) -> None:
         """Keep the open chunks and the events seen in slot `slot` of `columns` (see `estimator.columns`)."""

@@ -23,6 +23,7 @@ from typing import Any
 
 import numpy as np
 
+from estimator.columns import Cell
 from protocol.event_columns import EventColumns
 
 MAX_HELD = 100_000
@@ -54,6 +55,9 @@ class Taken:
 
 
 class Sequence:
+    last_seq = Cell("_pos", 0)  # every seq up to here is counted or known-missing
+    head_seq = Cell("_pos", 1)  # the highest seq known to exist (from the generator's heads and the log)
+
     def __init__(self, max_held: int = MAX_HELD, max_ahead: int = MAX_AHEAD) -> None:
         self.max_held = max_held
         self.max_ahead = max_ahead
@@ -64,24 +68,6 @@ class Sequence:
         self.pending_gaps: dict[int, str] = {}  # first seq → reason, of gaps held in line
         self._farthest = 0  # the highest seq held (kept, so a full hold costs no max() per event)
         self.missing = 0
-
-    @property
-    def last_seq(self) -> int:
-        """Every seq up to here is counted or known-missing."""
-        return int(self._pos[0])
-
-    @last_seq.setter
-    def last_seq(self, value: int) -> None:
-        self._pos[0] = value
-
-    @property
-    def head_seq(self) -> int:
-        """The highest seq known to exist (from the generator's heads and the log)."""
-        return int(self._pos[1])
-
-    @head_seq.setter
-    def head_seq(self, value: int) -> None:
-        self._pos[1] = value
 
     def bind(self, pos: np.ndarray) -> None:
         """Keep last_seq and head_seq in `pos` (a view of a slot of `estimator.columns.Columns`)."""

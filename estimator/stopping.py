@@ -40,6 +40,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.special import ndtri
 
 from estimator.batch import SMALL_BATCH
+from estimator.columns import Cell
 from protocol.errors import InputError
 from protocol.plant import Plant
 
@@ -109,6 +110,9 @@ class StoppingMonitor:
     Event indices count from 1 over everything this monitor has seen.
     """
 
+    n_events = Cell("_counters", 0)
+    pf_met_at = Cell("_counters", 1)  # 0: not yet
+
     def __init__(self, plant: Plant, config: StoppingConfig) -> None:
         self.plant = plant
         self.config = config
@@ -122,22 +126,6 @@ class StoppingMonitor:
         self._counters = np.zeros(2, dtype=np.int64)  # events seen, rule 2 met at (0: not yet)
         self._delta: list[list[int]] | None = None  # δ and the row bounds as lists, for `observe_few`
         self._rows: list[int] = []
-
-    @property
-    def n_events(self) -> int:
-        return int(self._counters[0])
-
-    @n_events.setter
-    def n_events(self, value: int) -> None:
-        self._counters[0] = value
-
-    @property
-    def pf_met_at(self) -> int:
-        return int(self._counters[1])
-
-    @pf_met_at.setter
-    def pf_met_at(self, value: int) -> None:
-        self._counters[1] = value
 
     def bind(self, columns: Columns, slot: int) -> None:
         """Keep this monitor's progress in slot `slot` of `columns` (see `estimator.columns`)."""

@@ -1,8 +1,10 @@
-"""Shared fixtures: the reference plant and seeded generators."""
+"""Shared fixtures: the reference plant, seeded generators, and a `ZenohBus` on an in-process zenoh peer."""
 
 import numpy as np
 import pytest
+import zenoh
 
+from agents.common.bus import ZenohBus
 from protocol import Plant, load_plant
 
 
@@ -14,3 +16,17 @@ def pioneer() -> Plant:
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(20261213)
+
+
+@pytest.fixture
+def bus():
+    """A `ZenohBus` over a zenoh session of its own, listening nowhere: what the bus does, without a router."""
+    config = zenoh.Config()
+    config.insert_json5("scouting/multicast/enabled", "false")
+    config.insert_json5("listen/endpoints", "[]")
+    with zenoh.open(config) as session:
+        bus = ZenohBus(session)
+        try:
+            yield bus
+        finally:
+            bus.close()

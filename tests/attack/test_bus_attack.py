@@ -7,21 +7,9 @@ from pathlib import Path
 from unittest import mock
 
 import pytest
-import zenoh
 
 import agents.common.bus as busmod
-from agents.common.bus import BusError, ZenohBus
-
-
-@pytest.fixture
-def bus():
-    conf = zenoh.Config()
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("listen/endpoints", "[]")
-    with zenoh.open(conf) as session:
-        b = ZenohBus(session)
-        yield b
-        b.close()
+from agents.common.bus import BusError
 
 
 def _poll_keys(bus, n, timeout=5.0):

@@ -4,23 +4,9 @@ import threading
 import time
 
 import pytest
-import zenoh
 
 from agents.common.bus import FEED_BURST, BusError, ZenohBus
 from tests.integration.processes import wait_until
-
-
-@pytest.fixture
-def bus():
-    config = zenoh.Config()
-    config.insert_json5("scouting/multicast/enabled", "false")
-    config.insert_json5("listen/endpoints", "[]")
-    with zenoh.open(config) as session:
-        bus = ZenohBus(session)
-        try:
-            yield bus
-        finally:
-            bus.close()
 
 
 def drain(bus, count, timeout_s=5.0):
