@@ -86,6 +86,17 @@ async def first_of_each(port: int, publish, timeout_s: float, wanted: set[str] =
                 frame = await asyncio.wait_for(ws.recv(), 0.25)
             except TimeoutError:
                 publish()
+                # a subscription the server refused as "unknown channel" (one sent while the channel it had just
+                # advertised was still being registered) is sent again, under a new id, for what has not come
+                again = [(sid, c) for sid, c in channels.items() if c["topic"] not in decoded and not c.get("again")]
+                if again:
+                    renewed = [
+                        {"id": len(channels) + k + 1, "channelId": c["channelId"]} for k, (_, c) in enumerate(again)
+                    ]
+                    for subscription, (_, channel) in zip(renewed, again, strict=True):
+                        channel["again"] = True
+                        channels[subscription["id"]] = {**channel, "again": True}
+                    await ws.send(json.dumps({"op": "subscribe", "subscriptions": renewed}))
                 continue
             if isinstance(frame, str):
                 op = json.loads(frame)
