@@ -45,6 +45,7 @@ from protocol.plant import Plant
 from protocol.plant_io import plant_from_mapping, plant_to_mapping
 
 PROFILE = "lmid"
+MCAP_MAGIC = b"\x89MCAP0\r\n"  # how every MCAP file begins
 ENCODING = "json"
 GAP_KIND = "gap"
 PLANT_PREFIX = "plants/"
@@ -258,6 +259,15 @@ class _Reader:
 
     def __exit__(self, *exc: object) -> None:
         self._file.close()
+
+
+def is_mcap(path: Path) -> bool:
+    """Whether the file begins as every MCAP file does (`InputError` if it cannot be read)."""
+    try:
+        with open(path, "rb") as f:
+            return f.read(len(MCAP_MAGIC)) == MCAP_MAGIC
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror or exc}") from None
 
 
 def salvage(cut: Path, out: Path) -> int:

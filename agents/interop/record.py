@@ -348,6 +348,8 @@ def recover(path: Path) -> str:
     cut = path.with_name(path.name + ".cut")
     if not path.is_file():
         raise InputError(f"{path}: no such recording to recover")
+    if not recording.is_mcap(path):
+        raise InputError(f"{path} is not an MCAP recording (it does not begin as one): nothing to recover")
     if cut.exists():
         raise InputError(f"{cut} exists: move it away first (it may be an earlier cut file)")
     path.rename(cut)

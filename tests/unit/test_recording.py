@@ -14,7 +14,7 @@ from agents.interop.record import RecordConfig, Recorder
 from protocol import keys, messages
 from protocol.errors import InputError
 from protocol.plant_io import plant_to_mapping
-from protocol.recording import LogView, Recording, RecordingWriter, SeqTracker
+from protocol.recording import MCAP_MAGIC, LogView, Recording, RecordingWriter, SeqTracker
 from tests.support.events import events_from
 from tests.support.fakebus import FakeNetwork
 
@@ -215,6 +215,12 @@ def test_a_recording_cut_by_a_kill_is_recovered_up_to_its_last_whole_chunk(tmp_p
     assert (tmp_path / "killed.mcap.cut").read_bytes() == killed
     with pytest.raises(InputError, match="exists"):
         recover(path)  # never overwrites an earlier cut file
+    assert killed.startswith(MCAP_MAGIC)
+    not_mcap = tmp_path / "notes.mcap"
+    not_mcap.write_text("hello\n")
+    with pytest.raises(InputError, match="not an MCAP recording"):
+        recover(not_mcap)  # said, not "recovered 0 messages"; the file is left as it was
+    assert not_mcap.read_text() == "hello\n" and not (tmp_path / "notes.mcap.cut").exists()
     for length in range(0, len(killed), len(killed) // 40):
         cut = tmp_path / f"cut{length}.mcap"
         cut.write_bytes(killed[:length])
