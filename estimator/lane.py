@@ -23,6 +23,7 @@ over random batchings, policies and robots.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -66,10 +67,23 @@ class Tick:
     event: np.ndarray
     policy: np.ndarray
 
-    @property
+    @functools.cached_property
     def starts(self) -> np.ndarray:
+        """Where each item's events begin."""
         starts: np.ndarray = np.cumsum(self.sizes) - self.sizes
         return starts
+
+    @functools.cached_property
+    def slot(self) -> np.ndarray:
+        """Each event's slot."""
+        slot: np.ndarray = np.repeat(self.slots, self.sizes)
+        return slot
+
+    @functools.cached_property
+    def rank(self) -> np.ndarray:
+        """Each event's place among its item's events (0 for the first)."""
+        rank: np.ndarray = np.arange(len(self.slot)) - np.repeat(self.starts, self.sizes)
+        return rank
 
 
 def eligible(columns: Columns, tick: Tick) -> np.ndarray:
@@ -77,20 +91,19 @@ def eligible(columns: Columns, tick: Tick) -> np.ndarray:
     policy version, with the seq that follows the one before."""
     if not len(tick.slots):
         return np.zeros(0, dtype=bool)
-    starts = tick.starts
-    slot = np.repeat(tick.slots, tick.sizes)
-    rank = np.arange(len(slot)) - np.repeat(starts, tick.sizes)
-    ok = columns.lane[slot] & (tick.policy == columns.version[slot]) & (tick.seq == columns.seq[slot, 0] + rank + 1)
-    return np.logical_and.reduceat(ok, starts)
+    slot = tick.slot
+    ok = (
+        columns.lane[slot] & (tick.policy == columns.version[slot]) & (tick.seq == columns.seq[slot, 0] + tick.rank + 1)
+    )
+    return np.logical_and.reduceat(ok, tick.starts)
 
 
 def count(columns: Columns, plant: Plant, rules: Rules, tick: Tick, close: CloseChunk) -> list[tuple[int, Alarm]]:
     """Count every item of `tick` (all `eligible`); the drift alarms raised, as (item, alarm), each
     item's in the order of its events."""
     sizes, slots = tick.sizes, tick.slots
-    slot, state, event = np.repeat(slots, sizes), tick.state, tick.event
+    slot, state, event, rank = tick.slot, tick.state, tick.event, tick.rank
     item = np.repeat(np.arange(len(slots)), sizes)
-    rank = np.arange(len(slot)) - np.repeat(tick.starts, sizes)
     np.add.at(columns.total, (slot, state, event), 1)
     np.add.at(columns.current, (slot, state, event), 1)
     columns.used[slots] = True

@@ -475,10 +475,15 @@ class EstimatorCore:
         mode = self.robots[robots[0]].mode if len(robots) == 1 else None
         if mode is not None:
             return mode.concentration()
-        visits = counts.sum(axis=1).astype(float)
-        if uncensored is not None:
-            visits = np.where(uncensored.sum(axis=1) > 0, uncensored.sum(axis=1), visits)
-        return visits + PRIOR * self.plant.defined.sum(axis=1)
+        return self._visit_concentration(counts, counts if uncensored is None else uncensored)
+
+    def _visit_concentration(self, counts: np.ndarray, uncensored: np.ndarray) -> np.ndarray:
+        """The cumulative mode's `concentration` of (a stack of) counts n×m and their uncensored part: the
+        uncensored visits of a row where it has any, else all its visits, plus the prior's ½ per event."""
+        visits = counts.sum(axis=-1).astype(float)
+        seen = uncensored.sum(axis=-1)
+        out: np.ndarray = np.where(seen > 0, seen, visits) + PRIOR * self.plant.defined.sum(axis=1)
+        return out
 
     @property
     def prior(self) -> np.ndarray:
@@ -544,9 +549,7 @@ class EstimatorCore:
 
     def _concentrations(self, tracks: list[RobotTrack], counts: np.ndarray, uncensored: np.ndarray) -> np.ndarray:
         """`concentration` of each of these robots (a stack), the cumulative ones at once."""
-        visits = counts.sum(axis=2).astype(float)
-        seen = uncensored.sum(axis=2)
-        out: np.ndarray = np.where(seen > 0, seen, visits) + PRIOR * self.plant.defined.sum(axis=1)
+        out = self._visit_concentration(counts, uncensored)
         for j, track in enumerate(tracks):
             if track.mode is not None:
                 out[j] = track.mode.concentration()
