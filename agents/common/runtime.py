@@ -209,25 +209,39 @@ def follow_parent() -> None:
 
 
 class StopFlag:
-    """Set by SIGINT or SIGTERM, or when the parent named in $LMID_PARENT_PID is gone (no orphans)."""
+    """Set by SIGINT or SIGTERM, or when the parent named in $LMID_PARENT_PID is gone (no orphans).
+
+    The signal handler only stores a bool. A Python handler runs in the main thread between two
+    bytecodes, possibly while that thread holds the lock inside `threading.Event`; a handler that
+    set the event itself would then wait for that lock for ever (seen: a router whose parent died
+    while it waited, SIGTERMed twice, hung inside `Event.set`). Waiting is done in slices of 0.2 s,
+    so a signal is noticed within 0.2 s.
+    """
 
     def __init__(self) -> None:
-        self.event = threading.Event()
+        self.event = threading.Event()  # set by other threads (`set`)
+        self.signalled = False  # set by the signal handler: a plain store, no lock
         parent = os.environ.get(PARENT_ENV)
         self.parent = int(parent) if parent and parent.isdigit() else None
 
     def install(self) -> StopFlag:
         for sig in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(sig, lambda *_: self.event.set())
+            signal.signal(sig, self._on_signal)
         return self
 
+    def _on_signal(self, signum: int, frame: object) -> None:
+        self.signalled = True
+
+    def set(self) -> None:
+        self.event.set()
+
     def is_set(self) -> bool:
-        if self.parent is not None and os.getppid() != self.parent:
-            self.event.set()
+        if self.signalled or (self.parent is not None and os.getppid() != self.parent):
+            return True
         return self.event.is_set()
 
     def wait(self, timeout_s: float | None) -> None:
-        """Sleep until set or `timeout_s` passes, noticing a vanished parent within 0.2 s."""
+        """Sleep until set or `timeout_s` passes, noticing a signal or a vanished parent within 0.2 s."""
         deadline = None if timeout_s is None else time.monotonic() + timeout_s
         while not self.is_set() and (deadline is None or time.monotonic() < deadline):
             self.event.wait(0.2 if deadline is None else min(0.2, max(0.0, deadline - time.monotonic())))

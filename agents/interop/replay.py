@@ -171,7 +171,7 @@ class ReplayAgent:
             self.finished = now
             self.say(f"lmid replay: {self.summary(now - self.started)}")
         if now >= self.finished + self.config.linger_s:
-            self.stop.event.set()
+            self.stop.set()
         return 0.1
 
     def _publish_next(self, due_ns: float) -> int:
