@@ -11,6 +11,12 @@ which the batch pays once for all).
 
 `TickPace` spaces the ticks' work (at the publish interval, 5 ms by default).
 
+`Spacing` is the rate limit of each of these per-robot channels: one send per interval on average,
+and never two less than half an interval apart (the generic cell rate algorithm, with a tolerance of
+half an interval). A plain "at most every interval" holds back an event that comes a little early on
+a steady stream (at 100 events/s with a 5 ms interval, one 4 ms after the last μ), and its μ then
+waits out the interval.
+
 The rest of an estimate, Π̃ and the status
 (stopping rules, intervals), costs a millisecond or more per robot, so at 10 events/s × 1000 robots
 it cannot follow every μ. `RestCadence` decides whose rest goes out:
@@ -52,20 +58,28 @@ class TickPace:
     it thousands of times a second for nothing. Events are worth a tick at once (the event → μ
     latency waits on it); anything else (heads, timers, replies) waits for the first call
     `interval_s` after the last work (the shard's publish interval: no robot's estimate goes out
-    more often anyway)."""
+    more often anyway), or for the time `wake_at` names, if sooner: a robot's news that its publish
+    interval held back is due then, and waiting a whole interval past it would put its μ that much
+    late, and, at a steady rate, each next μ as late again (its interval then counts from a late
+    publication)."""
 
     def __init__(self, interval_s: float) -> None:
         if not interval_s >= 0.0:
             raise ValueError(f"a tick interval must be at least 0 s, got {interval_s!r}")
         self.interval_s = interval_s
         self.last = -math.inf
+        self.wake = math.inf
+
+    def wake_at(self, t: float) -> None:
+        """Work is due at `t` (seconds on the same clock), events or not."""
+        self.wake = min(self.wake, t)
 
     def wait_s(self, now: float, events: bool) -> float:
         """0 if the work is to be done now (and it is taken to be done now), else the seconds until it
         is due; `events`: events are waiting to be counted."""
-        due = self.last + self.interval_s
+        due = min(self.last + self.interval_s, self.wake)
         if events or now >= due or now < self.last:  # a clock stepped back: work now, not an interval later
-            self.last = now
+            self.last, self.wake = now, math.inf
             return 0.0
         return due - now
 
@@ -77,36 +91,55 @@ def robot_mu_interval_s(robots: int, floor_s: float) -> float:
     return max(floor_s, robots / ROBOT_MU_PER_S)
 
 
-class NewsCadence:
-    """Robots with news for one channel, each sent at most every `interval_s` (its first at once): news a
-    robot gets while it waits goes out with it, none is dropped. The waiting robots are a heap by when
-    each was last sent, so a tick costs a few operations per robot it sends, not one per robot waiting."""
+class Spacing:
+    """Per robot, when its next send may go. A send at `now` moves it to half an interval past the later
+    of `now` and half an interval after the time it was allowed: over any long run sends are one per
+    interval on average, no two are less than half an interval apart, and a robot that was quiet may
+    send again half an interval after its last send rather than a whole one."""
 
     def __init__(self) -> None:
-        self.heap: list[tuple[float, str]] = []  # (when last sent, robot) of each robot with news not sent
+        self.allowed: dict[str, float] = {}
+
+    def at(self, robot: str) -> float:
+        """The time from which `robot` may send (-inf before its first)."""
+        return self.allowed.get(robot, -math.inf)
+
+    def sent(self, robot: str, now: float, interval_s: float) -> None:
+        half = interval_s / 2
+        self.allowed[robot] = max(self.at(robot) + half, now) + half
+
+
+class NewsCadence:
+    """Robots with news for one channel, each sent as `Spacing` allows (its first at once): news a robot
+    gets while it waits goes out with it, none is dropped. The waiting robots are a heap by when each
+    may send, so a tick costs a few operations per robot it sends, not one per robot waiting."""
+
+    def __init__(self) -> None:
+        self.heap: list[tuple[float, str]] = []  # (when it may send, robot) of each robot with news not sent
         self.waiting: set[str] = set()
-        self.sent_at: dict[str, float] = {}
+        self.spacing = Spacing()
 
     def news(self, robots: list[str]) -> None:
         for robot in robots:
             if robot not in self.waiting:
                 self.waiting.add(robot)
-                heapq.heappush(self.heap, (self.sent_at.get(robot, -math.inf), robot))
+                heapq.heappush(self.heap, (self.spacing.at(robot), robot))
 
     def due(self, now: float, interval_s: float, most: int | None = None) -> list[str]:
-        """The waiting robots whose turn it is (at most `most`, the longest unsent first), taken from the queue."""
+        """The waiting robots whose turn it is (at most `most`, the longest allowed first), taken from the
+        queue; each next one `interval_s` after (see `Spacing`)."""
         out: list[str] = []
         heap = self.heap
-        while heap and heap[0][0] + interval_s <= now and (most is None or len(out) < most):
+        while heap and heap[0][0] <= now and (most is None or len(out) < most):
             robot = heapq.heappop(heap)[1]
             self.waiting.discard(robot)
-            self.sent_at[robot] = now
+            self.spacing.sent(robot, now, interval_s)
             out.append(robot)
         return out
 
-    def next_due_s(self, now: float, interval_s: float) -> float | None:
+    def next_due_s(self, now: float) -> float | None:
         """Seconds until `due` gives a robot that waits now; None when none waits."""
-        return max(0.0, self.heap[0][0] + interval_s - now) if self.heap else None
+        return max(0.0, self.heap[0][0] - now) if self.heap else None
 
     def take_all(self) -> list[str]:
         """Every waiting robot, whatever the interval (on exit: nothing is left unsent)."""

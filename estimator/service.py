@@ -68,6 +68,11 @@ class Ingested:
     alarms: list[Alarm] = field(default_factory=list)
     gaps: list[DeclaredGap] = field(default_factory=list)  # gaps opened
 
+    @property
+    def eventful(self) -> bool:
+        """Whether a caller has more to do than publish the news: refusals, repeats, gaps, alarms, or behind."""
+        return bool(self.refused or self.repeats or self.gaps or self.alarms or self.behind)
+
 
 class RobotTrack:
     """One robot's counts, seq position and stopping-rule progress, kept in its slot of the shard's
@@ -249,6 +254,10 @@ class EstimatorCore:
             for robot, events in items:
                 merged.setdefault(robot, []).append(events)
             items = [(robot, EventColumns.joined(parts)) for robot, parts in merged.items()]
+        if len(items) == 1:  # nothing to do at once: the per-robot path, without the lane's set-up
+            robot, events = items[0]
+            result = self.ingest(robot, events)
+            return {robot: result} if result.eventful else {}
         tracks = [self.track(robot) for robot, _ in items]
         columns = self.columns
         sizes = np.array([c.size for _, c in items], dtype=np.int64)
@@ -260,7 +269,7 @@ class EstimatorCore:
         for k in np.flatnonzero(~ok).tolist():
             robot, events = items[k]
             result = self.ingest(robot, events)
-            if result.refused or result.repeats or result.gaps or result.alarms or result.behind:
+            if result.eventful:
                 results[robot] = result
         if not ok.any():
             return results

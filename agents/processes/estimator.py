@@ -9,20 +9,22 @@ that generator (`protocol.owners`); any other entry is refused alone, on that ro
 `wrong_generator`. It counts each event exactly once (`estimator.service`), and publishes one batch per tick on
 `lmid/shard/<--shard>/estimate/batch` and each robot's `lmid/<robot>/estimate/{mu,pi_tilde,status}`
 (the pooled `lmid/fleet/...` comes from `lmid pool`):
-- the batch (`protocol.batches`): μ of every robot with news (at most every `--publish-interval-s`
-  per robot), all robots of a tick in one stacked solve (`estimator.batch`), their events counted
-  in one set of array operations (`estimator.lane`), and for each robot at
+- the batch (`protocol.batches`): μ of every robot with news (once per `--publish-interval-s` per
+  robot on average, never two within half of one: `estimator.cadence.Spacing`), all robots of a
+  tick in one stacked solve (`estimator.batch`), their events counted in one set of array
+  operations (`estimator.lane`), and for each robot at
   most every 0.5 s the supervisor's rule input (evidence, segments, counts, π̃): what the supervisor
   decides from, so it hears every robot at least once a second however large the shard;
-- each robot's own μ, a latest value for people and the client, at most 500 a second over the shard
+- each robot's own μ, a latest value for people and the client, 500 a second over the shard at most on average
   (`estimator.cadence.robot_mu_interval_s`: every tick for a few robots, every 2 s at 1000);
 - Π̃ and the status, which cost a millisecond or more per robot, on the cadence of
   `estimator.cadence`: at most every 0.1 s per robot, at most 50 robots a second over the
   shard, and at most 10 % of the time in CPU. They go out at the next tick after a μ, at most
   1 ms later and before any new event is counted, with that μ's seq and counts, so that on a
   busy machine the CPU first goes to μ. On exit every robot's latest estimate goes out whole.
-A tick's work is done at once when events wait, else at most every `--publish-interval-s`
-(`estimator.cadence.TickPace`): a thousand robots' heads wake the loop thousands of times a second.
+A tick's work is done at once when events wait, else at most every `--publish-interval-s` or when a
+robot's held-back news falls due (`estimator.cadence.TickPace`): a thousand robots' heads wake the
+loop thousands of times a second.
 
 A robot is counted only once it is known to be real: its event generator's liveliness token is
 present (the same get learns which generator process serves it) and its plant queryable answers
@@ -73,6 +75,7 @@ from estimator.cadence import (
     DECIDE_MOST,
     NewsCadence,
     RestCadence,
+    Spacing,
     TickPace,
     robot_mu_interval_s,
 )
@@ -252,6 +255,7 @@ class EstimatorAgent:
         self.replayed_at: dict[str, float] = {}
         self.head_seen: dict[str, float] = {}
         self.published_at: dict[str, float] = {}  # per robot, when its latest μ went out
+        self.spacing = Spacing()  # per robot, when its next μ may go (the publish interval)
         self.publish_seq: dict[str, int] = {}
         self.own_mu_seq: dict[str, int] = {}  # per robot, the seq of its latest μ on its own key
         self.mu_keys: dict[str, str] = {}  # per counted robot, its μ key
@@ -625,7 +629,7 @@ class EstimatorAgent:
         return min(wait, REST_DELAY_S) if self.rest else wait
 
     def _publish_news(self, now: float) -> float:
-        """One batch for every robot with news (each at most every `--publish-interval-s`), computed in
+        """One batch for every robot with news (each as its `Spacing` allows), computed in
         one stacked solve; in it, the rule input of the robots the decision cadence picks; beside it, the
         per-robot μ the single cadence picks (`estimator.cadence`); then the robots whose Π̃ and status
         are due, for the next tick. Returns the seconds until more may be due."""
@@ -635,12 +639,13 @@ class EstimatorAgent:
         for robot in changed:
             if self.core.robots[robot].mismatch:
                 continue
-            due = self.published_at.get(robot, -1e18) + self.config.publish_interval_s
+            due = self.spacing.at(robot)
             if now >= due:
                 ready.append(robot)
             else:
                 later[robot] = None
                 wait = min(wait, due - now)
+                self.pace.wake_at(due)  # its μ goes out when its interval allows, not a tick later
         self.core.changed.update(later)
         self.singles.news(ready)
         self.decisions.news(ready)
@@ -649,9 +654,9 @@ class EstimatorAgent:
             ready, self.singles.due(now, every), self.decisions.due(now, DECIDE_INTERVAL_S, DECIDE_MOST), now
         )
         self.rest += self.cadence.due(now, skip=later)  # a robot with unpublished news waits for its μ
-        for waiting in (self.cadence.next_due_s(), self.singles.next_due_s(now, every)):
+        for waiting in (self.cadence.next_due_s(), self.singles.next_due_s(now)):
             wait = wait if waiting is None else min(wait, waiting)
-        waiting = self.decisions.next_due_s(now, DECIDE_INTERVAL_S)
+        waiting = self.decisions.next_due_s(now)
         return wait if waiting is None else min(wait, waiting)
 
     def _publish_batch(self, news: list[str], single: list[str], decide: list[str], now: float) -> None:
@@ -664,16 +669,17 @@ class EstimatorAgent:
         seqs = [max(self.publish_seq.get(r, 0) + 1, int(now * 1000)) for r in robots]
         single_set = set(single)
         for batch in self.core.estimate_batches(self.config.shard, robots, seqs, set(decide), now):
-            self.bus.publish(self.batch_key, batches.encode(batch))
-            for k, robot in enumerate(batch.robots):
+            for k, robot in enumerate(batch.robots):  # the small messages first: they are sooner out
                 if robot in single_set:
                     key = self.mu_keys.get(robot)
                     if key is None:
                         key = self.mu_keys[robot] = keys.estimate(Robot(robot), "mu")
                     self.bus.publish(key, messages.encode("mu", batches.mu_fields(batch, k)), latest=True)
+            self.bus.publish(self.batch_key, batches.encode(batch))
         for robot, seq in zip(robots, seqs, strict=True):
             self.publish_seq[robot] = seq
             self.published_at[robot] = now
+            self.spacing.sent(robot, now, self.config.publish_interval_s)
             if robot in single_set:  # its own μ went out: its Π̃ and status may follow with that seq
                 self.own_mu_seq[robot] = seq
                 self.cadence.stale(robot)
@@ -765,7 +771,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--publish-interval-s",
         type=float,
         default=0.005,
-        help="min time between a robot's estimates, and between ticks without events",
+        help="a robot's estimates go out once per interval on average (never two within half of one), "
+        "and ticks without events at most this often",
     )
     parser.add_argument(
         "--checkpoint-interval-s", type=float, default=1.0, help="at least this often (at most 2 %% of the CPU)"

@@ -58,11 +58,12 @@ def test_pace(pioneer, tmp_path):
         else:
             head = {"robot": "r1", "seq": sent["r1"], "t": now, "state": "q0"}
             sender.publish(keys.event_head("r1"), messages.encode("head", head))
-        before = len(works)
+        before, held = len(works), agent.pace.wake <= now  # held-back news due: work is owed now
         _pump(agent, now)
-        (event_ticks if events else head_ticks).append((now, len(works) > before))
+        (event_ticks if events else head_ticks).append((now, len(works) > before and not held))
     assert all(worked for _, worked in event_ticks), "an event tick did not work at once"
-    idle = [t for t, worked in head_ticks if worked]
+    idle = [t for t, worked in head_ticks if worked]  # works a head alone set off
+    assert len(idle) > 10
     np.array(works[1:])
     assert len(agent.incoming) == 0
     gaps_between_idle = [b - a for a, b in itertools.pairwise(works) if b in idle]

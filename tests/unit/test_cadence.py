@@ -1,10 +1,12 @@
 """The cadence of Π̃ and the status (`estimator.cadence`): at most once per interval per robot, at most
 `per_s` per second over the shard, every robot in its turn; and the pace of a shard's ticks."""
 
+import math
+
 import numpy as np
 import pytest
 
-from estimator.cadence import NewsCadence, RestCadence, TickPace
+from estimator.cadence import NewsCadence, RestCadence, Spacing, TickPace
 
 
 def test_a_robots_first_rest_goes_at_once_and_the_next_one_interval_later():
@@ -91,10 +93,11 @@ def test_cheap_rests_keep_a_small_shards_interval():
     )  # about every 0.1 s each (ticks of 10 ms): not throttled
 
 
-def test_news_goes_out_at_most_once_per_interval_per_robot_and_none_is_dropped():
+def test_news_goes_out_once_per_interval_on_average_per_robot_and_none_is_dropped():
     """A seeded stream of news for 50 robots over 20 s on a 10 ms clock, at most 7 sent a tick: no robot
-    twice within the interval, every robot's news out within the interval plus the waits the cap
-    makes, the longest unsent first; and on exit whatever waits goes out."""
+    twice within half the interval nor more often than once per interval over the run, every robot's
+    news out within the interval plus the waits the cap makes, the longest allowed first; and on exit
+    whatever waits goes out."""
     rng = np.random.default_rng(3)
     robots = [f"r{k}" for k in range(50)]
     cadence, interval, most = NewsCadence(), 0.25, 7
@@ -112,10 +115,13 @@ def test_news_goes_out_at_most_once_per_interval_per_robot_and_none_is_dropped()
         for robot in out:
             sent[robot].append(now)
             worst_wait = max(worst_wait, now - news_at.pop(robot))
-        wait = cadence.next_due_s(now, interval)
+        wait = cadence.next_due_s(now)
         assert (wait is None) == (not news_at) and (wait is None or wait >= 0.0)
     for times in sent.values():
-        assert len(times) > 20 and min(np.diff(times)) >= interval - 1e-9
+        assert len(times) > 20 and min(np.diff(times)) >= interval / 2 - 1e-9
+        for k in range(len(times)):  # from any send on, at most one per interval: the average holds throughout
+            later = [t for t in times[k:] if t < times[k] + 4 * interval - 1e-9]
+            assert len(later) <= 4 + 1
     assert worst_wait <= interval + 50 / most * 0.01 + 1e-9  # a turn of the queue at `most` a tick
     assert sorted(cadence.take_all()) == sorted(news_at) and cadence.take_all() == []
 
@@ -139,3 +145,32 @@ def test_a_clock_that_steps_back_does_not_hold_the_tick_for_the_step():
     assert pace.wait_s(1000.0, events=False) == 0.0
     assert pace.wait_s(900.0, events=False) == 0.0  # 100 s back: work now, not in 100 s
     assert pace.wait_s(900.001, events=False) == pytest.approx(0.004)
+
+
+def test_news_held_back_by_its_interval_is_worked_at_its_due_time_not_a_whole_interval_later():
+    """Events every 10 ms, one robot, publish interval 5 ms: a μ once held back (its event came 4 ms
+    after its last μ) goes out at its due time. Waiting for the next paced tick instead had put each μ
+    ~5 ms late, and each next one as late again, for the rest of the run (p99 7 ms where 2 was due)."""
+    pace = TickPace(0.005)
+    assert pace.wait_s(0.000, events=True) == 0.0  # an event: counted, its μ out at 0.000
+    assert pace.wait_s(0.004, events=True) == 0.0  # an event 4 ms later: counted, its μ held to 0.005
+    pace.wake_at(0.005)
+    assert pace.wait_s(0.0045, events=False) == pytest.approx(0.0005)  # a head: not yet
+    assert pace.wait_s(0.005, events=False) == 0.0  # due: worked now (the pace alone said 0.009)
+    assert pace.wait_s(0.006, events=False) == pytest.approx(0.004)  # then the pace as before
+    assert pace.wake == math.inf  # the wake-up is used once
+
+
+def test_spacing_lets_an_early_send_through_after_a_quiet_spell_and_holds_a_flood_to_its_rate():
+    spacing = Spacing()
+    assert spacing.at("r1") == -math.inf
+    spacing.sent("r1", 0.0, 0.005)
+    assert spacing.at("r1") == pytest.approx(0.0025)  # 4 ms later is allowed: a steady stream's jitter
+    spacing.sent("r1", 0.004, 0.005)
+    assert spacing.at("r1") == pytest.approx(0.0075)
+    sends, now = [], 1.0  # a flood: a send whenever allowed, for 1 s
+    while now < 2.0:
+        now = max(now, spacing.at("r1"))
+        sends.append(now)
+        spacing.sent("r1", now, 0.005)
+    assert 200 <= len(sends) <= 202 and min(np.diff(sends)) >= 0.0025 - 1e-12

@@ -78,7 +78,8 @@ def test_every_robots_rule_input_rides_in_the_batches_at_least_once_a_second(pio
     every = robot_mu_interval_s(len(robots), 0.0)
     for robot in robots:
         times = [float(messages.decode("mu", s.payload)["t"]) for s in network.on(keys.estimate(robot, "mu"))]
-        assert min(np.diff(times)) >= every - 1e-9 and max(np.diff([*times, 1000.0 + duration_s])) <= every + 0.1
+        assert min(np.diff(times)) >= every / 2 - 1e-9 and max(np.diff([*times, 1000.0 + duration_s])) <= every + 0.1
+        assert len(times) <= duration_s / every + 1  # once per interval on average (`Spacing`)
 
 
 def test_on_exit_every_robots_own_mu_counts_all_its_events(pioneer, tmp_path, rng):
