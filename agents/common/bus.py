@@ -9,7 +9,9 @@ never waiting; a burst of events costs a few list appends per sample, against 1.
   fight zenoh for the GIL once per sample (with the same decoding work, 195–340 k samples/s against
   83–86 k through a callback appending to a deque). When every feed is empty, `poll` lends each
   feed to its waiter thread, which blocks in `recv` and hands the next sample back: the feed is then
-  the main thread's again. One owner at a time keeps its order.
+  the main thread's again. One owner at a time keeps its order. A stream opened with `runs=True`
+  hands over what waits of one key as one `Sample` (`more` holds all but the first payload): a
+  sample object and an agent's call per payload were a third of a fast robot's ingest.
 - other subscriptions, queries and history replies arrive through callbacks that only append to
   the inbox, run on zenoh's own thread (`indirect=False`: given a plain function, zenoh-python
   starts a Python thread per subscription, 3000 of them in an estimator of 1000 listed robots).
@@ -55,10 +57,17 @@ from protocol.errors import LmidError
 
 
 class Sample(NamedTuple):
-    """One received payload and its key (a tuple: built once per event, it must be cheap)."""
+    """One received payload and its key (a tuple: built once per event, it must be cheap); from a
+    subscription opened with `runs=True`, a run of samples of that key in their order: `payload`,
+    then each of `more`. Only such a subscription fills `more`: whoever opens one reads it."""
 
     key: str
     payload: bytes
+    more: list[bytes] | tuple[()] = ()
+
+    def payloads(self) -> list[bytes]:
+        """`payload` and `more`, in order."""
+        return [self.payload, *self.more]
 
 
 Handler = Callable[[str, dict[str, str]], list[tuple[str, bytes]]]
@@ -73,7 +82,7 @@ class BusError(LmidError):
 
 class Bus(Protocol):
     def publish(self, key: str, payload: bytes, *, latest: bool = False) -> None: ...
-    def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None: ...
+    def subscribe(self, key: str, *, history: bool = False, stream: bool = False, runs: bool = False) -> None: ...
     def serve(self, key: str, handler: Handler) -> None: ...
     def get(self, selector: str, timeout_s: float = 2.0) -> list[Sample]: ...
     def request(self, selector: str, done: Done, timeout_s: float = 2.0) -> None: ...
@@ -99,18 +108,19 @@ def parse_parameters(text: str) -> dict[str, str]:
 # estimator's replays retry).
 FEED_CAPACITY = 65_536
 MAX_FEEDS = 32  # feeds per session, each with its waiter thread; stream keys past them are callbacks
-FEED_BURST = 64  # samples a busy feed yields in a row before the next feed's turn
+FEED_BURST = 64  # payloads a busy feed yields in a row before the next feed's turn
 WAITER_JOIN_S = 5.0  # how long closing a feed waits for its waiter thread to leave zenoh
 
 
 class Feed:
     """One subscription's FIFO channel, and the waiter thread that watches it while the agent idles."""
 
-    def __init__(self, subscriber: zenoh.Subscriber, deliver: Callable[[Any], None]) -> None:
+    def __init__(self, subscriber: zenoh.Subscriber, deliver: Callable[[Any], None], runs: bool = False) -> None:
         self.subscriber = subscriber
         self.deliver = deliver
         key = str(subscriber.key_expr)
         self.key = None if "*" in key else key  # without wildcards every sample has this key: no str() per sample
+        self.runs = runs
         self.lent = False  # the waiter owns the channel: the main thread must not take from it
         self.closed = False
         self._armed = threading.Event()
@@ -118,17 +128,39 @@ class Feed:
         self._waiter.start()
 
     def take(self, into: list[Sample], limit: int) -> int:
-        """Move up to `limit` waiting samples into `into` (none while lent); how many it moved."""
+        """Move up to `limit` waiting payloads into `into` (none while lent), each as a `Sample`, or with
+        `runs` each run of one key as one; how many payloads it moved."""
         if self.lent:
             return 0
+        if self.runs:
+            return self._take_runs(into, limit)
         receive, taken, key = self.subscriber.try_recv, 0, self.key
         make = Sample._make  # three quarters of Sample()'s cost
         while taken < limit:
             sample = receive()
             if sample is None:
                 break
-            into.append(make((key or str(sample.key_expr), sample.payload.to_bytes())))
+            into.append(make((key or str(sample.key_expr), sample.payload.to_bytes(), ())))
             taken += 1
+        return taken
+
+    def _take_runs(self, into: list[Sample], limit: int) -> int:
+        run: list[bytes]
+        receive, taken, key = self.subscriber.try_recv, 0, self.key
+        run_key, run = "", []  # the run being gathered: its key, its payloads
+        while taken < limit:
+            sample = receive()
+            if sample is None:
+                break
+            taken += 1
+            this = key or str(sample.key_expr)
+            if this != run_key and run:
+                into.append(Sample(run_key, run[0], run[1:]))
+                run = []
+            run_key = this
+            run.append(sample.payload.to_bytes())
+        if run:
+            into.append(Sample(run_key, run[0], run[1:]))
         return taken
 
     def lend(self) -> None:
@@ -200,13 +232,14 @@ class ZenohBus:
         payload = self._latest.get(key)
         return [] if payload is None else [(key, payload)]
 
-    def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None:
+    def subscribe(self, key: str, *, history: bool = False, stream: bool = False, runs: bool = False) -> None:
         """`stream`: a high-rate key (events), read from a FIFO feed (the first MAX_FEEDS such keys: a
         feed has a waiter thread, the rest are callbacks); otherwise a callback delivers each sample at
-        once, the lower latency for occasional ones (estimates, policies)."""
+        once, the lower latency for occasional ones (estimates, policies). `runs`: a feed's waiting
+        samples of one key come as one `Sample` (see `Sample.more`)."""
         if stream and len(self._feeds) < MAX_FEEDS:
             subscriber = self.session.declare_subscriber(key, zenoh.handlers.FifoChannel(FEED_CAPACITY))
-            self._feeds.append(Feed(subscriber, self._deliver))
+            self._feeds.append(Feed(subscriber, self._deliver, runs))
         else:
             callback = zenoh.handlers.Callback(self._on_sample, indirect=False)  # no thread per subscription
             self._entities.append(self.session.declare_subscriber(key, callback))
@@ -294,18 +327,23 @@ class ZenohBus:
             self._wake.wait(deadline - now)
 
     def drain(self, limit: int) -> list[Sample]:
-        """Up to `limit` samples that are ready now, answering queries on the way; it never waits.
-        An agent's loop drains a burst of events in one call: per sample this is a few list appends."""
+        """Up to `limit` samples that are ready now (payloads: a run counts each), answering queries on
+        the way; it never waits. An agent's loop drains a burst of events in one call: per sample this
+        is a few list appends."""
         ready: list[Sample] = []
         inbox = self._inbox
-        while len(ready) < limit:
+        count = 0
+        while count < limit:
             if not inbox:
-                if self._take_feeds(ready, limit):
+                taken = self._take_feeds(ready, limit - count)
+                if taken:
+                    count += taken
                     continue
                 break
             item = inbox.popleft()
             if isinstance(item, Sample):
                 ready.append(item)
+                count += 1
             elif isinstance(item, _Finished):
                 item.done(item.replies)
             elif isinstance(item, _Query):
@@ -314,6 +352,7 @@ class ZenohBus:
                 feed, sample = item
                 feed.lent = False
                 ready.append(_converted(sample))
+                count += 1
             elif isinstance(item, Exception):
                 if ready:  # hand these over first: the error is raised by the next call
                     inbox.appendleft(item)
@@ -322,22 +361,22 @@ class ZenohBus:
 
         return ready
 
-    def _take_feeds(self, ready: list[Sample], limit: int) -> bool:
-        """Samples of the current feed, up to FEED_BURST in a row, else of the next non-empty feed;
-        False when every feed is empty."""
+    def _take_feeds(self, ready: list[Sample], room: int) -> int:
+        """Payloads of the current feed, up to FEED_BURST in a row, else of the next non-empty feed (at
+        most `room`); how many, 0 when every feed is empty."""
         feeds = self._feeds
         if not feeds:
-            return False
+            return 0
         if self._burst >= FEED_BURST:  # the current feed had its turn
             self._next_feed, self._burst = (self._next_feed + 1) % len(feeds), 0
         for k in range(len(feeds)):
             index = (self._next_feed + k) % len(feeds)
             burst = self._burst if k == 0 else 0
-            taken = feeds[index].take(ready, min(limit - len(ready), FEED_BURST - burst))
+            taken = feeds[index].take(ready, min(room, FEED_BURST - burst))
             if taken:
                 self._next_feed, self._burst = index, burst + taken
-                return True
-        return False
+                return taken
+        return 0
 
     def _answer(self, item: _Query) -> None:
         try:

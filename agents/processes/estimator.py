@@ -269,7 +269,8 @@ class EstimatorAgent:
         self.feeds = robots is None or len(robots) <= MAX_FEEDS  # a feed has a thread: many robots share callbacks
         for what in ("events", "events/head", "policy"):  # events and heads, thousands a second: read from feeds
             for key in keys.robot_pattern(robots, *what.split("/")):
-                bus.subscribe(key, history=what != "events", stream=what != "policy" and self.feeds)
+                stream = what != "policy" and self.feeds
+                bus.subscribe(key, history=what != "events", stream=stream, runs=what == "events")
         if robots is None:  # every generator's batches; a list learns its robots' generators from their tokens
             self._subscribe_batches(keys.generator_events(None))
         self.tokens: set[str] = set()
@@ -300,28 +301,27 @@ class EstimatorAgent:
     # -- input ---------------------------------------------------------------------------------
     def handle(self, sample: Sample, now: float) -> None:
         route = self.routes.get(sample.key)
-        if route is not None and route.kind == "events":  # the hot path, once per message of events
+        if route is not None and route.kind == "events":  # the hot path, once per run of events (`Sample.more`)
             target = route.target
             if isinstance(target, Generator):
-                self._batch(target.id, sample.payload, now)
+                for payload in sample.payloads():
+                    self._batch(target.id, payload, now)
                 return
             waiting = self.incoming.get(target.id)  # type: ignore[union-attr]
-            if waiting is not None:
-                waiting.append(sample.payload)
-            else:
-                self.incoming[target.id] = [sample.payload]  # type: ignore[union-attr]
+            if waiting is None:
+                waiting = self.incoming[target.id] = []  # type: ignore[union-attr]
+            waiting.append(sample.payload)
+            if sample.more:
+                waiting.extend(sample.more)
             return
         self.now = now
         try:
             if route is None:
                 route = self._route(sample.key)
-            if route.kind == "events" and isinstance(route.target, Generator):
-                self._batch(route.target.id, sample.payload, now)
+            if route.kind == "events":  # its first: the route is known now, the hot path takes it
+                self.handle(sample, now)
                 return
             robot = route.robot
-            if route.kind == "events":
-                self.incoming.setdefault(robot, []).append(sample.payload)
-                return
             message = inbound.read(sample.key, sample.payload)
             if isinstance(message, inbound.Head):
                 if robot in self.admitted:
@@ -398,7 +398,7 @@ class EstimatorAgent:
     def _subscribe_batches(self, key: str) -> None:
         if key not in self.batch_keys:
             self.batch_keys.add(key)
-            self.bus.subscribe(key, stream=self.feeds)
+            self.bus.subscribe(key, stream=self.feeds, runs=True)
 
     def _ingest(self, robot: str, payloads: list[bytes], now: float, trusted: bool) -> int:
         """Count a robot's event payloads, in order; each payload the parser refuses is reported.

@@ -35,6 +35,7 @@ class FakeBus:
         self.inbox: deque[Sample] = deque()
         self.pending: deque[Callable[[], None]] = deque()  # finished requests, run at the next poll/drain
         self.subscriptions: list[str] = []
+        self.runs: list[str] = []  # subscriptions opened with runs=True: `drain` joins their samples as zenoh's does
         self.handlers: list[tuple[str, Handler]] = []
         self.latest: dict[str, bytes] = {}
         self.tokens: list[str] = []
@@ -54,8 +55,10 @@ class FakeBus:
             if bus.connected and any(matches(p, key) for p in bus.subscriptions):
                 bus.inbox.append(sample)
 
-    def subscribe(self, key: str, *, history: bool = False, stream: bool = False) -> None:
+    def subscribe(self, key: str, *, history: bool = False, stream: bool = False, runs: bool = False) -> None:
         self.subscriptions.append(key)
+        if runs and stream:
+            self.runs.append(key)
         if history:
             self.inbox.extend(self.get(key))
 
@@ -95,8 +98,19 @@ class FakeBus:
         return self.inbox.popleft() if self.inbox else None
 
     def drain(self, limit: int) -> list[Sample]:
+        """Up to `limit` payloads; consecutive ones of a key a runs subscription matches as one `Sample`."""
         self._run_pending()
-        return [self.inbox.popleft() for _ in range(min(limit, len(self.inbox)))]
+        ready: list[Sample] = []
+        count = 0
+        while self.inbox and count < limit:
+            sample = self.inbox.popleft()
+            count += 1
+            previous = ready[-1] if ready else None
+            if previous is not None and previous.key == sample.key and any(matches(p, sample.key) for p in self.runs):
+                ready[-1] = Sample(previous.key, previous.payload, [*previous.more, sample.payload])
+            else:
+                ready.append(sample)
+        return ready
 
     def token(self, key: str) -> None:
         self.tokens.append(key)

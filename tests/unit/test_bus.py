@@ -183,3 +183,26 @@ def test_a_key_declared_ahead_answers_gets_only_once_it_has_a_payload(bus):
     bus.publish("t/est", b"one", latest=True)
     bus.publish("t/est", b"two", latest=True)
     assert ask() == [b"two"]
+
+
+def test_a_runs_feed_hands_over_each_run_of_a_key_whole_in_order_and_counts_payloads_against_the_limit(bus):
+    """10× a feed's turn of one key and two keys interleaved on a wildcard: every payload once, in order,
+    each `Sample` one key's run; `drain(limit)` counts payloads, not samples."""
+    bus.subscribe("r/one", stream=True, runs=True)
+    bus.subscribe("w/*", stream=True, runs=True)
+    sent = 10 * FEED_BURST
+    for k in range(sent):
+        bus.publish("r/one", str(k).encode())
+        bus.publish(f"w/{'ab'[k % 3 == 0]}", str(k).encode())
+    got = [bus.poll(5.0)]
+    deadline = time.monotonic() + 5.0
+    while sum(1 + len(s.more) for s in got) < 2 * sent and time.monotonic() < deadline:
+        batch = bus.drain(100)
+        assert sum(1 + len(s.more) for s in batch) <= 100
+        got += batch
+    one = [int(p) for s in got if s.key == "r/one" for p in s.payloads()]
+    assert one == list(range(sent))
+    assert any(len(s.more) >= FEED_BURST - 1 for s in got if s.key == "r/one")  # runs, not one sample each
+    wild = [(s.key, int(p)) for s in got if s.key.startswith("w/") for p in s.payloads()]
+    assert wild == [(f"w/{'ab'[k % 3 == 0]}", k) for k in range(sent)]  # the keys' order kept across runs
+    assert bus.drain(10) == []
