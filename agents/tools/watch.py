@@ -194,7 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
-    if args.robot:
+    if args.robot is not None:  # `--robot ''` too: not every robot, an invalid id
         keys.check_id(args.robot)
     if not 0.0 < args.timeout_s <= 86_400:  # also refuses nan
         raise InputError(f"--timeout-s must lie in (0, 86400], got {args.timeout_s}")

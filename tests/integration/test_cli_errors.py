@@ -110,6 +110,7 @@ CASES = {
     "router, port taken": (["router", "--listen", "{silent}", "--duration-s", "1"], "cannot listen on"),
     "watch, timeout not a number": (["watch", "--once", "--timeout-s", "nan"], "--timeout-s must lie"),
     "watch, timeout zero": (["watch", "--once", "--timeout-s", "0"], "--timeout-s must lie"),
+    "watch, an empty robot id": (["watch", "--robot", "", "--connect", "{dead}"], "invalid robot id ''"),
     "identify, negative seed": (["identify", "pioneer-2at", "--events", "10", "--seed", "-1"], "a seed >= 0"),
     "eventgen, negative seed": (["eventgen", "--id", "r1", "--sim", "physics", "--seed", "-1"], "a seed >= 0"),
     "plot world, negative seed": (["plot", "world", "--seed", "-1", "{tmp}/w.png"], "a seed >= 0"),
