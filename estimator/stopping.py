@@ -30,6 +30,7 @@ that bounds the error.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -83,14 +84,31 @@ def row_bounds(plant: Plant, config: StoppingConfig) -> np.ndarray:
 
 
 def recurrent_states(plant: Plant, counts: np.ndarray) -> np.ndarray:
-    """The states in a closed class of the graph of observed transitions (counts n×m > 0)."""
-    rows, cols = np.nonzero(plant.defined & (np.asarray(counts) > 0))
-    graph = sp.csr_matrix((np.ones(len(rows)), (rows, plant.delta[rows, cols])), shape=(plant.n_states,) * 2)
-    _, label = connected_components(graph, directed=True, connection="strong")
-    leaves = label[rows] != label[plant.delta[rows, cols]]  # a transition out of its class
-    open_classes = np.unique(label[rows[leaves]])
+    """The states in a closed class of the graph of observed transitions (counts n×m > 0).
+
+    The answer depends only on which transitions were seen, which changes a few times in a run while
+    the status asks after every estimate, so it is remembered per plant and pattern (the graph search
+    costs some 0.3 ms, the look-up a microsecond)."""
+    seen = plant.defined & (np.asarray(counts) > 0)
     visited = np.asarray(counts).sum(axis=1) > 0
-    return visited & ~np.isin(label, open_classes)
+    delta = plant.delta
+    found = _recurrent(delta.dtype.str, delta.shape, delta.tobytes(), seen.tobytes(), visited.tobytes())
+    return np.frombuffer(found, dtype=bool).copy()
+
+
+@functools.lru_cache(maxsize=1024)
+def _recurrent(
+    dtype: str, shape: tuple[int, ...], delta_bytes: bytes, seen_bytes: bytes, visited_bytes: bytes
+) -> bytes:
+    delta = np.frombuffer(delta_bytes, dtype=dtype).reshape(shape)
+    rows, cols = np.nonzero(np.frombuffer(seen_bytes, dtype=bool).reshape(shape))
+    n = shape[0]
+    graph = sp.csr_matrix((np.ones(len(rows)), (rows, delta[rows, cols])), shape=(n, n))
+    _, label = connected_components(graph, directed=True, connection="strong")
+    leaves = label[rows] != label[delta[rows, cols]]  # a transition out of its class
+    open_classes = np.unique(label[rows[leaves]])
+    visited = np.frombuffer(visited_bytes, dtype=bool)
+    return (visited & ~np.isin(label, open_classes)).tobytes()
 
 
 def plugin_bounds(pi_tilde: np.ndarray, config: StoppingConfig) -> np.ndarray:

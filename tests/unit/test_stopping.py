@@ -10,6 +10,7 @@ from estimator.stopping import (
     conservative_bound,
     perron_frobenius_n_stop,
     plugin_bounds,
+    recurrent_states,
     row_bounds,
     stopping_report,
 )
@@ -177,3 +178,28 @@ def test_a_checkpoint_without_row_progress_restores_conservatively(pioneer, rng)
     reached = monitor.visits >= monitor.row_required
     assert (again.row_met_at[reached] == 20_000).all() and (again.row_met_at[~reached] == 0).all()
     assert (monitor.row_met_at[reached] <= 20_000).all()
+
+
+def test_the_recurrent_states_follow_the_seen_transitions_however_often_asked(pioneer, rng):
+    """Remembered per pattern of seen transitions: the answer must change as soon as the pattern does.
+    Checked against a closed class computed here by reachability (a state is recurrent when every state
+    it reaches reaches it back, over the transitions seen)."""
+
+    def by_reachability(counts):
+        seen = pioneer.defined & (counts > 0)
+        n = pioneer.n_states
+        reach = np.eye(n, dtype=bool)
+        for i, j in zip(*np.nonzero(seen), strict=True):
+            reach[i, pioneer.delta[i, j]] = True
+        for k in range(n):  # transitive closure
+            reach |= reach[:, [k]] & reach[[k], :]
+        visited = counts.sum(axis=1) > 0
+        return np.array([visited[i] and all(reach[j, i] for j in np.flatnonzero(reach[i])) for i in range(n)])
+
+    states, events = MarkovRobot(pioneer, pioneer.nominal_pi_tilde(), rng).run(3000)
+    counts = np.zeros(pioneer.delta.shape, dtype=np.int64)
+    for k, (s, e) in enumerate(zip(states.tolist(), events.tolist(), strict=True)):
+        counts[s, e] += 1
+        if k % 37 == 0 or k < 60:  # early, while the pattern grows, and now and then after
+            for _ in range(2):  # asked again: remembered, the same
+                assert (recurrent_states(pioneer, counts) == by_reachability(counts)).all(), k
