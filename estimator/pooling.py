@@ -14,6 +14,7 @@ Pure: no zenoh. `agents.processes.pool` subscribes, decodes (`protocol.inbound`)
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -79,13 +80,17 @@ class RobotCounts:
 
 @dataclass
 class PoolCore:
-    """The latest counts of every robot of one plant, and the fleet estimate they add up to."""
+    """The latest counts of every robot of one plant, the fleet estimate they add up to, and when it is
+    due: `due(now)` gives the messages to publish, at most every `interval_s` and only after a change."""
 
     plant: Plant
     seed: int = 0
+    interval_s: float = 1.0
     robots: dict[str, RobotCounts] = field(default_factory=dict)
     gaps: dict[str, tuple[int, list[Any]]] = field(default_factory=dict)  # robot → (missing, declared)
     changed: bool = False
+    next_at: float = -math.inf  # when the next estimate may go out
+    seq: int = 0  # the latest estimate's: the clock in ms, or one more than the last
 
     def __post_init__(self) -> None:
         self.rng = np.random.default_rng(self.seed)
@@ -130,6 +135,20 @@ class PoolCore:
                 raise Rejected(Reason.UNKNOWN_EVENT, f"{event!r:.64} in pi_tilde.groups")
             mask[plant.state_index[state], plant.event_index[event]] = True
         return mask
+
+    def due(self, now: float) -> list[tuple[str, dict[str, Any]]]:
+        """The fleet's messages to publish now (`message_stream`, with a seq above the last), or none: nothing
+        changed since the last, or the last went out less than `interval_s` ago."""
+        if not self.changed or now < self.next_at:
+            return []
+        self.seq = max(self.seq + 1, int(now * 1000))
+        self.changed = False
+        self.next_at = now + self.interval_s
+        return list(self.message_stream(self.seq, now))
+
+    def next_due_s(self, now: float) -> float | None:
+        """Seconds until `due` may give messages; None while nothing changed."""
+        return max(0.0, self.next_at - now) if self.changed else None
 
     def groups(self) -> list[Group]:
         return merge([g for counts in self.robots.values() for g in counts.groups])

@@ -46,11 +46,9 @@ class PoolAgent:
     def __init__(self, config: PoolConfig, bus: Bus, plant: Plant) -> None:
         self.config = config
         self.bus = bus
-        self.core = PoolCore(plant)
+        self.core = PoolCore(plant, interval_s=config.interval_s)
         self.target = Fleet(plant.name)
         self.diagnostics = Diagnostics(bus, "pool")
-        self.next_publish = 0.0
-        self.seq = 0
         robots = list(config.robots) if config.robots else None
         for what in ("pi_tilde", "status"):
             for key in keys.robot_pattern(robots, "estimate", what):
@@ -70,14 +68,10 @@ class PoolAgent:
             self.diagnostics.rejected(robot, exc, now)
 
     def tick(self, now: float) -> float:
-        if self.core.changed and now >= self.next_publish:
-            self.seq = max(self.seq + 1, int(now * 1000))
-            for kind, fields in self.core.message_stream(self.seq, now):
-                self.bus.publish(keys.estimate(self.target, kind), messages.encode(kind, fields), latest=True)
-            self.core.changed = False
-            self.next_publish = now + self.config.interval_s
-        wait = max(0.0, self.next_publish - now) if self.core.changed else 0.1
-        return min(wait, 0.1, self.diagnostics.flush(now))
+        for kind, fields in self.core.due(now):
+            self.bus.publish(keys.estimate(self.target, kind), messages.encode(kind, fields), latest=True)
+        wait = self.core.next_due_s(now)
+        return min(0.1 if wait is None else wait, 0.1, self.diagnostics.flush(now))
 
     def close(self, now: float) -> None:
         self.diagnostics.flush(now + 1.0)

@@ -77,3 +77,27 @@ def test_counts_that_do_not_add_up_are_refused(pioneer, rng):
 
 def test_no_data_gives_the_prior(pioneer):
     np.testing.assert_allclose(censored_pi_tilde(pioneer, []), pioneer.pi_nominal)
+
+
+def test_the_fleet_estimate_goes_out_after_a_change_at_most_once_per_interval_with_rising_seqs(pioneer, rng):
+    core, pool = EstimatorCore(pioneer), PoolCore(pioneer, interval_s=1.0)
+    assert pool.due(1000.0) == [] and pool.next_due_s(1000.0) is None  # nothing held: nothing to say
+    seqs, sent_at, seq = [], [], 0
+    for step in range(300):  # 30 s on a 0.1 s clock, new counts of r1 every 0.3 s
+        now = 1000.0 + 0.1 * step
+        if step % 3 == 0:
+            ingest(core, events_from(pioneer, "r1", rng, 20, start_seq=20 * (step // 3) + 1))
+            seq += 1
+            assert pool.take(wire(core, Robot("r1"), seq=seq))
+            wait = pool.next_due_s(now)
+            assert wait is not None and wait <= 1.0
+        out = pool.due(now)
+        if out:
+            assert [kind for kind, _ in out] == ["mu", "pi_tilde", "status"]
+            assert out[1][1]["n_events"] == 20 * seq  # the counts held now
+            seqs.append(out[0][1]["seq"])
+            sent_at.append(now)
+    assert min(np.diff(sent_at)) >= 1.0 - 1e-9 and len(sent_at) >= 28  # at most once a second, and each second
+    assert (np.diff(seqs) > 0).all()
+    pool.due(1000.0 + 31.0)  # the last change, if it had not gone out yet
+    assert pool.due(1000.0 + 35.0) == [] and pool.next_due_s(1035.0) is None  # then nothing new, nothing out
