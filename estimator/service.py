@@ -244,6 +244,16 @@ class EstimatorCore:
         rows = self._censored_rows(robot, version) if known else None
         self.columns.censored[slot] = False if rows is None else rows
 
+    def take_news(self) -> list[str]:
+        """The robots whose estimate has news since the last call (a plant mismatch has none), in the order
+        their news came; from now on news is gathered afresh."""
+        news, self.changed = self.changed, {}
+        return [robot for robot in news if not self.robots[robot].mismatch]
+
+    def keep_news(self, robots: dict[str, None]) -> None:
+        """Put back news the caller took and could not publish yet: the next `take_news` gives it again."""
+        self.changed.update(robots)
+
     def ingest_tick(self, items: list[tuple[str, EventColumns]]) -> dict[str, Ingested]:
         """Count one tick's live events of several robots (a robot's items are joined in order): those the lane can
         take all at once (`estimator.lane`), the others robot by robot (`ingest`), to the same state.

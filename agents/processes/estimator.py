@@ -633,12 +633,10 @@ class EstimatorAgent:
         one stacked solve; in it, the rule input of the robots the decision cadence picks; beside it, the
         per-robot μ the single cadence picks (`estimator.cadence`); then the robots whose Π̃ and status
         are due, for the next tick. Returns the seconds until more may be due."""
-        changed, later, ready = self.core.changed, {}, []
-        self.core.changed = {}
+        later: dict[str, None] = {}
+        ready: list[str] = []
         wait = 0.1
-        for robot in changed:
-            if self.core.robots[robot].mismatch:
-                continue
+        for robot in self.core.take_news():
             due = self.spacing.at(robot)
             if now >= due:
                 ready.append(robot)
@@ -646,7 +644,7 @@ class EstimatorAgent:
                 later[robot] = None
                 wait = min(wait, due - now)
                 self.pace.wake_at(due)  # its μ goes out when its interval allows, not a tick later
-        self.core.changed.update(later)
+        self.core.keep_news(later)
         self.singles.news(ready)
         self.decisions.news(ready)
         every = robot_mu_interval_s(len(self.core.robots), self.config.publish_interval_s)
@@ -707,8 +705,7 @@ class EstimatorAgent:
         """Count what has come, and publish every estimate not out yet, whatever the rate limits."""
         self._work(now)
         self._finish()
-        news = [r for r in self.core.changed if not self.core.robots[r].mismatch]
-        self.core.changed = {}
+        news = self.core.take_news()
         self.singles.news(news)
         self.decisions.news(news)
         waiting = self.cadence.take_all()  # Π̃ and status not out yet: their own μ goes out again with them
