@@ -39,9 +39,10 @@ Nothing is lost or counted twice:
 - a checkpoint (`--state-dir`) is sealed with a checksum and written atomically every
   `--checkpoint-interval-s` (less often if taking it would cost over 2 % of the time) and on
   exit; after a kill -9 the estimator restores it and asks each
-  robot's log for what came after. A checkpoint that fails its checksum or its invariants is never
-  used: the estimator says so in one line, moves it aside, and recounts from the logs (`--rebuild`
-  does the same on purpose);
+  robot's log for what came after. A checkpoint that fails its checksum or its own proofs (its
+  invariants, among them every robot in it one this estimator serves; the repeat of its untied
+  fields; an exact restore: `estimator.checkpoint`) is never used: the estimator says so in one
+  line, moves it aside, and recounts from the logs (`--rebuild` does the same on purpose);
 - a gap in seq, or an `events/head` ahead of what was counted (after an outage, or on a late start),
   makes it page through the log (`events/log?after=SEQ;limit=N`, consolidation off) until it is
   back in step, whatever the gap's size; duplicates are dropped by seq, declared gaps are recorded
@@ -741,7 +742,8 @@ def open_state(
         raise InputError(f"cannot use state dir {config.state_dir}: {exc.strerror or exc}") from None
     path = checkpoint_path(config.state_dir, plant)
     try:
-        saved = None if config.rebuild else checkpoint.load(path, plant, plant_fingerprint(plant))
+        fingerprint = plant_fingerprint(plant)  # a robot the checkpoint has that `config.robots` lacks refuses it
+        saved = None if config.rebuild else checkpoint.load(path, plant, fingerprint, config.stopping, config.robots)
     except checkpoint.CheckpointError as exc:
         aside = _move_aside(path)
         say(f"lmid estimator: {exc}; moved it to {aside.name} and recounting from the event logs")

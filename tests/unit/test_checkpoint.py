@@ -80,7 +80,7 @@ def test_a_resealed_hand_edit_fails_the_invariants(pioneer, saved, edit):
     """Even a tool that rewrites the checksum cannot make an inconsistent state pass."""
     path, state = saved
     edit(state)
-    payload = msgpack.packb({"plant": plant_fingerprint(pioneer), "state": state}, use_bin_type=True)
+    payload = checkpoint.payload_of(plant_fingerprint(pioneer), state)  # the repeat agrees: the invariants refuse it
     path.write_bytes(seal(b"lmidckpt", checkpoint.CHECKPOINT_VERSION, payload))
     with pytest.raises(checkpoint.CheckpointError, match="inconsistent"):
         checkpoint.load(path, pioneer, plant_fingerprint(pioneer))
@@ -116,14 +116,17 @@ def test_checkpoints_are_spaced_so_that_taking_them_costs_at_most_their_share():
         assert spaced >= 1.0 and cost_s / spaced <= checkpoint.CHECKPOINT_SHARE + 1e-12
 
 
-def test_a_checkpoint_of_the_format_before_segments_is_refused_by_its_format(pioneer, saved):
+@pytest.mark.parametrize("old", [2, 3])
+def test_a_checkpoint_of_an_earlier_format_is_refused_by_its_format(pioneer, saved, old):
     """Format 2 kept the counts without the drift segments: restoring it would put the old plant's
-    visits back into the evidence at segment 1's budget, so it is refused and recounted from the log."""
+    visits back into the evidence at segment 1's budget, so it is refused and recounted from the log.
+    Format 3 had no repeat of the untied fields, so a change in one of them could not be told."""
     path, state = saved
-    del state["robots"]["r1"]["drift"], state["robots"]["r2"]["drift"]
+    if old == 2:
+        del state["robots"]["r1"]["drift"], state["robots"]["r2"]["drift"]
     payload = msgpack.packb({"plant": plant_fingerprint(pioneer), "state": state}, use_bin_type=True)
-    path.write_bytes(seal(b"lmidckpt", 2, payload))
-    with pytest.raises(checkpoint.CheckpointError, match="has format 2, this lmid reads 3"):
+    path.write_bytes(seal(b"lmidckpt", old, payload))
+    with pytest.raises(checkpoint.CheckpointError, match=f"has format {old}, this lmid reads 4"):
         checkpoint.load(path, pioneer, plant_fingerprint(pioneer))
 
 
