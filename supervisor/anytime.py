@@ -82,8 +82,9 @@ def decide(
     """The rule from the estimator's evidence (..., n, m) and segment numbers (..., n): the targeted
     test and the box, together at level 1 − α, then `anytime_policy`, with the rows renewed whose
     segment number rose since `previous_segments` (those of the decision that gave `previous`)."""
-    mu, variance = statistic(plant, *from_evidence(plant, evidence))
-    negative, nonnegative = verdicts(mu, variance, log_inverse_alphas(plant, segments, (1.0 - BOX_SHARE) * alpha))
+    level = log_inverse_alphas(plant, segments, (1.0 - BOX_SHARE) * alpha)
+    mu, variance = statistic(plant, *from_evidence(plant, evidence, added=level))
+    negative, nonnegative = verdicts(mu, variance, level)
     waiting = np.isinf(variance) & box_of(plant).entered  # the targeted test waits for some row's visits
     if waiting.any():
         lo, hi = row_bounds(plant, evidence, segments, BOX_SHARE * alpha)

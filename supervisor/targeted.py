@@ -16,8 +16,14 @@ and with N_i visits of row i, p_i its normalised row (π̃_i = (1 − θ_i)·p_i
 
     V_j = Σ_i (1 − θ_i)²·R_{j,i}²·Var_{p_i}(v_i) / N_i.
 
-The variance takes p_i with ½ added to each count, so that an event not seen yet does not vanish
-from it. A row of one event is known exactly and adds nothing.
+The variance takes p_i with log(1/α_j) added to each count (the rule's level, below): an event seen
+never, or a few times, keeps in it the mass its upper confidence bound allows (after N visits with
+none, e^(−pN) ≤ α_j gives p ≤ log(1/α_j)/N). With ½ added instead, an unseen event vanished from
+the variance while the estimate stood where the event's absence put it: on a plant whose state q_j
+is worth 0 only through a rare event (probability 0.01 or 0.002) into a good chain, the estimate
+sat at −0.15 with a standard deviation too small by half, and 8 % of the streams disabled into q_j
+at α = 0.01 (`tests/attack/test_decide_attack.py`). A frequent event's count dwarfs the added mass,
+so the test's speed elsewhere is kept. A row of one event is known exactly and adds nothing.
 
 μ*_j has a kink where it is 0: disabling the events into q_j changes the plant's own loops (on
 the shipped plant, the slope of μ*(q16) in its self-loop is −1.85 with `i` enabled and −0.84
@@ -70,7 +76,7 @@ from supervisor.robust import Box, box_of
 MARGIN = 0.05  # the |μ*| at which the mixture boundary is tightest: ρ = 1/MARGIN²
 RHO = 1.0 / MARGIN**2
 EPSILON = 0.1  # the budget's share for rows past their first segment
-SMOOTHING = 0.5  # added to each count for the variance only
+SMOOTHING = 0.5  # added to each count for the variance, by default (`decide` adds log(1/α_j))
 MIN_VISITS = 100  # a row of two or more events with fewer visits in its segment is not known at all
 
 
@@ -118,15 +124,18 @@ def _delta_method(
     return mu, (weight / np.where(visits > 0, visits, np.inf)[:, None, :]).sum(axis=-1)
 
 
-def from_evidence(plant: Plant, evidence: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def from_evidence(
+    plant: Plant, evidence: np.ndarray, added: float | np.ndarray = SMOOTHING
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(point, spread, visits) of counts (..., n, m): the maximum-likelihood rows (uniform over the
-    defined events where there are no visits), the rows with ½ added to each count, the visits."""
+    defined events where there are no visits), the rows with `added` (a number, or one per member
+    (...,)) added to each count, the visits."""
     counts = np.asarray(evidence, dtype=float)
     visits = counts.sum(axis=-1)
     defined = plant.defined.astype(float)
     uniform = defined / np.maximum(defined.sum(axis=1, keepdims=True), 1.0)
     point = np.where(visits[..., None] > 0, counts / np.maximum(visits, 1.0)[..., None], uniform)
-    smoothed = counts + SMOOTHING * defined
+    smoothed = counts + np.asarray(added, dtype=float)[..., None, None] * defined
     spread = smoothed / np.maximum(smoothed.sum(axis=-1, keepdims=True), 1e-300)
     return point, spread, visits
 
