@@ -33,6 +33,17 @@ def positive_int(text: str) -> int:
     return _argument(text, int, "a whole number", lambda v: v >= 1, "a number >= 1")
 
 
+MAX_SIMULATED_EVENTS = 10_000_000  # a simulation holds its events in memory: 160 MB at most
+
+
+def simulated_events(text: str) -> int:
+    """How many events to simulate: from 1 to MAX_SIMULATED_EVENTS (more would exhaust the memory, or run
+    for hours without a word)."""
+    return _argument(
+        text, int, "a whole number", lambda v: 1 <= v <= MAX_SIMULATED_EVENTS, f"a number in 1..{MAX_SIMULATED_EVENTS}"
+    )
+
+
 def fraction(text: str) -> float:
     """A probability or tolerance strictly between 0 and 1."""
     return _argument(text, float, "a number", lambda v: 0.0 < v < 1.0, "a number in (0, 1)")

@@ -163,14 +163,23 @@ def check_plan(specs: list[ProcessSpec]) -> None:
 
 def check_free(endpoint: str) -> None:
     """Refuse an endpoint something already listens on (another router, or any server)."""
+    if _answers(endpoint, "--listen", 0.5):
+        raise InputError(
+            f"something already listens on {endpoint} (another lmid up or router?): "
+            f"pick a free --listen, or attach to that router with --connect {endpoint}"
+        )
+
+
+def _answers(endpoint: str, flag: str, timeout_s: float) -> bool:
+    """Whether something accepts a TCP connection at `endpoint`; an address that is no address here
+    (a host that does not resolve, 256.0.0.1) is the user's mistake, said naming `flag`."""
     host, port = tcp_address(endpoint)
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
-        probe.settimeout(0.5)
-        if probe.connect_ex((host, port)) == 0:
-            raise InputError(
-                f"something already listens on {endpoint} (another lmid up or router?): "
-                f"pick a free --listen, or attach to that router with --connect {endpoint}"
-            )
+    try:
+        with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
+            probe.settimeout(timeout_s)
+            return probe.connect_ex((host, port)) == 0
+    except (socket.gaierror, UnicodeError, OverflowError) as exc:
+        raise InputError(f"{flag} {endpoint}: {host!r} is not an address here ({exc})") from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -246,11 +255,8 @@ def config_from(args: argparse.Namespace) -> UpConfig:
 
 def check_listening(endpoint: str) -> None:
     """`--connect`: something must listen there (whether it is a zenoh router shows when agents connect)."""
-    host, port = tcp_address(endpoint)
-    with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET) as probe:
-        probe.settimeout(2.0)
-        if probe.connect_ex((host, port)) != 0:
-            raise InputError(f"no zenoh router answered at {endpoint}: start one there, or drop --connect")
+    if not _answers(endpoint, "--connect", 2.0):
+        raise InputError(f"no zenoh router answered at {endpoint}: start one there, or drop --connect")
 
 
 def lock_state_dir(config: UpConfig) -> DirectoryLock:

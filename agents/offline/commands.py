@@ -19,7 +19,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TimeRemainingColumn
 from rich.table import Table
 
-from agents.common.parsing import Parser, fraction, positive_int, seed_value
+from agents.common.parsing import Parser, fraction, seed_value, simulated_events
 from agents.offline import plant_cmd
 from agents.offline.reports import identify_from, identify_report, load_pi_tilde, read_source, solve_report, spec_report
 from estimator.stopping import StoppingConfig
@@ -68,7 +68,7 @@ def build_parser(agents: Mapping[str, tuple[str, str]]) -> argparse.ArgumentPars
     )
     identify.add_argument("plant", nargs="?", help=plant_help + "; with --from, overrides the recording's own")
     source = identify.add_mutually_exclusive_group(required=True)
-    source.add_argument("--events", type=positive_int, metavar="N", help="simulate N events")
+    source.add_argument("--events", type=simulated_events, metavar="N", help="simulate N events (at most 10 000 000)")
     source.add_argument(
         "--from",
         dest="source",

@@ -25,7 +25,7 @@ from typing import TextIO
 from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, positive_int, seconds
 from agents.common.runtime import StopFlag, add_zenoh_flags, open_bus, zenoh_settings
-from agents.tools.traffic import EVERY_BATCH, json_lines, robot_samples
+from agents.tools.traffic import EVERY_BATCH, json_lines, kind_name, robot_samples
 from protocol import keys
 from protocol.errors import InputError, Rejected
 
@@ -58,6 +58,11 @@ def check_key_expr(key_expr: str) -> str:
     for first, second in itertools.pairwise(chunks):
         if first == "**" and second in ("*", "**"):
             raise InputError(f"{key_expr!r}: write '**/{second}' as '{'*/**' if second == '*' else '**'}'")
+    if "*" not in key_expr and kind_name(key_expr) is None:  # a concrete key must be one lmid puts on
+        raise InputError(
+            f"{key_expr!r} is no key lmid publishes (a typo? e.g. lmid/r1/events, lmid/r1/estimate/mu; "
+            "`lmid topics` lists the live ones)"
+        )
     return key_expr
 
 

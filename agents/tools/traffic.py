@@ -155,6 +155,10 @@ class Traffic:
         return out
 
 
+# keys whose messages recordings leave out (a robot's outbox state, queryables' answers), and their kinds
+UNRECORDED_KINDS = {"raw/outbox": "outbox", "plant": "plant", "events/log": "event_log"}
+
+
 def kind_name(key: str) -> str | None:
     """The message kind a key carries (`lmid.<kind>` in recordings, or a batch's), None if lmid knows none."""
     try:
@@ -163,9 +167,20 @@ def kind_name(key: str) -> str | None:
             return {"events": "event_batch", "raw": "raw_batch", "raw/ack": "ack_batch"}[route.kind]
         if isinstance(route.target, keys.Shard):
             return "estimate_batch"
-        return recording.kind_of(key)
+        return message_kind(key)
     except Rejected:
         return None
+
+
+def message_kind(key: str) -> str:
+    """The kind of a robot's or the fleet's key, recorded or not; `Rejected` for a key lmid puts nothing on."""
+    try:
+        return recording.kind_of(key)
+    except Rejected:
+        kind = UNRECORDED_KINDS.get(keys.route(key).kind)
+        if kind is None:
+            raise
+        return kind
 
 
 def robot_samples(sample: Sample) -> list[Sample]:
@@ -186,5 +201,5 @@ def robot_samples_or_none(sample: Sample) -> list[Sample]:
 def json_lines(key: str, payload: bytes) -> list[dict[str, Any]]:
     """The payload's messages as JSON-ready maps, each with its key and kind first; `Rejected` if an
     lmid agent would refuse it (the reason says why)."""
-    kind = recording.kind_of(key)
+    kind = message_kind(key)
     return [{"key": key, "kind": kind, **fields} for fields in recording.message_maps(key, payload)]

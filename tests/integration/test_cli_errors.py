@@ -111,6 +111,10 @@ CASES = {
     "watch, timeout not a number": (["watch", "--once", "--timeout-s", "nan"], "--timeout-s must lie"),
     "watch, timeout zero": (["watch", "--once", "--timeout-s", "0"], "--timeout-s must lie"),
     "watch, an empty robot id": (["watch", "--robot", "", "--connect", "{dead}"], "invalid robot id ''"),
+    "identify, more events than fit": (
+        ["identify", "pioneer-2at", "--events", "10000000000000"],
+        "a number in 1..10000000",
+    ),
     "identify, negative seed": (["identify", "pioneer-2at", "--events", "10", "--seed", "-1"], "a seed >= 0"),
     "eventgen, negative seed": (["eventgen", "--id", "r1", "--sim", "physics", "--seed", "-1"], "a seed >= 0"),
     "plot world, negative seed": (["plot", "world", "--seed", "-1", "{tmp}/w.png"], "a seed >= 0"),
