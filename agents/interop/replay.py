@@ -6,14 +6,26 @@ default, `events,events/head,sensors`, is what the robots and their event genera
 a fresh `lmid estimator` and `lmid supervisor` (and `lmid foxglove`, or `lmid watch`) can be rerun
 on it. Add `policy,policy/active` to replay the recorded supervisor too (a robot runs what a policy
 says: they are never sent unless asked for), `estimates` to replay the recorded estimates (for a
-viewer, with no estimator running). The other kinds are `diagnostics` and `raw`.
+viewer, with no estimator running; the robots' own), `fleet` the recorded fleet estimates
+(`lmid/fleet/...`, which a live `lmid pool` may be publishing: never sent unless asked for). The
+other kinds are `diagnostics` and `raw`.
 
 A replay never speaks for a live robot. Before it publishes anything it asks the network for the
 liveliness tokens of each robot it would replay, and refuses in one line (exit 2) if a robot's
 event generator or the robot itself is alive: its keys are a live robot's, and a recorded policy
-or event there would reach it. `--as PREFIX` replays the recording under other robot ids
-(`--as copy-` replays r1 as copy-r1: keys, messages and plants), which nothing live answers to.
-Fleet estimates (`lmid/fleet/...`) are about the recorded robots and are not replayed under `--as`.
+or event there would reach it. It asks only about the robots it replays (`--robots`). It looks
+again before each tick's messages: a robot whose process comes alive while the replay runs gets
+nothing more, and the replay says so in one line (what went out before that look went out: a robot
+that starts between two looks, at most a tick apart, can still receive that tick's messages). The
+look counts a robot's own token, and a generator's token only for the robots the replay does not
+stand in for (its own stand-in token has that key). `--as PREFIX` replays the recording under
+other robot ids (`--as copy-` replays r1 as copy-r1: keys, messages and plants), which nothing
+live answers to. Fleet estimates (`lmid/fleet/...`) are about the recorded robots and are not
+replayed under `--as`.
+
+Replaying under ids nothing live answers to, into a running system, is what a replay is for: a
+running `lmid up`'s estimator counts the replayed robots, its supervisor decides for them and its
+pool adds them to the fleet, exactly as it would live.
 
 While it replays events, `replay` stands in for each robot's event generator, so an estimator
 admits and counts the robot exactly as it would live: it holds the generator's liveliness token,
@@ -37,6 +49,7 @@ After the last message it keeps answering for `--linger-s` seconds (default 5), 
 from __future__ import annotations
 
 import argparse
+import functools
 import math
 import sys
 import time
@@ -70,11 +83,14 @@ KINDS: dict[str, tuple[str, ...]] = {
     "estimates": ("pi_tilde", "mu", "status"),
     "diagnostics": ("diagnostics",),
     "raw": ("raw", "raw_ack"),
+    "fleet": ("pi_tilde", "mu", "status"),  # on the fleet's keys: only when asked by name
 }
 DEFAULT_KINDS = ("events", "events/head", "sensors")
 LIVE_AGENTS = ("eventgen", "robot")  # a robot with either of these alive is live: a replay must not speak for it
 STREAMS = {"event", "raw", *messages.SENSORS}  # published plainly; every other kind is kept and answers gets
-MAX_PER_TICK = 4000  # messages published between two looks at the queries waiting
+MAX_PER_TICK = 4000  # messages published between two looks at the queries waiting (and at who is live)
+LOOK_TIMEOUT_S = 1.0  # a liveliness look not answered by then is answered with what came
+LOOK_POLL_S = 0.002  # how soon to look at the bus again while a look is under way
 MAX_EVENTS_PER_PAYLOAD = 2000  # as the event generator's log replies
 LOG_REPLY_CHUNK = 2000
 
@@ -105,6 +121,13 @@ class ReplayConfig:
     def message_kinds(self) -> set[str]:
         return {kind for name in self.kinds for kind in KINDS[name]}
 
+    def wants(self, entry: Entry) -> bool:
+        """Whether `entry` is replayed: its kind asked for, and on the fleet's keys only with `fleet`."""
+        fleet = entry.robot == keys.FLEET
+        if fleet:
+            return "fleet" in self.kinds
+        return any(entry.kind in KINDS[name] for name in self.kinds if name != "fleet")
+
 
 class ReplayAgent:
     """Publishes recorded entries on schedule; serves the replayed robots' plants and logs."""
@@ -119,11 +142,14 @@ class ReplayAgent:
         say: Callable[[str], None] = print,
     ) -> None:
         self.config, self.bus, self.stop, self.say = config, bus, stop, say
-        wanted = config.message_kinds
-        self.queue = [e for e in entries if e.kind in wanted]
+        self.queue = [e for e in entries if config.wants(e)]
         self.views: dict[str, LogView] = {}
-        if "event" in wanted:
+        if "event" in config.message_kinds:
             self._stand_in(recording, entries)
+        self.robots = {e.robot for e in self.queue} - {keys.FLEET}
+        self.gone: set[str] = set()  # robots that came alive while the replay ran: nothing more for them
+        self.answers: dict[str, list[str]] | None = None  # the look under way: tokens found, per agent
+        self.looked = False  # a look has answered since the last tick's messages
         self.at = 0
         self.started: float | None = None
         self.finished: float | None = None
@@ -157,7 +183,35 @@ class ReplayAgent:
     def handle(self, sample: Sample, now: float) -> None:
         """Nothing is subscribed to: queries are answered by the bus."""
 
+    def _look(self) -> None:
+        """Ask for the live robots' tokens (one liveliness get per kind of process), without waiting."""
+        self.answers = {}
+        for agent in LIVE_AGENTS:
+            pattern = keys.robot_pattern(None, "alive", agent)[0]
+            self.bus.alive_keys_request(pattern, functools.partial(self._answered, agent), LOOK_TIMEOUT_S)
+
+    def _answered(self, agent: str, found: list[str]) -> None:
+        assert self.answers is not None
+        self.answers[agent] = found
+        if len(self.answers) < len(LIVE_AGENTS):
+            return
+        live = {
+            robot
+            for agent, tokens in self.answers.items()
+            for robot in map(keys.robot_of, tokens)
+            if agent == "robot" or robot not in self.views  # a stand-in's generator token is its own
+        }
+        for robot in sorted((live & self.robots) - self.gone):
+            self.gone.add(robot)
+            self.say(f"lmid replay: {robot} came alive on this network: nothing more is replayed for it")
+        self.answers, self.looked = None, True
+
     def tick(self, now: float) -> float:
+        if not self.looked and self.at < len(self.queue):  # no message before a fresh look
+            if self.answers is None:
+                self._look()
+            return LOOK_POLL_S
+        self.looked = False
         if self.started is None:
             self.started = now
         due_ns = self.first_ns + (now - self.started) * self.config.speed * 1e9
@@ -198,6 +252,8 @@ class ReplayAgent:
         return len(run)
 
     def _send(self, key: str, kind: str, items: list[dict[str, Any]]) -> None:
+        if keys.robot_of(key) in self.gone:
+            return
         bodies = [_body(item) for item in items]
         try:
             payload = messages.encode_many(kind, bodies) if kind == "event" else messages.encode(kind, bodies[0])
@@ -276,9 +332,9 @@ def live_robots(bus: Bus, robots: set[str]) -> list[str]:
     return sorted(r for r in robots if any(bus.alive(keys.alive(r, agent)) for agent in LIVE_AGENTS))
 
 
-def refuse_live(bus: Bus, entries: list[Entry], plants: dict[str, Plant]) -> None:
-    """`InputError` if any robot the replay would speak for is live on this network."""
-    robots = {keys.robot_of(e.key) for e in entries} - {keys.FLEET} | set(plants)
+def refuse_live(bus: Bus, entries: list[Entry]) -> None:
+    """`InputError` if any robot the replay would speak for (those of `entries`) is live on this network."""
+    robots = {keys.robot_of(e.key) for e in entries} - {keys.FLEET}
     live = live_robots(bus, robots)
     if live:
         shown = ", ".join(live[:5]) + (f" and {len(live) - 5} more" if len(live) > 5 else "")
@@ -328,13 +384,13 @@ def main(argv: list[str]) -> int:
     config = config_from(args)
     recording = Recording.open(config.file)
     entries = list(recording.entries(config.robots))
-    if not any(e.kind in config.message_kinds for e in entries):
+    if not any(config.wants(e) for e in entries):
         raise InputError(f"{config.file} holds no {','.join(config.kinds)} messages of robots {config.robots or 'any'}")
     entries, recording.plants = renamed(config.rename, entries, recording.plants)
     say = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731 - one line is clearer
     stop = StopFlag().install()
     with open_bus(zenoh_settings(args), stop) as bus:
-        refuse_live(bus, entries, recording.plants)
+        refuse_live(bus, [e for e in entries if config.wants(e)])
         agent = ReplayAgent(config, bus, recording, entries, stop, say)
         print(f"lmid replay: {config.file}, {len(agent.queue)} messages at {config.speed:g}×", flush=True)
         run_loop(bus, agent, stop, clock=time.monotonic)

@@ -179,15 +179,15 @@ def test_a_replay_refuses_a_live_robot_and_publishes_nothing(tmp_path, pioneer):
     live.token(keys.alive("r1", "eventgen"))
     entries = [Entry("lmid/r1/events", "event", 1, {"robot": "r1", "seq": 1}), Entry("lmid/r2/raw", "raw", 2, {})]
     with pytest.raises(InputError, match=r"^r1 is live on this network .* --as PREFIX"):
-        refuse_live(bus, entries, {"r2": pioneer})
+        refuse_live(bus, entries)
     assert network.published == []
     live.token(keys.alive("r2", "robot"))  # a robot process counts as live too
     with pytest.raises(InputError, match=r"^r1, r2 are live"):
-        refuse_live(bus, entries, {})
+        refuse_live(bus, entries)
     copies, plants = renamed("copy-", [*entries, Entry("lmid/fleet/estimate/p/mu", "mu", 3, {})], {"r2": pioneer})
     assert [e.key for e in copies] == ["lmid/copy-r1/events", "lmid/copy-r2/raw"]  # fleet estimates left out
     assert copies[0].fields["robot"] == "copy-r1" and plants == {"copy-r2": pioneer}
-    refuse_live(bus, copies, plants)  # nothing live answers to the new ids
+    refuse_live(bus, copies)  # nothing live answers to the new ids
     with pytest.raises(InputError, match="--as"):
         renamed("x" * 64, entries, {})
 
