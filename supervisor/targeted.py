@@ -58,7 +58,10 @@ weights of all combinations sum to 1, and a row still in its first segment costs
 **What it assumes.** The test is asymptotic, not finite-sample: the delta method and the Gaussian
 limit of the counts, for a plant that is stationary within each segment (then a segment's visits
 are independent draws of its row, whatever the policy did to the others). It holds at the boundary
-plants of `tests/unit/test_targeted.py`, from 50 events on. A finite-sample route (universal
+plants of `tests/unit/test_targeted.py`, from 50 events on, and at an outside attacker's plant whose
+state is worth exactly 0 through a rare event (`tests/attack/test_decide_attack.py`): the visits the
+Gaussian limit needs grow as the rarest event that matters gets rarer, and the count added to the
+variance is what covers that, not MIN_VISITS. A finite-sample route (universal
 inference over the null {μ*_j ≥ 0}) pays a mixture's regret in every free parameter of every row;
 we did not build it.
 """
