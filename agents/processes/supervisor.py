@@ -27,12 +27,12 @@ from protocol.errors import InputError, Reason, Rejected
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
 from supervisor.explore import ExploreConfig
+from supervisor.freshness import Freshness
 from supervisor.owners import ShardOwners
 from supervisor.service import DEFAULT_CONFIDENCE, SupervisorCore
 
 MAX_ROBOTS = 10_000  # robots one supervisor serves
 BATCH_PREFIX = f"{keys.ROOT}/{keys.SHARD}/"
-FUTURE_TOLERANCE_MS = 60_000  # estimates' seqs are the estimator's clock in ms; clocks may differ this much
 
 
 @dataclass(frozen=True)
@@ -63,7 +63,7 @@ class SupervisorAgent:
         self.bus = bus
         self.core = SupervisorCore(plant, config.min_events, config.confidence, explore=config.explore)
         self.diagnostics = Diagnostics(bus, "supervisor")
-        self.latest_seen: dict[str, int] = {}
+        self.freshness = Freshness()  # which estimates are news, whatever the estimators' clocks
         self.pending: dict[str, inbound.PiTildeEstimate] = {}
         self.robots = set(config.robots) if config.robots else None
         self.owners = ShardOwners(config.shards)
@@ -145,13 +145,10 @@ class SupervisorAgent:
 
     def _take(self, robot: str, estimate: inbound.PiTildeEstimate, now: float) -> None:
         """Keep a robot's estimate for the next tick, if it is newer than any before."""
-        if estimate.seq > now * 1000 + FUTURE_TOLERANCE_MS:
-            raise Rejected(Reason.BAD_FIELD, f"estimate seq {estimate.seq} is ahead of this clock")
-        if robot not in self.latest_seen and len(self.latest_seen) >= MAX_ROBOTS:
+        if robot not in self.freshness and len(self.freshness) >= MAX_ROBOTS:
             raise Rejected(Reason.TOO_MANY_ROBOTS, f"this supervisor serves {MAX_ROBOTS} robots")
-        if estimate.seq <= self.latest_seen.get(robot, 0):
+        if not self.freshness.is_news(robot, estimate.seq, now):
             return  # an older estimate (history after a live one, a Π̃ after its batch): nothing new
-        self.latest_seen[robot] = estimate.seq
         self.pending[robot] = estimate  # a burst of estimates is synthesised once, at tick
         self._token(robot)
 

@@ -121,7 +121,7 @@ def test_estimates_of_ten_times_the_robots_a_supervisor_serves_are_refused_past_
         payload = messages.encode("pi_tilde", {**template, "robot": robot})
         agent.handle(Sample(keys.estimate(robot, "pi_tilde"), payload), 1.0)
         agent.tick(1.0)
-    assert len(agent.latest_seen) == 20 and len(agent.core.robots) == 20 and len(agent.tokens) == 20
+    assert len(agent.freshness) == 20 and len(agent.core.robots) == 20 and len(agent.tokens) == 20
     assert agent.diagnostics.counter.total(Reason.TOO_MANY_ROBOTS) == 180
 
 

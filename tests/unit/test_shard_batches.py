@@ -138,7 +138,7 @@ def test_the_supervisor_refuses_an_entry_of_a_robot_not_the_shards(pioneer, rng)
         agent.tick(6.0)
         assert agent.diagnostics.counts["r1"] == {"wrong_robot": 1}
     assert table.pending == {} and not table.core.robots  # the table's supervisor decided nothing
-    assert learning.latest_seen["r1"] == 6000  # the learner kept shard a's entry only
+    assert learning.freshness.robots["r1"].newest == 6000  # the learner kept shard a's entry only
 
 
 def test_a_mixed_fleet_is_decided_from_batches_and_from_robots_own_estimates(pioneer, rng):
