@@ -83,7 +83,7 @@ def test_tables_for_people(capsys):
     ("argv", "message"),
     [
         (["solve", "no-such-plant"], "no plant file 'no-such-plant'"),
-        (["identify", "pioneer-2at", "--events", "0"], "expected a number >= 1"),
+        (["identify", "pioneer-2at", "--events", "0"], "expected a number in 1..10000000"),
         (["identify", "pioneer-2at", "--events", "ten"], "expected a whole number"),
         (["identify", "pioneer-2at", "--events", "9", "--epsilon", "2"], r"in \(0, 1\)"),
         (["solve", "pioneer-2at", "--pi-tilde", "/nonexistent.json"], "cannot read"),
