@@ -11,7 +11,11 @@ and the agent recounts from the durable logs instead: a bad checkpoint is never 
 part. A checkpoint of format 2, from before the segments were kept, is refused the same way, by its
 format number: restoring its counts without their segments would put the old plant's visits back
 into the evidence at segment 1's budget, while the recount gives the segments of the whole log.
-`CheckpointWriter` does the writing on a thread of its own, so an fsync never stalls the agent's loop.
+`CheckpointWriter` does the writing on a thread of its own, so an fsync never stalls the agent's loop;
+a write that fails (a full, read-only or failing disk) is reported back, never raised, and
+`CheckpointHealth` says when to try again (`protocol.retry`: the checkpoint interval, doubling to
+CHECKPOINT_RETRY_MOST_S) and what each status says about it until one succeeds. A checkpoint is only
+a shortcut over the logs: an estimator that cannot write one estimates on.
 Taking the state is the loop's own work, tens of milliseconds for a thousand robots:
 `next_checkpoint_in` spaces checkpoints so that it takes at most CHECKPOINT_SHARE of the time.
 Nothing is lost by a later checkpoint: after a crash the logs give whatever came after it.
@@ -31,9 +35,11 @@ import numpy as np
 from protocol.durable import Damaged, seal, unseal, write_atomic
 from protocol.errors import LmidError
 from protocol.plant import Plant
+from protocol.retry import Retry
 
 CHECKPOINT_VERSION = 3  # 3: with the drift detector's segments
 CHECKPOINT_SHARE = 0.02  # of the time, at most, spent taking the state for checkpoints
+CHECKPOINT_RETRY_MOST_S = 10.0  # a failed checkpoint is tried again at most this late (the interval, doubling)
 _TAG = b"lmidckpt"
 
 
@@ -144,34 +150,78 @@ def next_checkpoint_in(interval_s: float, cost_s: float) -> float:
     return max(interval_s, cost_s / CHECKPOINT_SHARE)
 
 
+class CheckpointHealth:
+    """Whether the checkpoints are being written, and when to try the next one after a failure: the
+    policy of an estimator that estimates on without them. Pure: it is told each write's outcome and
+    the time."""
+
+    def __init__(self, interval_s: float, most_s: float = CHECKPOINT_RETRY_MOST_S) -> None:
+        self.retry = Retry(interval_s, max(interval_s, most_s))
+        self.error = ""  # why the latest write failed ("" while they succeed)
+
+    @property
+    def failing(self) -> bool:
+        return self.retry.failing
+
+    def failed(self, error: str, now: float) -> bool:
+        """A write failed at `now` for `error`; the next is due after the back-off. Whether it began an outage."""
+        self.error = error or "unknown error"
+        return self.retry.failed(now)
+
+    def written(self, now: float) -> float | None:
+        """A write succeeded at `now`. Returns how long the outage it ends lasted, or None if there was none."""
+        self.error = ""
+        return self.retry.succeeded(now)
+
+    def due(self, now: float) -> bool:
+        """Whether a checkpoint may be taken now, as far as failures go (the interval is the caller's)."""
+        return self.retry.due(now)
+
+    def status(self, now: float) -> dict[str, Any]:
+        """What a robot's status says about the checkpoints: for how long they have failed (0: written) and why."""
+        return {"checkpoint_failing_s": self.retry.failing_s(now), "checkpoint_error": self.error}
+
+
 class CheckpointWriter:
-    """Saves checkpoints in the background; only the newest pending state is written."""
+    """Saves checkpoints in the background; only the newest pending state is written. Each write's
+    outcome (None, or why it failed) is kept for `outcomes`; nothing about the disk is raised."""
 
     def __init__(self, path: Path, fingerprint: str) -> None:
         self.path = path
         self.fingerprint = fingerprint
         self._pending: queue.Queue[dict[str, Any] | None] = queue.Queue(maxsize=1)
-        self._error: BaseException | None = None
+        self._outcomes: queue.Queue[str | None] = queue.Queue()
         self._thread = threading.Thread(target=self._run, name="checkpoint", daemon=True)
         self._thread.start()
 
     def submit(self, state: dict[str, Any]) -> None:
-        """Queue `state` for writing, replacing one that is still waiting; re-raise a failed write."""
-        if self._error is not None:
-            raise CheckpointError(f"writing checkpoint {self.path} failed: {self._error}") from self._error
+        """Queue `state` for writing, replacing one that is still waiting."""
         with contextlib.suppress(queue.Empty):
             self._pending.get_nowait()  # an older state still waiting: the newer one replaces it
         self._pending.put(state)
 
+    def outcomes(self) -> list[str | None]:
+        """What the writes finished since the last call came to, in order: None for one written, else why not."""
+        out: list[str | None] = []
+        with contextlib.suppress(queue.Empty):
+            while True:
+                out.append(self._outcomes.get_nowait())
+        return out
+
     def _run(self) -> None:
         while (state := self._pending.get()) is not None:
-            try:
-                save(self.path, self.fingerprint, state)
-            except OSError as exc:
-                self._error = exc
+            self._outcomes.put(self._save(state))
 
-    def close(self, final: dict[str, Any]) -> None:
-        """Write `final` synchronously after whatever is pending, and stop the thread."""
+    def _save(self, state: dict[str, Any]) -> str | None:
+        try:
+            save(self.path, self.fingerprint, state)
+        except OSError as exc:
+            return exc.strerror or str(exc) or type(exc).__name__
+        return None
+
+    def close(self, final: dict[str, Any]) -> str | None:
+        """Write `final` synchronously after whatever is pending, and stop the thread. Returns why the final
+        write failed, or None."""
         self._pending.put(None)
         self._thread.join()
-        save(self.path, self.fingerprint, final)
+        return self._save(final)

@@ -69,7 +69,8 @@ class Reason(StrEnum):
     # not refusals, but counted beside them
     DRIFT = "drift"
     GAP = "gap"
-    CHECKPOINT = "checkpoint"
+    CHECKPOINT = "checkpoint"  # a checkpoint not used (recounted from the logs), or one that cannot be written
+    LOG_UNWRITABLE = "log_unwritable"  # the event generator cannot write a robot's log: it takes no reports
     BEHIND = "behind"  # a robot stays behind its head while its event generator answers
     HEAD_NOT_IN_LOG = "head_not_in_log"  # a head the log does not bear out, nor the generator's latest: dropped
 

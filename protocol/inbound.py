@@ -173,6 +173,8 @@ class StatusEstimate:
     gaps: dict[str, Any]
     behind_s: float = 0.0  # how long the robot has been behind its head (0: in step)
     dropped_heads: int = 0  # heads dropped as not borne out by the log
+    checkpoint_failing_s: float = 0.0  # for how long the estimator's checkpoints have failed (0: written)
+    checkpoint_error: str = ""  # why they fail
 
 
 Estimate = PiTildeEstimate | MuEstimate | StatusEstimate
@@ -581,11 +583,13 @@ def _estimate(target: Target, what: str, payload: bytes) -> Estimate:
         )  # fmt: skip
     if what == "status":
         behind_s, dropped = m.get("behind_s", 0.0), m.get("dropped_heads", 0)
-        if behind_s < 0 or dropped < 0:
-            raise Rejected(Reason.BAD_FIELD, "status behind_s or dropped_heads < 0")
+        failing_s = m.get("checkpoint_failing_s", 0.0)
+        if behind_s < 0 or dropped < 0 or failing_s < 0:
+            raise Rejected(Reason.BAD_FIELD, "status behind_s, dropped_heads or checkpoint_failing_s < 0")
         return StatusEstimate(
             *head, m["n_events"], m["gaussian"], m["perron_frobenius"], _names(m["prior_rows"], "status.prior_rows"),
-            m["intervals"], m["gaps"], float(behind_s), dropped,
+            m["intervals"], m["gaps"], float(behind_s), dropped, float(failing_s),
+            m.get("checkpoint_error", "")[:500],
         )  # fmt: skip
     states, events = _names(m["states"], "pi_tilde.states"), _names(m["events"], "pi_tilde.events")
     shape = (len(states), len(events))

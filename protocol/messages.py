@@ -17,7 +17,10 @@ Version 2 (this one) added to version 1: `raw` reports carry `epoch`, `rseq` and
 robot's outbox); the generator's receipt `raw_ack`; declared `gap`s of seqs; estimates name their
 `plant`; `policy_active` carries the disabled pairs it acknowledges; `status` carries `gaps`.
 Extended within version 2 by a kind on a key of its own, so that no reader of version 2 loses
-anything: `estimate_batch`, one message per tick of an estimator shard (`protocol.batches`).
+anything: `estimate_batch`, one message per tick of an estimator shard (`protocol.batches`). Optional fields
+added within version 2 (absent from an older sender, ignored by an older reader): `status` carries
+`unidentified`, `behind_s`, `dropped_heads`, and `checkpoint_failing_s` / `checkpoint_error` (the
+estimator's checkpoints failing, for how long and why; 0 and "" while they are written).
 
 Batches (also version 2, on keys of their own, `protocol.keys.generator_key`): one message per tick
 for all the robots of one process, `{v, gen, t, robots: {robot: payload}}`, where each robot's
@@ -132,6 +135,9 @@ SCHEMAS: dict[str, dict[str, Field]] = {
         unidentified=Field(_LIST, optional=True),  # [[state, event, reason], ...] the data leave open
         behind_s=Field(_NUM, optional=True),  # how long the robot has been behind its head (0: in step)
         dropped_heads=Field(_INT, optional=True),  # heads dropped as not borne out by the log (forged, lost)
+        # the estimator's checkpoints: for how long they have failed to be written (0: written), and why
+        checkpoint_failing_s=Field(_NUM, optional=True),
+        checkpoint_error=Field(_STR, optional=True),
     ),
     "policy": _fields(
         robot=_STR,

@@ -47,6 +47,12 @@ class EventGenerator:
     def seq(self) -> int:
         return self.log.last_seq
 
+    @property
+    def logged_state(self) -> int:
+        """The DFSA state after the last seq written to the log (`EventLog.logged_seq`): a head's state."""
+        last = self.log.logged_event
+        return self.plant.state_index.get(str(last["next"]), self.plant.initial) if last else self.plant.initial
+
     def order_reports(self, reports: list[Any]) -> Ordered:
         """The robot's raw reports in its order, each with the count of reports lost before it."""
         return self.order.take(reports)

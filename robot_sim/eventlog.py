@@ -25,6 +25,13 @@ What it guarantees:
   `LOST_RESERVATION_JUMP` seqs.
 - **One writer.** The log is locked (`<robot>.events.lock`, flock) for as long as it is open; a
   second writer gets `LogLocked`.
+- **A full or failing disk loses nothing already taken.** Records are framed in memory (`append`,
+  `declare_gap`, `record_policy` do no I/O) and written at `flush` (the reservation first, then the
+  records, at their offsets, so a write cut short is written again whole). A write that fails raises
+  `LogWriteError` and keeps everything in memory for the next `flush`; until one succeeds,
+  `logged_seq` (what heads, receipts and replays may name) stays where the disk is. `close` never
+  raises for the disk: it says what it could not write (`Unwritten`), and the reservation keeps
+  those seqs from being used again.
 
 `read_after(seq, limit)` serves replays; `scan(path)` reads a log without touching it.
 """
@@ -32,6 +39,7 @@ What it guarantees:
 from __future__ import annotations
 
 import bisect
+import contextlib
 import ctypes
 import os
 import struct
@@ -41,7 +49,7 @@ from array import array
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import msgpack
 
@@ -74,44 +82,55 @@ class SyncGroup:
         self.last = -float("inf")
         self.pending: dict[str, EventLog] = {}  # logs written since the last sync, by path
 
-    def commit(self, logs: Iterator[EventLog] | list[EventLog], now: float) -> None:
-        """Flush these logs; sync every log written since the last sync when `interval_s` is due."""
+    def commit(self, logs: Iterator[EventLog] | list[EventLog], now: float) -> list[LogWriteError]:
+        """Flush these logs; sync every log written since the last sync when `interval_s` is due.
+        Returns the failures, one per log that could not be written or synced (never raises them)."""
+        failed = []
         for log in logs:
-            log.flush()
+            try:
+                log.flush()
+            except LogWriteError as exc:
+                failed.append(exc)  # what it wrote before is pending already; the rest waits for its next commit
+                continue
             if log.unsynced:
                 self.pending[str(log.path)] = log
         if self.pending and now - self.last >= self.interval_s:
-            self.sync(now)
+            failed += self.sync(now)
+        return failed
 
     def next_s(self, now: float) -> float | None:
         """Seconds until the next sync is due (0: now), or None when nothing waits for one."""
         return max(0.0, self.last + self.interval_s - now) if self.pending else None
 
-    def sync(self, now: float) -> None:
+    def sync(self, now: float) -> list[LogWriteError]:
         """Every pending log on disk now: what each had flushed when the sync began (what is written
-        after stays unsynced, for the next). A closed log needs none (closing fsyncs it); a log whose
-        fsync fails stays pending, and the error is raised once the others are synced."""
+        after stays unsynced, for the next). A closed log needs none (closing fsyncs it); a log that
+        cannot be flushed has what it did write synced; a log whose fsync fails stays pending. Returns
+        those failures, once the others are synced."""
         pending = [log for log in self.pending.values() if not log.closed]
         self.pending, self.last = {}, now
         flushed = []
+        failed = []
         for log in pending:
-            log.flush()
+            try:
+                log.flush()
+            except LogWriteError as exc:
+                failed.append(exc)
             flushed.append(log.tell())
         if not pending:
-            return
-        failed: OSError | None = None
+            return failed
         if not _syncfs(pending[0].fileno()) or len({os.fstat(log.fileno()).st_dev for log in pending}) > 1:
             for k, log in enumerate(pending):
                 try:
                     os.fsync(log.fileno())
                 except OSError as exc:
-                    failed, flushed[k] = failed or exc, -1
+                    failed.append(LogWriteError(log.robot, log.path, exc, "sync"))
+                    flushed[k] = -1
                     self.pending[str(log.path)] = log
         for log, position in zip(pending, flushed, strict=True):
             if position >= 0:
                 log.synced(now, position)
-        if failed is not None:
-            raise failed
+        return failed
 
 
 def _syncfs(fd: int) -> bool:
@@ -132,6 +151,32 @@ class LogError(LmidError):
 
 class LogLocked(LogError):
     """Another process has this log open for writing."""
+
+
+class LogWriteError(LogError):
+    """A log (or its seq reservation) that could not be written or synced: a full, read-only or failing
+    disk. What was not written stays in memory, for the next `EventLog.flush`."""
+
+    def __init__(self, robot: str, path: Path, exc: OSError, doing: str = "write") -> None:
+        self.robot = robot
+        self.path = path
+        self.errno = exc.errno
+        self.strerror = exc.strerror or str(exc) or type(exc).__name__
+        super().__init__(f"cannot {doing} event log {path}: {self.strerror}")
+
+
+@dataclass(frozen=True)
+class Unwritten:
+    """What a log closed on a disk it could not write left unwritten: seqs `first`..`last`, of which
+    `events` events, and why. None of them was published or acknowledged (both wait for the write),
+    so the robot's outbox still holds their reports; the next open declares the seqs its reservation
+    covers a gap."""
+
+    robot: str
+    first: int
+    last: int
+    events: int
+    reason: str
 
 
 @dataclass(frozen=True)
@@ -249,23 +294,48 @@ class EventLog:
         self.last_event: dict[str, Any] | None = None
         self.last_origin: tuple[int, int] | None = None  # (epoch, rseq) of the last raw report logged
         self.declared: list[dict[str, Any]] = []  # gaps this open found and declared
+        self._pending = bytearray()  # framed records after `_written`, not yet written to the file
+        self._pending_events = 0  # events among them
+        self._reserved_on_disk = -1  # the reservation as its file says (-1: none read or written)
+        self._reserved = 0  # the reservation the next flush writes first, if it is beyond the file's
+        self.failure: str | None = None  # why the last flush failed; None once one succeeds
         path.parent.mkdir(parents=True, exist_ok=True)
         try:
             self._lock = DirectoryLock(path.with_name(path.name + ".lock"), str(path))
         except Locked as exc:
             raise LogLocked(f"{exc}: only one event generator may write a robot's log") from None
+        self._fd = -1
         try:
             self._recover()
-            self._file: BinaryIO = open(path, "ab")  # noqa: SIM115 - lives as long as the log
+            self._fd = os.open(path, os.O_WRONLY)  # records go at their offsets (pwrite): lives as long as the log
+            self._written = self._sound_end  # the file's bytes up to here are whole records
+            self._logged_seq = self.last_seq
+            self.logged_event: dict[str, Any] | None = self.last_event  # the last event written to the file
             self._last_sync, self._synced_at = 0.0, -1
             self._resume()
+        except LogWriteError as exc:
+            self._abandon()
+            raise LogError(str(exc)) from None
         except BaseException:
-            self._lock.close()
+            self._abandon()
             raise
+
+    def _abandon(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+        self._lock.close()
 
     @property
     def last_seq(self) -> int:
+        """The last seq handed out (written or not)."""
         return len(self.offsets)
+
+    @property
+    def logged_seq(self) -> int:
+        """The last seq whose record (and every one before it) is written to the file: what a head, a
+        receipt or a replay may name."""
+        return self._logged_seq
 
     # -- opening -------------------------------------------------------------------------------
     def _recover(self) -> None:
@@ -313,6 +383,7 @@ class EventLog:
     def _resume(self) -> None:
         """Declare the seqs an unclean stop may have used, and reserve the next block."""
         reserved = found = read_reservation(self.path)
+        self._reserved_on_disk = -1 if found is None else found
         if reserved is None and self.last_seq > 0:
             reserved = self.last_seq + LOST_RESERVATION_JUMP
             reason = "reservation_lost"
@@ -320,22 +391,21 @@ class EventLog:
             reason = "unlogged"
         if reserved is not None and reserved > self.last_seq:
             self.declare_gap(self.last_seq + 1, reserved, reason, 0.0)
-        self.commit(0.0, force_sync=True)
         self._reserved = self.last_seq  # nothing beyond is used yet: the first append reserves
-        if found != self.last_seq:
-            _write_reservation(self.path, self._reserved)
+        self.commit(0.0, force_sync=True)  # the reservation (if it moved), then the gap, on disk
 
     # -- writing -------------------------------------------------------------------------------
     def append(self, events: list[dict[str, Any]]) -> None:
-        """Write events whose seqs continue the log; `commit` before publishing them."""
-        if events and events[-1]["seq"] > self._reserved:  # reserve durably before any of them is used
+        """Add events whose seqs continue the log (in memory: `commit` writes them, before they are
+        published)."""
+        if events and events[-1]["seq"] > self._reserved:  # on disk at the next flush, before any of them
             self._reserved = events[-1]["seq"] + self._block()
-            _write_reservation(self.path, self._reserved)
         for event in events:
             if event["seq"] != self.last_seq + 1:
                 raise LogError(f"event log {self.path}: seq {event['seq']} after {self.last_seq}")
-            self.offsets.append(self._file.tell())
-            self._file.write(frame(event))
+            self.offsets.append(self._written + len(self._pending))
+            self._pending += frame(event)
+            self._pending_events += 1
             self._took(event)
 
     def _block(self) -> int:
@@ -359,8 +429,8 @@ class EventLog:
         if first != self.last_seq + 1 or last < first:
             raise LogError(f"event log {self.path}: gap {first}..{last} after {self.last_seq}")
         gap = self._gap(first, last, reason, t)
-        offset = self._file.tell()
-        self._file.write(frame(gap))
+        offset = self._written + len(self._pending)
+        self._pending += frame(gap)
         self.declared.append(self._index_gap(gap, offset))
         return gap
 
@@ -369,59 +439,87 @@ class EventLog:
         if version in self.policies:
             return False
         record = {"v": SCHEMA_VERSION, "robot": self.robot, "version": version, "t": t, "disabled": disabled}
-        self._file.write(frame(record))
+        self._pending += frame(record)
         self.policies[version] = record
         return True
 
     def commit(self, now: float, force_sync: bool = False) -> None:
         """Flush to the OS (survives a killed process) and fsync when `fsync_interval_s` is due (and
-        something was written since the last fsync)."""
-        self._file.flush()
+        something was written since the last fsync). `LogWriteError` if either fails."""
+        self.flush()
         if force_sync or (self.unsynced and now - self._last_sync >= self.fsync_interval_s):
-            os.fsync(self._file.fileno())
+            try:
+                os.fsync(self._fd)
+            except OSError as exc:
+                raise LogWriteError(self.robot, self.path, exc, "sync") from None
             self.synced(now)
 
     @property
     def unsynced(self) -> bool:
-        """Whether something was written (and flushed) since the last fsync."""
-        return self._file.tell() != self._synced_at
+        """Whether something was added since the last fsync (written or not)."""
+        return self._written + len(self._pending) != self._synced_at
+
+    @property
+    def unwritten(self) -> int:
+        """Seqs handed out whose records are not written yet (after a failed flush)."""
+        return self.last_seq - self._logged_seq
 
     def fileno(self) -> int:
-        return self._file.fileno()
+        return self._fd
 
     def flush(self) -> None:
-        """To the OS: what a killed process leaves is in the log."""
-        self._file.flush()
+        """To the OS (what a killed process leaves is in the log): the reservation if it moved, then the
+        records not written yet. `LogWriteError` if the disk refuses; everything stays for the next try."""
+        if self._fd < 0:
+            return
+        try:
+            if self._reserved > self._reserved_on_disk:  # before any seq of the block is on disk or published
+                _write_reservation(self.path, self._reserved)
+                self._reserved_on_disk = self._reserved
+            if self._pending:
+                with memoryview(self._pending) as data:  # released even when a write fails
+                    done = 0
+                    while done < len(data):  # a short write: the rest, at its offset
+                        done += os.pwrite(self._fd, data[done:], self._written + done)
+                self._written += len(self._pending)
+                self._pending = bytearray()
+                self._pending_events = 0
+        except OSError as exc:
+            failed = LogWriteError(self.robot, self.path, exc)
+            self.failure = failed.strerror
+            raise failed from None
+        self._logged_seq, self.logged_event, self.failure = self.last_seq, self.last_event, None
 
     def tell(self) -> int:
-        return self._file.tell()
+        """The end of what is written to the file."""
+        return self._written
 
     @property
     def closed(self) -> bool:
-        return self._file.closed
+        return self._fd < 0
 
     def synced(self, now: float, position: int | None = None) -> None:
         """The log is on disk up to `position` (default: all flushed so far), by an fsync of it or
         `SyncGroup`'s syncfs."""
-        self._last_sync, self._synced_at = now, self._file.tell() if position is None else position
+        self._last_sync, self._synced_at = now, self._written if position is None else position
 
     # -- reading -------------------------------------------------------------------------------
     def read_after(self, seq: int, limit: int) -> list[Record]:
         """Up to `limit` seqs after `seq`, in order: event records, and a gap record once for a gap
         (counting its seqs); then the policy records the events' versions name, ahead of them."""
-        start = max(seq, 0)
-        if start >= self.last_seq or limit <= 0:
+        start, logged = max(seq, 0), self._logged_seq  # only what is written: what a head may have named
+        if start >= logged or limit <= 0:
             return []
-        self._file.flush()
         out: list[Record] = []
-        stop = min(self.last_seq, start + limit)
+        stop = min(logged, start + limit)
         low = next((self.offsets[k] for k in range(start, stop) if self.offsets[k] >= 0), None)
-        high = next((self.offsets[k] for k in range(stop, self.last_seq) if self.offsets[k] >= 0), None)
+        high = next((self.offsets[k] for k in range(stop, logged) if self.offsets[k] >= 0), None)
+        high = self._written if high is None else high
         data = b""
         if low is not None:
             with open(self.path, "rb") as f:
                 f.seek(low)
-                data = f.read() if high is None else f.read(high - low)
+                data = f.read(high - low)
         k = start
         while k < stop:
             gap = self._gap_at(k + 1)
@@ -456,15 +554,29 @@ class EventLog:
         gap = self.gaps[self._gap_starts[k]]
         return gap if gap["first"] <= seq <= gap["last"] else None
 
-    def close(self) -> None:
-        """Flush, fsync, shrink the reservation to the last seq (a clean stop), and unlock. Twice is once."""
-        if self._file.closed:
-            return
+    def close(self) -> Unwritten | None:
+        """Flush, fsync, shrink the reservation to the last seq (a clean stop), and unlock. Twice is once.
+        On a disk that refuses, nothing is raised: what was not written is returned (`Unwritten`)."""
+        if self._fd < 0:
+            return None
+        unwritten: Unwritten | None = None
         try:
-            self._file.flush()
-            os.fsync(self._file.fileno())
-            self._file.close()
-            if self._reserved != self.last_seq:
-                _write_reservation(self.path, self.last_seq)
+            try:
+                self.flush()
+            except LogWriteError as exc:
+                events = self._pending_events
+                unwritten = Unwritten(self.robot, self._logged_seq + 1, self.last_seq, events, exc.strerror)
+            try:
+                if os.fstat(self._fd).st_size > self._written:  # the torn tail of a write cut short
+                    os.ftruncate(self._fd, self._written)
+                os.fsync(self._fd)
+            except OSError as exc:
+                unwritten = unwritten or Unwritten(self.robot, self._logged_seq + 1, self.last_seq, 0, str(exc))
+            if unwritten is None and self._reserved_on_disk != self.last_seq:
+                with contextlib.suppress(OSError):  # a stale reservation costs a declared gap, never a reuse
+                    _write_reservation(self.path, self.last_seq)
         finally:
+            os.close(self._fd)
+            self._fd = -1
             self._lock.close()
+        return unwritten

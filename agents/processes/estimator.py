@@ -49,6 +49,14 @@ Nothing is lost or counted twice:
   head says more than was counted, and one behind for more than 10 s while its generator answers is
   said on diagnostics (`behind`) and in its status (`behind_s`): `estimator.catchup`.
 One estimator per state dir: a second one refuses to start, in one line.
+
+A checkpoint is only a shortcut over the logs: one that cannot be written (a full, read-only or
+failing state dir) stops nothing. The estimator says so in one line on stderr and on each robot's
+diagnostics (`checkpoint`), every robot's status carries `checkpoint_failing_s` (for how long, 0 when
+written) and `checkpoint_error` (why), and it tries again after a back-off (the checkpoint interval,
+doubling to 10 s: `estimator.checkpoint.CheckpointHealth`); once one is written again it says so and
+the flag clears. A final checkpoint that cannot be written on exit is said in one line: the next
+start restores the last one written and recounts the rest from the event logs.
 """
 
 from __future__ import annotations
@@ -224,11 +232,22 @@ class PlantAnswers:
         return found
 
 
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 class EstimatorAgent:
     def __init__(
-        self, config: EstimatorConfig, bus: Bus, plant: Plant, saved: dict | None = None, rebuilt: str = ""
+        self,
+        config: EstimatorConfig,
+        bus: Bus,
+        plant: Plant,
+        saved: dict | None = None,
+        rebuilt: str = "",
+        say: Callable[[str], None] = _stderr,
     ) -> None:
         self.config = config
+        self.say = say
         self.bus = bus
         self.plant = plant
         self.fingerprint = plant_fingerprint(plant)
@@ -237,6 +256,7 @@ class EstimatorAgent:
         self.diagnostics = Diagnostics(bus, "estimator")
         self.checkpoint_path = checkpoint_path(config.state_dir, plant)
         self.writer = checkpoint.CheckpointWriter(self.checkpoint_path, self.fingerprint)
+        self.checkpoints = checkpoint.CheckpointHealth(config.checkpoint_interval_s)  # written, or failing and why
         self.incoming: dict[str, list[bytes]] = {}  # per robot, event payloads waiting for tick
         self.rest: list[str] = []  # robots whose Π̃ and status go out at the next tick, after their μ
         self.cadence = RestCadence()
@@ -620,13 +640,40 @@ class EstimatorAgent:
                 wait = min(wait, catchup.RETRY_S)
         self._behind(now)
         wait = min(wait, self._publish_news(now))
-        if now >= self.next_checkpoint:
+        self._checkpointed(now)
+        if now >= self.next_checkpoint and self.checkpoints.due(now):
             started = time.thread_time()
             self.writer.submit(self.core.state())
             cost = time.thread_time() - started
             self.next_checkpoint = now + checkpoint.next_checkpoint_in(self.config.checkpoint_interval_s, cost)
         wait = min(wait, self.diagnostics.flush(now))
         return min(wait, REST_DELAY_S) if self.rest else wait
+
+    def _checkpointed(self, now: float) -> None:
+        """What the checkpoint writes finished since the last tick came to: a first failure is said in one
+        line and on every robot's diagnostics, a success after failures in one line; either way every
+        robot's status goes out again, with the flag (`CheckpointHealth.status`)."""
+        for error in self.writer.outcomes():
+            if error is None:
+                lasted = self.checkpoints.written(now)
+                if lasted is None:
+                    continue
+                self.say(f"lmid estimator: checkpoint {self.checkpoint_path} written again, after {lasted:.1f} s")
+            else:
+                if not self.checkpoints.failed(error, now):
+                    continue
+                detail = (
+                    f"cannot write checkpoint {self.checkpoint_path} ({error}): estimating on, trying again within "
+                    f"{checkpoint.CHECKPOINT_RETRY_MOST_S:g} s; a restart now recounts from the event logs what came "
+                    "after the last checkpoint written"
+                )
+                self.say(f"lmid estimator: {detail}")
+                for robot, track in self.core.robots.items():
+                    if not track.mismatch:
+                        self.diagnostics.report(robot, Reason.CHECKPOINT, detail, now)
+            for robot, track in self.core.robots.items():  # the flag set or cleared in every robot's status
+                if not track.mismatch:
+                    self.core.changed[robot] = None
 
     def _publish_news(self, now: float) -> float:
         """One batch for every robot with news (each as its `Spacing` allows), computed in
@@ -700,6 +747,8 @@ class EstimatorAgent:
             target = Robot(robot)
             stream = self.core.rest_stream(target, self.publish_seq[robot], self.published_at[robot])
             for kind, fields in stream:
+                if kind == "status":
+                    fields.update(self.checkpoints.status(self.now))
                 self.bus.publish(keys.estimate(target, kind), messages.encode(kind, fields), latest=True)
         self.cadence.spent(time.thread_time() - started)
 
@@ -719,7 +768,12 @@ class EstimatorAgent:
         self.rest += list(dict.fromkeys([*waiting, *self.cadence.take_all()]))
         self._finish()
         self.diagnostics.flush(now + 1.0)
-        self.writer.close(self.core.state())
+        error = self.writer.close(self.core.state())
+        if error is not None:
+            self.say(
+                f"lmid estimator: cannot write the final checkpoint {self.checkpoint_path} ({error}): the next "
+                "start restores the last one written and recounts the rest from the event logs"
+            )
 
 
 def checkpoint_path(state_dir: Path, plant: Plant) -> Path:

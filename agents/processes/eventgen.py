@@ -30,11 +30,23 @@ the log are per robot either way, and they are what people, `lmid record` and la
 
 One generator per robot: it refuses to start, in one line, when another process holds the robot's
 log, or when another generator of that robot is alive on the network.
+
+A log it cannot write (a full, read-only or failing disk) stops nothing but that robot's intake: it
+says so in one line on stderr and on the robot's diagnostics (`log_unwritable`), takes no more of
+the robot's reports and acknowledges none it has not written (so the robot's outbox keeps them),
+publishes none of the events it could not write, and tries the write again with a back-off
+(LOG_RETRY_FIRST_S doubling to LOG_RETRY_MOST_S, `protocol.retry`). Once a write succeeds it
+publishes what it held, in order, acknowledges it, and takes reports again: nothing lost, no seq
+reused. Closing on a disk still full says in one line what was not written (its reports stay in the
+robot's outbox); nothing raises.
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
+import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -48,14 +60,18 @@ from protocol import inbound, keys, messages
 from protocol.errors import InputError, LmidError, Reason, Rejected
 from protocol.plant import Plant
 from protocol.plant_io import load_plant
+from protocol.retry import Retry
 from robot_sim.cd.generator import CDConfig, CDGenerator, check_plant
 from robot_sim.eventgen import EventGenerator, published
-from robot_sim.eventlog import EventLog, LogError, SyncGroup
+from robot_sim.eventlog import EventLog, LogError, LogWriteError, SyncGroup, Unwritten
 
 HEAD_INTERVAL_S = 0.5
 BATCH_INTERVAL_S = 0.01  # the generator's tick: its robots' new events and receipts go out at most this often
 SIMS = ("markov", "physics")
 REPLAY_CHUNK = 2000
+LOG_RETRY_FIRST_S = 0.1  # a log that could not be written is tried again this soon, then twice as late each time
+LOG_RETRY_MOST_S = 2.0  # ... at most this late: a disk that has room again is written within this
+SAY_ROBOTS = 5  # robots named in one line; the rest are counted
 
 
 class AlreadyRunning(LmidError):
@@ -104,16 +120,34 @@ def open_logs(config: EventGenConfig) -> dict[str, EventLog]:
             logs[robot] = EventLog(config.log_dir / f"{robot}.events", robot)
     except (LogError, OSError) as exc:
         for log in logs.values():
-            log.close()
+            log.close()  # nothing was taken yet: nothing can be left unwritten
         if isinstance(exc, OSError):
             raise InputError(f"cannot write the event logs in {config.log_dir}: {exc.strerror or exc}") from None
         raise
     return logs
 
 
+def _stderr(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _names(robots: list[str]) -> str:
+    """Robots for one line: the first SAY_ROBOTS, and how many more."""
+    more = len(robots) - SAY_ROBOTS
+    return ", ".join(robots[:SAY_ROBOTS]) + (f" and {more} more" if more > 0 else "")
+
+
 class EventGenAgent:
-    def __init__(self, config: EventGenConfig, bus: Bus, plant: Plant, logs: dict[str, EventLog] | None = None) -> None:
+    def __init__(
+        self,
+        config: EventGenConfig,
+        bus: Bus,
+        plant: Plant,
+        logs: dict[str, EventLog] | None = None,
+        say: Callable[[str], None] = _stderr,
+    ) -> None:
         self.bus = bus
+        self.say = say
         self.config = config
         self.gen = config.gen
         logs = open_logs(config) if logs is None else logs
@@ -135,6 +169,8 @@ class EventGenAgent:
         self.news: dict[str, list[dict[str, Any]]] = {}  # per robot, events logged since the last tick's publish
         self.receipts: set[str] = set()  # robots whose receipt may have moved since then
         self.batched: set[str] = set()  # robots whose reports come in the robot process's batch
+        self.failing: dict[str, Retry] = {}  # robots whose log cannot be written now: their reports are not taken
+        self.refused: dict[str, int] = {}  # per failing robot, reports (resends included) not taken meanwhile
         for robot, generator in self.generators.items():
             for gap in generator.log.declared:
                 detail = f"seqs {gap['first']}..{gap['last']} declared lost ({gap['reason']})"
@@ -166,10 +202,13 @@ class EventGenAgent:
                 raise Rejected(Reason.BAD_KEY, f"this generator does not serve {robot[:64]!r}")
             if isinstance(message, inbound.RawBatch):
                 self.batched.discard(robot)
-                self._take(robot, self._reports(robot, message, now))
+                if not self._refusing(robot, len(message.reports)):
+                    self._take(robot, self._reports(robot, message, now))
             elif isinstance(message, inbound.PolicyAck):
                 self._policy(robot, message, now)
             elif isinstance(message, inbound.SensorReading) and robot in self.cd:
+                if self._refusing(robot, 1):  # no event is made that could not be logged
+                    return
                 events = [
                     self.generators[robot].emit(s, e, self.policy[robot], now)
                     for s, e in self.cd[robot].feed(message.name, message.reading)
@@ -194,7 +233,16 @@ class EventGenAgent:
                 self.diagnostics.rejected(robot, exc, now)
                 continue
             self.batched.add(robot)
-            self._take(robot, self._reports(robot, reports, now))  # type: ignore[arg-type]
+            if not self._refusing(robot, len(reports.reports)):  # type: ignore[union-attr]
+                self._take(robot, self._reports(robot, reports, now))  # type: ignore[arg-type]
+
+    def _refusing(self, robot: str, reports: int) -> bool:
+        """Whether `robot`'s log cannot be written now, so its reports are not taken (counted): they stay
+        in its outbox, which sends them again."""
+        if robot not in self.failing:
+            return False
+        self.refused[robot] = self.refused.get(robot, 0) + reports
+        return True
 
     def _take(self, robot: str, events: list[dict[str, Any]], reports: bool = True) -> None:
         """Logged events, to go out at the next tick, after the log's commit, and the receipt with them
@@ -205,13 +253,23 @@ class EventGenAgent:
         if reports:
             self.acked.pop(robot, None)
 
-    def _flush(self, now: float) -> None:
+    def _flush(self, now: float, force: bool = False) -> None:
         """Commit the logs that moved, then publish: all robots' new events in one message (or each on its
         robot's key; a backlog of a robot's events in arrays of REPLAY_CHUNK, over as many messages, in
-        order), and the receipts, in one message for the robots that report in batches."""
+        order), and the receipts, in one message for the robots that report in batches. A robot whose log
+        cannot be written (or waits for its retry; `force`: try every one) has its events and receipt
+        held back until it can be."""
         news, self.news = self.news, {}
         receipts, self.receipts = self.receipts, set()
-        self.sync.commit([self.generators[robot].log for robot in receipts | news.keys()], now)
+        moved = receipts | news.keys()
+        waiting = {r for r in moved if r in self.failing and not (force or self.failing[r].due(now))}
+        trying = [robot for robot in moved if robot not in waiting]
+        failures = self.sync.commit([self.generators[robot].log for robot in trying], now)
+        for robot in waiting | self._written(trying, failures, now):
+            if robot in news:
+                self.news[robot] = news.pop(robot)  # nothing new is taken meanwhile: still in order
+            self.receipts.add(robot)
+            receipts.discard(robot)
         longest = max(map(len, news.values()), default=0)
         for k in range(0, longest, REPLAY_CHUNK):  # a backlog in arrays of REPLAY_CHUNK events, in order
             arrays = {
@@ -236,6 +294,44 @@ class EventGenAgent:
                 self.bus.publish(keys.raw_ack(robot), ack, latest=True)
         for payload in messages.encode_batches("ack_batch", self.gen, now, batch):
             self.bus.publish(keys.generator_acks(self.gen), payload)
+
+    def _written(self, tried: list[str], failures: list[LogWriteError], now: float) -> set[str]:
+        """What came of writing the logs of `tried` (and of the sync): each robot whose log failed is
+        failing, retried after its back-off, and said once per outage in one line and on its diagnostics;
+        each failing robot written now is taken again, said in one line. Returns the robots that failed."""
+        failed = {exc.robot: exc for exc in failures}
+        began = []
+        for robot, exc in failed.items():
+            retry = self.failing.get(robot)
+            if retry is None:
+                retry = self.failing[robot] = Retry(LOG_RETRY_FIRST_S, LOG_RETRY_MOST_S)
+                self.refused[robot] = 0
+            if retry.failed(now):
+                began.append(robot)
+                detail = f"{exc}: no report is taken until it can be (they stay in the robot's outbox)"
+                self.diagnostics.report(robot, Reason.LOG_UNWRITABLE, detail, now)
+            self.receipts.add(robot)  # tried again at the first publish once its back-off is up
+        if began:
+            first = failed[began[0]]
+            whose, where = ("its", "the robot's outbox") if len(began) == 1 else ("their", "the robots' outboxes")
+            self.say(
+                f"lmid eventgen: cannot write the event log of {_names(began)} in {first.path.parent} "
+                f"({first.strerror}): taking none of {whose} reports until it can (they stay in {where}), "
+                f"trying again within {LOG_RETRY_MOST_S:g} s"
+            )
+        back = []
+        for robot in tried:
+            if robot in self.failing and robot not in failed:
+                lasted = self.failing.pop(robot).succeeded(now) or 0.0
+                back.append((robot, lasted, self.refused.pop(robot, 0)))
+        if back:
+            lasted, refused = max(b[1] for b in back), sum(b[2] for b in back)
+            self.say(
+                f"lmid eventgen: the event log of {_names([b[0] for b in back])} is written again after "
+                f"{lasted:.1f} s; taking reports again ({refused} refused meanwhile, resends included, come again "
+                "from the outbox)"
+            )
+        return set(failed)
 
     def _receipt(self, robot: str, now: float) -> bytes | None:
         """The receipt of which of its reports are logged (sent after the commit, never before), of the
@@ -332,28 +428,54 @@ class EventGenAgent:
         if heads:
             self.receipts.update(self.generators)
             self.acked.clear()
-        if (self.news or self.receipts) and now >= self.next_flush:
+        if now >= self.next_flush and self._flushable(now):
             self._flush(now)
             self.next_flush = now + BATCH_INTERVAL_S
         if heads:
-            for robot, generator in self.generators.items():
-                state = generator.plant.state_names[generator.state]
-                head = messages.encode("head", {"robot": robot, "seq": generator.seq, "t": now, "state": state})
+            for robot, generator in self.generators.items():  # what the log holds (a failing log: up to its failure)
+                state, seq = generator.plant.state_names[generator.logged_state], generator.log.logged_seq
+                head = messages.encode("head", {"robot": robot, "seq": seq, "t": now, "state": state})
                 self.bus.publish(keys.event_head(robot), head, latest=True)
             self.next_head = now + HEAD_INTERVAL_S
-        self.sync.commit([], now)  # logs written at the last publish, on disk once the interval is up
+        failures = self.sync.commit([], now)  # logs written at the last publish, on disk once the interval is up
+        if failures:
+            self._written([], failures, now)
         wait = min(self.next_head - now, self.diagnostics.flush(now))
         syncing = self.sync.next_s(now)
         wait = wait if syncing is None else min(wait, syncing)
-        if self.news or self.receipts:
+        if self._flushable(now):
             wait = min(wait, self.next_flush - now)
+        for retry in self.failing.values():  # a held robot's retry, at the first publish it is due for
+            wait = min(wait, max(retry.next_s(now) or 0.0, self.next_flush - now))
         return max(0.0, wait)
 
+    def _flushable(self, now: float) -> bool:
+        """Whether a publish has something to do: news or receipts of a robot not waiting for its retry."""
+        if not self.failing:
+            return bool(self.news or self.receipts)
+        return any(r not in self.failing or self.failing[r].due(now) for r in itertools.chain(self.news, self.receipts))
+
     def close(self, now: float) -> None:
-        self._flush(now)
+        """Publish what is logged and close the logs; what a disk still refusing leaves unwritten is said in
+        one line (never published nor acknowledged: the robots' outboxes still hold those reports)."""
+        self._flush(now, force=True)
         self.diagnostics.flush(now + 1.0)
-        for generator in self.generators.values():
-            generator.log.close()
+        left = [u for u in (generator.log.close() for generator in self.generators.values()) if u is not None]
+        if left:
+            self.say(f"lmid eventgen: closing on event logs it cannot write ({left[0].reason}): {_unwritten(left)}")
+
+
+def _unwritten(left: list[Unwritten]) -> str:
+    """What closing left unwritten, for one line."""
+    parts = [
+        f"{u.robot} seqs {u.first}..{u.last} ({u.events} events)" if u.last >= u.first else f"{u.robot} not synced"
+        for u in left[:SAY_ROBOTS]
+    ]
+    more = f" and {len(left) - SAY_ROBOTS} more robots" if len(left) > SAY_ROBOTS else ""
+    return (
+        f"{', '.join(parts)}{more} not written, never published or acknowledged: their reports stay in the "
+        f"robots' outboxes, for the next generator"
+    )
 
 
 def _body(fields: dict) -> dict:

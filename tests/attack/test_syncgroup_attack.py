@@ -62,6 +62,7 @@ def test_an_fsync_error_midway(tmp_path, monkeypatch):
     group = SyncGroup(0.2)
     for log in (a, b):
         log.append([_event(log, 1)])
+        log.flush()  # the seq reservation is written (fsynced) at the first flush: the EIO is for the fsync
     monkeypatch.setattr(eventlog.os, "fsync", flaky)
     errors = []
     try:

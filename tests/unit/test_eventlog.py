@@ -19,7 +19,7 @@ def write_log(pioneer, path, n, close=True, reserve_block=256):
         gen.log.close()
     else:
         gen.log.commit(0.0, force_sync=True)
-        gen.log._file.close()  # as a killed process leaves it: flushed, never closed
+        os.close(gen.log._fd)  # as a killed process leaves it: flushed, never closed
         gen.log._lock.close()
     return events
 
@@ -172,7 +172,7 @@ def test_a_sync_group_puts_every_log_on_disk_with_one_syncfs_per_interval(pionee
         for g in written:
             g.emit(0, int(np.flatnonzero(pioneer.defined[0])[0]), 0, now)
         group.commit([g.log for g in written], now)
-        assert all(g.log._file.tell() == os.path.getsize(g.log.path) for g in written)  # flushed
+        assert all(g.log.tell() == os.path.getsize(g.log.path) for g in written)  # flushed
         if group.last == now:  # a sync was due: everything is on disk
             assert not any(g.log.unsynced for g in logs), step
             syncs += 1
@@ -217,7 +217,7 @@ def test_a_sync_marks_a_log_synced_only_up_to_what_was_on_disk_when_it_synced(tm
     """Records appended between a log's last commit and the sync (still in Python's buffer) are flushed
     by the sync before its fsync; whatever comes after the sync stays unsynced for the next one. A log
     closed while pending needs no sync and stops nobody; a log whose fsync fails stays pending and the
-    error is raised, after the others are synced."""
+    failure is returned, after the others are synced."""
     import robot_sim.eventlog as eventlog
 
     on_disk: dict[str, int] = {}
@@ -254,8 +254,8 @@ def test_a_sync_marks_a_log_synced_only_up_to_what_was_on_disk_when_it_synced(tm
     group.commit([log, closed, other], 0.5)
     closed.close()
     state["fail"] = True
-    with pytest.raises(OSError, match="Input/output"):
-        group.commit([], 0.7)
+    failed = group.commit([], 0.7)  # returned, never raised: the generator goes on
+    assert [(f.robot, f.strerror) for f in failed] == [("bad", "Input/output error")]
     assert not log.unsynced and other.unsynced and str(other.path) in group.pending
     state["fail"] = False
     group.commit([], 0.9)
