@@ -33,8 +33,9 @@ log, or when another generator of that robot is alive on the network.
 
 A log it cannot write (a full, read-only or failing disk) stops nothing but that robot's intake: it
 says so in one line on stderr and on the robot's diagnostics (`log_unwritable`), takes no more of
-the robot's reports and acknowledges none it has not written (so the robot's outbox keeps them),
-publishes none of the events it could not write, and tries the write again with a back-off
+the robot's reports (with `--sim physics`, nor its sensor readings), acknowledges none it has not
+written (so the robot's outbox keeps them), publishes none of the events it could not write, and
+tries the write again with a back-off
 (LOG_RETRY_FIRST_S doubling to LOG_RETRY_MOST_S, `protocol.retry`). Once a write succeeds it
 publishes what it held, in order, acknowledges it, and takes reports again: nothing lost, no seq
 reused. Closing on a disk still full says in one line what was not written (its reports stay in the
@@ -262,8 +263,12 @@ class EventGenAgent:
         news, self.news = self.news, {}
         receipts, self.receipts = self.receipts, set()
         moved = receipts | news.keys()
-        waiting = {r for r in moved if r in self.failing and not (force or self.failing[r].due(now))}
-        trying = [robot for robot in moved if robot not in waiting]
+        waiting = (
+            {r for r in moved if r in self.failing and not (force or self.failing[r].due(now))}
+            if self.failing
+            else set()
+        )
+        trying = [robot for robot in moved if robot not in waiting] if waiting else list(moved)
         failures = self.sync.commit([self.generators[robot].log for robot in trying], now)
         for robot in waiting | self._written(trying, failures, now):
             if robot in news:
@@ -299,6 +304,8 @@ class EventGenAgent:
         """What came of writing the logs of `tried` (and of the sync): each robot whose log failed is
         failing, retried after its back-off, and said once per outage in one line and on its diagnostics;
         each failing robot written now is taken again, said in one line. Returns the robots that failed."""
+        if not (failures or self.failing):  # the common case: every log written
+            return set()
         failed = {exc.robot: exc for exc in failures}
         began = []
         for robot, exc in failed.items():
