@@ -205,7 +205,10 @@ class Recording:
             try:
                 summary = _summary(reader.get_summary(), path)
             except (McapError, ValueError, EOFError, OSError, struct.error) as exc:
-                raise InputError(f"{path}: damaged or unfinished recording ({_what(exc)})") from None
+                raise InputError(
+                    f"{path}: damaged or unfinished recording ({_what(exc)[:80]}); a recording cut short (its "
+                    f"recorder killed) is read again up to its last whole chunk by `lmid record --recover {path}`"
+                ) from None
             recording.topics = tuple(sorted(key_of(c.topic) for c in summary.channels.values()))
             for attachment in _attachments(reader, path):
                 if attachment.name.startswith(PLANT_PREFIX):

@@ -42,7 +42,7 @@ from agents.common.bus import Bus, Sample
 from agents.common.parsing import Parser, seconds
 from agents.common.runtime import add_zenoh_flags, parse_selection, run_agent
 from protocol import inbound, keys, messages, recording
-from protocol.errors import InputError, Rejected
+from protocol.errors import InputError, PlantError, Rejected
 from protocol.inbound import MAX_REPLAY_LIMIT
 from protocol.recording import RecordingWriter, SeqTracker
 
@@ -350,6 +350,12 @@ def recover(path: Path) -> str:
         raise InputError(f"{path}: no such recording to recover")
     if not recording.is_mcap(path):
         raise InputError(f"{path} is not an MCAP recording (it does not begin as one): nothing to recover")
+    try:
+        recording.Recording.open(path)
+    except (InputError, PlantError):
+        pass  # not whole: recover it
+    else:
+        raise InputError(f"{path} is a whole recording (its summary reads): nothing to recover, nothing changed")
     if cut.exists():
         raise InputError(f"{cut} exists: move it away first (it may be an earlier cut file)")
     path.rename(cut)

@@ -117,7 +117,8 @@ def draw_plant(args: argparse.Namespace) -> int:
     edge_pi = pi if args.label == "pi" else None
     source = dot_source(plant, disabled, values, "μ" if args.color_by == "mu" else "χ", removed, edge_pi)
     _write_bytes(args.file, source.encode() if fmt == "dot" else render(source, fmt))
-    print(f"lmid plant: drew {args.file} ({plant.n_states} states, {int(disabled.sum())} events disabled)")
+    spec = f", {int(removed.sum())} removed by the spec (not drawn)" if args.spec else ""
+    print(f"lmid plant: drew {args.file} ({plant.n_states} states, {int(disabled.sum())} events disabled{spec})")
     return 0
 
 

@@ -213,8 +213,16 @@ def test_a_recording_cut_by_a_kill_is_recovered_up_to_its_last_whole_chunk(tmp_p
     assert [{k: v for k, v in e.items() if k != "v"} for e in kept] == events[: len(kept)]
     assert Recording.open(path).plants["r1"].name == pioneer.name
     assert (tmp_path / "killed.mcap.cut").read_bytes() == killed
+    whole = path.read_bytes()
+    with pytest.raises(InputError, match="is a whole recording"):
+        recover(path)  # the recovered file reads: nothing to do, nothing changed
+    assert path.read_bytes() == whole
+    again = tmp_path / "again.mcap"
+    again.write_bytes(killed)
+    (tmp_path / "again.mcap.cut").write_bytes(b"an earlier cut file")
     with pytest.raises(InputError, match="exists"):
-        recover(path)  # never overwrites an earlier cut file
+        recover(again)  # never overwrites an earlier cut file
+    assert (tmp_path / "again.mcap.cut").read_bytes() == b"an earlier cut file"
     assert killed.startswith(MCAP_MAGIC)
     not_mcap = tmp_path / "notes.mcap"
     not_mcap.write_text("hello\n")
