@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import re
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -62,12 +63,49 @@ def read_structured_file(path: Path) -> Any:
     return _parse(text, "json" if path.suffix.lower() == ".json" else "yaml", str(path))
 
 
+class StrictLoader(yaml.SafeLoader):
+    """YAML as people write lmid's files: a key written twice is an error (PyYAML keeps the last one
+    silently), and `1e-1` is a number, as in YAML 1.2 and JSON (PyYAML's YAML 1.1 wants `1.0e-1`)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            if isinstance(key, str | int | float | bool) and key in seen:
+                raise yaml.constructor.ConstructorError(None, None, f"the key {key!r} twice", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise PlantError(f"the key {key!r} twice")
+        out[key] = value
+    return out
+
+
+def load_yaml(text: str) -> Any:
+    """YAML by `StrictLoader`."""
+    return yaml.load(text, Loader=StrictLoader)
+
+
 def _parse(text: str, kind: str, source: str) -> Any:
     """Parse JSON or YAML; a syntax error is one line that names the file, the line and the column."""
     try:
-        return json.loads(text) if kind == "json" else yaml.safe_load(text)
+        return json.loads(text, object_pairs_hook=_unique_keys) if kind == "json" else load_yaml(text)
     except json.JSONDecodeError as exc:
         raise PlantError(f"{source}:{exc.lineno}:{exc.colno}: not valid JSON: {exc.msg}") from None
+    except PlantError as exc:
+        raise PlantError(f"{source}: not valid JSON: {exc}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark is not None else source

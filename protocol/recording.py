@@ -42,7 +42,7 @@ from mcap.writer import CompressionType, Writer
 from protocol import inbound, keys, messages
 from protocol.errors import InputError, PlantError, Reason, Rejected
 from protocol.plant import Plant
-from protocol.plant_io import plant_from_mapping, plant_to_mapping
+from protocol.plant_io import load_yaml, plant_from_mapping, plant_to_mapping
 
 PROFILE = "lmid"
 MCAP_MAGIC = b"\x89MCAP0\r\n"  # how every MCAP file begins
@@ -335,7 +335,7 @@ def _what(exc: BaseException) -> str:
 
 def _plant(data: bytes, source: str) -> Plant:
     try:
-        return plant_from_mapping(yaml.safe_load(data.decode()), source=source)
+        return plant_from_mapping(load_yaml(data.decode()), source=source)
     except (yaml.YAMLError, UnicodeDecodeError) as exc:
         raise PlantError(f"{source}: not a plant file: {exc}") from None
 
