@@ -63,18 +63,19 @@ def read_structured_file(path: Path) -> Any:
     return _parse(text, "json" if path.suffix.lower() == ".json" else "yaml", str(path))
 
 
-class StrictLoader(yaml.SafeLoader):
+class StrictLoader(yaml.SafeLoader):  # type: ignore[misc]  # PyYAML has no type hints
     """YAML as people write lmid's files: a key written twice is an error (PyYAML keeps the last one
     silently), and `1e-1` is a number, as in YAML 1.2 and JSON (PyYAML's YAML 1.1 wants `1.0e-1`)."""
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: set[Any] = set()
         for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=deep)  # type: ignore[no-untyped-call]
+            key = self.construct_object(key_node, deep=deep)
             if isinstance(key, str | int | float | bool) and key in seen:
                 raise yaml.constructor.ConstructorError(None, None, f"the key {key!r} twice", key_node.start_mark)
             seen.add(key)
-        return super().construct_mapping(node, deep)
+        mapping: dict[Any, Any] = super().construct_mapping(node, deep)
+        return mapping
 
 
 StrictLoader.add_implicit_resolver(

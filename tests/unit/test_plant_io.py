@@ -166,24 +166,25 @@ def test_file_errors(tmp_path):
         load_plant(listing)
 
 
-def test_a_key_written_twice_is_refused_and_an_exponent_without_a_dot_is_a_number(tmp_path):
-    """PyYAML alone keeps the last of two `name:` keys silently and reads `1e-1` as a string (YAML 1.1);
-    lmid's files refuse the first and read the second as the number it is (YAML 1.2, JSON)."""
-    from protocol.errors import PlantError
-    from protocol.plant_io import load_yaml, read_structured_file
+@pytest.mark.parametrize(
+    "name, text, refusal",
+    [
+        ("twice.yaml", "name: a\nstates: []\nname: b\n", r"twice.yaml:3:1: not valid YAML: the key 'name' twice"),
+        ("twice.json", '{"name": "a", "name": "b"}', r"twice.json: not valid JSON: the key 'name' twice"),
+    ],
+)
+def test_a_key_written_twice_is_refused(tmp_path, name, text, refusal):
+    """PyYAML alone keeps the last of two `name:` keys silently, and so does json."""
+    from protocol.plant_io import read_structured_file
 
-    twice = tmp_path / "twice.yaml"
-    twice.write_text("name: a\nstates: []\nname: b\n")
-    with pytest.raises(PlantError, match=r"twice.yaml:3:1: not valid YAML: the key 'name' twice"):
-        read_structured_file(twice)
-    twice_json = tmp_path / "twice.json"
-    twice_json.write_text('{"name": "a", "name": "b"}')
-    with pytest.raises(PlantError, match="the key 'name' twice"):
-        read_structured_file(twice_json)
-    assert load_yaml("pi: 1e-1\nq: -2E3\nr: 1.5e-2\nn: 7\ns: 1e\n") == {
-        "pi": 0.1,
-        "q": -2000.0,
-        "r": 0.015,
-        "n": 7,
-        "s": "1e",
-    }
+    (tmp_path / name).write_text(text)
+    with pytest.raises(PlantError, match=refusal):
+        read_structured_file(tmp_path / name)
+
+
+def test_an_exponent_without_a_dot_is_a_number():
+    """PyYAML's YAML 1.1 reads `1e-1` as a string; lmid's files read it as YAML 1.2 and JSON do."""
+    from protocol.plant_io import load_yaml
+
+    read = load_yaml("pi: 1e-1\nq: -2E3\nr: 1.5e-2\nn: 7\ns: 1e\n")
+    assert read == {"pi": 0.1, "q": -2000.0, "r": 0.015, "n": 7, "s": "1e"}
