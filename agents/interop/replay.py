@@ -105,6 +105,8 @@ class ReplayConfig:
     rename: str = ""  # `--as`: a prefix for every replayed robot id
 
     def __post_init__(self) -> None:
+        if self.robots is not None and not self.robots:
+            raise InputError("--robots names no robot (use '*' for every robot)")
         for robot in self.robots or ():
             keys.check_id(robot)
         if self.rename and not all(ch.isalnum() or ch in "_-" for ch in self.rename):
@@ -287,7 +289,7 @@ class ReplayAgent:
         return replies
 
     def summary(self, wall_s: float) -> str:
-        span_s = (self.queue[-1].log_time_ns - self.first_ns) / 1e9 if self.queue else 0.0
+        span_s = (self.queue[self.at - 1].log_time_ns - self.first_ns) / 1e9 if self.at else 0.0  # what went out
         total = sum(self.published.values())
         pace = f", {span_s / wall_s:.3g}× real time" if wall_s > 0 else ""
         refused = f"; {self.refused} refused" if self.refused else ""

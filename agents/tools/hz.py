@@ -58,6 +58,7 @@ def run(config: HzConfig, bus: Bus, stop: StopFlag, out: TextIO, clock: Callable
         bus.subscribe(key, stream=True)
     start = clock()
     next_report = start + REPORT_EVERY_S
+    reported: tuple[int, float] | None = None  # the message count and the time of the last report
     while not stop.is_set() and (config.duration_s is None or clock() - start < config.duration_s):
         sample = bus.poll(POLL_S)
         while sample is not None:
@@ -69,7 +70,9 @@ def run(config: HzConfig, bus: Bus, stop: StopFlag, out: TextIO, clock: Callable
         if clock() >= next_report:
             next_report += REPORT_EVERY_S
             _print(config, every, per_key, out, clock())
-    _print(config, every, per_key, out, clock())
+            reported = (every.count, clock())
+    if reported is None or reported[0] != every.count or clock() - reported[1] > POLL_S:
+        _print(config, every, per_key, out, clock())  # the last report, unless the one just before said it
     return 0 if every.count else 1
 
 

@@ -233,3 +233,17 @@ def test_topics_lists_a_quiet_key_its_publisher_keeps_a_latest_value_of():
     assert row["messages"] == 0 and row["last_seen_s"] is None and row["publisher"] == "supervisor"
     assert row["publisher_alive"] is False  # no supervisor token: a kept value of a publisher gone
     assert "kept" in topics.table(list(rows.values()))
+
+
+def test_hz_ending_on_a_report_does_not_print_it_twice():
+    """A run that ends right after its once-a-second report printed the same report again."""
+    network = FakeNetwork()
+    bus, source = network.bus(), network.bus()
+    world = World(source, step_s=0.005)
+    for k in range(1, 41):
+        world.at(k * 0.05, keys.estimate(keys.Robot("r1"), "mu"), mu_payload("r1", k))
+    out = io.StringIO()
+    hz.run(hz.HzConfig("lmid/r1/estimate/mu", duration_s=2.05), bus, StopFlag(), out, world)
+    lines = out.getvalue().splitlines()
+    reports = [line for line in lines if line.startswith("lmid/r1")]
+    assert len(reports) == 2, lines  # at 1 s and at 2 s; the end, 0.05 s later, adds nothing

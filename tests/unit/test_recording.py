@@ -238,3 +238,10 @@ def test_a_recording_cut_by_a_kill_is_recovered_up_to_its_last_whole_chunk(tmp_p
             continue
         prefix = [e.fields["seq"] for e in Recording.open(cut).entries(["r1"], ["event"])]
         assert prefix == list(range(1, len(prefix) + 1))
+
+
+def test_replay_with_robots_naming_none_is_a_mistake(tmp_path):
+    from agents.interop.replay import ReplayConfig
+
+    with pytest.raises(InputError, match="--robots names no robot"):
+        ReplayConfig(tmp_path / "x.mcap", robots=())
