@@ -205,7 +205,7 @@ def main(argv: list[str]) -> int:
     settings = zenoh_settings(args)
     if args.once:  # --timeout-s bounds the whole wait, connecting included
         settings = replace(settings, connect_timeout_s=min(settings.connect_timeout_s, args.timeout_s))
-    show: Callable[[Sample], None] = model.take
+    show: Callable[[Sample], None] = lambda sample: model.take(sample, time.monotonic())  # noqa: E731
     if args.json:
         show = lambda sample: print_json(model, sample)  # noqa: E731 - one line is clearer
     with open_bus(settings, stop) as bus:
@@ -222,8 +222,8 @@ def main(argv: list[str]) -> int:
                 while sample is not None:
                     show(sample)
                     sample = bus.poll(0)
-            if not args.json:
-                console.print(model.view(args.robot))
+            if not args.json:  # its title says how old the newest message is, as the live view's does
+                console.print(model.view(args.robot, time.monotonic(), bus.router_up()))
             return 0 if model.latest else 1
         if args.json:
             while not stop.is_set():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 
 import pytest
@@ -74,6 +75,12 @@ def test_watch_of_an_unknown_robot_names_the_robots_there_are(running):
     result = tool("watch", "--robot", "nosuch", "--once", "--timeout-s", "30", "--connect", running)
     assert result.returncode == 2 and result.stderr.count("\n") == 1, result.stderr
     assert "no robot 'nosuch' on this network; robots: r1, r2" in result.stderr
+
+
+def test_watch_once_says_how_old_its_snapshot_is(running):
+    result = tool("watch", "--once", "--timeout-s", "60", "--connect", running)
+    assert result.returncode == 0, result.stderr
+    assert re.search(r"newest message \d+\.\d s ago", result.stdout), result.stdout[:500]
 
 
 def test_a_replay_into_a_running_system_is_refused_unless_renamed(running, tmp_path):
