@@ -157,6 +157,16 @@ def test_a_sync_group_returns_a_write_failure_and_writes_the_log_when_committed_
         assert g.log.close() is None
 
 
+def _on_a_disk(pioneer, tmp_path, monkeypatch, folder: str, agent: str):
+    """(disk, system, said): a System whose `folder` is on a disk the test fills and frees, and the
+    lines the agent named (`eventgen` or `estimator`) says."""
+    disk = Disk(monkeypatch, tmp_path / folder)
+    system = System(pioneer, tmp_path)
+    said: list[str] = []
+    getattr(system, agent).say = said.append
+    return disk, system, said
+
+
 # -- the event generator ---------------------------------------------------------------------------
 def _acked(system) -> int:
     return system.robot.robots["r1"].outbox.acked
@@ -169,10 +179,7 @@ def _in_log(tmp_path) -> set[int]:
 def test_a_generator_on_a_full_disk_takes_and_receipts_nothing_it_cannot_log_then_loses_nothing(
     pioneer, tmp_path, monkeypatch
 ):
-    disk = Disk(monkeypatch, tmp_path / "events")
-    system = System(pioneer, tmp_path)
-    said: list[str] = []
-    system.eventgen.say = said.append
+    disk, system, said = _on_a_disk(pioneer, tmp_path, monkeypatch, "events", "eventgen")
     system.step(1.0)
     disk.full = True
     system.step(0.3)
@@ -205,10 +212,7 @@ def test_a_generator_on_a_full_disk_takes_and_receipts_nothing_it_cannot_log_the
 def test_a_generator_closed_on_a_full_disk_says_what_it_left_to_the_outbox_and_raises_nothing(
     pioneer, tmp_path, monkeypatch
 ):
-    disk = Disk(monkeypatch, tmp_path / "events")
-    system = System(pioneer, tmp_path)
-    said: list[str] = []
-    system.eventgen.say = said.append
+    disk, system, said = _on_a_disk(pioneer, tmp_path, monkeypatch, "events", "eventgen")
     system.step(1.0)
     disk.full = True
     system.step(0.5)
@@ -232,11 +236,8 @@ def _status(system):
 
 
 def test_an_estimator_that_cannot_checkpoint_estimates_on_flags_it_and_clears_the_flag(pioneer, tmp_path, monkeypatch):
-    disk = Disk(monkeypatch, tmp_path / "state")
-    system = System(pioneer, tmp_path)
-    said: list[str] = []
+    disk, system, said = _on_a_disk(pioneer, tmp_path, monkeypatch, "state", "estimator")
     estimator: EstimatorAgent = system.estimator
-    estimator.say = said.append
     _step_until(system, lambda: _status(system).get("n_events", 0) > 100, "a first status")
     assert _status(system)["checkpoint_failing_s"] == 0.0 and _status(system)["checkpoint_error"] == ""
     disk.full = True
@@ -256,10 +257,7 @@ def test_an_estimator_that_cannot_checkpoint_estimates_on_flags_it_and_clears_th
 
 
 def test_an_estimator_closed_on_a_full_disk_says_so_and_raises_nothing(pioneer, tmp_path, monkeypatch):
-    disk = Disk(monkeypatch, tmp_path / "state")
-    system = System(pioneer, tmp_path)
-    said: list[str] = []
-    system.estimator.say = said.append
+    disk, system, said = _on_a_disk(pioneer, tmp_path, monkeypatch, "state", "estimator")
     system.step(1.0)
     disk.full = True
     system.estimator.close(system.now)
