@@ -193,7 +193,8 @@ class ReplayAgent:
             self.bus.alive_keys_request(pattern, functools.partial(self._answered, agent), LOOK_TIMEOUT_S)
 
     def _answered(self, agent: str, found: list[str]) -> None:
-        assert self.answers is not None
+        if self.answers is None:  # no look under way (each request answers once: not expected)
+            return
         self.answers[agent] = found
         if len(self.answers) < len(LIVE_AGENTS):
             return
